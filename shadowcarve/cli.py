@@ -1,0 +1,240 @@
+"""Command-line interface: ``shadowcarve SUBCOMMAND ...``.
+
+Exit status 0 on success, 2 on bad input (one line on stderr, no traceback).
+"""
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["main"]
+
+
+def _add_synth_args(p):
+    p.add_argument("--scene", default="mannequin",
+                   help="built-in scene (box, sphere, torus, mannequin) or a mesh file "
+                        "trimesh reads (default: mannequin)")
+    p.add_argument("--multiplex", type=int, metavar="K", default=None,
+                   help="number of measurements K: the L spots are split into K groups, "
+                        "one group on per measurement (default: K = L, one spot each; "
+                        "1 = fully multiplexed)")
+    p.add_argument("--multiplex-order", choices=("strided", "contiguous"), default="strided",
+                   help="how spots are grouped (strided: spots k, k+K, ... together)")
+    p.add_argument("--photons", type=float, default=1000.0, metavar="N",
+                   help="expected photons of the mean unoccluded segment (default 1000)")
+    p.add_argument("--dark", type=float, default=0.002, metavar="D",
+                   help="expected dark/ambient counts per bin and detector (default 0.002)")
+    p.add_argument("--noiseless", action="store_true",
+                   help="write expected counts (float32) instead of a Poisson draw")
+    p.add_argument("--seed", type=int, default=0, help="seed of the photon noise")
+    p.add_argument("--bin-width", type=float, default=8e-12, metavar="SECONDS",
+                   help="time bin width in seconds (default 8e-12)")
+    p.add_argument("--irf-fwhm", type=float, default=128e-12, metavar="SECONDS",
+                   help="FWHM of the Gaussian instrument response in seconds "
+                        "(default 128e-12)")
+    p.add_argument("--laser-grid", type=int, nargs=2, default=(10, 6), metavar=("NU", "NV"),
+                   help="laser spots along y and z (default 10 6)")
+    p.add_argument("--detector-grid", type=int, nargs=2, default=(80, 55),
+                   metavar=("NU", "NV"), help="detector points along y and z (default 80 55)")
+    p.add_argument("--wall-gap", type=float, default=1.2, metavar="METRES",
+                   help="distance between the walls (default 1.2)")
+    p.add_argument("--fill", type=float, default=0.6,
+                   help="largest extent of the object relative to the volume's smallest "
+                        "side (default 0.6)")
+    p.add_argument("--no-fit", action="store_true",
+                   help="keep a mesh file's own scale and position (metres)")
+    p.add_argument("--lambertian", action="store_true",
+                   help="include Lambertian cosine factors at both walls")
+
+
+def _build_parser():
+    parser = argparse.ArgumentParser(
+        prog="shadowcarve",
+        description="Two-bounce (shadow-based) non-line-of-sight imaging from SPAD "
+                    "transient stacks. Units: metres and seconds.")
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("synth", help="synthesise a transient stack from a mesh",
+                       description="Render two-bounce shadow transients of a scene between "
+                                   "two walls (exact ray casting, Gaussian IRF integrated "
+                                   "over bins, Poisson noise) and write the stack, the "
+                                   "ground-truth mesh (.gt.ply) and the true visibility "
+                                   "(.visibility.npy) beside it.")
+    p.add_argument("--out", required=True, metavar="STACK", help="output .npz or .h5")
+    _add_synth_args(p)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("info", help="print a stack's geometry, sizes and time range",
+                       description="Read and validate a stack file and describe it.")
+    p.add_argument("stack", metavar="STACK")
+    p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("demo", help="run the main job on the built-in default scene",
+                       description="Synthesise the default scene (a standing figure between "
+                                   "two walls, the papers' 10 x 6 spots and 80 x 55 "
+                                   "detectors) and reconstruct it; print what was written.")
+    p.add_argument("--out", default=os.path.join("out", "demo"), metavar="DIR",
+                   help="output folder (default out/demo)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_demo)
+    return parser
+
+
+def _version():
+    from . import __version__
+    return f"shadowcarve {__version__}"
+
+
+# ---------------------------------------------------------------------------------------
+
+def _setup_from_args(args):
+    from data_synth import TwoWallSetup
+    for name in ("laser_grid", "detector_grid"):
+        nu, nv = getattr(args, name)
+        if nu < 1 or nv < 1:
+            raise InputError(f"--{name.replace('_', '-')}: expected two integers >= 1, "
+                             f"found {nu} {nv}")
+    if not args.wall_gap > 0:
+        raise InputError(f"--wall-gap: expected metres > 0, found {args.wall_gap}")
+    default = TwoWallSetup()
+    scale = args.wall_gap / default.wall_gap
+    sc = lambda v: tuple(np.asarray(v, float) * scale)  # noqa: E731
+    return TwoWallSetup(
+        wall_gap=args.wall_gap, laser_grid=tuple(args.laser_grid),
+        detector_grid=tuple(args.detector_grid),
+        laser_extent=tuple(map(tuple, np.asarray(default.laser_extent) * scale)),
+        detector_extent=tuple(map(tuple, np.asarray(default.detector_extent) * scale)),
+        laser_origin=sc(default.laser_origin), camera_origin=sc(default.camera_origin),
+        volume_min=sc(default.volume_min), volume_max=sc(default.volume_max),
+        bin_width=args.bin_width, irf_fwhm=args.irf_fwhm)
+
+
+def _synth(args, out):
+    from data_synth import grouped_patterns, load_scene, place_in_volume, synthesize
+    for name in ("bin_width", "irf_fwhm", "photons"):
+        value = getattr(args, name)
+        if not (np.isfinite(value) and value > 0):
+            raise InputError(f"--{name.replace('_', '-')}: expected a number > 0, "
+                             f"found {value}")
+    if not (np.isfinite(args.dark) and args.dark >= 0):
+        raise InputError(f"--dark: expected counts per bin >= 0, found {args.dark}")
+    setup = _setup_from_args(args)
+    geometry = setup.geometry(lambertian=args.lambertian)
+    try:
+        mesh = load_scene(args.scene)
+    except ValueError as err:
+        raise InputError(f"--scene: {err}") from None
+    if not (args.no_fit and args.scene not in ("box", "sphere", "torus", "mannequin")):
+        if not 0 < args.fill <= 1:
+            raise InputError(f"--fill: expected a fraction in (0, 1], found {args.fill}")
+        mesh = place_in_volume(mesh, geometry.volume_min, geometry.volume_max, args.fill)
+    K = geometry.n_spots if args.multiplex is None else args.multiplex
+    try:
+        patterns = grouped_patterns(geometry.n_spots, K, args.multiplex_order)
+    except ValueError as err:
+        raise InputError(f"--multiplex: {err}") from None
+    return synthesize(mesh, geometry, out, patterns=patterns, photons=args.photons,
+                      dark=args.dark, noiseless=args.noiseless, seed=args.seed,
+                      bin_width=args.bin_width, irf_fwhm=args.irf_fwhm,
+                      progress=not args.quiet)
+
+
+def _cmd_synth(args):
+    t = time.perf_counter()
+    info = _synth(args, args.out)
+    print(f"wrote {info['paths']['stack']} ({info['n_bins']} bins of "
+          f"{args.bin_width * 1e12:g} ps from t0 = {info['t0'] * 1e9:.4f} ns, {info['dtype']}, "
+          f"{100 * info['lit_fraction']:.1f}% of segments lit) in "
+          f"{time.perf_counter() - t:.1f} s")
+    print(f"wrote {info['paths']['mesh']} (ground-truth mesh)")
+    print(f"wrote {info['paths']['visibility']} (true visibility, (L, S) bool)")
+    return 0
+
+
+def _pattern_kind(patterns):
+    K, L = patterns.shape
+    per = patterns.sum(axis=1)
+    if K == L and np.all(per == 1):
+        return "one spot per measurement"
+    if K == 1:
+        return "fully multiplexed"
+    return f"grouped, {per.min()}-{per.max()} spots per measurement"
+
+
+def _cmd_info(args):
+    from .stack import read_stack
+    with read_stack(args.stack) as stack:
+        g = stack.geometry
+        times = stack.arrival_times()
+        size = os.path.getsize(args.stack)
+        print(f"{args.stack}: shadowcarve stack, {size / 2**20:.1f} MiB")
+        print(f"  measurements K = {stack.n_measurements} ({_pattern_kind(stack.patterns)})")
+        print(f"  laser spots  L = {stack.n_spots}")
+        grid = f" (grid {g.detector_grid[0]} x {g.detector_grid[1]})" if g.detector_grid \
+            else ""
+        print(f"  detectors    S = {stack.n_detectors}{grid}")
+        print(f"  bins         T = {stack.n_bins} of {stack.bin_width * 1e12:g} ps, "
+              f"IRF FWHM {stack.irf_fwhm * 1e12:g} ps, counts {stack.transients.dtype}")
+        print(f"  time window  {stack.t0 * 1e9:.4f} - {stack.t_end * 1e9:.4f} ns")
+        outside = np.count_nonzero((times < stack.t0) | (times >= stack.t_end))
+        print(f"  arrivals     {times.min() * 1e9:.4f} - {times.max() * 1e9:.4f} ns"
+              + (f"  ({outside} of {times.size} outside the window!)" if outside else ""))
+        print(f"  laser origin {np.round(g.laser_origin, 4).tolist()} m, camera origin "
+              f"{np.round(g.camera_origin, 4).tolist()} m")
+        for name, pts in (("spots", g.laser_points), ("detectors", g.detector_points)):
+            print(f"  {name:<10}   bounds {np.round(pts.min(0), 4).tolist()} - "
+                  f"{np.round(pts.max(0), 4).tolist()} m")
+        if g.has_volume:
+            print(f"  volume       {np.round(g.volume_min, 4).tolist()} - "
+                  f"{np.round(g.volume_max, 4).tolist()} m")
+        print(f"  radiance     {g.radiance_model}")
+        if stack.extra:
+            print(f"  extra fields {', '.join(sorted(stack.extra))}")
+    return 0
+
+
+def _cmd_demo(args):
+    os.makedirs(args.out, exist_ok=True)
+    parser = _build_parser()
+    synth_args = parser.parse_args(["synth", "--out", "x"])
+    synth_args.quiet = args.quiet
+    stack_path = os.path.join(args.out, "scene.npz")
+    t = time.perf_counter()
+    info = _synth(synth_args, stack_path)
+    print(f"synthesised the default scene in {time.perf_counter() - t:.1f} s:")
+    for label, key in (("stack", "stack"), ("ground-truth mesh", "mesh"),
+                       ("true visibility", "visibility")):
+        print(f"  {label:<18} {info['paths'][key]}")
+    print("reconstruction (carving) is not implemented yet: the demo stops after synthesis.")
+    return 0
+
+
+def main(argv=None):
+    """Entry point of the ``shadowcarve`` command; returns the exit status."""
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return args.func(args)
+    except InputError as err:
+        print(f"shadowcarve {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"shadowcarve {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"shadowcarve {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""Errors raised for bad user input, and small checks that raise them.
+
+Every check names the field, what was expected and what was found, in one line, so that
+the command-line interface can print it and exit with status 2.
+"""
+
+import numpy as np
+
+__all__ = ["InputError", "as_array", "as_points", "as_positive_scalar"]
+
+
+class InputError(ValueError):
+    """Bad input: a field with the wrong shape, type or value, or an unreadable file."""
+
+
+def _describe(arr):
+    arr = np.asarray(arr)
+    return f"shape {arr.shape} dtype {arr.dtype}"
+
+
+def as_array(name, value, shape=None, dtype=float, finite=True):
+    """Convert ``value`` to an array and check its shape.
+
+    Parameters
+    ----------
+    name : str
+        Field name used in error messages.
+    value : array_like
+    shape : tuple of (int or None), optional
+        Expected shape; ``None`` entries match any length.
+    dtype : numpy dtype, optional
+        dtype to convert to (``None`` keeps the input dtype).
+    finite : bool
+        Reject NaN and inf.
+
+    Returns
+    -------
+    arr : ndarray
+    """
+    if value is None:
+        raise InputError(f"field '{name}': missing (expected an array of shape {shape})")
+    try:
+        arr = np.asarray(value, dtype=dtype)
+    except (TypeError, ValueError):
+        raise InputError(f"field '{name}': expected numbers of shape {shape}, "
+                         f"found {type(value).__name__}") from None
+    if shape is not None:
+        ok = arr.ndim == len(shape) and all(
+            want is None or want == got for want, got in zip(shape, arr.shape))
+        if not ok:
+            want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+            raise InputError(f"field '{name}': expected shape {want}, found {_describe(arr)}")
+    if finite and arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
+        bad = int(np.count_nonzero(~np.isfinite(arr)))
+        raise InputError(f"field '{name}': expected finite values, found {bad} NaN/inf")
+    return arr
+
+
+def as_points(name, value, n=None):
+    """``(N, 3)`` float64 array of finite points (metres)."""
+    return as_array(name, value, shape=(n, 3))
+
+
+def as_positive_scalar(name, value):
+    """A finite float > 0."""
+    try:
+        x = float(np.asarray(value).reshape(()))
+    except (TypeError, ValueError):
+        raise InputError(f"field '{name}': expected a positive number, "
+                         f"found {value!r}") from None
+    if not np.isfinite(x) or x <= 0:
+        raise InputError(f"field '{name}': expected a finite number > 0, found {x!r}")
+    return x

@@ -1,0 +1,215 @@
+"""Scene geometry of a two-bounce shadow setup and the path quantities derived from it.
+
+A laser at ``laser_origin`` (g) lights spots ``l`` on the illumination wall; a SPAD at
+``camera_origin`` (h) observes points ``s`` on the imaging wall. The two-bounce path
+``g -> l -> s -> h`` arrives at ``t = (|l-g| + |s-l| + |s-h|) / c``; its radiance is
+``alpha / |l-s|^2`` (the papers' model), optionally times the Lambertian cosines at both walls.
+
+All lengths are metres, all times seconds.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError, as_array, as_points
+
+__all__ = ["SPEED_OF_LIGHT", "Geometry", "path_times", "segment_lengths", "radiance_weights",
+           "RADIANCE_MODELS"]
+
+#: Speed of light in vacuum, m/s.
+SPEED_OF_LIGHT = 299_792_458.0
+
+#: Radiance models a stack can declare: the papers' ``alpha/|l-s|^2`` and the same times
+#: the Lambertian cosines at the spot and at the detector point (needs wall normals).
+RADIANCE_MODELS = ("inverse_square", "lambertian")
+
+
+def _readonly(arr):
+    arr = np.array(arr, dtype=float, copy=True)
+    arr.flags.writeable = False
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Geometry:
+    """Geometry of a two-wall shadow setup (SI units, metres).
+
+    Parameters
+    ----------
+    laser_origin : (3,) float
+        Laser / galvo position g.
+    camera_origin : (3,) float
+        SPAD / galvo position h.
+    laser_points : (L, 3) float
+        Illuminated spots l on the illumination wall.
+    detector_points : (S, 3) float
+        Observed points s on the imaging wall.
+    detector_grid : (int, int), optional
+        ``(nu, nv)`` when the detectors form a grid; ``S = nu * nv`` and detector index
+        ``= iu * nv + iv``.
+    volume_min, volume_max : (3,) float, optional
+        Corners of a box known to hold the hidden object.
+    laser_normals : (L, 3) float, optional
+        Unit normals of the illumination wall at the spots (towards the scene).
+    detector_normals : (S, 3) float, optional
+        Unit normals of the imaging wall at the detector points (towards the scene).
+    radiance_model : {'inverse_square', 'lambertian'}
+        How the unoccluded radiance of a segment depends on geometry.
+    """
+
+    laser_origin: np.ndarray
+    camera_origin: np.ndarray
+    laser_points: np.ndarray
+    detector_points: np.ndarray
+    detector_grid: tuple = None
+    volume_min: np.ndarray = None
+    volume_max: np.ndarray = None
+    laser_normals: np.ndarray = None
+    detector_normals: np.ndarray = None
+    radiance_model: str = "inverse_square"
+
+    def __post_init__(self):
+        put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        put("laser_origin", _readonly(as_array("laser_origin", self.laser_origin, (3,))))
+        put("camera_origin", _readonly(as_array("camera_origin", self.camera_origin, (3,))))
+        lp = as_points("laser_points", self.laser_points)
+        dp = as_points("detector_points", self.detector_points)
+        if len(lp) == 0:
+            raise InputError("field 'laser_points': expected at least one spot, found 0")
+        if len(dp) == 0:
+            raise InputError("field 'detector_points': expected at least one point, found 0")
+        put("laser_points", _readonly(lp))
+        put("detector_points", _readonly(dp))
+        if self.detector_grid is not None:
+            grid = as_array("detector_grid", self.detector_grid, (2,), dtype=None)
+            if grid.dtype.kind not in "iu" or np.any(grid <= 0):
+                raise InputError(f"field 'detector_grid': expected two positive integers "
+                                 f"(nu, nv), found {grid.tolist()}")
+            if int(grid[0]) * int(grid[1]) != len(dp):
+                raise InputError(f"field 'detector_grid': expected nu * nv = S = {len(dp)}, "
+                                 f"found {int(grid[0])} x {int(grid[1])}")
+            put("detector_grid", (int(grid[0]), int(grid[1])))
+        if (self.volume_min is None) != (self.volume_max is None):
+            raise InputError("fields 'volume_min'/'volume_max': expected both or neither")
+        if self.volume_min is not None:
+            vmin = as_array("volume_min", self.volume_min, (3,))
+            vmax = as_array("volume_max", self.volume_max, (3,))
+            if np.any(vmax <= vmin):
+                raise InputError(f"field 'volume_max': expected > volume_min on every axis, "
+                                 f"found min {vmin.tolist()} max {vmax.tolist()}")
+            put("volume_min", _readonly(vmin))
+            put("volume_max", _readonly(vmax))
+        for name, n in (("laser_normals", len(lp)), ("detector_normals", len(dp))):
+            value = getattr(self, name)
+            if value is not None:
+                nrm = as_points(name, value, n)
+                length = np.linalg.norm(nrm, axis=1)
+                if np.any(length < 1e-12):
+                    raise InputError(f"field '{name}': expected non-zero normals, "
+                                     f"found {int(np.sum(length < 1e-12))} zero vectors")
+                put(name, _readonly(nrm / length[:, None]))
+        if self.radiance_model not in RADIANCE_MODELS:
+            raise InputError(f"field 'radiance_model': expected one of {RADIANCE_MODELS}, "
+                             f"found {self.radiance_model!r}")
+        if self.radiance_model == "lambertian" and (self.laser_normals is None
+                                                    or self.detector_normals is None):
+            raise InputError("field 'radiance_model': 'lambertian' needs laser_normals and "
+                             "detector_normals, found them missing")
+        # a spot on a detector point makes |l - s| = 0: radiance alpha/|l-s|^2 is infinite
+        dmin = _min_pair_distance(lp, dp)
+        scale = max(float(np.ptp(np.vstack([lp, dp]), axis=0).max()), 1e-300)
+        if dmin <= 1e-9 * scale:
+            raise InputError(f"fields 'laser_points'/'detector_points': expected every spot "
+                             f"apart from every detector point, found a pair {dmin:.3g} m "
+                             f"apart")
+
+    @property
+    def n_spots(self):
+        """Number of laser spots L."""
+        return len(self.laser_points)
+
+    @property
+    def n_detectors(self):
+        """Number of detector points S."""
+        return len(self.detector_points)
+
+    @property
+    def has_volume(self):
+        return self.volume_min is not None
+
+
+def _min_pair_distance(a, b):
+    """Smallest distance between a point of ``a`` (N, 3) and one of ``b`` (M, 3)."""
+    best = np.inf
+    block = max(1, 1_000_000 // max(len(b), 1))
+    for i in range(0, len(a), block):
+        d = np.linalg.norm(a[i:i + block, None, :] - b[None, :, :], axis=2)
+        best = min(best, float(d.min()))
+    return best
+
+
+def segment_lengths(laser_points, detector_points):
+    """Lengths ``|l - s|`` of every spot-to-detector segment.
+
+    Parameters
+    ----------
+    laser_points : (L, 3) float
+    detector_points : (S, 3) float
+
+    Returns
+    -------
+    lengths : (L, S) float, metres
+    """
+    lp = np.asarray(laser_points, dtype=float)
+    dp = np.asarray(detector_points, dtype=float)
+    return np.linalg.norm(lp[:, None, :] - dp[None, :, :], axis=2)
+
+
+def path_times(geometry, spots=None):
+    """Two-bounce arrival times ``(|l-g| + |s-l| + |s-h|) / c``.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    spots : (M,) int, optional
+        Indices of the spots to compute (default: all L).
+
+    Returns
+    -------
+    times : (M, S) float, seconds
+    """
+    lp = geometry.laser_points if spots is None else geometry.laser_points[spots]
+    dp = geometry.detector_points
+    first = np.linalg.norm(lp - geometry.laser_origin, axis=1)
+    last = np.linalg.norm(dp - geometry.camera_origin, axis=1)
+    return (first[:, None] + segment_lengths(lp, dp) + last[None, :]) / SPEED_OF_LIGHT
+
+
+def radiance_weights(geometry, spots=None):
+    """Unoccluded radiance of each segment per unit ``alpha``.
+
+    ``1 / |l - s|^2`` for ``radiance_model='inverse_square'``; times
+    ``max(0, n_l . (s-l)/|s-l|) * max(0, n_s . (l-s)/|l-s|)`` for ``'lambertian'``.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    spots : (M,) int, optional
+
+    Returns
+    -------
+    weights : (M, S) float, m^-2
+    """
+    idx = np.arange(geometry.n_spots) if spots is None else np.asarray(spots)
+    lp = geometry.laser_points[idx]
+    dp = geometry.detector_points
+    diff = dp[None, :, :] - lp[:, None, :]
+    dist = np.linalg.norm(diff, axis=2)
+    w = 1.0 / dist ** 2
+    if geometry.radiance_model == "lambertian":
+        unit = diff / dist[..., None]
+        cos_l = np.einsum("msk,mk->ms", unit, geometry.laser_normals[idx])
+        cos_s = -np.einsum("msk,sk->ms", unit, geometry.detector_normals)
+        w = w * np.clip(cos_l, 0.0, None) * np.clip(cos_s, 0.0, None)
+    return w

@@ -1,0 +1,48 @@
+import numpy as np
+import pytest
+
+from shadowcarve import SPEED_OF_LIGHT, Geometry, InputError, path_times, radiance_weights
+
+
+def _geometry(**kw):
+    base = dict(laser_origin=[0, -1, 0], camera_origin=[0, -1, 1],
+                laser_points=[[1, 0, 0], [1, 0, 1]], detector_points=[[-1, 0, 0]])
+    base.update(kw)
+    return Geometry(**base)
+
+
+def test_path_time_of_one_pair():
+    g = _geometry()
+    t = path_times(g)
+    # |l-g| = sqrt(2), |s-l| = 2, |s-h| = sqrt(1 + 1 + 1)
+    assert t.shape == (2, 1)
+    assert t[0, 0] == pytest.approx((np.sqrt(2) + 2 + np.sqrt(3)) / SPEED_OF_LIGHT, rel=1e-14)
+    # second spot: |l-g| = sqrt(1+1+1), |s-l| = sqrt(4+1)
+    assert t[1, 0] == pytest.approx((np.sqrt(3) + np.sqrt(5) + np.sqrt(3)) / SPEED_OF_LIGHT)
+
+
+def test_radiance_weights_inverse_square_and_lambertian():
+    g = _geometry()
+    w = radiance_weights(g)
+    np.testing.assert_allclose(w[:, 0], [1 / 4, 1 / 5])
+    gl = _geometry(laser_normals=[[-1, 0, 0]] * 2, detector_normals=[[1, 0, 0]],
+                   radiance_model="lambertian")
+    wl = radiance_weights(gl)
+    cos = 2 / np.sqrt(5)  # both cosines of the oblique segment
+    np.testing.assert_allclose(wl[:, 0], [1 / 4, cos * cos / 5])
+
+
+@pytest.mark.parametrize("kw, field", [
+    (dict(laser_points=[[1, 0, 0, 0]]), "laser_points"),
+    (dict(detector_points=[[np.nan, 0, 0]]), "detector_points"),
+    (dict(laser_origin=[0, 0]), "laser_origin"),
+    (dict(detector_points=[[1, 0, 0]]), "laser_points'/'detector_points"),
+    (dict(detector_grid=[2, 2]), "detector_grid"),
+    (dict(volume_min=[0, 0, 0], volume_max=[1, -1, 1]), "volume_max"),
+    (dict(volume_min=[0, 0, 0]), "volume_min"),
+    (dict(radiance_model="lambertian"), "radiance_model"),
+    (dict(laser_normals=[[0, 0, 0], [1, 0, 0]]), "laser_normals"),
+])
+def test_geometry_validation_names_the_field(kw, field):
+    with pytest.raises(InputError, match=field):
+        _geometry(**kw)
