@@ -52,6 +52,28 @@ def _add_synth_args(p):
                    help="include Lambertian cosine factors at both walls")
 
 
+def _add_reconstruction_args(p):
+    p.add_argument("--voxels", metavar="OUT.ply",
+                   help="also write the occupied voxels as an Open3D VoxelGrid (PLY)")
+    p.add_argument("--resolution", type=int, default=128, metavar="N",
+                   help="voxels along the longest side of the volume (default 128)")
+    p.add_argument("--volume", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX",
+                                                             "YMAX", "ZMAX"),
+                   help="box to reconstruct, metres (default: the stack's volume_min/max, "
+                        "else the space between the walls)")
+    p.add_argument("--no-tof", action="store_true",
+                   help="intensity only: integrate each transient over time (baseline)")
+    p.add_argument("--alpha", type=float, default=None,
+                   help="radiance scale alpha (photons m^2); default: estimated from data")
+    p.add_argument("--gate-sigmas", type=float, default=3.0,
+                   help="gate half-width in IRF standard deviations (default 3)")
+    p.add_argument("--min-evidence", type=float, default=3.0, metavar="NATS",
+                   help="log-likelihood ratio a ray needs to be called lit or shadowed; "
+                        "weaker rays are unknown and never carve (default 3)")
+    p.add_argument("--smooth", type=float, default=0.0, metavar="VOXELS",
+                   help="Gaussian smoothing of the volume before marching cubes (default 0)")
+
+
 def _build_parser():
     parser = argparse.ArgumentParser(
         prog="shadowcarve",
@@ -70,6 +92,35 @@ def _build_parser():
     _add_synth_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_synth)
+
+    p = sub.add_parser("carve", help="carve a voxel grid and mesh from a stack (main job)",
+                       description="Gate every segment l -> s of a transient stack into a "
+                                   "lit / shadowed / unknown shadow ray (time of flight, "
+                                   "Poisson likelihood ratios), carve the visual hull of the "
+                                   "rays on a voxel grid and extract a watertight mesh "
+                                   "(marching cubes, metres).")
+    p.add_argument("stack", metavar="STACK", help="transient stack (.npz or .h5)")
+    p.add_argument("--out", required=True, metavar="MESH",
+                   help="output mesh (.ply .obj .stl .glb .off)")
+    _add_reconstruction_args(p)
+    p.add_argument("--evidence", metavar="OUT.npz",
+                   help="also write per-voxel lit/shadow/unobserved arrays and per-ray "
+                        "decisions")
+    p.add_argument("--mode", choices=("auto", "exact", "robust"), default="auto",
+                   help="exact visual hull, or robust probabilistic carving; auto = robust "
+                        "for photon counts (integer stacks), exact for float stacks")
+    p.add_argument("--lit-radius", type=float, default=0.5, metavar="VOXELS",
+                   help="a lit ray carves a voxel only within this distance of its centre "
+                        "(default 0.5: a ray clipping a corner carves nothing)")
+    p.add_argument("--miss-prob", type=float, default=0.01,
+                   help="robust: probability floor that a ray decided lit is shadowed")
+    p.add_argument("--false-alarm", type=float, default=0.85,
+                   help="robust: probability that a ray through an empty voxel is shadowed")
+    p.add_argument("--prior", type=float, default=0.5, help="robust: prior occupancy")
+    p.add_argument("--threshold", type=float, default=0.5,
+                   help="robust: posterior occupancy above which a voxel is kept")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_carve)
 
     p = sub.add_parser("info", help="print a stack's geometry, sizes and time range",
                        description="Read and validate a stack file and describe it.")
@@ -158,6 +209,93 @@ def _cmd_synth(args):
     return 0
 
 
+def _check_reconstruction_args(args):
+    from .mesh import check_mesh_path
+    check_mesh_path(args.out)
+    for name, ext in (("voxels", ".ply"), ("evidence", ".npz")):
+        path = getattr(args, name, None)
+        if path is not None:
+            if not path.lower().endswith(ext):
+                raise InputError(f"--{name}: expected a {ext} file name, found '{path}'")
+            folder = os.path.dirname(os.path.abspath(path))
+            if not os.path.isdir(folder):
+                raise InputError(f"--{name}: folder {folder} does not exist")
+    if args.resolution < 1:
+        raise InputError(f"--resolution: expected voxels >= 1, found {args.resolution}")
+    if args.resolution > 1024:
+        raise InputError(f"--resolution: expected at most 1024 voxels per side, found "
+                         f"{args.resolution}")
+    if args.smooth < 0:
+        raise InputError(f"--smooth: expected voxels >= 0, found {args.smooth}")
+    volume = None
+    if args.volume is not None:
+        v = np.asarray(args.volume, float)
+        if not np.all(np.isfinite(v)) or np.any(v[3:] <= v[:3]):
+            raise InputError(f"--volume: expected xmin ymin zmin xmax ymax zmax with max > "
+                             f"min on every axis, found {v.tolist()}")
+        volume = (v[:3], v[3:])
+    return volume
+
+
+def _warn_sparse_rays(geometry, grid):
+    from .carve import ray_spacing
+    spot, det = ray_spacing(geometry)
+    fan = 0.5 * min(spot, det)   # spacing of the rays of one spot / detector mid-way
+    if grid.voxel_size < 0.5 * fan:
+        print(f"note: voxels ({grid.voxel_size * 1e3:.2g} mm) are finer than the rays "
+              f"(about {fan * 1e3:.2g} mm apart mid-way): expect holes and unobserved "
+              f"voxels; a lower --resolution matches the data", file=sys.stderr)
+
+
+def _cmd_carve(args):
+    from .carve import carve_stack, write_evidence, write_voxel_grid
+    from .mesh import EmptyVolumeError, volume_mesh, write_mesh
+    from .stack import read_stack
+
+    volume = _check_reconstruction_args(args)
+    t = time.perf_counter()
+    stack = read_stack(args.stack)
+    t_load = time.perf_counter() - t
+    try:
+        rays, carving, timings = carve_stack(
+            stack, resolution=args.resolution, volume=volume, mode=args.mode,
+            tof=not args.no_tof, alpha=args.alpha, gate_sigmas=args.gate_sigmas,
+            min_evidence=args.min_evidence, progress=not args.quiet,
+            lit_radius=args.lit_radius, miss_prob=args.miss_prob,
+            false_alarm=args.false_alarm, prior=args.prior, threshold=args.threshold)
+    finally:
+        stack.close()
+    grid = carving.grid
+    _warn_sparse_rays(stack.geometry, grid)
+    c = rays.counts
+    print(f"rays: {c['lit']} lit, {c['shadowed']} shadowed, {c['unknown']} unknown "
+          f"({'time of flight' if rays.tof else 'intensity only'}, alpha = {rays.alpha:.6g})")
+    v = carving.counts
+    print(f"voxels ({'x'.join(map(str, grid.shape))}, {grid.voxel_size * 1e3:.3g} mm, "
+          f"{carving.mode}): {v['occupied']} occupied, {v['empty']} empty, "
+          f"{v['unobserved']} unobserved")
+    if args.voxels:
+        write_voxel_grid(carving, args.voxels)
+        print(f"wrote {args.voxels} (voxel grid)")
+    if args.evidence:
+        write_evidence(carving, rays, args.evidence)
+        print(f"wrote {args.evidence} (evidence)")
+    t = time.perf_counter()
+    try:
+        mesh = volume_mesh(carving.solid(), grid.origin, grid.voxel_size, smooth=args.smooth)
+    except EmptyVolumeError:
+        print("shadowcarve carve: no voxel is occupied, so there is no mesh to write "
+              "(every ray lit, or no ray decided: see --min-evidence, --alpha)",
+              file=sys.stderr)
+        return 1
+    t_mesh = time.perf_counter() - t
+    write_mesh(mesh, args.out)
+    print(f"wrote {args.out} (mesh, {len(mesh.vertices)} vertices, {len(mesh.faces)} faces)")
+    print(f"time: load {t_load:.2f} s, gating {timings['gating']:.2f} s, carving "
+          f"{timings['carving']:.2f} s, marching cubes {t_mesh:.2f} s")
+    return 0
+
+
 def _pattern_kind(patterns):
     K, L = patterns.shape
     per = patterns.sum(axis=1)
@@ -208,16 +346,30 @@ def _cmd_demo(args):
     stack_path = os.path.join(args.out, "scene.npz")
     t = time.perf_counter()
     info = _synth(synth_args, stack_path)
-    print(f"synthesised the default scene in {time.perf_counter() - t:.1f} s:")
-    for label, key in (("stack", "stack"), ("ground-truth mesh", "mesh"),
-                       ("true visibility", "visibility")):
-        print(f"  {label:<18} {info['paths'][key]}")
-    print("reconstruction (carving) is not implemented yet: the demo stops after synthesis.")
+    print(f"synthesised the default scene in {time.perf_counter() - t:.1f} s")
+    mesh_path = os.path.join(args.out, "carved.ply")
+    voxel_path = os.path.join(args.out, "carved_voxels.ply")
+    evidence_path = os.path.join(args.out, "carved_evidence.npz")
+    carve_argv = ["carve", stack_path, "--out", mesh_path, "--voxels", voxel_path,
+                  "--evidence", evidence_path] + (["--quiet"] if args.quiet else [])
+    rc = _cmd_carve(parser.parse_args(carve_argv))
+    if rc != 0:
+        return rc
+    print("demo outputs:")
+    for label, path in (("transient stack", info["paths"]["stack"]),
+                        ("ground-truth mesh", info["paths"]["mesh"]),
+                        ("true visibility", info["paths"]["visibility"]),
+                        ("carved mesh", mesh_path), ("carved voxel grid", voxel_path),
+                        ("carving evidence", evidence_path)):
+        print(f"  {label:<18} {path}")
     return 0
 
 
 def main(argv=None):
     """Entry point of the ``shadowcarve`` command; returns the exit status."""
+    import warnings
+    # numba finds an old TBB on some systems and falls back to another threading layer
+    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
     parser = _build_parser()
     args = parser.parse_args(argv)
     if args.command is None:

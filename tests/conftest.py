@@ -33,3 +33,38 @@ def noiseless_stack_path(tmp_path_factory, small_geometry, sphere_mesh):
     synthesize(sphere_mesh, small_geometry, str(path), photons=500.0, dark=0.0,
                noiseless=True, dtype=np.float64, progress=False)
     return path
+
+
+def _stack_from_visibility(geometry, visibility, patterns=None, alpha=1.0, dark=0.0,
+                           seed=None, bin_width=8e-12, irf_fwhm=128e-12):
+    """A stack whose segments are lit exactly where ``visibility`` says (no mesh needed)."""
+    from data_synth import expected_transient, time_window
+    from shadowcarve import TransientStack, path_times, radiance_weights
+
+    L = geometry.n_spots
+    patterns = np.eye(L, dtype=np.uint8) if patterns is None else np.asarray(patterns)
+    times = path_times(geometry)
+    amps = alpha * radiance_weights(geometry) * visibility
+    t0, T = time_window(times, bin_width, irf_fwhm)
+    rng = np.random.default_rng(seed)
+    out = []
+    for p in patterns:
+        on = np.flatnonzero(p)
+        rate = expected_transient(times[on], amps[on], t0, bin_width, T, irf_fwhm) + dark
+        out.append(rate if seed is None else rng.poisson(rate).astype(np.uint16))
+    return TransientStack(geometry=geometry, patterns=patterns, transients=np.stack(out),
+                          bin_width=bin_width, t0=t0, irf_fwhm=irf_fwhm)
+
+
+@pytest.fixture(scope="session")
+def stack_from_visibility():
+    """Factory: ``stack_from_visibility(geometry, visibility, patterns, alpha, dark, seed)``;
+    ``seed=None`` gives expected counts (float), else a Poisson draw (uint16)."""
+    return _stack_from_visibility
+
+
+@pytest.fixture(scope="session")
+def sphere_visibility(small_geometry, sphere_mesh):
+    from data_synth import segment_visibility
+    return segment_visibility(sphere_mesh, small_geometry.laser_points,
+                              small_geometry.detector_points)

@@ -57,3 +57,56 @@ def test_help_lists_subcommands():
     assert proc.returncode == 0
     for word in ("synth", "info", "demo"):
         assert word in proc.stdout
+
+
+@pytest.fixture(scope="module")
+def small_stack(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "s.npz"
+    assert main(["synth", "--scene", "sphere", "--out", str(out), "--laser-grid", "4", "3",
+                 "--detector-grid", "16", "12", "--photons", "500", "--quiet"]) == 0
+    return out
+
+
+def test_carve_writes_mesh_voxels_and_evidence(tmp_path, small_stack, capsys):
+    import open3d as o3d
+    import trimesh
+    mesh, vox, ev = tmp_path / "m.obj", tmp_path / "v.ply", tmp_path / "e.npz"
+    rc = main(["carve", str(small_stack), "--out", str(mesh), "--voxels", str(vox),
+               "--evidence", str(ev), "--resolution", "24", "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "robust" in text and "unobserved" in text and str(mesh) in text
+    m = trimesh.load(mesh, force="mesh")
+    assert m.is_watertight
+    sphere_centre = np.zeros(3)
+    assert np.linalg.norm(m.bounds.mean(axis=0) - sphere_centre) < 0.05
+    data = np.load(ev)
+    assert len(o3d.io.read_voxel_grid(str(vox)).get_voxels()) == int(data["occupied"].sum())
+
+
+@pytest.mark.parametrize("extra, words", [
+    (["--out", "m.xyz"], "extension '.xyz'"),
+    (["--out", "m.ply", "--resolution", "0"], "--resolution"),
+    (["--out", "m.ply", "--volume", "0", "0", "0", "1", "-1", "1"], "--volume"),
+    (["--out", "m.ply", "--voxels", "v.obj"], "--voxels"),
+    (["--out", "nofolder/m.ply"], "does not exist"),
+])
+def test_carve_bad_arguments(tmp_path, monkeypatch, capsys, small_stack, extra, words):
+    monkeypatch.chdir(tmp_path)
+    assert main(["carve", str(small_stack)] + extra) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and words in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_carve_a_stack_without_geometry(tmp_path, capsys, small_stack):
+    data = dict(np.load(small_stack))
+    for key in ("laser_points", "detector_points", "detector_grid", "detector_normals",
+                "laser_normals"):
+        data.pop(key, None)
+    np.savez(tmp_path / "nogeo.npz", **data)
+    assert main(["carve", str(tmp_path / "nogeo.npz"), "--out",
+                 str(tmp_path / "m.ply")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "'laser_points': missing" in err
+    assert not (tmp_path / "m.ply").exists()

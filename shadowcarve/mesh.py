@@ -1,0 +1,126 @@
+"""Meshes from voxel volumes (marching cubes) and mesh export.
+
+The volume is padded by one empty voxel on every side before marching cubes, so the
+surface is closed (watertight) even where the object touches the grid's border.
+Vertices are in metres in world coordinates: a sample at voxel index ``i`` sits at the
+voxel centre ``origin + (i + 0.5) * voxel_size``.
+"""
+
+import os
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = ["MESH_EXTENSIONS", "EmptyVolumeError", "volume_mesh", "write_mesh",
+           "check_mesh_path"]
+
+#: Mesh file types written by :func:`write_mesh` (by extension).
+MESH_EXTENSIONS = (".ply", ".obj", ".stl", ".glb", ".off")
+
+
+class EmptyVolumeError(ValueError):
+    """The volume has no surface at the requested level (nothing to mesh)."""
+
+
+def check_mesh_path(path):
+    """Raise InputError unless ``path`` has a mesh extension we can write."""
+    ext = os.path.splitext(str(path))[1].lower()
+    if ext not in MESH_EXTENSIONS:
+        raise InputError(f"mesh path '{path}': expected one of {', '.join(MESH_EXTENSIONS)}, "
+                         f"found extension {ext!r}")
+    folder = os.path.dirname(os.path.abspath(str(path)))
+    if not os.path.isdir(folder):
+        raise InputError(f"mesh path '{path}': folder {folder} does not exist")
+    return ext
+
+
+def volume_mesh(volume, origin, voxel_size, level=0.5, smooth=0.0):
+    """Marching-cubes surface of a voxel volume.
+
+    Parameters
+    ----------
+    volume : (nx, ny, nz) bool or float
+        Occupancy (bool) or a scalar field sampled at voxel centres.
+    origin : (3,) float
+        Grid origin (corner of voxel 0), metres.
+    voxel_size : float
+        Metres.
+    level : float
+        Iso-level (0.5 for occupancy).
+    smooth : float
+        Standard deviation (voxels) of a Gaussian applied to the volume first; 0 = none.
+
+    Returns
+    -------
+    mesh : trimesh.Trimesh
+        Watertight, outward normals, metres.
+
+    Raises
+    ------
+    EmptyVolumeError
+        When no sample is above ``level`` (or all are).
+    """
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    vol = np.asarray(volume, dtype=np.float32)
+    if vol.ndim != 3:
+        raise InputError(f"volume: expected a 3D array, found shape {vol.shape}")
+    if smooth > 0:
+        from scipy.ndimage import gaussian_filter
+        vol = gaussian_filter(vol, smooth, mode="constant")
+    if not vol.max() > level:
+        raise EmptyVolumeError("volume: no voxel above the iso-level, nothing to mesh")
+    vol = np.pad(vol, 1, mode="constant", constant_values=min(0.0, float(vol.min())))
+    verts, faces, _, _ = marching_cubes(vol, level=level)
+    verts = np.asarray(origin, float) + (verts - 1.0 + 0.5) * float(voxel_size)
+    faces = _drop_coincident_faces(faces.astype(np.int64))
+    if _signed_volume(verts, faces) < 0:
+        faces = faces[:, ::-1]
+    # marching cubes already shares vertices between faces: no merging needed
+    return trimesh.Trimesh(verts, np.ascontiguousarray(faces), process=False)
+
+
+def _signed_volume(verts, faces):
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _drop_coincident_faces(faces):
+    """Remove both faces of every pair on the same three vertices.
+
+    On binary volumes marching cubes can emit two back-to-back triangles where two sheets
+    of the surface touch; they make edges shared by four faces. Dropping both leaves a
+    closed 2-manifold surface.
+    """
+    if len(faces) == 0:
+        return faces
+    key = np.sort(faces, axis=1)
+    n = int(key.max()) + 1
+    if n ** 3 >= 2 ** 62:  # too many vertices for one int64 code per face
+        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        return faces[cnt[inv.ravel()] == 1]
+    code = (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
+    order = np.argsort(code, kind="stable")
+    sorted_code = code[order]
+    dup = np.zeros(len(faces), bool)
+    same = sorted_code[1:] == sorted_code[:-1]
+    dup[order[1:][same]] = True
+    dup[order[:-1][same]] = True
+    return faces[~dup]
+
+
+def write_mesh(mesh, path):
+    """Write a mesh by extension (.ply .obj .stl .glb .off), atomically.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    path : str
+    """
+    from .fileio import atomic_path
+
+    ext = check_mesh_path(path)
+    with atomic_path(path) as tmp:
+        mesh.export(tmp, file_type=ext[1:])

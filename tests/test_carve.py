@@ -1,0 +1,229 @@
+import numpy as np
+import pytest
+
+from data_synth import TwoWallSetup, mannequin, place_in_volume, synthesize
+from shadowcarve import read_stack
+from shadowcarve.carve import (carve, carve_stack, count_ray_evidence, to_open3d,
+                               write_evidence, write_voxel_grid)
+from shadowcarve.gating import ShadowRays, gate_stack
+from shadowcarve.voxels import Grid, grid_for_volume
+
+
+def rays_from_visibility(geometry, visibility, evidence=50.0):
+    state = np.where(visibility, 1, -1).astype(np.int8)
+    L, S = state.shape
+    return ShadowRays(laser_points=geometry.laser_points,
+                      detector_points=geometry.detector_points, state=state,
+                      evidence=state * float(evidence), visibility=visibility.astype(float),
+                      alpha=1.0, dark=np.zeros((L, S)), isolated=np.ones((L, S), bool))
+
+
+def brute_force_hull(starts, ends, lit, grid, lit_radius=0.5):
+    """Independent reference of the documented rule, pair by pair with NumPy."""
+    h = grid.voxel_size
+    c = grid.centers().reshape(-1, 3)
+    lo, hi = c - h / 2, c + h / 2
+    carved = np.zeros(len(c), bool)
+    shadowed = np.zeros(len(c), bool)
+    for a, b, is_lit in zip(starts, ends, lit):
+        d = b - a
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (lo - a) / d, (hi - a) / d
+        par = d == 0
+        inside = (a >= lo) & (a < hi)
+        enter = np.maximum(np.where(par, np.where(inside, -np.inf, np.inf),
+                                    np.minimum(t1, t2)).max(axis=1), 0)
+        leave = np.minimum(np.where(par, np.where(inside, np.inf, -np.inf),
+                                    np.maximum(t1, t2)).min(axis=1), 1)
+        crossed = (leave - enter) * np.linalg.norm(d) > 1e-9
+        if is_lit:
+            t = np.clip((c - a) @ d / (d @ d), 0, 1)
+            dist = np.linalg.norm(a + t[:, None] * d - c, axis=1)
+            carved |= crossed & (dist <= lit_radius * h)
+        else:
+            shadowed |= crossed
+    return (shadowed & ~carved).reshape(grid.shape), (carved | shadowed).reshape(grid.shape)
+
+
+def test_exact_carving_is_the_brute_force_visual_hull(small_geometry, sphere_visibility):
+    g = small_geometry
+    grid = grid_for_volume(g.volume_min, g.volume_max, 14)
+    rays = rays_from_visibility(g, sphere_visibility)
+    result = carve(rays, grid, mode="exact")
+    ll, ss = np.nonzero(np.ones_like(sphere_visibility))
+    hull, observed = brute_force_hull(g.laser_points[ll], g.detector_points[ss],
+                                      sphere_visibility[ll, ss], grid)
+    np.testing.assert_array_equal(result.occupied, hull)
+    np.testing.assert_array_equal(result.unobserved, ~observed)
+    assert result.occupied.sum() > 20
+    assert result.counts["occupied"] + result.counts["empty"] + \
+        result.counts["unobserved"] == grid.n_voxels
+
+
+def test_lit_counts_and_shadow_counts_of_one_ray():
+    grid = grid_for_volume([0, 0, 0], [1, 1, 1], 4)           # voxels of 0.25 m
+    starts = np.array([[-1, 0.125, 0.125], [-1, 0.3, 0.3], [-1.0, 0.5, 0.5]])
+    ends = np.array([[2, 0.125, 0.125], [2, 0.3, 0.3], [2.0, 0.5, 0.5]])
+    lit, shadow = count_ray_evidence(starts, ends, np.array([1.0, 0.0, 1.0]), grid)
+    # ray 0 runs through the centres of the row j = k = 0: carves all 4
+    np.testing.assert_array_equal(lit[:, 0, 0], 1)
+    # ray 2 runs along the edge shared by four voxels at y = z = 0.5: crosses only the
+    # voxels above both faces (j = k = 2) and passes 0.177 m from their centres: no carve
+    assert lit.sum() == 4
+    # ray 1 is shadowed and crosses the row j = k = 1
+    np.testing.assert_array_equal(shadow[:, 1, 1], 1)
+    assert shadow.sum() == 4
+
+
+def test_robust_mode_survives_one_wrong_lit_ray(sphere_mesh):
+    setup = TwoWallSetup(laser_grid=(6, 4), detector_grid=(40, 28))
+    g = setup.geometry()
+    from data_synth import segment_visibility
+    vis = segment_visibility(sphere_mesh, g.laser_points, g.detector_points)
+    grid = grid_for_volume(g.volume_min, g.volume_max, 32)
+    centre = sphere_mesh.bounds.mean(axis=0)
+    # the shadowed ray passing closest to the sphere centre, wrongly decided lit
+    lp, dp = g.laser_points[:, None, :], g.detector_points[None, :, :]
+    d = dp - lp
+    t = np.clip(np.einsum("lsk,lsk->ls", centre - lp, d) / np.einsum("lsk,lsk->ls", d, d), 0, 1)
+    dist = np.linalg.norm(lp + t[..., None] * d - centre, axis=2)
+    l, s = np.unravel_index(np.argmin(dist), dist.shape)
+    assert not vis[l, s]
+    wrong = vis.copy()
+    wrong[l, s] = True
+    exact_good = carve(rays_from_visibility(g, vis), grid, mode="exact")
+    exact_bad = carve(rays_from_visibility(g, wrong), grid, mode="exact")
+    robust_bad = carve(rays_from_visibility(g, wrong), grid, mode="robust")
+    drilled = exact_good.occupied & ~exact_bad.occupied     # the hole the wrong ray drills
+    assert drilled.sum() >= 5
+    assert robust_bad.occupied[drilled].all()               # robust carving keeps them
+    robust_good = carve(rays_from_visibility(g, vis), grid, mode="robust")
+    np.testing.assert_array_equal(robust_bad.occupied, robust_good.occupied)
+
+
+def test_voxel_grid_round_trip(tmp_path, small_geometry, sphere_visibility):
+    import open3d as o3d
+    grid = grid_for_volume(small_geometry.volume_min, small_geometry.volume_max, 20)
+    result = carve(rays_from_visibility(small_geometry, sphere_visibility), grid)
+    path = tmp_path / "v.ply"
+    write_voxel_grid(result, path)
+    vg = o3d.io.read_voxel_grid(str(path))
+    assert vg.voxel_size == pytest.approx(grid.voxel_size)
+    np.testing.assert_allclose(np.asarray(vg.origin), grid.origin)
+    idx = np.array([v.grid_index for v in vg.get_voxels()])
+    want = np.argwhere(result.occupied)
+    assert len(idx) == len(want)
+    assert set(map(tuple, idx)) == set(map(tuple, want))
+    assert len(to_open3d(result).get_voxels()) == len(want)
+    write_evidence(result, rays_from_visibility(small_geometry, sphere_visibility),
+                   tmp_path / "e.npz")
+    ev = np.load(tmp_path / "e.npz")
+    np.testing.assert_array_equal(ev["occupied"], result.occupied)
+    np.testing.assert_array_equal(ev["unobserved"], result.unobserved)
+    assert ev["ray_state"].shape == sphere_visibility.shape
+
+
+# ---------------------------------------------------------------------------------------
+# paper scale: 60 spots x 4400 detectors x ~900 bins of 8 ps
+
+@pytest.fixture(scope="module")
+def paper_scene(tmp_path_factory):
+    setup = TwoWallSetup()
+    geometry = setup.geometry()
+    mesh = place_in_volume(mannequin(), geometry.volume_min, geometry.volume_max, fill=0.8)
+    folder = tmp_path_factory.mktemp("paper")
+    clean = str(folder / "clean.npz")
+    info = synthesize(mesh, geometry, clean, noiseless=True, photons=1000.0, progress=False)
+    noisy = str(folder / "noisy.npz")
+    synthesize(mesh, geometry, noisy, photons=100.0, dark=0.002, seed=7, progress=False,
+               write_ground_truth=False)
+    visibility = np.load(info["paths"]["visibility"])
+    return geometry, mesh, clean, noisy, visibility
+
+
+def _occupancy_of_mesh(mesh, grid):
+    import open3d as o3d
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    pts = grid.centers().reshape(-1, 3).astype(np.float32)
+    occ = scene.compute_occupancy(o3d.core.Tensor(pts), nsamples=3).numpy()
+    return occ.reshape(grid.shape) > 0.5
+
+
+def _open3d_hull(geometry, visibility, grid):
+    """Reference visual hull from Open3D's ray casting against the voxel cubes."""
+    import open3d as o3d
+    import trimesh
+    idx = np.argwhere(np.ones(grid.shape, bool))
+    # cubes shrunk by 1e-5 of a voxel, so that neighbours share no coincident faces
+    cube = trimesh.creation.box(extents=(1 - 1e-5,) * 3)
+    verts = (grid.origin + (idx[:, None, :] + (cube.vertices + 0.5)[None]) * grid.voxel_size)
+    faces = cube.faces[None] + 8 * np.arange(len(idx))[:, None, None]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts.reshape(-1, 3).astype(np.float32)),
+                        o3d.core.Tensor(faces.reshape(-1, 3).astype(np.uint32)))
+    ll, ss = np.nonzero(np.ones_like(visibility))
+    a, b = geometry.laser_points[ll], geometry.detector_points[ss]
+    hits = scene.list_intersections(o3d.core.Tensor(np.hstack([a, b - a]).astype(np.float32)))
+    ray = hits["ray_ids"].numpy().astype(np.int64)
+    vox = hits["primitive_ids"].numpy().astype(np.int64) // 12
+    keep = hits["t_hit"].numpy() <= 1.0
+    ray, vox = ray[keep], vox[keep]
+    lit = visibility[ll, ss][ray]
+    c = grid.origin + (idx[vox] + 0.5) * grid.voxel_size
+    d = (b - a)[ray]
+    t = np.clip(np.einsum("ij,ij->i", c - a[ray], d) / np.einsum("ij,ij->i", d, d), 0, 1)
+    near = np.linalg.norm(a[ray] + t[:, None] * d - c, axis=1) <= 0.5 * grid.voxel_size
+    carved = np.zeros(len(idx), bool)
+    carved[vox[lit & near]] = True
+    shadowed = np.zeros(len(idx), bool)
+    shadowed[vox[~lit]] = True
+    return (shadowed & ~carved).reshape(grid.shape)
+
+
+def test_paper_scale_noiseless_carving_is_the_exact_visual_hull(paper_scene):
+    geometry, _, clean, _, visibility = paper_scene
+    stack = read_stack(clean)
+    rays, result, _ = carve_stack(stack, resolution=32)
+    assert result.mode == "exact"                            # float stack: exact mode
+    np.testing.assert_array_equal(rays.state, np.where(visibility, 1, -1))
+    reference = _open3d_hull(geometry, visibility, result.grid)
+    iou = (reference & result.occupied).sum() / (reference | result.occupied).sum()
+    assert iou >= 0.99
+    assert reference.sum() > 200
+
+
+def _inside_voxels(mesh, grid):
+    """Voxels whose whole cube lies inside the mesh (all eight corners inside).
+
+    A lit ray can carve such a voxel only by passing through the object: these are the
+    voxels a wrong decision would drill.
+    """
+    corners = Grid(origin=grid.origin - grid.voxel_size / 2, voxel_size=grid.voxel_size,
+                   shape=tuple(np.array(grid.shape) + 1))
+    occ = _occupancy_of_mesh(mesh, corners)
+    nx, ny, nz = grid.shape
+    full = np.ones(grid.shape, bool)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                full &= occ[dx:dx + nx, dy:dy + ny, dz:dz + nz]
+    return full
+
+
+def test_paper_scale_poisson_noise_robust_mode(paper_scene):
+    geometry, mesh, _, noisy, visibility = paper_scene
+    stack = read_stack(noisy)
+    assert stack.transients.dtype.kind == "u"
+    rays, result, _ = carve_stack(stack, resolution=128)
+    assert result.mode == "robust"                           # photon counts: robust mode
+    inside = _inside_voxels(mesh, result.grid)
+    assert inside.sum() > 10000
+    not_carved = result.occupied | result.unobserved
+    recall = (not_carved & inside).sum() / inside.sum()      # no holes drilled
+    assert recall >= 0.99
+    noiseless = carve(rays_from_visibility(geometry, visibility), result.grid, mode="exact")
+    iou = (noiseless.occupied & result.occupied).sum() / \
+        (noiseless.occupied | result.occupied).sum()
+    assert iou >= 0.9

@@ -1,0 +1,121 @@
+import numpy as np
+import pytest
+from scipy.stats import poisson
+
+from data_synth import ground_truth_paths, grouped_patterns
+from shadowcarve import Geometry, InputError, read_stack
+from shadowcarve.gating import gate_stack, irf_sigma
+
+
+def test_noiseless_per_spot_decisions_equal_the_true_visibility(noiseless_stack_path):
+    stack = read_stack(noiseless_stack_path)
+    vis = np.load(ground_truth_paths(noiseless_stack_path)["visibility"])
+    rays = gate_stack(stack)
+    np.testing.assert_array_equal(rays.state, np.where(vis, 1, -1))
+    assert rays.alpha_source == "isolated lit rays"
+    # dark is estimated from pulse tails outside the 3-sigma gates: a 1e-4 bias at most
+    assert rays.alpha == pytest.approx(float(stack.extra["synth_alpha"]), rel=1e-3)
+    assert rays.isolated.all()
+
+
+def test_single_ray_evidence_is_the_poisson_likelihood_ratio(small_geometry, sphere_visibility,
+                                                              stack_from_visibility):
+    alpha, dark = 200.0, 0.05
+    stack = stack_from_visibility(small_geometry, sphere_visibility, alpha=alpha, dark=dark,
+                                  seed=1)
+    rays = gate_stack(stack, alpha=alpha)
+    # independent recomputation for a few rays with scipy's Poisson pmf
+    from data_synth import expected_transient
+    from shadowcarve import path_times, radiance_weights
+    times, w = path_times(small_geometry), radiance_weights(small_geometry)
+    sigma = irf_sigma(stack.irf_fwhm)
+    rng = np.random.default_rng(0)
+    for l, s in zip(rng.integers(0, stack.n_spots, 12), rng.integers(0, stack.n_detectors, 12)):
+        tau = times[l, s]
+        a = int(np.floor((tau - 3 * sigma - stack.t0) / stack.bin_width))
+        b = int(np.floor((tau + 3 * sigma - stack.t0) / stack.bin_width)) + 1
+        pulse = expected_transient([[tau]], [[alpha * w[l, s]]], stack.t0, stack.bin_width,
+                                   stack.n_bins, stack.irf_fwhm)[0, a:b]
+        n = stack.measurement(l)[s, a:b]
+        d = rays.dark[l, s]
+        ref = poisson.logpmf(n, d + pulse).sum() - poisson.logpmf(n, d).sum()
+        assert rays.evidence[l, s] == pytest.approx(ref, rel=1e-6, abs=1e-6)
+    # the dark estimate is the dark rate within its statistical error
+    per = stack.n_bins - 40
+    assert abs(rays.dark.mean() - dark) < 5 * np.sqrt(dark / (per * rays.dark.size))
+
+
+def _twin_geometry():
+    """Two spots mirror-symmetric about y = 0 and detectors on y = 0: equal arrival times."""
+    return Geometry(laser_origin=[0.3, 0.0, -1.5], camera_origin=[-0.3, 0.0, -1.5],
+                    laser_points=[[0.6, 0.2, 0.0], [0.6, -0.2, 0.0]],
+                    detector_points=[[-0.6, 0.0, z] for z in (-0.1, 0.0, 0.1, 0.2)])
+
+
+def test_coincident_rays_are_unknown_unless_the_data_decides(stack_from_visibility):
+    g = _twin_geometry()
+    from shadowcarve import path_times
+    t = path_times(g)
+    np.testing.assert_allclose(t[0], t[1], rtol=1e-15)
+    vis = np.array([[1, 1, 0, 0], [1, 0, 1, 0]], bool)
+    stack = stack_from_visibility(g, vis, patterns=np.ones((1, 2)), alpha=500.0, dark=0.01)
+    rays = gate_stack(stack, alpha=500.0)
+    np.testing.assert_array_equal(rays.state[:, 0], [1, 1])      # both lit: identifiable
+    np.testing.assert_array_equal(rays.state[:, 1], [0, 0])      # one of two: unknown
+    np.testing.assert_array_equal(rays.state[:, 2], [0, 0])
+    np.testing.assert_array_equal(rays.state[:, 3], [-1, -1])    # both dark: identifiable
+    assert abs(rays.evidence[0, 1]) < 1e-3 and rays.evidence[0, 0] > 100
+
+
+def test_multiplexed_rays_separated_in_time_are_decided(small_geometry, sphere_visibility,
+                                                        stack_from_visibility):
+    pat = grouped_patterns(small_geometry.n_spots, 4)
+    stack = stack_from_visibility(small_geometry, sphere_visibility, patterns=pat,
+                                  alpha=300.0, dark=0.01, seed=2)
+    rays = gate_stack(stack)
+    decided = rays.state != 0
+    truth = np.where(sphere_visibility, 1, -1)
+    assert np.all(rays.state[decided] == truth[decided])
+    assert decided.mean() > 0.9
+    # intensity only cannot tell the spots of one measurement apart: far fewer decided
+    # (mostly all-lit or all-dark transients; the amplitudes 1/|l-s|^2 differ a little, so
+    # a few are decided from the total at the 3-nat level, with that error rate)
+    flat = gate_stack(stack, tof=False)
+    assert (flat.state != 0).mean() < decided.mean() - 0.2
+    assert np.mean(flat.state[flat.state != 0] != truth[flat.state != 0]) < 0.01
+
+
+def test_intensity_only_per_spot_equals_visibility(noiseless_stack_path):
+    stack = read_stack(noiseless_stack_path)
+    vis = np.load(ground_truth_paths(noiseless_stack_path)["visibility"])
+    rays = gate_stack(stack, tof=False)
+    np.testing.assert_array_equal(rays.state, np.where(vis, 1, -1))
+    assert not rays.tof
+
+
+def test_poisson_noise_with_100_photons_gives_no_wrong_decision(small_geometry,
+                                                                sphere_visibility,
+                                                                stack_from_visibility):
+    from shadowcarve import radiance_weights
+    alpha = 100.0 / radiance_weights(small_geometry).mean()
+    stack = stack_from_visibility(small_geometry, sphere_visibility, alpha=alpha, dark=0.002,
+                                  seed=5)
+    rays = gate_stack(stack)
+    np.testing.assert_array_equal(rays.state, np.where(sphere_visibility, 1, -1))
+    assert rays.alpha == pytest.approx(alpha, rel=0.02)
+
+
+def test_too_few_photons_leave_rays_unknown(small_geometry, sphere_visibility,
+                                            stack_from_visibility):
+    stack = stack_from_visibility(small_geometry, sphere_visibility, alpha=0.01, dark=0.0,
+                                  seed=None)
+    rays = gate_stack(stack, alpha=0.01)
+    assert np.all(rays.state == 0)      # |LLR| <= 0.01 photons: nothing decided
+
+
+def test_window_that_misses_every_arrival_is_an_error(small_geometry, sphere_visibility,
+                                                      stack_from_visibility):
+    stack = stack_from_visibility(small_geometry, sphere_visibility)
+    late = stack.with_transients(stack.transients, t0=stack.t0 + 1e-6)
+    with pytest.raises(InputError, match="outside the time window"):
+        gate_stack(late)
