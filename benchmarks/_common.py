@@ -52,10 +52,13 @@ def write_json(name, payload):
     return path
 
 
-_CHILD = ("import resource, sys\n"
+# VmHWM, not ru_maxrss: Linux carries ru_maxrss over fork + exec, so a child started by
+# a large parent would report the parent's size.
+_CHILD = ("import sys\n"
           "from shadowcarve.cli import main\n"
           "rc = main(sys.argv[1:])\n"
-          "print('__MAXRSS__', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)\n"
+          "hwm = open('/proc/self/status').read().split('VmHWM:')[1].split()[0]\n"
+          "print('__MAXRSS__', hwm)\n"
           "sys.exit(rc)\n")
 
 
@@ -67,7 +70,8 @@ def run_cli_measured(argv):
     wall : float
         Seconds, including interpreter start and imports.
     peak_mib : float
-        Peak resident memory of that child alone, MiB.
+        Peak resident memory of that child alone (VmHWM), MiB; file pages of a
+    memory-mapped stack that were read count in it.
     stdout : str
     """
     t = time.perf_counter()

@@ -80,8 +80,14 @@ class Carving:
         cavity of such voxels enclosed by occupied ones would give the mesh an inner
         shell. The mesh is made from this volume instead.
         """
-        from scipy.ndimage import binary_fill_holes
-        return binary_fill_holes(self.occupied)
+        from scipy.ndimage import label
+        space, n = label(~self.occupied)          # components of the non-occupied voxels
+        outside = np.zeros(n + 1, bool)          # components that reach the grid border
+        for face in (space[0], space[-1], space[:, 0], space[:, -1], space[:, :, 0],
+                     space[:, :, -1]):
+            outside[face.ravel()] = True
+        outside[0] = False                        # label 0: the occupied voxels
+        return ~outside[space]
 
     @property
     def counts(self):
@@ -238,8 +244,9 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
         occupied = (lit == 0) & (shadow > 0)
     else:
         w_shadow = np.log((1 - eta) / xi)
-        log_odds = (np.log(prior / (1 - prior)) + lit * w_floor + shadow * w_shadow).astype(
-            np.float32)
+        log_odds = lit * np.float32(w_floor)
+        log_odds += shadow.astype(np.float32) * np.float32(w_shadow)
+        log_odds += np.float32(np.log(prior / (1 - prior)))
         occupied = (log_odds > np.log(threshold / (1 - threshold))) & (shadow > 0)
         params.update(miss_prob=eta, false_alarm=xi, prior=float(prior),
                       threshold=float(threshold),

@@ -96,18 +96,19 @@ def _drop_coincident_faces(faces):
     """
     if len(faces) == 0:
         return faces
-    key = np.sort(faces, axis=1)
-    n = int(key.max()) + 1
-    if n ** 3 >= 2 ** 62:  # too many vertices for one int64 code per face
-        _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-        return faces[cnt[inv.ravel()] == 1]
-    code = (key[:, 0] * n + key[:, 1]) * n + key[:, 2]
-    order = np.argsort(code, kind="stable")
-    sorted_code = code[order]
+    # an order-independent 64-bit hash per face (sum of mixed vertex ids, wrapping);
+    # faces with equal hashes are then compared vertex by vertex
+    mixed = faces.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+    mixed ^= mixed >> np.uint64(29)
+    code = mixed[:, 0] + mixed[:, 1] + mixed[:, 2]
+    order = np.argsort(code)
+    code = code[order]
+    cand = np.flatnonzero(code[1:] == code[:-1])
+    first, second = order[cand], order[cand + 1]
+    same = np.all(np.sort(faces[first], axis=1) == np.sort(faces[second], axis=1), axis=1)
     dup = np.zeros(len(faces), bool)
-    same = sorted_code[1:] == sorted_code[:-1]
-    dup[order[1:][same]] = True
-    dup[order[:-1][same]] = True
+    dup[first[same]] = True
+    dup[second[same]] = True
     return faces[~dup]
 
 

@@ -1,0 +1,242 @@
+"""Carving benchmarks: speed and memory at paper scale, multiplexing, photon noise, skips.
+
+Sections (all by default; pick with --only):
+  speed      gating + carving + marching cubes of a paper-scale per-spot stack
+             (60 spots x 4400 detectors x ~900 bins of 8 ps) at 128^3 and 256^3, warm,
+             with file loading reported separately; peak memory of the `carve` command.
+  multiplex  IoU to the per-spot carving for K = 60, 30, 15, 8, 4, 2, 1 measurements,
+             time of flight against intensity only.
+  noise      robust carving under Poisson noise: recall of the voxels inside the object
+             (no holes drilled) and IoU to the noiseless carving, per photon budget.
+  skips      what each "skip what the scene does not need" measure saves.
+
+Writes benchmarks/results/carve.json. Usage:
+  python benchmarks/bench_carve.py [--quick] [--only speed multiplex noise skips]
+"""
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import run_cli_measured, table, write_json  # noqa: E402
+
+
+def _scene(fill=0.8):
+    from data_synth import TwoWallSetup, mannequin, place_in_volume
+    geometry = TwoWallSetup().geometry()
+    mesh = place_in_volume(mannequin(), geometry.volume_min, geometry.volume_max, fill=fill)
+    return geometry, mesh
+
+
+def _synth(folder, name, geometry, mesh, **kw):
+    from data_synth import synthesize
+    path = os.path.join(folder, name + ".npz")
+    info = synthesize(mesh, geometry, path, progress=False, **kw)
+    return path, np.load(info["paths"]["visibility"]) if "visibility" in info["paths"] else None
+
+
+def _iou(a, b):
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b) / union) if union else 1.0
+
+
+def speed(folder, quick):
+    from shadowcarve import read_stack
+    from shadowcarve.carve import carve_stack
+    from shadowcarve.mesh import volume_mesh
+    geometry, mesh = _scene()
+    path, _ = _synth(folder, "speed", geometry, mesh, photons=1000.0, dark=0.002)
+    size = os.path.getsize(path) / 2**20
+    rows = []
+    for res in (128,) if quick else (128, 256):
+        for mode in ("exact", "robust"):
+            best = None
+            for _ in range(2 if quick else 3):       # the first run also loads the JIT cache
+                t = time.perf_counter()
+                stack = read_stack(path)
+                t_load = time.perf_counter() - t
+                rays, carving, tm = carve_stack(stack, resolution=res, mode=mode)
+                t = time.perf_counter()
+                volume_mesh(carving.solid(), carving.grid.origin, carving.grid.voxel_size)
+                t_mesh = time.perf_counter() - t
+                total = tm["gating"] + tm["carving"] + t_mesh
+                if best is None or total < best["total_s"]:
+                    best = {"resolution": res, "mode": mode, "load_s": round(t_load, 3),
+                            "gating_s": round(tm["gating"], 3),
+                            "carving_s": round(tm["carving"], 3),
+                            "mesh_s": round(t_mesh, 3), "total_s": round(total, 3),
+                            "target_s": 2.0 if res == 128 else 6.0}
+            rows.append(best)
+    table(rows, ["resolution", "mode", "load_s", "gating_s", "carving_s", "mesh_s", "total_s",
+                 "target_s"])
+    cli = []
+    for res in (128,) if quick else (128, 256):
+        wall, peak, _ = run_cli_measured(["carve", path, "--out",
+                                          os.path.join(folder, f"m{res}.ply"),
+                                          "--resolution", str(res), "--quiet"])
+        cli.append({"resolution": res, "cli_wall_s": round(wall, 2),
+                    "peak_rss_mib": round(peak), "stack_mib": round(size)})
+    print()
+    table(cli, ["resolution", "cli_wall_s", "peak_rss_mib", "stack_mib"])
+    return {"stage_times": rows, "cli": cli}
+
+
+def multiplex(folder, quick):
+    from data_synth import grouped_patterns
+    from shadowcarve import read_stack
+    from shadowcarve.carve import carve_stack
+    geometry, mesh = _scene()
+    Ks = (60, 15, 4) if quick else (60, 30, 15, 8, 4, 2, 1)
+    rows, reference = [], None
+    for K in Ks:
+        pat = grouped_patterns(geometry.n_spots, K)
+        path, vis = _synth(folder, f"mux{K}", geometry, mesh, patterns=pat, photons=1000.0,
+                           dark=0.002)
+        stack = read_stack(path)
+        row = {"K": K, "spots_per_meas": int(pat.sum(axis=1).max())}
+        for tof in (True, False):
+            t = time.perf_counter()
+            rays, carving, _ = carve_stack(stack, resolution=128, tof=tof)
+            dt = time.perf_counter() - t
+            if K == 60 and tof:
+                reference = carving.occupied
+            tag = "tof" if tof else "int"
+            decided = rays.state != 0
+            row[f"{tag}_iou"] = round(_iou(carving.occupied, reference), 3)
+            row[f"{tag}_unknown"] = round(float(1 - decided.mean()), 3)
+            row[f"{tag}_wrong"] = int(np.count_nonzero(decided & ((rays.state > 0) != vis)))
+            row[f"{tag}_s"] = round(dt, 2)
+        rows.append(row)
+    table(rows, ["K", "spots_per_meas", "tof_iou", "int_iou", "tof_unknown", "int_unknown",
+                 "tof_wrong", "int_wrong", "tof_s", "int_s"])
+    return rows
+
+
+def noise(folder, quick):
+    from shadowcarve import read_stack
+    from shadowcarve.carve import carve, carve_stack
+    from shadowcarve.gating import ShadowRays
+    from shadowcarve.voxels import Grid, grid_for_volume
+    import open3d as o3d
+    geometry, mesh = _scene()
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 128)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
+                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
+    corners = Grid(grid.origin - grid.voxel_size / 2, grid.voxel_size,
+                   tuple(np.array(grid.shape) + 1)).centers().reshape(-1, 3)
+    occ = scene.compute_occupancy(o3d.core.Tensor(corners.astype(np.float32)),
+                                  nsamples=3).numpy().reshape(np.array(grid.shape) + 1) > 0.5
+    nx, ny, nz = grid.shape
+    inside = np.ones(grid.shape, bool)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                inside &= occ[dx:dx + nx, dy:dy + ny, dz:dz + nz]
+    rows, clean = [], None
+    for photons in (100.0,) if quick else (3.0, 10.0, 30.0, 100.0, 1000.0):
+        path, vis = _synth(folder, f"noise{int(photons)}", geometry, mesh, photons=photons,
+                           dark=0.002, seed=11)
+        if clean is None:
+            state = np.where(vis, 1, -1).astype(np.int8)
+            truth = ShadowRays(geometry.laser_points, geometry.detector_points, state,
+                               state * 50.0, vis.astype(float), 1.0,
+                               np.zeros(vis.shape), np.ones(vis.shape, bool))
+            clean = carve(truth, grid, mode="exact").occupied
+        stack = read_stack(path)
+        for mode in ("exact", "robust"):
+            rays, carving, _ = carve_stack(stack, resolution=128, mode=mode)
+            kept = carving.occupied | carving.unobserved
+            decided = rays.state != 0
+            rows.append({"photons": photons, "mode": mode,
+                         "wrong_rays": int(np.count_nonzero(decided & ((rays.state > 0)
+                                                                       != vis))),
+                         "unknown_rays": int(np.count_nonzero(~decided)),
+                         "inside_recall": round(float(kept[inside].mean()), 4),
+                         "iou_to_noiseless": round(_iou(carving.occupied, clean), 3)})
+    table(rows, ["photons", "mode", "wrong_rays", "unknown_rays", "inside_recall",
+                 "iou_to_noiseless"])
+    return rows
+
+
+def skips(folder, quick):
+    from shadowcarve import read_stack
+    from shadowcarve.carve import count_ray_evidence, default_volume, rays_in_box
+    from shadowcarve.gating import _read_range, gate_stack, irf_sigma
+    from shadowcarve.geometry import path_times
+    from shadowcarve.voxels import grid_for_volume
+    geometry, mesh = _scene()
+    path, _ = _synth(folder, "skips", geometry, mesh, photons=1000.0, dark=0.002)
+    stack = read_stack(path)
+    rays = gate_stack(stack)
+    rows = []
+    # 1. rays that miss the volume are rejected by a slab test, never traversed
+    grid = grid_for_volume(*default_volume(stack.geometry), 128)
+    ll, ss = np.nonzero(rays.state != 0)
+    a, b = rays.laser_points[ll], rays.detector_points[ss]
+    lit = (rays.state[ll, ss] > 0).astype(np.float32)
+    tight = grid_for_volume(np.array([-0.2, -0.1, -0.35]), np.array([0.2, 0.1, 0.35]), 128)
+    for label, g in (("volume 0.8 m box", grid), ("tight box around object", tight)):
+        ins = rays_in_box(a, b, g.origin, g.upper)
+        count_ray_evidence(a[ins], b[ins], lit[ins], g)           # warm
+        t = time.perf_counter()
+        ins = rays_in_box(a, b, g.origin, g.upper)
+        count_ray_evidence(a[ins], b[ins], lit[ins], g)
+        t_on = time.perf_counter() - t
+        t = time.perf_counter()
+        count_ray_evidence(a, b, lit, g)                          # every ray to the kernel
+        t_off = time.perf_counter() - t
+        rows.append({"measure": f"rays missing the volume ({label})",
+                     "effect": f"{np.count_nonzero(~ins)} of {len(ins)} rays skipped",
+                     "on_s": round(t_on, 3), "off_s": round(t_off, 3)})
+    # 2. bins outside every gate are never read
+    times = path_times(stack.geometry)
+    sigma = irf_sigma(stack.irf_fwhm)
+    read = sum(np.subtract(*_read_range(times[stack.spots_on(k)], sigma, 3.0, stack.t0,
+                                        stack.bin_width, stack.n_bins)[::-1])
+               for k in range(stack.n_measurements))
+    total = stack.n_measurements * stack.n_bins
+    rows.append({"measure": "bins outside every gate of a measurement not read",
+                 "effect": f"{100 * read / total:.1f}% of bins read",
+                 "on_s": "", "off_s": ""})
+    # 3. unknown rays and rays of spots that are off are never traversed
+    rows.append({"measure": "unknown rays / spots off in a measurement",
+                 "effect": f"{int(np.count_nonzero(rays.state == 0))} unknown rays skipped; "
+                           f"only spots on in measurement k are gated for it",
+                 "on_s": "", "off_s": ""})
+    # 4. one measurement at a time: peak memory of the carve command vs stack size
+    wall, peak, _ = run_cli_measured(["carve", path, "--out",
+                                      os.path.join(folder, "skip.ply"), "--quiet"])
+    rows.append({"measure": "stack memory-mapped, read one measurement at a time",
+                 "effect": f"peak RSS {peak:.0f} MiB for a {os.path.getsize(path) / 2**20:.0f}"
+                           f" MiB stack", "on_s": round(wall, 2), "off_s": ""})
+    table(rows, ["measure", "effect", "on_s", "off_s"])
+    return rows
+
+
+SECTIONS = {"speed": speed, "multiplex": multiplex, "noise": noise, "skips": skips}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer configurations (~1 minute)")
+    ap.add_argument("--only", nargs="+", choices=sorted(SECTIONS), default=list(SECTIONS))
+    args = ap.parse_args()
+    out = {"quick": args.quick}
+    with tempfile.TemporaryDirectory() as folder:
+        for name in args.only:
+            print(f"\n== {name} ==")
+            out[name] = SECTIONS[name](folder, args.quick)
+    name = "carve_quick" if args.quick else "carve"
+    print("\nwrote", write_json(name, out))
+
+
+if __name__ == "__main__":
+    import warnings
+    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
+    main()
