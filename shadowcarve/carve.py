@@ -28,13 +28,14 @@ In both modes a voxel crossed by no decided ray (``lit == 0 and shadow == 0``) i
 **unobserved**: it is reported and stored, never called occupied.
 """
 
+import math
 from dataclasses import dataclass, field
 
 import numba
 import numpy as np
 
 from .errors import InputError
-from .voxels import Grid, _clip_to_box, center_distance2, ray_voxels
+from .voxels import Grid, _clip_box_scalar, _clip_to_box, center_distance2, ray_voxels
 
 __all__ = ["Carving", "count_ray_evidence", "carve", "default_volume", "ray_spacing",
            "to_open3d", "write_voxel_grid", "write_evidence"]
@@ -122,6 +123,108 @@ def _count_kernel(starts, ends, lit_weight, origin, h, nx, ny, nz, r_lit, lit_ou
                     shadow_out[c, bi[q]] += 1
 
 
+@numba.njit(parallel=True, cache=True)
+def _count_kernel_thick(starts, ends, lit_weight, origin, h, shape, r_lit, r0, r1, lit_out,
+                        shadow_out):
+    """Like _count_kernel, for rays of radius r0 + (r1 - r0) t (a cone along the ray).
+
+    Candidate voxels are visited slice by slice along the ray's dominant axis, so each
+    voxel is considered once per ray. A lit ray carves a voxel whose centre lies within
+    max(r_lit, radius) of it; a shadowed ray marks a voxel it crosses or whose centre lies
+    within its radius.
+    """
+    n_rays = starts.shape[0]
+    chunks = lit_out.shape[0]
+    r_max = max(r0, r1, r_lit)
+    ny = shape[1]
+    nz = shape[2]
+    for c in numba.prange(chunks):
+        p0 = np.empty(3)
+        d = np.empty(3)
+        lo = np.empty(3, np.int64)
+        hi = np.empty(3, np.int64)
+        idx = np.empty(3, np.int64)
+        for r in range(c * n_rays // chunks, (c + 1) * n_rays // chunks):
+            dd = 0.0
+            for q in range(3):
+                p0[q] = starts[r, q]
+                d[q] = ends[r, q] - starts[r, q]
+                dd += d[q] * d[q]
+            if dd == 0.0:
+                continue
+            # the segment's bounding box grown by r_max + h, in voxel indices
+            empty = False
+            for q in range(3):
+                a = min(p0[q], p0[q] + d[q]) - r_max - h
+                b = max(p0[q], p0[q] + d[q]) + r_max + h
+                lo[q] = max(int(math.floor((a - origin[q]) / h)), 0)
+                hi[q] = min(int(math.floor((b - origin[q]) / h)), shape[q] - 1)
+                if lo[q] > hi[q]:
+                    empty = True
+            if empty:
+                continue
+            ax = 0
+            if abs(d[1]) > abs(d[ax]):
+                ax = 1
+            if abs(d[2]) > abs(d[ax]):
+                ax = 2
+            b1 = (ax + 1) % 3
+            b2 = (ax + 2) % 3
+            w = lit_weight[r]
+            for i in range(lo[ax], hi[ax] + 1):
+                plane = origin[ax] + (i + 0.5) * h
+                t = (plane - p0[ax]) / d[ax]
+                if t < 0.0:
+                    t = 0.0
+                elif t > 1.0:
+                    t = 1.0
+                q1 = p0[b1] + t * d[b1]
+                q2 = p0[b2] + t * d[b2]
+                # the radius over this slab (the ray advances h / |d_ax| in t across it)
+                dt = h / abs(d[ax])
+                reach = max(r0 + (r1 - r0) * min(t + dt, 1.0),
+                            r0 + (r1 - r0) * max(t - dt, 0.0), r_lit) + h
+                j_lo = max(lo[b1], int(math.floor((q1 - reach - origin[b1]) / h)))
+                j_hi = min(hi[b1], int(math.floor((q1 + reach - origin[b1]) / h)))
+                k_lo = max(lo[b2], int(math.floor((q2 - reach - origin[b2]) / h)))
+                k_hi = min(hi[b2], int(math.floor((q2 + reach - origin[b2]) / h)))
+                idx[ax] = i
+                for j in range(j_lo, j_hi + 1):
+                    idx[b1] = j
+                    for k in range(k_lo, k_hi + 1):
+                        idx[b2] = k
+                        # closest point of the segment to the voxel centre
+                        dot = 0.0
+                        for q in range(3):
+                            dot += (origin[q] + (idx[q] + 0.5) * h - p0[q]) * d[q]
+                        ts = dot / dd
+                        if ts < 0.0:
+                            ts = 0.0
+                        elif ts > 1.0:
+                            ts = 1.0
+                        dist2 = 0.0
+                        for q in range(3):
+                            e = p0[q] + ts * d[q] - (origin[q] + (idx[q] + 0.5) * h)
+                            dist2 += e * e
+                        rad = r0 + (r1 - r0) * ts
+                        flat = (idx[0] * ny + idx[1]) * nz + idx[2]
+                        if w > 0.0:
+                            reach = rad if rad > r_lit else r_lit
+                            if dist2 <= reach * reach:
+                                lit_out[c, flat] += w
+                        else:
+                            hit = dist2 <= rad * rad
+                            if not hit:
+                                ta, tb = _clip_box_scalar(
+                                    p0[0], p0[1], p0[2], d[0], d[1], d[2],
+                                    origin[0] + idx[0] * h, origin[1] + idx[1] * h,
+                                    origin[2] + idx[2] * h, origin[0] + (idx[0] + 1) * h,
+                                    origin[1] + (idx[1] + 1) * h, origin[2] + (idx[2] + 1) * h)
+                                hit = (tb - ta) * math.sqrt(dd) > 1e-9 * h
+                            if hit:
+                                shadow_out[c, flat] += 1
+
+
 @numba.njit(cache=True)
 def _hits_box(starts, ends, lo, hi, out):
     d = np.empty(3)
@@ -132,7 +235,7 @@ def _hits_box(starts, ends, lo, hi, out):
         out[r] = ta < tb
 
 
-def count_ray_evidence(starts, ends, lit_weight, grid, lit_radius=0.5):
+def count_ray_evidence(starts, ends, lit_weight, grid, lit_radius=0.5, footprint=None):
     """Traverse segments through a grid and sum lit and shadowed evidence per voxel.
 
     Parameters
@@ -145,6 +248,11 @@ def count_ray_evidence(starts, ends, lit_weight, grid, lit_radius=0.5):
     lit_radius : float
         A lit ray carves a voxel it crosses only within this distance of the voxel centre,
         in voxels (0.5: the inscribed sphere; >= 0.87 reproduces the plain cube rule).
+    footprint : (float, float), optional
+        Thick rays: radius in metres at the start and at the end of each segment (a cone
+        in between). A lit ray then carves every voxel whose centre lies within
+        ``max(lit_radius * voxel_size, radius)`` of it, a shadowed ray marks the voxels it
+        crosses and those whose centre lies within its radius.
 
     Returns
     -------
@@ -168,9 +276,17 @@ def count_ray_evidence(starts, ends, lit_weight, grid, lit_radius=0.5):
     chunks = max(1, min(numba.get_num_threads(), len(starts) // 1024 + 1))
     lit_out = np.zeros((chunks, grid.n_voxels), np.float32)
     shadow_out = np.zeros((chunks, grid.n_voxels), np.uint32)
-    if len(starts):
+    if len(starts) and footprint is None:
         _count_kernel(starts, ends, weight, np.asarray(grid.origin, float), grid.voxel_size,
                       nx, ny, nz, lit_radius * grid.voxel_size, lit_out, shadow_out)
+    elif len(starts):
+        r0, r1 = (float(x) for x in footprint)
+        if not (r0 >= 0 and r1 >= 0 and np.isfinite(r0 + r1)):
+            raise InputError(f"footprint: expected two radii >= 0 in metres, found "
+                             f"{footprint}")
+        _count_kernel_thick(starts, ends, weight, np.asarray(grid.origin, float),
+                            grid.voxel_size, np.array(grid.shape, np.int64),
+                            lit_radius * grid.voxel_size, r0, r1, lit_out, shadow_out)
     lit = lit_out[0] if chunks == 1 else lit_out.sum(axis=0, dtype=np.float32)
     shadow = shadow_out[0] if chunks == 1 else shadow_out.sum(axis=0, dtype=np.uint32)
     return lit.reshape(grid.shape), shadow.reshape(grid.shape)
@@ -185,7 +301,7 @@ def rays_in_box(starts, ends, lo, hi):
 
 
 def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=0.85,
-          prior=0.5, threshold=0.5):
+          prior=0.5, threshold=0.5, footprint=None):
     """Carve a grid with shadow rays.
 
     Parameters
@@ -197,6 +313,12 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
         See the module docstring.
     lit_radius : float
         Voxels; see :func:`count_ray_evidence`.
+    footprint : float or (float, float), optional
+        Thick rays (see :func:`count_ray_evidence`). A single number ``f`` makes each ray
+        the cone from its spot to the detector's pixel: radius 0 at the spot and
+        ``f`` times half the detector spacing at the detector point, so that the rays of
+        one spot cover the volume without gaps (``f = 1``). Use it when the voxels are
+        finer than the rays; it rounds thin parts off by up to that radius.
     miss_prob : float
         Robust mode: eta, the smallest probability that a ray decided lit is in fact
         shadowed (a floor for model mismatch; a ray's own evidence can only raise it).
@@ -222,7 +344,17 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
     ll, ss = np.nonzero(rays.state != 0)
     starts = rays.laser_points[ll]
     ends = rays.detector_points[ss]
-    inside = rays_in_box(starts, ends, grid.origin, grid.upper)
+    radii = None
+    if footprint is not None:
+        if np.ndim(footprint) == 0:
+            if not float(footprint) > 0:
+                raise InputError(f"footprint: expected a scale > 0, found {footprint}")
+            _, det = _spacings(rays.laser_points, rays.detector_points)
+            radii = (0.0, 0.5 * float(footprint) * det)
+        else:
+            radii = tuple(float(x) for x in footprint)
+    grow = 0.0 if radii is None else max(radii)     # thick rays reach a little further
+    inside = rays_in_box(starts, ends, grid.origin - grow, grid.upper + grow)
     ll, ss, starts, ends = ll[inside], ss[inside], starts[inside], ends[inside]
     is_lit = rays.state[ll, ss] > 0
     eta, xi = float(miss_prob), float(false_alarm)
@@ -235,10 +367,10 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
         eta_ray = np.maximum(1.0 / (1.0 + np.exp(ev)), eta)
         weight = np.where(is_lit, np.clip(np.log(eta_ray / (1 - xi)) / w_floor, 0.0, 1.0),
                           0.0)
-    lit, shadow = count_ray_evidence(starts, ends, weight, grid, lit_radius)
+    lit, shadow = count_ray_evidence(starts, ends, weight, grid, lit_radius, footprint=radii)
     unobserved = (lit == 0) & (shadow == 0)
     params = {"lit_radius": float(lit_radius), "rays_traversed": int(len(starts)),
-              "rays_missing_volume": int((~inside).sum())}
+              "rays_missing_volume": int((~inside).sum()), "footprint_m": radii}
     log_odds = None
     if mode == "exact":
         occupied = (lit == 0) & (shadow > 0)
@@ -272,18 +404,23 @@ def default_volume(geometry):
     return lo, hi
 
 
-def ray_spacing(geometry):
-    """Typical spacing of neighbouring spots and of neighbouring detector points, metres."""
+def _spacings(laser_points, detector_points):
     from scipy.spatial import cKDTree
 
     out = []
-    for pts in (geometry.laser_points, geometry.detector_points):
+    for pts in (laser_points, detector_points):
         if len(pts) < 2:
             out.append(np.inf)
             continue
         d, _ = cKDTree(pts).query(pts, k=2)
         out.append(float(np.median(d[:, 1])))
     return tuple(out)
+
+
+def ray_spacing(geometry):
+    """Median distance between neighbouring spots and between neighbouring detector
+    points, metres."""
+    return _spacings(geometry.laser_points, geometry.detector_points)
 
 
 def to_open3d(carving, color=(0.7, 0.7, 0.7)):
@@ -341,7 +478,8 @@ def write_evidence(carving, rays, path):
 
 
 def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha=None,
-                gate_sigmas=3.0, min_evidence=3.0, progress=False, **carve_options):
+                gate_sigmas=3.0, min_evidence=3.0, reference=None, progress=False,
+                **carve_options):
     """Gate a stack into shadow rays and carve them: the main job, as one call.
 
     Parameters
@@ -356,7 +494,7 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
         (expected-count) transients.
     tof : bool
         Gate with time of flight (False: intensity only).
-    alpha, gate_sigmas, min_evidence, progress
+    alpha, gate_sigmas, min_evidence, reference, progress
         See :func:`shadowcarve.gating.gate_stack`.
     **carve_options
         Passed to :func:`carve`.
@@ -381,7 +519,7 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
     grid = grid_for_volume(vmin, vmax, resolution)
     t = time.perf_counter()
     rays = gate_stack(stack, alpha=alpha, tof=tof, gate_sigmas=gate_sigmas,
-                      min_evidence=min_evidence, progress=progress)
+                      min_evidence=min_evidence, reference=reference, progress=progress)
     t_gate = time.perf_counter() - t
     t = time.perf_counter()
     carving = carve(rays, grid, mode=mode, **carve_options)

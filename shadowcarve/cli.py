@@ -65,6 +65,9 @@ def _add_reconstruction_args(p):
                    help="intensity only: integrate each transient over time (baseline)")
     p.add_argument("--alpha", type=float, default=None,
                    help="radiance scale alpha (photons m^2); default: estimated from data")
+    p.add_argument("--reference", metavar="EMPTY_STACK",
+                   help="a capture of the empty scene (same geometry, patterns, bins): "
+                        "expected unoccluded counts are taken from it")
     p.add_argument("--gate-sigmas", type=float, default=3.0,
                    help="gate half-width in IRF standard deviations (default 3)")
     p.add_argument("--min-evidence", type=float, default=3.0, metavar="NATS",
@@ -112,6 +115,11 @@ def _build_parser():
     p.add_argument("--lit-radius", type=float, default=0.5, metavar="VOXELS",
                    help="a lit ray carves a voxel only within this distance of its centre "
                         "(default 0.5: a ray clipping a corner carves nothing)")
+    p.add_argument("--footprint", type=float, nargs="?", const=1.0, default=None,
+                   metavar="SCALE",
+                   help="thick rays: each ray is the cone from its spot to its detector "
+                        "pixel (SCALE x half the detector spacing at the wall; default 1), "
+                        "so voxels finer than the rays are not left between them")
     p.add_argument("--miss-prob", type=float, default=0.01,
                    help="robust: probability floor that a ray decided lit is shadowed")
     p.add_argument("--false-alarm", type=float, default=0.85,
@@ -225,6 +233,8 @@ def _check_reconstruction_args(args):
     if args.resolution > 1024:
         raise InputError(f"--resolution: expected at most 1024 voxels per side, found "
                          f"{args.resolution}")
+    if args.footprint is not None and not args.footprint > 0:
+        raise InputError(f"--footprint: expected a scale > 0, found {args.footprint}")
     if args.smooth < 0:
         raise InputError(f"--smooth: expected voxels >= 0, found {args.smooth}")
     volume = None
@@ -237,14 +247,15 @@ def _check_reconstruction_args(args):
     return volume
 
 
-def _warn_sparse_rays(geometry, grid):
+def _warn_sparse_rays(geometry, grid, footprint):
     from .carve import ray_spacing
     spot, det = ray_spacing(geometry)
     fan = 0.5 * min(spot, det)   # spacing of the rays of one spot / detector mid-way
-    if grid.voxel_size < 0.5 * fan:
+    if grid.voxel_size < 0.75 * fan and footprint is None:
         print(f"note: voxels ({grid.voxel_size * 1e3:.2g} mm) are finer than the rays "
               f"(about {fan * 1e3:.2g} mm apart mid-way): expect holes and unobserved "
-              f"voxels; a lower --resolution matches the data", file=sys.stderr)
+              f"voxels; use --footprint (thick rays) or a lower --resolution",
+              file=sys.stderr)
 
 
 def _cmd_carve(args):
@@ -255,21 +266,30 @@ def _cmd_carve(args):
     volume = _check_reconstruction_args(args)
     t = time.perf_counter()
     stack = read_stack(args.stack)
+    reference = read_stack(args.reference) if args.reference else None
     t_load = time.perf_counter() - t
     try:
         rays, carving, timings = carve_stack(
             stack, resolution=args.resolution, volume=volume, mode=args.mode,
             tof=not args.no_tof, alpha=args.alpha, gate_sigmas=args.gate_sigmas,
-            min_evidence=args.min_evidence, progress=not args.quiet,
+            min_evidence=args.min_evidence, reference=reference, progress=not args.quiet,
             lit_radius=args.lit_radius, miss_prob=args.miss_prob,
-            false_alarm=args.false_alarm, prior=args.prior, threshold=args.threshold)
+            false_alarm=args.false_alarm, prior=args.prior, threshold=args.threshold,
+            footprint=args.footprint)
     finally:
         stack.close()
+        if reference is not None:
+            reference.close()
     grid = carving.grid
-    _warn_sparse_rays(stack.geometry, grid)
+    _warn_sparse_rays(stack.geometry, grid, args.footprint)
     c = rays.counts
     print(f"rays: {c['lit']} lit, {c['shadowed']} shadowed, {c['unknown']} unknown "
-          f"({'time of flight' if rays.tof else 'intensity only'}, alpha = {rays.alpha:.6g})")
+          f"({'time of flight' if rays.tof else 'intensity only'}, alpha = {rays.alpha:.6g} "
+          f"from {rays.alpha_source})")
+    if rays.alpha_source == "upper envelope":
+        print("note: no ray is alone in its gate, so alpha comes from the brightest "
+              "transients and is low if none is fully lit; give --alpha if it is known",
+              file=sys.stderr)
     v = carving.counts
     print(f"voxels ({'x'.join(map(str, grid.shape))}, {grid.voxel_size * 1e3:.3g} mm, "
           f"{carving.mode}): {v['occupied']} occupied, {v['empty']} empty, "

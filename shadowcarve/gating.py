@@ -50,6 +50,10 @@ baseline gets the same calibration. Heavily multiplexed stacks of a large object
 isolated rays and may have no fully lit transient: alpha is then underestimated by the
 shadowed fraction, so give it (``--alpha``, e.g. from a per-spot calibration capture).
 
+With a ``reference`` capture of the empty scene, the expected unoccluded counts of each
+transient are scaled to the reference's; rays of a transient the reference does not see
+get no expected signal and stay unknown.
+
 Intensity only (``tof=False``) integrates each transient over the read bins: every ray of a
 measurement then shares one "bin", so multiplexed spots cannot be told apart.
 """
@@ -438,6 +442,25 @@ def _gate_kernel(counts, taus, amps, dark, sigma, g, t0, bw, llr, vis, isolated)
 
 # ---------------------------------------------------------------------------------------
 
+def _reference_gain(reference, k, lo, hi, taus, weights, sigma, gate_sigmas, t0, bw):
+    """(S,) reference counts over modelled counts of transient k (0 where it has none)."""
+    S = reference.n_detectors
+    m = len(taus)
+    block = np.asarray(reference.transients[k, :, lo:hi]) if hi > lo else \
+        np.zeros((S, 1), np.uint8)
+    out_sum, out_n = np.zeros(S), np.zeros(S, np.int64)
+    g_sum, g_n, expect = np.zeros(S), np.zeros(S, np.int64), np.zeros(S)
+    _stats_kernel(block, np.ascontiguousarray(taus), np.ascontiguousarray(weights), sigma,
+                  gate_sigmas, t0, bw, out_sum, out_n, g_sum, g_n, expect,
+                  np.zeros((m, S), np.bool_), np.zeros((m, S)), np.zeros((m, S), np.int64),
+                  np.zeros((m, S)))
+    d_k = out_sum.sum() / out_n.sum() if out_n.sum() else 0.0
+    dark = (out_sum + _DARK_PSEUDO_BINS * d_k) / (out_n + _DARK_PSEUDO_BINS)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gain = (g_sum - dark * g_n) / expect
+    return np.where(np.isfinite(gain) & (gain > 0), gain, 0.0)
+
+
 def _read_range(taus, sigma, gate_sigmas, t0, bw, n_bins):
     lo = int(np.floor((taus.min() - gate_sigmas * sigma - t0) / bw))
     hi = int(np.floor((taus.max() + gate_sigmas * sigma - t0) / bw)) + 1
@@ -453,8 +476,27 @@ def _alpha_initial(ratios):
     return float(np.median(r[r >= np.quantile(r, 0.98)]))
 
 
+def _check_reference(stack, reference):
+    """Raise InputError unless ``reference`` was captured like ``stack``."""
+    for name in ("n_measurements", "n_detectors", "n_bins"):
+        a, b = getattr(stack, name), getattr(reference, name)
+        if a != b:
+            raise InputError(f"reference: expected {name} = {a} as in the stack, found {b}")
+    for name in ("bin_width", "t0"):
+        a, b = getattr(stack, name), getattr(reference, name)
+        if not np.isclose(a, b, rtol=1e-9, atol=1e-15):
+            raise InputError(f"reference: expected {name} = {a} s as in the stack, found {b}")
+    if not np.array_equal(stack.patterns, reference.patterns):
+        raise InputError("reference: expected the same patterns as the stack")
+    for name in ("laser_points", "detector_points", "laser_origin", "camera_origin"):
+        a, b = getattr(stack.geometry, name), getattr(reference.geometry, name)
+        if a.shape != b.shape or not np.allclose(a, b, rtol=0, atol=1e-6):
+            raise InputError(f"reference: expected the same {name} as the stack (within "
+                             f"1 um)")
+
+
 def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
-               progress=False):
+               reference=None, progress=False):
     """Decide, for every segment l -> s, whether it is lit, shadowed or unknown.
 
     Parameters
@@ -468,6 +510,13 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
         Gate half-width in IRF standard deviations.
     min_evidence : float
         Log-likelihood ratio (nats) a ray needs to be called lit or shadowed.
+    reference : TransientStack, optional
+        A capture of the empty scene with the same geometry, patterns and bins. Each
+        transient's expected unoccluded counts are then scaled to the reference's (per
+        measurement and detector: detector gains, wall albedo and falloff are measured
+        instead of modelled); the relative amplitudes of the spots of one transient
+        still follow ``w``, and ``alpha`` becomes the exposure ratio stack / reference
+        (about 1), estimated the same way.
     progress : bool
         Show a progress bar over measurements.
 
@@ -485,8 +534,11 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
         raise InputError(f"alpha: expected a number > 0, found {alpha}")
     geometry = stack.geometry
     K, L, S, T = stack.n_measurements, stack.n_spots, stack.n_detectors, stack.n_bins
+    if reference is not None:
+        _check_reference(stack, reference)
     times = path_times(geometry)
     weights = radiance_weights(geometry)
+    gains = np.ones((K, S))     # per transient: reference counts / modelled counts
     sigma = irf_sigma(stack.irf_fwhm)
     bw, t0 = stack.bin_width, stack.t0
     outside = np.count_nonzero((times < t0) | (times >= stack.t_end))
@@ -511,11 +563,15 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
         g_sum, g_n, expect = np.zeros(S), np.zeros(S, np.int64), np.zeros(S)
         iso = np.zeros((m, S), np.bool_)
         r_sum, r_n, r_mass = np.zeros((m, S)), np.zeros((m, S), np.int64), np.zeros((m, S))
+        if reference is not None:
+            gains[k] = _reference_gain(reference, k, lo, hi, times[on], weights[on], sigma,
+                                       gate_sigmas, t0 + lo * bw, bw)
+        w_k = np.ascontiguousarray(weights[on] * gains[k])
         # the dark level always comes from the bins outside the gates (for intensity only
         # too, as if a dark frame had been taken)
-        _stats_kernel(block, np.ascontiguousarray(times[on]),
-                      np.ascontiguousarray(weights[on]), sigma, gate_sigmas, t0 + lo * bw,
-                      bw, out_sum, out_n, g_sum, g_n, expect, iso, r_sum, r_n, r_mass)
+        _stats_kernel(block, np.ascontiguousarray(times[on]), w_k, sigma, gate_sigmas,
+                      t0 + lo * bw, bw, out_sum, out_n, g_sum, g_n, expect, iso, r_sum, r_n,
+                      r_mass)
         d_k = out_sum.sum() / out_n.sum() if out_n.sum() else 0.0
         dark[k] = (out_sum + _DARK_PSEUDO_BINS * d_k) / (out_n + _DARK_PSEUDO_BINS)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -550,15 +606,14 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
         llr, vis = np.zeros((m, S)), np.zeros((m, S))
         isolated = np.zeros((m, S), bool)
         block = np.asarray(stack.transients[k, :, lo:hi])
+        amps = np.ascontiguousarray(alpha * weights[on] * gains[k])
         if tof:
-            _gate_kernel(block, np.ascontiguousarray(times[on]),
-                         np.ascontiguousarray(alpha * weights[on]), dark[k], sigma,
+            _gate_kernel(block, np.ascontiguousarray(times[on]), amps, dark[k], sigma,
                          gate_sigmas, t0 + lo * bw, bw, llr, vis, isolated)
         else:
             total = block.sum(axis=1, dtype=np.float64)[:, None]
-            _gate_kernel(total, np.full((m, S), 0.5), alpha * weights[on],
-                         dark[k] * (hi - lo), 1e-3, gate_sigmas, 0.0, 1.0, llr, vis,
-                         isolated)
+            _gate_kernel(total, np.full((m, S), 0.5), amps, dark[k] * (hi - lo), 1e-3,
+                         gate_sigmas, 0.0, 1.0, llr, vis, isolated)
         ev[on] += llr
         vis_sum[on] += np.nan_to_num(vis)
         seen[on] += 1

@@ -227,3 +227,35 @@ def test_paper_scale_poisson_noise_robust_mode(paper_scene):
     iou = (noiseless.occupied & result.occupied).sum() / \
         (noiseless.occupied | result.occupied).sum()
     assert iou >= 0.9
+
+
+def test_thick_rays_match_brute_force():
+    grid = grid_for_volume([-0.3, -0.2, -0.25], [0.3, 0.2, 0.25], 12)
+    rng = np.random.default_rng(8)
+    n = 60
+    starts = np.column_stack([np.full(n, 0.6), rng.uniform(-0.3, 0.3, (n, 2))])
+    ends = np.column_stack([np.full(n, -0.6), rng.uniform(-0.3, 0.3, (n, 2))])
+    weight = (rng.random(n) < 0.5).astype(np.float32)
+    r0, r1 = 0.01, 0.04
+    lit, shadow = count_ray_evidence(starts, ends, weight, grid, 0.5, footprint=(r0, r1))
+    c = grid.centers().reshape(-1, 3)
+    h = grid.voxel_size
+    ref_lit = np.zeros(len(c))
+    ref_shadow = np.zeros(len(c))
+    for a, b, w in zip(starts, ends, weight):
+        d = b - a
+        t = np.clip((c - a) @ d / (d @ d), 0, 1)
+        dist = np.linalg.norm(a + t[:, None] * d - c, axis=1)
+        rad = r0 + (r1 - r0) * t
+        if w > 0:
+            ref_lit += w * (dist <= np.maximum(rad, 0.5 * h))
+        else:
+            cube, _ = brute_force_hull(a[None], b[None], [False], grid)
+            ref_shadow += (dist <= rad) | cube.ravel()
+    np.testing.assert_array_equal(lit.ravel(), ref_lit)
+    np.testing.assert_array_equal(shadow.ravel(), ref_shadow)
+    # radius zero: the same as the thin traversal
+    thin = count_ray_evidence(starts, ends, weight, grid, 0.5)
+    thick0 = count_ray_evidence(starts, ends, weight, grid, 0.5, footprint=(0.0, 0.0))
+    np.testing.assert_array_equal(thin[0], thick0[0])
+    np.testing.assert_array_equal(thin[1], thick0[1])

@@ -119,3 +119,24 @@ def test_window_that_misses_every_arrival_is_an_error(small_geometry, sphere_vis
     late = stack.with_transients(stack.transients, t0=stack.t0 + 1e-6)
     with pytest.raises(InputError, match="outside the time window"):
         gate_stack(late)
+
+
+def test_reference_capture_corrects_detector_gains(small_geometry, sphere_visibility,
+                                                   stack_from_visibility):
+    pat = grouped_patterns(small_geometry.n_spots, 4)
+    S = small_geometry.n_detectors
+    gain = np.random.default_rng(4).uniform(0.05, 1.0, S)   # unmodelled detector gains
+    kw = dict(patterns=pat, alpha=400.0, dark=0.0)
+    clean = stack_from_visibility(small_geometry, sphere_visibility, **kw)
+    empty = stack_from_visibility(small_geometry, np.ones_like(sphere_visibility), **kw)
+    scaled = clean.with_transients(clean.transients * gain[None, :, None] + 0.2)
+    reference = empty.with_transients(empty.transients * gain[None, :, None] + 0.2)
+    truth = np.where(sphere_visibility, 1, -1)
+    plain = gate_stack(scaled)
+    wrong_plain = np.count_nonzero((plain.state != 0) & (plain.state != truth))
+    with_ref = gate_stack(scaled, reference=reference)
+    assert wrong_plain > 50                   # the model's amplitudes are off by the gains
+    np.testing.assert_array_equal(with_ref.state, truth)
+    assert with_ref.alpha == pytest.approx(1.0, rel=1e-3)   # same exposure as the reference
+    with pytest.raises(InputError, match="reference: expected n_bins"):
+        gate_stack(scaled, reference=reference.with_transients(reference.transients[..., :-1]))
