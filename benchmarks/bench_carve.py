@@ -53,27 +53,33 @@ def speed(folder, quick):
     path, _ = _synth(folder, "speed", geometry, mesh, photons=1000.0, dark=0.002)
     size = os.path.getsize(path) / 2**20
     rows = []
-    for res in (128,) if quick else (128, 256):
-        for mode in ("exact", "robust"):
-            best = None
-            for _ in range(2 if quick else 3):       # the first run also loads the JIT cache
-                t = time.perf_counter()
-                stack = read_stack(path)
-                t_load = time.perf_counter() - t
-                rays, carving, tm = carve_stack(stack, resolution=res, mode=mode)
-                t = time.perf_counter()
-                volume_mesh(carving.solid(), carving.grid.origin, carving.grid.voxel_size)
-                t_mesh = time.perf_counter() - t
-                total = tm["gating"] + tm["carving"] + t_mesh
-                if best is None or total < best["total_s"]:
-                    best = {"resolution": res, "mode": mode, "load_s": round(t_load, 3),
-                            "gating_s": round(tm["gating"], 3),
-                            "carving_s": round(tm["carving"], 3),
-                            "mesh_s": round(t_mesh, 3), "total_s": round(total, 3),
-                            "target_s": 2.0 if res == 128 else 6.0}
-            rows.append(best)
-    table(rows, ["resolution", "mode", "load_s", "gating_s", "carving_s", "mesh_s", "total_s",
-                 "target_s"])
+    configs = [(res, mode, None) for res in ((128,) if quick else (128, 256))
+               for mode in ("exact", "robust")]
+    if not quick:
+        configs += [(128, "robust", 1.0), (256, "robust", 1.0)]
+    for res, mode, footprint in configs:
+        best = None
+        for _ in range(2 if quick else 3):       # the first run also loads the JIT cache
+            t = time.perf_counter()
+            stack = read_stack(path)
+            t_load = time.perf_counter() - t
+            rays, carving, tm = carve_stack(stack, resolution=res, mode=mode,
+                                            footprint=footprint)
+            t = time.perf_counter()
+            volume_mesh(carving.solid(), carving.grid.origin, carving.grid.voxel_size)
+            t_mesh = time.perf_counter() - t
+            total = tm["gating"] + tm["carving"] + t_mesh
+            if best is None or total < best["total_s"]:
+                best = {"resolution": res, "mode": mode,
+                        "footprint": "-" if footprint is None else footprint,
+                        "load_s": round(t_load, 3),
+                        "gating_s": round(tm["gating"], 3),
+                        "carving_s": round(tm["carving"], 3),
+                        "mesh_s": round(t_mesh, 3), "total_s": round(total, 3),
+                        "target_s": "-" if footprint else (2.0 if res == 128 else 6.0)}
+        rows.append(best)
+    table(rows, ["resolution", "mode", "footprint", "load_s", "gating_s", "carving_s",
+                 "mesh_s", "total_s", "target_s"])
     cli = []
     for res in (128,) if quick else (128, 256):
         wall, peak, _ = run_cli_measured(["carve", path, "--out",

@@ -138,7 +138,8 @@ def _build_parser():
     p = sub.add_parser("demo", help="run the main job on the built-in default scene",
                        description="Synthesise the default scene (a standing figure between "
                                    "two walls, the papers' 10 x 6 spots and 80 x 55 "
-                                   "detectors) and reconstruct it; print what was written.")
+                                   "detectors, 1000 photons per segment), carve it at 128^3 "
+                                   "(robust mode, thick rays) and print what was written.")
     p.add_argument("--out", default=os.path.join("out", "demo"), metavar="DIR",
                    help="output folder (default out/demo)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -370,8 +371,10 @@ def _cmd_demo(args):
     mesh_path = os.path.join(args.out, "carved.ply")
     voxel_path = os.path.join(args.out, "carved_voxels.ply")
     evidence_path = os.path.join(args.out, "carved_evidence.npz")
+    # thick rays: at 128^3 the default setup's rays are about a voxel apart mid-way
     carve_argv = ["carve", stack_path, "--out", mesh_path, "--voxels", voxel_path,
-                  "--evidence", evidence_path] + (["--quiet"] if args.quiet else [])
+                  "--evidence", evidence_path, "--footprint"] + \
+        (["--quiet"] if args.quiet else [])
     rc = _cmd_carve(parser.parse_args(carve_argv))
     if rc != 0:
         return rc
