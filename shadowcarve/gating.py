@@ -67,7 +67,7 @@ import numpy as np
 from .errors import InputError
 from .geometry import path_times, radiance_weights
 
-__all__ = ["ShadowRays", "gate_stack", "irf_sigma"]
+__all__ = ["ShadowRays", "gate_stack", "dark_levels", "irf_sigma"]
 
 _DARK_PSEUDO_BINS = 50.0
 _MIN_ISOLATED = 200
@@ -442,22 +442,11 @@ def _gate_kernel(counts, taus, amps, dark, sigma, g, t0, bw, llr, vis, isolated)
 
 # ---------------------------------------------------------------------------------------
 
-def _reference_gain(reference, k, lo, hi, taus, weights, sigma, gate_sigmas, t0, bw):
+def _reference_gain(reference, k, taus, weights, sigma, gate_sigmas):
     """(S,) reference counts over modelled counts of transient k (0 where it has none)."""
-    S = reference.n_detectors
-    m = len(taus)
-    block = np.asarray(reference.transients[k, :, lo:hi]) if hi > lo else \
-        np.zeros((S, 1), np.uint8)
-    out_sum, out_n = np.zeros(S), np.zeros(S, np.int64)
-    g_sum, g_n, expect = np.zeros(S), np.zeros(S, np.int64), np.zeros(S)
-    _stats_kernel(block, np.ascontiguousarray(taus), np.ascontiguousarray(weights), sigma,
-                  gate_sigmas, t0, bw, out_sum, out_n, g_sum, g_n, expect,
-                  np.zeros((m, S), np.bool_), np.zeros((m, S)), np.zeros((m, S), np.int64),
-                  np.zeros((m, S)))
-    d_k = out_sum.sum() / out_n.sum() if out_n.sum() else 0.0
-    dark = (out_sum + _DARK_PSEUDO_BINS * d_k) / (out_n + _DARK_PSEUDO_BINS)
+    st = _transient_stats(reference, k, taus, weights, sigma, gate_sigmas)
     with np.errstate(divide="ignore", invalid="ignore"):
-        gain = (g_sum - dark * g_n) / expect
+        gain = (st["gate_sum"] - st["dark"] * st["gate_n"]) / st["expect"]
     return np.where(np.isfinite(gain) & (gain > 0), gain, 0.0)
 
 
@@ -474,6 +463,41 @@ def _alpha_initial(ratios):
                          "cannot be estimated (give --alpha, or check t0/bin_width and the "
                          "geometry)")
     return float(np.median(r[r >= np.quantile(r, 0.98)]))
+
+
+def _transient_stats(stack, k, taus, weights, sigma, gate_sigmas):
+    """Gate statistics of measurement k (see :func:`_stats_kernel`) and its dark level.
+
+    Only the bins inside the union of the measurement's gates are read.
+    """
+    S, T = stack.n_detectors, stack.n_bins
+    m = len(taus)
+    lo, hi = _read_range(taus, sigma, gate_sigmas, stack.t0, stack.bin_width, T)
+    block = np.asarray(stack.transients[k, :, lo:hi]) if hi > lo else \
+        np.zeros((S, 1), np.uint8)
+    st = {"range": (lo, hi), "out_sum": np.zeros(S), "out_n": np.zeros(S, np.int64),
+          "gate_sum": np.zeros(S), "gate_n": np.zeros(S, np.int64), "expect": np.zeros(S),
+          "isolated": np.zeros((m, S), np.bool_), "ray_sum": np.zeros((m, S)),
+          "ray_n": np.zeros((m, S), np.int64), "ray_mass": np.zeros((m, S))}
+    _stats_kernel(block, np.ascontiguousarray(taus), np.ascontiguousarray(weights), sigma,
+                  gate_sigmas, stack.t0 + lo * stack.bin_width, stack.bin_width,
+                  st["out_sum"], st["out_n"], st["gate_sum"], st["gate_n"], st["expect"],
+                  st["isolated"], st["ray_sum"], st["ray_n"], st["ray_mass"])
+    # dark: the read bins outside this transient's own gates, shrunk to the mean of k
+    total_n = st["out_n"].sum()
+    d_k = st["out_sum"].sum() / total_n if total_n else 0.0
+    st["dark"] = (st["out_sum"] + _DARK_PSEUDO_BINS * d_k) / (st["out_n"] + _DARK_PSEUDO_BINS)
+    return st
+
+
+def dark_levels(stack, gate_sigmas=3.0):
+    """(K, S) dark / ambient counts per bin of every transient (see the module notes)."""
+    times = path_times(stack.geometry)
+    weights = radiance_weights(stack.geometry)
+    sigma = irf_sigma(stack.irf_fwhm)
+    return np.stack([_transient_stats(stack, k, times[stack.spots_on(k)],
+                                      weights[stack.spots_on(k)], sigma, gate_sigmas)["dark"]
+                     for k in range(stack.n_measurements)])
 
 
 def _check_reference(stack, reference):
@@ -555,30 +579,17 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
     iso_sig, iso_mass = [], []
     for k in tqdm(range(K), desc="gating: dark/alpha", disable=not progress, unit="meas"):
         on = stack.spots_on(k)
-        m = len(on)
-        lo, hi = _read_range(times[on], sigma, gate_sigmas, t0, bw, T)
-        block = np.asarray(stack.transients[k, :, lo:hi]) if hi > lo else \
-            np.zeros((S, 1), np.uint8)
-        out_sum, out_n = np.zeros(S), np.zeros(S, np.int64)
-        g_sum, g_n, expect = np.zeros(S), np.zeros(S, np.int64), np.zeros(S)
-        iso = np.zeros((m, S), np.bool_)
-        r_sum, r_n, r_mass = np.zeros((m, S)), np.zeros((m, S), np.int64), np.zeros((m, S))
         if reference is not None:
-            gains[k] = _reference_gain(reference, k, lo, hi, times[on], weights[on], sigma,
-                                       gate_sigmas, t0 + lo * bw, bw)
-        w_k = np.ascontiguousarray(weights[on] * gains[k])
-        # the dark level always comes from the bins outside the gates (for intensity only
-        # too, as if a dark frame had been taken)
-        _stats_kernel(block, np.ascontiguousarray(times[on]), w_k, sigma, gate_sigmas,
-                      t0 + lo * bw, bw, out_sum, out_n, g_sum, g_n, expect, iso, r_sum, r_n,
-                      r_mass)
-        d_k = out_sum.sum() / out_n.sum() if out_n.sum() else 0.0
-        dark[k] = (out_sum + _DARK_PSEUDO_BINS * d_k) / (out_n + _DARK_PSEUDO_BINS)
+            gains[k] = _reference_gain(reference, k, times[on], weights[on], sigma,
+                                       gate_sigmas)
+        st = _transient_stats(stack, k, times[on], weights[on] * gains[k], sigma,
+                              gate_sigmas)
+        dark[k] = st["dark"]
         with np.errstate(divide="ignore", invalid="ignore"):
-            ratios.append((g_sum - dark[k] * g_n) / expect)
-        iso_sig.append((r_sum - dark[k] * r_n)[iso])
-        iso_mass.append(r_mass[iso])
-        ranges.append((lo, hi) if tof else (0, T))   # intensity only: the whole window
+            ratios.append((st["gate_sum"] - dark[k] * st["gate_n"]) / st["expect"])
+        iso_sig.append((st["ray_sum"] - dark[k] * st["ray_n"])[st["isolated"]])
+        iso_mass.append(st["ray_mass"][st["isolated"]])
+        ranges.append(st["range"] if tof else (0, T))   # intensity only: the whole window
 
     alpha_source = "given"
     if alpha is None:

@@ -1,0 +1,561 @@
+"""Linear backprojection of the shadow transient, ``f = A^T I_s`` (the first paper).
+
+The operator
+------------
+Column ``x`` of ``A`` is the space-time impulse response of voxel ``x``: for every
+measurement k, detector s and spot l on in k whose segment l -> s crosses the voxel (the
+carving rule for shadowed rays: the segment meets the half-open cube over a positive
+length, :mod:`shadowcarve.voxels`), the light the voxel would block: ``w(l, s)`` times
+the Gaussian IRF integrated over each bin at the arrival time ``tau(l, s)`` (truncated at
++-6 sigma). So ``A = P R``: ``R`` sums a volume along every ray (DDA), ``P`` spreads each
+ray's value into its transient with its pulse. Both directions are matrix-free numba
+kernels, parallel over rays (``R^T`` accumulates into per-thread volumes), adjoint to
+round-off. Intensity only: one "bin" per transient, and ``P`` multiplies by ``w``.
+
+Reconstruction
+--------------
+The shadow transient is ``I_s = alpha * I0_hat - (I - dark)``, with ``I0_hat`` the
+unoccluded transient per unit alpha (geometry alone) and the dark level estimated as in
+:mod:`shadowcarve.gating`. As in the paper, ``A^T I0_hat`` and ``A^T (I - dark)`` are
+computed separately and alpha is tuned in backprojected space: a voxel whose rays are all
+lit has ``A^T (I - dark) = alpha A^T I0_hat``, and most voxels are such, so alpha is the
+75th percentile of the per-voxel ratio (unless given). The backprojection is normalised
+by ``A^T (alpha I0_hat)``, the radiance-weighted number of rays through each voxel::
+
+    f = A^T I_s / A^T (alpha I0_hat) = 1 - A^T (I - dark) / (alpha A^T I0_hat)
+
+is the fraction of the light through the voxel that is missing: 1 where every ray through
+it is shadowed (the visual hull), 0 where every ray is lit. Voxels that no ray crosses are
+unobserved (f = 0 there). The occupancy threshold is Otsu's on the observed voxels' f,
+clipped to [0.3, 0.95], unless given.
+
+Iterative solvers (:func:`solve_bounded`) minimise ``||A x - I_s / alpha||^2`` over
+``x in [0, 1]`` by projected gradient (``pgd``) or by SciPy's bounded least squares on the
+:class:`scipy.sparse.linalg.LinearOperator` (``lsq``).
+"""
+
+import math
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from .errors import InputError
+from .gating import dark_levels, irf_sigma
+from .geometry import path_times, radiance_weights
+from .voxels import ray_voxels
+
+__all__ = ["ShadowOperator", "shadow_operator", "Backprojection", "backproject_stack",
+           "solve_bounded", "otsu_threshold"]
+
+_TAIL = 6.0
+
+
+# ---------------------------------------------------------------------------------------
+# kernels
+
+@numba.njit(cache=True)
+def _phi(x):
+    return 0.5 * math.erfc(-x * 0.7071067811865476)
+
+
+@numba.njit(cache=True)
+def _window(tau, sigma, t0, bw, nb):
+    a = int(math.floor((tau - _TAIL * sigma - t0) / bw))
+    b = int(math.floor((tau + _TAIL * sigma - t0) / bw)) + 1
+    return max(a, 0), min(b, nb)
+
+
+@numba.njit(parallel=True, cache=True)
+def _ray_sums(starts, ends, origin, h, nx, ny, nz, volume, out):
+    """out[r] = sum of ``volume`` (flat) over the voxels ray r crosses."""
+    m = nx + ny + nz + 3
+    for r in numba.prange(starts.shape[0]):
+        bi = np.empty(m, np.int64)
+        bijk = np.empty((m, 3), np.int64)
+        b0 = np.empty(m)
+        b1 = np.empty(m)
+        n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+        acc = 0.0
+        for q in range(n):
+            acc += volume[bi[q]]
+        out[r] = acc
+
+
+@numba.njit(parallel=True, cache=True)
+def _ray_spread(starts, ends, origin, h, nx, ny, nz, values, out):
+    """out[c, v] += values[r] for every voxel v that ray r crosses (rows c per thread)."""
+    n_rays = starts.shape[0]
+    chunks = out.shape[0]
+    m = nx + ny + nz + 3
+    for c in numba.prange(chunks):
+        bi = np.empty(m, np.int64)
+        bijk = np.empty((m, 3), np.int64)
+        b0 = np.empty(m)
+        b1 = np.empty(m)
+        for r in range(c * n_rays // chunks, (c + 1) * n_rays // chunks):
+            val = values[r]
+            if val == 0.0:
+                continue
+            n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+            for q in range(n):
+                out[c, bi[q]] += val
+
+
+@numba.njit(parallel=True, cache=True)
+def _pulses_forward(offsets, taus, amps, sigma, t0, bw, out):
+    """out[s, :] += amps[r] * IRF_r for the rays r of detector s (CSR ``offsets``)."""
+    S, nb = out.shape
+    for s in numba.prange(S):
+        for r in range(offsets[s], offsets[s + 1]):
+            amp = amps[r]
+            if amp == 0.0:
+                continue
+            a, b = _window(taus[r], sigma, t0, bw, nb)
+            for i in range(a, b):
+                out[s, i] += amp * (_phi((t0 + (i + 1) * bw - taus[r]) / sigma)
+                                    - _phi((t0 + i * bw - taus[r]) / sigma))
+
+
+@numba.njit(parallel=True, cache=True)
+def _pulses_adjoint(ray_s, taus, weights, y, sigma, t0, bw, out):
+    """out[r] = w[r] * sum_i y[s(r), i] IRF_r(i): each ray's matched filter."""
+    nb = y.shape[1]
+    for r in numba.prange(taus.shape[0]):
+        a, b = _window(taus[r], sigma, t0, bw, nb)
+        s = ray_s[r]
+        acc = 0.0
+        for i in range(a, b):
+            acc += float(y[s, i]) * (_phi((t0 + (i + 1) * bw - taus[r]) / sigma)
+                                     - _phi((t0 + i * bw - taus[r]) / sigma))
+        out[r] = weights[r] * acc
+
+
+# ---------------------------------------------------------------------------------------
+# the operator
+
+@dataclass(frozen=True, eq=False)
+class ShadowOperator:
+    """The shadow transport matrix ``A = P R`` of a setup on a grid (matrix-free).
+
+    Rays are the segments l -> s of every spot l on in every measurement k that enter the
+    grid, ordered by measurement and detector.
+
+    Attributes
+    ----------
+    grid : Grid
+    starts, ends : (R, 3) float
+        Spot and detector point of each ray, metres.
+    ray_k, ray_s, ray_l : (R,) int
+        Measurement, detector and spot of each ray.
+    taus : (R,) float
+        Arrival times, seconds.
+    weights : (R,) float
+        Radiance weights ``w(l, s)``.
+    offsets : (K, S + 1) int
+        Rays of transient (k, s) are ``offsets[k, s]:offsets[k, s + 1]``.
+    n_measurements, n_detectors, n_bins : int
+        K, S and T (T = 1 for intensity only).
+    t0, bin_width, sigma : float
+        Seconds.
+    tof : bool
+    """
+
+    grid: object
+    starts: np.ndarray
+    ends: np.ndarray
+    ray_k: np.ndarray
+    ray_s: np.ndarray
+    ray_l: np.ndarray
+    taus: np.ndarray
+    weights: np.ndarray
+    offsets: np.ndarray
+    n_measurements: int
+    n_detectors: int
+    n_bins: int
+    t0: float
+    bin_width: float
+    sigma: float
+    tof: bool = True
+
+    @property
+    def shape(self):
+        """(K * S * T, n_voxels)."""
+        return (self.n_measurements * self.n_detectors * self.n_bins, self.grid.n_voxels)
+
+    def _rays_of(self, k):
+        lo, hi = self.offsets[k, 0], self.offsets[k, -1]
+        return slice(lo, hi)
+
+    # R and R^T ------------------------------------------------------------------------
+    def ray_sums(self, volume):
+        """``R x``: (R,) sums of a volume along each ray."""
+        vol = np.ascontiguousarray(np.asarray(volume, dtype=np.float64).ravel())
+        if vol.size != self.grid.n_voxels:
+            raise InputError(f"volume: expected {self.grid.n_voxels} voxels, found "
+                             f"{vol.size}")
+        out = np.empty(len(self.taus))
+        nx, ny, nz = self.grid.shape
+        _ray_sums(self.starts, self.ends, self.grid.origin, self.grid.voxel_size, nx, ny, nz,
+                  vol, out)
+        return out
+
+    def ray_backproject(self, values):
+        """``R^T v``: (n_voxels,) sum over the rays crossing each voxel of their value."""
+        values = np.ascontiguousarray(values, dtype=np.float64)
+        chunks = max(1, min(numba.get_num_threads(), len(values) // 1024 + 1))
+        out = np.zeros((chunks, self.grid.n_voxels))
+        nx, ny, nz = self.grid.shape
+        _ray_spread(self.starts, self.ends, self.grid.origin, self.grid.voxel_size, nx, ny,
+                    nz, values, out)
+        return out.sum(axis=0)
+
+    # P and P^T, one measurement at a time ---------------------------------------------
+    def pulses(self, k, ray_values):
+        """Transients of measurement k, (S, T), from one value per ray of k."""
+        sl = self._rays_of(k)
+        out = np.zeros((self.n_detectors, self.n_bins))
+        amps = np.ascontiguousarray(np.asarray(ray_values, float) * self.weights[sl])
+        if self.tof:
+            offs = np.ascontiguousarray(self.offsets[k] - self.offsets[k, 0])
+            _pulses_forward(offs, np.ascontiguousarray(self.taus[sl]), amps, self.sigma,
+                            self.t0, self.bin_width, out)
+        else:
+            np.add.at(out[:, 0], self.ray_s[sl], amps)
+        return out
+
+    def matched_filter(self, k, transients):
+        """``P^T`` for measurement k: (rays of k,) values from its (S, T) transients."""
+        sl = self._rays_of(k)
+        y = np.asarray(transients)
+        if y.shape != (self.n_detectors, self.n_bins):
+            raise InputError(f"transients: expected shape ({self.n_detectors}, "
+                             f"{self.n_bins}) for measurement {k}, found {y.shape}")
+        if not self.tof:
+            return self.weights[sl] * y[self.ray_s[sl], 0]
+        out = np.empty(sl.stop - sl.start)
+        _pulses_adjoint(np.ascontiguousarray(self.ray_s[sl]),
+                        np.ascontiguousarray(self.taus[sl]),
+                        np.ascontiguousarray(self.weights[sl]), y, self.sigma, self.t0,
+                        self.bin_width, out)
+        return out
+
+    # A and A^T ------------------------------------------------------------------------
+    def forward(self, volume):
+        """``A x``: (K, S, T) shadow transients of an occupancy / albedo volume."""
+        sums = self.ray_sums(volume)
+        return np.stack([self.pulses(k, sums[self._rays_of(k)])
+                         for k in range(self.n_measurements)])
+
+    def adjoint(self, transients):
+        """``A^T y``: (n_voxels,) backprojection of (K, S, T) transients."""
+        values = np.concatenate([self.matched_filter(k, transients[k])
+                                 for k in range(self.n_measurements)])
+        return self.ray_backproject(values)
+
+    def as_linear_operator(self):
+        """A :class:`scipy.sparse.linalg.LinearOperator` of shape (K S T, n_voxels)."""
+        from scipy.sparse.linalg import LinearOperator
+        K, S, T = self.n_measurements, self.n_detectors, self.n_bins
+        return LinearOperator(self.shape, dtype=np.float64,
+                              matvec=lambda x: self.forward(x).ravel(),
+                              rmatvec=lambda y: self.adjoint(np.reshape(y, (K, S, T))))
+
+    def to_sparse(self, max_entries=50_000_000):
+        """The explicit ``A`` as ``scipy.sparse.csr_matrix`` (small problems only)."""
+        from scipy.sparse import coo_matrix
+
+        from .voxels import segment_voxel_lists
+        offsets, index, _, _ = segment_voxel_lists(self.starts, self.ends, self.grid)
+        per_ray = np.diff(offsets)
+        K, S, T = self.n_measurements, self.n_detectors, self.n_bins
+        rows, cols, vals = [], [], []
+        total = 0
+        for r in range(len(self.taus)):
+            if per_ray[r] == 0:
+                continue
+            if self.tof:
+                a = max(int(np.floor((self.taus[r] - _TAIL * self.sigma - self.t0)
+                                     / self.bin_width)), 0)
+                b = min(int(np.floor((self.taus[r] + _TAIL * self.sigma - self.t0)
+                                     / self.bin_width)) + 1, T)
+                edges = self.t0 + np.arange(a, b + 1) * self.bin_width
+                from scipy.special import ndtr
+                pulse = np.diff(ndtr((edges - self.taus[r]) / self.sigma))
+                bins = np.arange(a, b)
+            else:
+                pulse, bins = np.ones(1), np.zeros(1, np.int64)
+            base = (self.ray_k[r] * S + self.ray_s[r]) * T
+            vox = index[offsets[r]:offsets[r + 1]]
+            total += len(vox) * len(bins)
+            if total > max_entries:
+                raise InputError(f"operator: more than {max_entries} non-zeros; use the "
+                                 f"matrix-free forward/adjoint")
+            rows.append(np.repeat(base + bins, len(vox)))
+            cols.append(np.tile(vox, len(bins)))
+            vals.append(np.repeat(self.weights[r] * pulse, len(vox)))
+        if not rows:
+            return coo_matrix(self.shape).tocsr()
+        return coo_matrix((np.concatenate(vals), (np.concatenate(rows),
+                                                   np.concatenate(cols))),
+                          shape=self.shape).tocsr()
+
+
+def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, tof=True):
+    """Build the :class:`ShadowOperator` of a setup.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    patterns : (K, L) 0/1
+    grid : Grid
+    n_bins : int
+        T.
+    t0, bin_width, irf_fwhm : float
+        Seconds.
+    tof : bool
+        False: intensity only (one bin per transient).
+
+    Returns
+    -------
+    operator : ShadowOperator
+    """
+    from .carve import rays_in_box
+
+    patterns = np.asarray(patterns)
+    K, L = patterns.shape
+    S = geometry.n_detectors
+    times = path_times(geometry)
+    weights = radiance_weights(geometry)
+    ks, ls, ss = [], [], []
+    for k in range(K):
+        on = np.flatnonzero(patterns[k])
+        s_idx, l_idx = np.meshgrid(np.arange(S), on, indexing="ij")   # detector-major
+        ks.append(np.full(s_idx.size, k))
+        ls.append(l_idx.ravel())
+        ss.append(s_idx.ravel())
+    ray_k, ray_l, ray_s = np.concatenate(ks), np.concatenate(ls), np.concatenate(ss)
+    starts = geometry.laser_points[ray_l]
+    ends = geometry.detector_points[ray_s]
+    keep = rays_in_box(starts, ends, grid.origin, grid.upper)   # rays missing the grid
+    ray_k, ray_l, ray_s = ray_k[keep], ray_l[keep], ray_s[keep]
+    counts = np.zeros((K, S), np.int64)
+    np.add.at(counts, (ray_k, ray_s), 1)
+    offsets = np.zeros((K, S + 1), np.int64)
+    offsets[:, 1:] = np.cumsum(counts, axis=1)
+    offsets += np.concatenate([[0], np.cumsum(counts.sum(axis=1))[:-1]])[:, None]
+    return ShadowOperator(
+        grid=grid, starts=np.ascontiguousarray(starts[keep]),
+        ends=np.ascontiguousarray(ends[keep]), ray_k=ray_k, ray_s=ray_s, ray_l=ray_l,
+        taus=np.ascontiguousarray(times[ray_l, ray_s]),
+        weights=np.ascontiguousarray(weights[ray_l, ray_s]), offsets=offsets,
+        n_measurements=K, n_detectors=S, n_bins=int(n_bins) if tof else 1,
+        t0=float(t0) if tof else 0.0, bin_width=float(bin_width) if tof else 1.0,
+        sigma=irf_sigma(irf_fwhm), tof=bool(tof))
+
+
+# ---------------------------------------------------------------------------------------
+# reconstruction
+
+@dataclass(frozen=True, eq=False)
+class Backprojection:
+    """Result of :func:`backproject_stack`.
+
+    Attributes
+    ----------
+    grid : Grid
+    value : (nx, ny, nz) float
+        Normalised backprojection f in [0, 1] (or the solver's x).
+    b0, b1 : (nx, ny, nz) float
+        ``A^T I0_hat`` and ``A^T (I - dark)``.
+    alpha : float
+    threshold : float
+    occupied, unobserved : (nx, ny, nz) bool
+    solver : str
+    alpha_source : str
+    """
+
+    grid: object
+    value: np.ndarray
+    b0: np.ndarray
+    b1: np.ndarray
+    alpha: float
+    threshold: float
+    occupied: np.ndarray
+    unobserved: np.ndarray
+    solver: str = "bp"
+    alpha_source: str = "backprojected space"
+
+
+def otsu_threshold(values, lo=0.3, hi=0.95):
+    """Otsu's threshold of ``values`` (256-bin histogram), clipped to [lo, hi]."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0 or v.max() <= v.min():
+        return 0.5
+    hist, edges = np.histogram(v, bins=256)
+    centers = 0.5 * (edges[1:] + edges[:-1])
+    w0 = np.cumsum(hist)
+    w1 = w0[-1] - w0
+    m0 = np.cumsum(hist * centers)
+    mu0 = m0 / np.maximum(w0, 1)
+    mu1 = (m0[-1] - m0) / np.maximum(w1, 1)
+    between = w0 * w1 * (mu0 - mu1) ** 2
+    return float(np.clip(centers[int(np.argmax(between[:-1]))], lo, hi))
+
+
+def _data_terms(op, stack, dark, progress):
+    """Per ray: matched filters of I0_hat and of (I - dark)."""
+    from tqdm import tqdm
+    m0 = np.empty(len(op.taus))
+    m1 = np.empty(len(op.taus))
+    for k in tqdm(range(op.n_measurements), desc="backprojection", disable=not progress,
+                  unit="meas"):
+        sl = op._rays_of(k)
+        n = sl.stop - sl.start
+        if n == 0:
+            continue
+        i0 = op.pulses(k, np.ones(n))
+        m0[sl] = op.matched_filter(k, i0)
+        counts = stack.measurement(k)
+        if op.tof:
+            m1[sl] = op.matched_filter(k, counts)
+            ones = op.matched_filter(k, np.ones((op.n_detectors, op.n_bins)))
+        else:
+            total = counts.sum(axis=1, dtype=np.float64)[:, None]
+            m1[sl] = op.matched_filter(k, total)
+            ones = op.matched_filter(k, np.full((op.n_detectors, 1), float(stack.n_bins)))
+        m1[sl] -= dark[k][op.ray_s[sl]] * ones
+    return m0, m1
+
+
+def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
+                      threshold=None, solver="bp", iterations=20, progress=False):
+    """Backproject a stack's shadow transient and threshold it.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    resolution : int
+        Voxels along the longest side of the volume.
+    volume : ((3,), (3,)), optional
+        Box in metres; default as for carving.
+    tof : bool
+        False: intensity only.
+    alpha : float, optional
+        Radiance scale; tuned in backprojected space if omitted.
+    threshold : float, optional
+        Occupancy threshold on f; Otsu's if omitted.
+    solver : {'bp', 'pgd', 'lsq'}
+        Plain normalised backprojection, or bounded least squares started from it.
+    iterations : int
+        Iterations of the iterative solvers.
+    progress : bool
+
+    Returns
+    -------
+    result : Backprojection
+    """
+    from .carve import default_volume
+    from .voxels import grid_for_volume
+
+    if solver not in ("bp", "pgd", "lsq"):
+        raise InputError(f"solver: expected 'bp', 'pgd' or 'lsq', found {solver!r}")
+    vmin, vmax = default_volume(stack.geometry) if volume is None else volume
+    grid = grid_for_volume(vmin, vmax, resolution)
+    op = shadow_operator(stack.geometry, stack.patterns, grid, stack.n_bins, stack.t0,
+                         stack.bin_width, stack.irf_fwhm, tof=tof)
+    dark = dark_levels(stack)
+    m0, m1 = _data_terms(op, stack, dark, progress)
+    b0 = op.ray_backproject(m0)
+    b1 = op.ray_backproject(m1)
+    observed = b0 > 1e-12 * max(b0.max(), 1e-300)
+    source = "given"
+    if alpha is None:
+        if not observed.any():
+            raise InputError("volume: no ray crosses the reconstruction volume")
+        alpha = float(np.percentile(b1[observed] / b0[observed], 75))
+        source = "backprojected space"
+        if not alpha > 0:
+            raise InputError("transients: no signal in the backprojection, so alpha cannot "
+                             "be tuned (give --alpha)")
+    f = np.zeros(grid.n_voxels)
+    f[observed] = np.clip(1.0 - b1[observed] / (alpha * b0[observed]), 0.0, 1.0)
+    value = f
+    if solver != "bp":
+        value = solve_bounded(op, stack, dark, alpha, x0=f, method=solver,
+                              iterations=iterations, progress=progress)
+    thr = otsu_threshold(value[observed]) if threshold is None else float(threshold)
+    shape = grid.shape
+    return Backprojection(grid=grid, value=value.reshape(shape), b0=b0.reshape(shape),
+                          b1=b1.reshape(shape), alpha=alpha, threshold=thr,
+                          occupied=(value >= thr).reshape(shape) & observed.reshape(shape),
+                          unobserved=~observed.reshape(shape), solver=solver,
+                          alpha_source=source)
+
+
+def solve_bounded(op, stack, dark, alpha, x0=None, method="pgd", iterations=20,
+                  progress=False):
+    """Least squares ``min ||A x - I_s / alpha||^2`` over ``x in [0, 1]``.
+
+    Parameters
+    ----------
+    op : ShadowOperator
+    stack : TransientStack
+    dark : (K, S) float
+    alpha : float
+    x0 : (n_voxels,) float, optional
+        Start (default 0).
+    method : {'pgd', 'lsq'}
+        Projected gradient with step 1 / ||A||^2 (power iteration), or
+        ``scipy.optimize.lsq_linear`` (trf + lsmr) on the LinearOperator.
+    iterations : int
+
+    Returns
+    -------
+    x : (n_voxels,) float
+    """
+    from tqdm import tqdm
+
+    K = op.n_measurements
+
+    def shadow_transient(k):
+        sl = op._rays_of(k)
+        i0 = op.pulses(k, np.ones(sl.stop - sl.start))
+        counts = stack.measurement(k).astype(np.float64)
+        if not op.tof:
+            counts = counts.sum(axis=1, keepdims=True)
+            d = dark[k][:, None] * stack.n_bins
+        else:
+            d = dark[k][:, None]
+        return i0 - (counts - d) / alpha
+
+    # A^T y is needed every iteration: keep y's matched filters per ray instead of y
+    aty = op.ray_backproject(np.concatenate([op.matched_filter(k, shadow_transient(k))
+                                             for k in range(K)]))
+    n = op.grid.n_voxels
+    x = np.zeros(n) if x0 is None else np.clip(np.asarray(x0, float).ravel(), 0, 1)
+
+    def normal(v):       # A^T A v, measurement by measurement
+        sums = op.ray_sums(v)
+        vals = np.concatenate([op.matched_filter(k, op.pulses(k, sums[op._rays_of(k)]))
+                               for k in range(K)])
+        return op.ray_backproject(vals)
+
+    if method == "lsq":
+        from scipy.optimize import lsq_linear
+        y = np.concatenate([shadow_transient(k).ravel() for k in range(K)])
+        res = lsq_linear(op.as_linear_operator(), y, bounds=(0.0, 1.0), method="trf",
+                         lsmr_tol="auto", max_iter=iterations, verbose=0)
+        return res.x
+    # projected gradient: step from the largest eigenvalue of A^T A (power iteration)
+    v = np.random.default_rng(0).random(n)
+    lam = 1.0
+    for _ in range(8):
+        w = normal(v)
+        lam = float(np.linalg.norm(w) / max(np.linalg.norm(v), 1e-300))
+        v = w / max(np.linalg.norm(w), 1e-300)
+    step = 1.0 / max(lam * 1.05, 1e-300)
+    for _ in tqdm(range(iterations), desc="pgd", disable=not progress):
+        x = np.clip(x - step * (normal(x) - aty), 0.0, 1.0)
+    return x

@@ -1,0 +1,102 @@
+import numpy as np
+import pytest
+
+from data_synth import expected_transient, ground_truth_paths, grouped_patterns
+from shadowcarve import read_stack
+from shadowcarve.backproject import backproject_stack, otsu_threshold, shadow_operator
+from shadowcarve.voxels import grid_for_volume
+
+
+@pytest.fixture(scope="module")
+def small_operator(small_geometry):
+    grid = grid_for_volume(small_geometry.volume_min, small_geometry.volume_max, 10)
+    pat = grouped_patterns(small_geometry.n_spots, 4)
+    return shadow_operator(small_geometry, pat, grid, 300, 1.10e-8, 16e-12, 128e-12)
+
+
+@pytest.mark.parametrize("tof", [True, False])
+def test_adjoint_is_consistent_to_round_off(small_geometry, tof):
+    grid = grid_for_volume(small_geometry.volume_min, small_geometry.volume_max, 12)
+    pat = grouped_patterns(small_geometry.n_spots, 3)
+    op = shadow_operator(small_geometry, pat, grid, 700, 1.08e-8, 10e-12, 128e-12, tof=tof)
+    rng = np.random.default_rng(0)
+    x = rng.random(grid.n_voxels)
+    y = rng.random((op.n_measurements, op.n_detectors, op.n_bins))
+    lhs = float(np.sum(op.forward(x) * y))
+    rhs = float(np.dot(x, op.adjoint(y)))
+    assert lhs == pytest.approx(rhs, rel=1e-11)
+    assert abs(lhs) > 1.0
+
+
+def test_explicit_matrix_equals_the_matrix_free_operator(small_operator):
+    op = small_operator
+    A = op.to_sparse()
+    assert A.shape == op.shape
+    rng = np.random.default_rng(1)
+    x = rng.random(op.grid.n_voxels)
+    y = rng.random(op.shape[0])
+    np.testing.assert_allclose(A @ x, op.forward(x).ravel(), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(A.T @ y, op.adjoint(y.reshape(op.n_measurements,
+                                                             op.n_detectors, -1)),
+                               rtol=1e-10, atol=1e-12)
+
+
+def test_single_voxel_backprojection_is_its_impulse_response(small_geometry, small_operator):
+    op = small_operator
+    grid = op.grid
+    v = np.ravel_multi_index((5, 4, 5), grid.shape)
+    e = np.zeros(grid.n_voxels)
+    e[v] = 1.0
+    response = op.forward(e)
+    # independent: the rays whose segment crosses the voxel cube (slab test), each adding
+    # its pulse w(l, s) * IRF at its time of flight to its transient
+    lo = grid.origin + np.array(np.unravel_index(v, grid.shape)) * grid.voxel_size
+    hi = lo + grid.voxel_size
+    from shadowcarve import path_times, radiance_weights
+    t, w = path_times(small_geometry), radiance_weights(small_geometry)
+    ref = np.zeros_like(response)
+    pat = grouped_patterns(small_geometry.n_spots, 4)
+    crossing = 0
+    for k in range(op.n_measurements):
+        for l in np.flatnonzero(pat[k]):
+            a = small_geometry.laser_points[l]
+            for s in range(small_geometry.n_detectors):
+                d = small_geometry.detector_points[s] - a
+                with np.errstate(divide="ignore"):
+                    t1, t2 = (lo - a) / d, (hi - a) / d
+                enter = max(np.minimum(t1, t2).max(), 0.0)
+                leave = min(np.maximum(t1, t2).min(), 1.0)
+                if leave > enter:
+                    crossing += 1
+                    ref[k, s] += expected_transient([[t[l, s]]], [[w[l, s]]], op.t0,
+                                                    op.bin_width, op.n_bins,
+                                                    128e-12)[0]
+    assert crossing > 10
+    # (both truncate the Gaussian at 6 sigma, with windows that differ by a bin: 1e-9)
+    np.testing.assert_allclose(response, ref, rtol=1e-9, atol=1e-8)
+    # and its backprojection value against data y is the dot product with that response
+    y = np.random.default_rng(2).random(response.shape)
+    assert op.adjoint(y)[v] == pytest.approx(float(np.sum(response * y)), rel=1e-10)
+
+
+def test_noiseless_backprojection_recovers_the_visual_hull(noiseless_stack_path):
+    stack = read_stack(noiseless_stack_path)
+    vis = np.load(ground_truth_paths(noiseless_stack_path)["visibility"])
+    res = backproject_stack(stack, resolution=16)
+    assert res.alpha == pytest.approx(float(stack.extra["synth_alpha"]), rel=1e-3)
+    from shadowcarve.carve import carve
+    from shadowcarve.gating import ShadowRays
+    state = np.where(vis, 1, -1).astype(np.int8)
+    rays = ShadowRays(stack.geometry.laser_points, stack.geometry.detector_points, state,
+                      state * 50.0, vis.astype(float), 1.0, np.zeros(vis.shape),
+                      np.ones(vis.shape, bool))
+    # f = 1 exactly where every ray through the voxel is shadowed (cube rule for all rays)
+    hull = carve(rays, res.grid, mode="exact", lit_radius=0.9).occupied
+    np.testing.assert_allclose(res.value[hull], 1.0, atol=1e-6)
+    assert np.all(res.value[~hull & ~res.unobserved] < 1 - 1e-6)
+    assert res.occupied[hull].all()
+
+
+def test_otsu_threshold_splits_two_modes():
+    v = np.concatenate([np.full(900, 0.1), np.full(100, 0.9)])
+    assert 0.1 < otsu_threshold(v) < 0.9
