@@ -8,14 +8,12 @@ Lambertian cosines when the geometry says so) arriving at
 each bin. Dark / ambient counts are a constant rate per bin; noise is Poisson.
 """
 
-import os
-
 import numpy as np
 from scipy.special import ndtr
 
 from shadowcarve.geometry import path_times, radiance_weights
 from shadowcarve.fileio import atomic_path
-from shadowcarve.stack import StackWriter
+from shadowcarve.stack import StackWriter, ground_truth_paths
 
 __all__ = ["segment_visibility", "time_window", "fwhm_to_sigma", "expected_transient",
            "alpha_for_photons", "synthesize", "ground_truth_paths"]
@@ -143,15 +141,6 @@ def _count_dtype(max_rate):
         if bound < np.iinfo(dt).max:
             return np.dtype(dt)
     return np.dtype(np.uint64)
-
-
-def ground_truth_paths(stack_path):
-    """Paths of the ground-truth mesh and visibility written beside a stack.
-
-    ``scene.npz`` -> ``scene.gt.ply`` and ``scene.visibility.npy``.
-    """
-    stem = os.path.splitext(str(stack_path))[0]
-    return {"mesh": stem + ".gt.ply", "visibility": stem + ".visibility.npy"}
 
 
 def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0,

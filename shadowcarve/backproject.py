@@ -26,8 +26,9 @@ by ``A^T (alpha I0_hat)``, the radiance-weighted number of rays through each vox
 
 is the fraction of the light through the voxel that is missing: 1 where every ray through
 it is shadowed (the visual hull), 0 where every ray is lit. Voxels that no ray crosses are
-unobserved (f = 0 there). The occupancy threshold is Otsu's on the observed voxels' f,
-clipped to [0.3, 0.95], unless given.
+unobserved (f = 0 there). The occupancy threshold is 0.9 times the 99.9th percentile of
+the observed voxels' f (f near 1 on the hull for one spot per measurement, lower when
+multiplexed pulses mix), unless given.
 
 Iterative solvers (:func:`solve_bounded`) minimise ``||A x - I_s / alpha||^2`` over
 ``x in [0, 1]`` by projected gradient (``pgd``) or by SciPy's bounded least squares on the
@@ -46,7 +47,7 @@ from .geometry import path_times, radiance_weights
 from .voxels import ray_voxels
 
 __all__ = ["ShadowOperator", "shadow_operator", "Backprojection", "backproject_stack",
-           "solve_bounded", "otsu_threshold"]
+           "solve_bounded", "auto_threshold"]
 
 _TAIL = 6.0
 
@@ -387,21 +388,19 @@ class Backprojection:
     alpha_source: str = "backprojected space"
 
 
-def otsu_threshold(values, lo=0.3, hi=0.95):
-    """Otsu's threshold of ``values`` (256-bin histogram), clipped to [lo, hi]."""
+def auto_threshold(values, fraction=0.9, quantile=99.9):
+    """``fraction`` times the ``quantile``-th percentile of ``values``.
+
+    The most shadowed voxels have f near 1 for one spot per measurement and lower when
+    multiplexed pulses mix; a threshold relative to them keeps the voxels within 10 % of
+    the most shadowed, whatever the multiplexing.
+    """
     v = np.asarray(values, float)
     v = v[np.isfinite(v)]
-    if v.size == 0 or v.max() <= v.min():
+    if v.size == 0:
         return 0.5
-    hist, edges = np.histogram(v, bins=256)
-    centers = 0.5 * (edges[1:] + edges[:-1])
-    w0 = np.cumsum(hist)
-    w1 = w0[-1] - w0
-    m0 = np.cumsum(hist * centers)
-    mu0 = m0 / np.maximum(w0, 1)
-    mu1 = (m0[-1] - m0) / np.maximum(w1, 1)
-    between = w0 * w1 * (mu0 - mu1) ** 2
-    return float(np.clip(centers[int(np.argmax(between[:-1]))], lo, hi))
+    top = float(np.percentile(v, quantile))
+    return fraction * top if top > 0 else 0.5
 
 
 def _data_terms(op, stack, dark, progress):
@@ -445,7 +444,7 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
     alpha : float, optional
         Radiance scale; tuned in backprojected space if omitted.
     threshold : float, optional
-        Occupancy threshold on f; Otsu's if omitted.
+        Occupancy threshold on f; :func:`auto_threshold` if omitted.
     solver : {'bp', 'pgd', 'lsq'}
         Plain normalised backprojection, or bounded least squares started from it.
     iterations : int
@@ -485,7 +484,7 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
     if solver != "bp":
         value = solve_bounded(op, stack, dark, alpha, x0=f, method=solver,
                               iterations=iterations, progress=progress)
-    thr = otsu_threshold(value[observed]) if threshold is None else float(threshold)
+    thr = auto_threshold(value[observed]) if threshold is None else float(threshold)
     shape = grid.shape
     return Backprojection(grid=grid, value=value.reshape(shape), b0=b0.reshape(shape),
                           b1=b1.reshape(shape), alpha=alpha, threshold=thr,

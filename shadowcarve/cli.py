@@ -130,6 +130,53 @@ def _build_parser():
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_carve)
 
+    p = sub.add_parser("backproject", help="linear backprojection f = A^T I_s and a mesh",
+                       description="Backproject the shadow transient I_s = alpha I0_hat - I "
+                                   "with the matrix-free shadow operator, normalise it by the "
+                                   "light through each voxel (f in [0, 1]: the fraction that "
+                                   "is missing), threshold and mesh it.")
+    p.add_argument("stack", metavar="STACK", help="transient stack (.npz or .h5)")
+    p.add_argument("--out", required=True, metavar="MESH",
+                   help="output mesh (.ply .obj .stl .glb .off)")
+    _add_reconstruction_args(p)
+    p.add_argument("--volume-out", metavar="F.npy",
+                   help="also write the volume f (nx, ny, nz) float as .npy")
+    p.add_argument("--threshold", type=float, default=None,
+                   help="occupancy threshold on f (default: 0.9 x the 99.9th percentile)")
+    p.add_argument("--solver", choices=("bp", "pgd", "lsq"), default="bp",
+                   help="bp: normalised backprojection; pgd / lsq: least squares on the "
+                        "operator with bounds [0, 1], started from it")
+    p.add_argument("--iterations", type=int, default=20,
+                   help="iterations of pgd / lsq (default 20)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_backproject)
+
+    p = sub.add_parser("compare", help="carving vs backprojection, scored against a mesh",
+                       description="Run carving and backprojection, each with time of flight "
+                                   "and intensity only, mesh each and score every mesh "
+                                   "against the ground truth (Chamfer-L1, Hausdorff, F-score, "
+                                   "volumetric IoU, IoU to the exact visual hull when the "
+                                   "true visibility is beside the stack); write report.json, "
+                                   "report.md and PNG figures.")
+    p.add_argument("stack", metavar="STACK", help="transient stack (.npz or .h5)")
+    p.add_argument("--gt", required=True, metavar="GT_MESH", help="ground-truth mesh")
+    p.add_argument("--report", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--resolution", type=int, default=128, metavar="N",
+                   help="voxels along the longest side (default 128)")
+    p.add_argument("--volume", type=float, nargs=6, metavar=("XMIN", "YMIN", "ZMIN", "XMAX",
+                                                             "YMAX", "ZMAX"),
+                   help="box to reconstruct, metres")
+    p.add_argument("--samples", type=int, default=100_000,
+                   help="surface samples per mesh (default 100000)")
+    p.add_argument("--taus", type=float, nargs="+", default=None, metavar="METRES",
+                   help="F-score thresholds in metres (default 0.005 0.01 0.02)")
+    p.add_argument("--footprint", type=float, nargs="?", const=1.0, default=None,
+                   metavar="SCALE", help="thick rays for carving (see carve --help)")
+    p.add_argument("--solver", choices=("bp", "pgd", "lsq"), default="bp",
+                   help="backprojection solver (default bp)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_cmd_compare)
+
     p = sub.add_parser("info", help="print a stack's geometry, sizes and time range",
                        description="Read and validate a stack file and describe it.")
     p.add_argument("stack", metavar="STACK")
@@ -314,6 +361,82 @@ def _cmd_carve(args):
     print(f"wrote {args.out} (mesh, {len(mesh.vertices)} vertices, {len(mesh.faces)} faces)")
     print(f"time: load {t_load:.2f} s, gating {timings['gating']:.2f} s, carving "
           f"{timings['carving']:.2f} s, marching cubes {t_mesh:.2f} s")
+    return 0
+
+
+def _cmd_backproject(args):
+    from .backproject import backproject_stack
+    from .carve import write_voxel_grid
+    from .fileio import atomic_path
+    from .mesh import EmptyVolumeError, volume_mesh, write_mesh
+    from .stack import read_stack
+
+    volume = _check_reconstruction_args(args)
+    if args.volume_out and not args.volume_out.lower().endswith(".npy"):
+        raise InputError(f"--volume-out: expected a .npy file name, found '{args.volume_out}'")
+    if args.iterations < 1:
+        raise InputError(f"--iterations: expected >= 1, found {args.iterations}")
+    t = time.perf_counter()
+    stack = read_stack(args.stack)
+    t_load = time.perf_counter() - t
+    t = time.perf_counter()
+    try:
+        res = backproject_stack(stack, resolution=args.resolution, volume=volume,
+                                tof=not args.no_tof, alpha=args.alpha,
+                                threshold=args.threshold, solver=args.solver,
+                                iterations=args.iterations, progress=not args.quiet)
+    finally:
+        stack.close()
+    t_bp = time.perf_counter() - t
+    grid = res.grid
+    print(f"backprojection ({'time of flight' if not args.no_tof else 'intensity only'}, "
+          f"{args.solver}): alpha = {res.alpha:.6g} ({res.alpha_source}), threshold "
+          f"{res.threshold:.3f}")
+    print(f"voxels ({'x'.join(map(str, grid.shape))}, {grid.voxel_size * 1e3:.3g} mm): "
+          f"{int(res.occupied.sum())} occupied, {int(res.unobserved.sum())} unobserved")
+    if args.voxels:
+        write_voxel_grid(res, args.voxels)
+        print(f"wrote {args.voxels} (voxel grid)")
+    if args.volume_out:
+        with atomic_path(args.volume_out) as tmp:
+            np.save(tmp, res.value.astype(np.float32))
+        print(f"wrote {args.volume_out} (volume f, float32)")
+    try:
+        mesh = volume_mesh(res.value, grid.origin, grid.voxel_size, level=res.threshold,
+                           smooth=args.smooth)
+    except EmptyVolumeError:
+        print("shadowcarve backproject: no voxel reaches the threshold, so there is no mesh "
+              "(see --threshold, --alpha)", file=sys.stderr)
+        return 1
+    write_mesh(mesh, args.out)
+    print(f"wrote {args.out} (mesh, {len(mesh.vertices)} vertices, {len(mesh.faces)} faces)")
+    print(f"time: load {t_load:.2f} s, backprojection {t_bp:.2f} s")
+    return 0
+
+
+def _cmd_compare(args):
+    from .report import compare, table_lines
+    if args.resolution < 1 or args.resolution > 1024:
+        raise InputError(f"--resolution: expected 1 to 1024 voxels, found {args.resolution}")
+    if args.samples < 100:
+        raise InputError(f"--samples: expected at least 100, found {args.samples}")
+    if not os.path.isfile(args.gt):
+        raise InputError(f"--gt: no such file '{args.gt}'")
+    volume = None
+    if args.volume is not None:
+        v = np.asarray(args.volume, float)
+        if np.any(v[3:] <= v[:3]):
+            raise InputError(f"--volume: expected max > min on every axis, found {v.tolist()}")
+        volume = (v[:3], v[3:])
+    report = compare(args.stack, args.gt, args.report, resolution=args.resolution,
+                     volume=volume, n_samples=args.samples, taus=args.taus,
+                     progress=not args.quiet, footprint=args.footprint, solver=args.solver)
+    for line in table_lines(report):
+        print(line)
+    for name in ("report.json", "report.md"):
+        print(f"wrote {os.path.join(args.report, name)}")
+    for fig in report["figures"]:
+        print(f"wrote {fig}")
     return 0
 
 

@@ -21,7 +21,7 @@ from .fileio import new_temp_path, publish
 from .geometry import Geometry, path_times
 
 __all__ = ["FORMAT", "TransientStack", "StackWriter", "read_stack", "write_stack",
-           "stack_format_of"]
+           "stack_format_of", "ground_truth_paths"]
 
 #: Value of the ``format`` field of every stack file.
 FORMAT = "shadowcarve.stack/1"
@@ -243,6 +243,16 @@ def _from_fields(fields, transients, source=None, handle=None):
                           transients=transients, bin_width=fields["bin_width"],
                           t0=fields["t0"], irf_fwhm=fields["irf_fwhm"], extra=extra,
                           source=source, _handle=handle)
+
+
+def ground_truth_paths(stack_path):
+    """Where ground truth lives beside a stack (written by ``shadowcarve synth``).
+
+    ``scene.npz`` -> ``{"mesh": "scene.gt.ply", "visibility": "scene.visibility.npy"}``;
+    the visibility is (L, S) bool, True where the segment l -> s is lit.
+    """
+    stem = os.path.splitext(str(stack_path))[0]
+    return {"mesh": stem + ".gt.ply", "visibility": stem + ".visibility.npy"}
 
 
 def stack_format_of(path):

@@ -3,7 +3,7 @@ import pytest
 
 from data_synth import expected_transient, ground_truth_paths, grouped_patterns
 from shadowcarve import read_stack
-from shadowcarve.backproject import backproject_stack, otsu_threshold, shadow_operator
+from shadowcarve.backproject import auto_threshold, backproject_stack, shadow_operator
 from shadowcarve.voxels import grid_for_volume
 
 
@@ -97,6 +97,7 @@ def test_noiseless_backprojection_recovers_the_visual_hull(noiseless_stack_path)
     assert res.occupied[hull].all()
 
 
-def test_otsu_threshold_splits_two_modes():
-    v = np.concatenate([np.full(900, 0.1), np.full(100, 0.9)])
-    assert 0.1 < otsu_threshold(v) < 0.9
+def test_auto_threshold_is_relative_to_the_most_shadowed_voxels():
+    v = np.concatenate([np.zeros(9000), np.linspace(0, 0.8, 1000)])
+    assert auto_threshold(v) == pytest.approx(0.9 * np.percentile(v, 99.9))
+    assert auto_threshold(np.zeros(10)) == 0.5
