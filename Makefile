@@ -17,6 +17,7 @@ setup: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/python benchmarks/bench_synth.py
 	$(VENV)/bin/python benchmarks/bench_carve.py
+	$(VENV)/bin/python benchmarks/bench_backproject.py
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	sh scripts/setup.sh "$(PYTHON)" "$(VENV)"

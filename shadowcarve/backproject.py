@@ -544,8 +544,10 @@ def solve_bounded(op, stack, dark, alpha, x0=None, method="pgd", iterations=20,
     if method == "lsq":
         from scipy.optimize import lsq_linear
         y = np.concatenate([shadow_transient(k).ravel() for k in range(K)])
+        # each outer iteration solves its subproblem with at most 10 LSMR steps (one
+        # forward and one adjoint each): the cost stays ~ 20 x iterations operator calls
         res = lsq_linear(op.as_linear_operator(), y, bounds=(0.0, 1.0), method="trf",
-                         lsmr_tol="auto", max_iter=iterations, verbose=0)
+                         lsmr_tol="auto", max_iter=iterations, lsmr_maxiter=10, verbose=0)
         return res.x
     # projected gradient: step from the largest eigenvalue of A^T A (power iteration)
     v = np.random.default_rng(0).random(n)

@@ -281,7 +281,7 @@ def _check_reconstruction_args(args):
     if args.resolution > 1024:
         raise InputError(f"--resolution: expected at most 1024 voxels per side, found "
                          f"{args.resolution}")
-    if args.footprint is not None and not args.footprint > 0:
+    if getattr(args, "footprint", None) is not None and not args.footprint > 0:
         raise InputError(f"--footprint: expected a scale > 0, found {args.footprint}")
     if args.smooth < 0:
         raise InputError(f"--smooth: expected voxels >= 0, found {args.smooth}")

@@ -101,3 +101,24 @@ def test_auto_threshold_is_relative_to_the_most_shadowed_voxels():
     v = np.concatenate([np.zeros(9000), np.linspace(0, 0.8, 1000)])
     assert auto_threshold(v) == pytest.approx(0.9 * np.percentile(v, 99.9))
     assert auto_threshold(np.zeros(10)) == 0.5
+
+
+@pytest.mark.parametrize("solver", ["pgd", "lsq"])
+def test_bounded_solvers_stay_in_bounds_and_lower_the_residual(noiseless_stack_path, solver):
+    from shadowcarve.backproject import shadow_operator
+    from shadowcarve.gating import dark_levels
+    stack = read_stack(noiseless_stack_path)
+    bp = backproject_stack(stack, resolution=8)
+    res = backproject_stack(stack, resolution=8, solver=solver,
+                            iterations=15 if solver == "pgd" else 3)
+    assert res.value.min() >= 0 and res.value.max() <= 1
+    op = shadow_operator(stack.geometry, stack.patterns, res.grid, stack.n_bins, stack.t0,
+                         stack.bin_width, stack.irf_fwhm)
+    dark = dark_levels(stack)
+    y = np.stack([op.pulses(k, np.ones(op.offsets[k, -1] - op.offsets[k, 0]))
+                  - (stack.measurement(k) - dark[k][:, None]) / res.alpha
+                  for k in range(stack.n_measurements)])
+
+    def residual(v):
+        return np.linalg.norm(op.forward(v.ravel()) - y)
+    assert residual(res.value) < residual(bp.value)

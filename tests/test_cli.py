@@ -110,3 +110,41 @@ def test_carve_a_stack_without_geometry(tmp_path, capsys, small_stack):
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "'laser_points': missing" in err
     assert not (tmp_path / "m.ply").exists()
+
+
+def test_backproject_writes_mesh_volume_and_voxels(tmp_path, small_stack, capsys):
+    out, vol, vox = tmp_path / "b.ply", tmp_path / "f.npy", tmp_path / "v.ply"
+    rc = main(["backproject", str(small_stack), "--out", str(out), "--volume-out", str(vol),
+               "--voxels", str(vox), "--resolution", "20", "--quiet"])
+    assert rc == 0
+    f = np.load(vol)
+    assert f.shape == (20, 20, 20) and 0 <= f.min() and f.max() <= 1
+    assert out.exists() and vox.exists()
+    assert "threshold" in capsys.readouterr().out
+    assert main(["backproject", str(small_stack), "--out", str(tmp_path / "x.ply"),
+                 "--volume-out", str(tmp_path / "f.txt")]) == 2
+
+
+def test_compare_writes_report_and_figures(tmp_path, small_stack, capsys):
+    import json
+    gt = str(small_stack).replace(".npz", ".gt.ply")
+    rep = tmp_path / "rep"
+    rc = main(["compare", str(small_stack), "--gt", gt, "--report", str(rep),
+               "--resolution", "16", "--samples", "3000", "--quiet"])
+    assert rc == 0
+    report = json.loads((rep / "report.json").read_text())
+    names = [m["method"] for m in report["methods"]]
+    assert names == ["carve-tof", "carve-intensity", "backproject-tof",
+                     "backproject-intensity"]
+    for m in report["methods"]:
+        assert 0 <= m["volume_iou"] <= 1 and "iou_to_exact_hull" in m
+        if "chamfer_l1" in m:
+            assert m["chamfer_l1"] > 0 and m["chamfer_l1"] <= m["hausdorff"]
+    for name in ("report.md", "volumes.png", "meshes.png"):
+        assert (rep / name).stat().st_size > 1000
+    assert "Chamfer-L1" in capsys.readouterr().out
+    assert main(["compare", str(small_stack), "--gt", str(tmp_path / "none.ply"), "--report",
+                 str(rep)]) == 2
+    (tmp_path / "bad.ply").write_text("not a mesh")
+    assert main(["compare", str(small_stack), "--gt", str(tmp_path / "bad.ply"), "--report",
+                 str(rep), "--quiet"]) == 2
