@@ -24,7 +24,7 @@ METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
            ("backproject-intensity", "backproject", False))
 
 
-def _exact_hull(geometry, visibility, grid):
+def _exact_hull(geometry, visibility, grid, footprint=None):
     from .carve import carve
     from .gating import ShadowRays
     vis = np.asarray(visibility, bool)
@@ -34,7 +34,7 @@ def _exact_hull(geometry, visibility, grid):
     state = np.where(vis, 1, -1).astype(np.int8)
     rays = ShadowRays(geometry.laser_points, geometry.detector_points, state, state * 50.0,
                       vis.astype(float), 1.0, np.zeros(vis.shape), np.ones(vis.shape, bool))
-    return carve(rays, grid, mode="exact").occupied
+    return carve(rays, grid, mode="exact", footprint=footprint).occupied
 
 
 def _reconstruct(stack, kind, tof, resolution, volume, progress, options):
@@ -76,7 +76,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     taus : sequence of float, optional
         F-score thresholds, metres (default 5, 10, 20 mm).
     footprint : float, optional
-        Thick rays for carving (see :func:`shadowcarve.carve.carve`).
+        Thick rays for carving (see :func:`shadowcarve.carve.carve`); the exact visual
+        hull is then computed with the same rays.
     solver : str
         Backprojection solver.
 
@@ -112,7 +113,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
             grid = g
             truth = mesh_occupancy(gt, grid.centers().reshape(-1, 3)).reshape(grid.shape)
             if visibility is not None:
-                hull = _exact_hull(stack.geometry, visibility, grid)
+                hull = _exact_hull(stack.geometry, visibility, grid, footprint)
         row = {"method": name, "seconds": round(seconds, 3),
                "occupied_voxels": int(occupied.sum())}
         row.update({f"volume_{k}": v for k, v in volume_metrics(occupied, truth).items()})
