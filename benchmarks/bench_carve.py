@@ -127,33 +127,18 @@ def noise(folder, quick):
     from shadowcarve import read_stack
     from shadowcarve.carve import carve, carve_stack
     from shadowcarve.gating import ShadowRays
-    from shadowcarve.voxels import Grid, grid_for_volume
-    import open3d as o3d
+    from shadowcarve.metrics import inside_voxels
+    from shadowcarve.voxels import grid_for_volume
     geometry, mesh = _scene()
     grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 128)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-    corners = Grid(grid.origin - grid.voxel_size / 2, grid.voxel_size,
-                   tuple(np.array(grid.shape) + 1)).centers().reshape(-1, 3)
-    occ = scene.compute_occupancy(o3d.core.Tensor(corners.astype(np.float32)),
-                                  nsamples=3).numpy().reshape(np.array(grid.shape) + 1) > 0.5
-    nx, ny, nz = grid.shape
-    inside = np.ones(grid.shape, bool)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                inside &= occ[dx:dx + nx, dy:dy + ny, dz:dz + nz]
+    inside = inside_voxels(mesh, grid)
     rows, clean = [], None
     for photons in (100.0,) if quick else (3.0, 10.0, 30.0, 100.0, 1000.0):
         path, vis = _synth(folder, f"noise{int(photons)}", geometry, mesh, photons=photons,
                            dark=0.002, seed=11)
         if clean is None:
-            state = np.where(vis, 1, -1).astype(np.int8)
-            truth = ShadowRays(geometry.laser_points, geometry.detector_points, state,
-                               state * 50.0, vis.astype(float), 1.0,
-                               np.zeros(vis.shape), np.ones(vis.shape, bool))
-            clean = carve(truth, grid, mode="exact").occupied
+            clean = carve(ShadowRays.from_visibility(geometry, vis), grid,
+                          mode="exact").occupied
         stack = read_stack(path)
         for mode in ("exact", "robust"):
             rays, carving, _ = carve_stack(stack, resolution=128, mode=mode)

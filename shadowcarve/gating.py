@@ -119,6 +119,29 @@ class ShadowRays:
     tof: bool = True
     alpha_source: str = "given"
 
+    @classmethod
+    def from_visibility(cls, geometry, visibility, evidence=50.0):
+        """Rays decided from a known visibility (ground truth, tests, bounds).
+
+        Parameters
+        ----------
+        geometry : Geometry
+        visibility : (L, S) bool
+            True where the segment is lit.
+        evidence : float
+            Evidence (nats) given to every ray, + for lit and - for shadowed.
+        """
+        vis = np.asarray(visibility, bool)
+        if vis.shape != (geometry.n_spots, geometry.n_detectors):
+            raise InputError(f"visibility: expected shape ({geometry.n_spots}, "
+                             f"{geometry.n_detectors}), found {vis.shape}")
+        state = np.where(vis, 1, -1).astype(np.int8)
+        return cls(laser_points=geometry.laser_points,
+                   detector_points=geometry.detector_points, state=state,
+                   evidence=state * float(evidence), visibility=vis.astype(float), alpha=1.0,
+                   dark=np.zeros((1, geometry.n_detectors)),
+                   isolated=np.ones(vis.shape, bool))
+
     @property
     def counts(self):
         """Dict with the number of lit, shadowed and unknown segments."""

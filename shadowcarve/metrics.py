@@ -22,7 +22,7 @@ import numpy as np
 from .errors import InputError
 
 __all__ = ["sample_surface", "surface_distances", "surface_metrics", "mesh_occupancy",
-           "volume_metrics", "DEFAULT_TAUS"]
+           "grid_occupancy", "inside_voxels", "volume_metrics", "DEFAULT_TAUS"]
 
 #: F-score thresholds, metres (5, 10, 20 mm).
 DEFAULT_TAUS = (0.005, 0.01, 0.02)
@@ -138,6 +138,30 @@ def mesh_occupancy(mesh, points, nsamples=3):
                         o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
     pts = o3d.core.Tensor(np.asarray(points, dtype=np.float32).reshape(-1, 3))
     return scene.compute_occupancy(pts, nsamples=nsamples).numpy() > 0.5
+
+
+def grid_occupancy(mesh, grid):
+    """(nx, ny, nz) bool: voxels whose centre lies inside the mesh."""
+    return mesh_occupancy(mesh, grid.centers().reshape(-1, 3)).reshape(grid.shape)
+
+
+def inside_voxels(mesh, grid):
+    """(nx, ny, nz) bool: voxels whose whole cube lies inside the mesh (all 8 corners).
+
+    A lit ray can carve such a voxel only by passing through the object: these are the
+    voxels a wrong decision would drill.
+    """
+    from .voxels import Grid
+    corners = Grid(origin=grid.origin - grid.voxel_size / 2, voxel_size=grid.voxel_size,
+                   shape=tuple(np.array(grid.shape) + 1))
+    occ = grid_occupancy(mesh, corners)
+    nx, ny, nz = grid.shape
+    full = np.ones(grid.shape, bool)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            for dz in (0, 1):
+                full &= occ[dx:dx + nx, dy:dy + ny, dz:dz + nz]
+    return full
 
 
 def volume_metrics(occupied, truth):

@@ -27,13 +27,7 @@ METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
 def _exact_hull(geometry, visibility, grid, footprint=None):
     from .carve import carve
     from .gating import ShadowRays
-    vis = np.asarray(visibility, bool)
-    if vis.shape != (geometry.n_spots, geometry.n_detectors):
-        raise InputError(f"visibility: expected shape ({geometry.n_spots}, "
-                         f"{geometry.n_detectors}), found {vis.shape}")
-    state = np.where(vis, 1, -1).astype(np.int8)
-    rays = ShadowRays(geometry.laser_points, geometry.detector_points, state, state * 50.0,
-                      vis.astype(float), 1.0, np.zeros(vis.shape), np.ones(vis.shape, bool))
+    rays = ShadowRays.from_visibility(geometry, visibility)
     return carve(rays, grid, mode="exact", footprint=footprint).occupied
 
 
@@ -89,7 +83,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
 
     from .fileio import atomic_path
     from .mesh import write_mesh
-    from .metrics import DEFAULT_TAUS, mesh_occupancy, surface_metrics, volume_metrics
+    from .metrics import DEFAULT_TAUS, grid_occupancy, surface_metrics, volume_metrics
     from .stack import ground_truth_paths, read_stack
 
     taus = DEFAULT_TAUS if taus is None else tuple(taus)
@@ -111,7 +105,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
                                                   {"footprint": footprint, "solver": solver})
         if grid is None:
             grid = g
-            truth = mesh_occupancy(gt, grid.centers().reshape(-1, 3)).reshape(grid.shape)
+            truth = grid_occupancy(gt, grid)
             if visibility is not None:
                 hull = _exact_hull(stack.geometry, visibility, grid, footprint)
         row = {"method": name, "seconds": round(seconds, 3),

@@ -86,10 +86,7 @@ def test_noiseless_backprojection_recovers_the_visual_hull(noiseless_stack_path)
     assert res.alpha == pytest.approx(float(stack.extra["synth_alpha"]), rel=1e-3)
     from shadowcarve.carve import carve
     from shadowcarve.gating import ShadowRays
-    state = np.where(vis, 1, -1).astype(np.int8)
-    rays = ShadowRays(stack.geometry.laser_points, stack.geometry.detector_points, state,
-                      state * 50.0, vis.astype(float), 1.0, np.zeros(vis.shape),
-                      np.ones(vis.shape, bool))
+    rays = ShadowRays.from_visibility(stack.geometry, vis)
     # f = 1 exactly where every ray through the voxel is shadowed (cube rule for all rays)
     hull = carve(rays, res.grid, mode="exact", lit_radius=0.9).occupied
     np.testing.assert_allclose(res.value[hull], 1.0, atol=1e-6)

@@ -6,16 +6,12 @@ from shadowcarve import read_stack
 from shadowcarve.carve import (carve, carve_stack, count_ray_evidence, to_open3d,
                                write_evidence, write_voxel_grid)
 from shadowcarve.gating import ShadowRays, gate_stack
-from shadowcarve.voxels import Grid, grid_for_volume
+from shadowcarve.metrics import grid_occupancy, inside_voxels
+from shadowcarve.voxels import grid_for_volume
 
 
 def rays_from_visibility(geometry, visibility, evidence=50.0):
-    state = np.where(visibility, 1, -1).astype(np.int8)
-    L, S = state.shape
-    return ShadowRays(laser_points=geometry.laser_points,
-                      detector_points=geometry.detector_points, state=state,
-                      evidence=state * float(evidence), visibility=visibility.astype(float),
-                      alpha=1.0, dark=np.zeros((L, S)), isolated=np.ones((L, S), bool))
+    return ShadowRays.from_visibility(geometry, visibility, evidence)
 
 
 def brute_force_hull(starts, ends, lit, grid, lit_radius=0.5):
@@ -142,13 +138,7 @@ def paper_scene(tmp_path_factory):
 
 
 def _occupancy_of_mesh(mesh, grid):
-    import open3d as o3d
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-                        o3d.core.Tensor(mesh.faces.astype(np.uint32)))
-    pts = grid.centers().reshape(-1, 3).astype(np.float32)
-    occ = scene.compute_occupancy(o3d.core.Tensor(pts), nsamples=3).numpy()
-    return occ.reshape(grid.shape) > 0.5
+    return grid_occupancy(mesh, grid)
 
 
 def _open3d_hull(geometry, visibility, grid):
@@ -194,31 +184,13 @@ def test_paper_scale_noiseless_carving_is_the_exact_visual_hull(paper_scene):
     assert reference.sum() > 200
 
 
-def _inside_voxels(mesh, grid):
-    """Voxels whose whole cube lies inside the mesh (all eight corners inside).
-
-    A lit ray can carve such a voxel only by passing through the object: these are the
-    voxels a wrong decision would drill.
-    """
-    corners = Grid(origin=grid.origin - grid.voxel_size / 2, voxel_size=grid.voxel_size,
-                   shape=tuple(np.array(grid.shape) + 1))
-    occ = _occupancy_of_mesh(mesh, corners)
-    nx, ny, nz = grid.shape
-    full = np.ones(grid.shape, bool)
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                full &= occ[dx:dx + nx, dy:dy + ny, dz:dz + nz]
-    return full
-
-
 def test_paper_scale_poisson_noise_robust_mode(paper_scene):
     geometry, mesh, _, noisy, visibility = paper_scene
     stack = read_stack(noisy)
     assert stack.transients.dtype.kind == "u"
     rays, result, _ = carve_stack(stack, resolution=128)
     assert result.mode == "robust"                           # photon counts: robust mode
-    inside = _inside_voxels(mesh, result.grid)
+    inside = inside_voxels(mesh, result.grid)  # the voxels a wrong ray would drill
     assert inside.sum() > 10000
     not_carved = result.occupied | result.unobserved
     recall = (not_carved & inside).sum() / inside.sum()      # no holes drilled

@@ -65,3 +65,14 @@ def test_volume_metrics_and_occupancy():
     pts = np.array([[0, 0, 0], [0.29, 0, 0], [0.31, 0, 0], [0, 0, -0.5]])
     np.testing.assert_array_equal(mesh_occupancy(_sphere(0.3), pts),
                                   [True, True, False, False])
+
+
+def test_grid_occupancy_and_inside_voxels_of_a_box():
+    from shadowcarve.metrics import grid_occupancy, inside_voxels
+    from shadowcarve.voxels import grid_for_volume
+    grid = grid_for_volume([-0.5, -0.5, -0.5], [0.5, 0.5, 0.5], 10)   # 0.1 m voxels
+    box = trimesh.creation.box(extents=(0.52, 0.52, 0.52))            # [-0.26, 0.26]^3
+    assert grid_occupancy(box, grid).sum() == 6 ** 3      # centres +-0.05, +-0.15, +-0.25
+    full = inside_voxels(box, grid)
+    assert full.sum() == 4 ** 3                            # cubes within [-0.2, 0.2]
+    assert full[3:7, 3:7, 3:7].all()
