@@ -479,10 +479,15 @@ def _read_range(taus, sigma, gate_sigmas, t0, bw, n_bins):
     return max(lo, 0), min(max(hi, 0), n_bins)
 
 
-def _alpha_initial(ratios):
+def _alpha_initial(ratios, signal, counts):
+    """Upper-envelope alpha; InputError when the gates hold no signal above the dark.
+
+    ``signal`` is the summed gated counts minus dark of all transients, ``counts`` the
+    summed gated counts (its Poisson variance): below 5 sigma there is nothing to see.
+    """
     r = ratios[np.isfinite(ratios)]
-    if r.size == 0 or np.max(r) <= 0:
-        raise InputError("transients: no signal above the dark level in any gate, so alpha "
+    if r.size == 0 or np.max(r) <= 0 or signal <= 5.0 * np.sqrt(max(counts, 1.0)):
+        raise InputError("transients: no signal above the dark level in the gates, so alpha "
                          "cannot be estimated (give --alpha, or check t0/bin_width and the "
                          "geometry)")
     return float(np.median(r[r >= np.quantile(r, 0.98)]))
@@ -600,6 +605,7 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
     dark = np.zeros((K, S))
     ratios = []
     iso_sig, iso_mass = [], []
+    signal = counts = 0.0
     for k in tqdm(range(K), desc="gating: dark/alpha", disable=not progress, unit="meas"):
         on = stack.spots_on(k)
         if reference is not None:
@@ -608,15 +614,18 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
         st = _transient_stats(stack, k, times[on], weights[on] * gains[k], sigma,
                               gate_sigmas)
         dark[k] = st["dark"]
+        excess = st["gate_sum"] - dark[k] * st["gate_n"]
+        signal += excess.sum()
+        counts += st["gate_sum"].sum()
         with np.errstate(divide="ignore", invalid="ignore"):
-            ratios.append((st["gate_sum"] - dark[k] * st["gate_n"]) / st["expect"])
+            ratios.append(excess / st["expect"])
         iso_sig.append((st["ray_sum"] - dark[k] * st["ray_n"])[st["isolated"]])
         iso_mass.append(st["ray_mass"][st["isolated"]])
         ranges.append(st["range"] if tof else (0, T))   # intensity only: the whole window
 
     alpha_source = "given"
     if alpha is None:
-        alpha = _alpha_initial(np.concatenate(ratios))
+        alpha = _alpha_initial(np.concatenate(ratios), signal, counts)
         alpha_source = "upper envelope"
         sig, mass = np.concatenate(iso_sig), np.concatenate(iso_mass)
         for _ in range(3):   # the lit isolated rays: ratio near alpha, not near 0
