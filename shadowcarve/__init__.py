@@ -11,6 +11,7 @@ One module per stage of the pipeline:
 - :mod:`~shadowcarve.backproject`: the shadow operator ``A`` and ``f = A^T I_s``;
 - :mod:`~shadowcarve.mesh`: marching cubes and mesh export;
 - :mod:`~shadowcarve.metrics`: Chamfer, Hausdorff, F-score, IoU;
+- :mod:`~shadowcarve.bounds`: what a system can recover at all (spectrum, MSE, MI);
 - :mod:`~shadowcarve.report` and :mod:`~shadowcarve.cli`: ``compare`` and the commands.
 
 Units are SI everywhere: metres and seconds.

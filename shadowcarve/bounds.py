@@ -1,0 +1,268 @@
+"""Performance bounds of indirect imaging: the linear-systems analysis of the second paper.
+
+A known volume is voxelised; the transport matrix ``A`` maps voxel albedos (or
+occupancies) to time-resolved measurements, ``y = A x``. Its spectrum bounds what any
+reconstruction can recover:
+
+- **mutual coherence** ``max_{i != j} |a_i . a_j| / (|a_i| |a_j|)`` (lower is better for
+  localisation; 1 when two voxels are indistinguishable);
+- **MSE** of the least-squares albedo estimate under white Gaussian noise of variance
+  ``sigma^2``: ``sigma^2 trace((A^T A)^-1) = sigma^2 sum_i 1 / s_i^2`` over the singular
+  values ``s_i`` (computed from the SVD, never an explicit inverse);
+- **MI** between a Gaussian albedo prior of variance ``sigma_x^2`` and the measurements:
+  ``1/2 log det(sigma_x^2 A^T A + sigma^2 I) / det(sigma^2 I)
+  = 1/2 sum_i log(1 + sigma_x^2 s_i^2 / sigma^2)``.
+
+Rank deficiency (duplicated columns, voxels no path reaches) has a documented answer:
+the MSE is infinite and the numerical rank is reported (with, beside it, the MSE
+truncated to the singular values above the rank threshold ``s_max * max(m, n) * eps``);
+MI is finite (a null direction carries no information). Nothing returns NaN.
+
+Transport matrices: :func:`three_bounce_matrix` (laser -> virtual source on the wall ->
+voxel -> virtual detector on the wall -> sensor, 1/r^2 falloffs on the two hidden legs)
+and the two-bounce shadow operator of :mod:`shadowcarve.backproject`
+(``ShadowOperator.to_sparse()``). Time jitter is Gaussian with the sensor's standard
+deviation, so each column is a sum of Gaussians at the path times.
+"""
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+from .geometry import SPEED_OF_LIGHT
+
+__all__ = ["SENSORS", "Spectrum", "spectrum", "mutual_coherence", "mse_bound",
+           "mutual_information", "matched_filter_localize", "three_bounce_matrix",
+           "equalize_rows"]
+
+#: Sensor presets: Gaussian time-jitter standard deviation, seconds (the paper's streak
+#: camera, SPAD, ICCD and PMD).
+SENSORS = {"streak": 2e-12, "spad": 50e-12, "iccd": 200e-12, "pmd": 1000e-12}
+
+
+def _dense(A):
+    if hasattr(A, "toarray"):
+        A = A.toarray()
+    A = np.asarray(A)
+    if A.ndim != 2:
+        raise InputError(f"A: expected a 2D matrix, found shape {A.shape}")
+    if not np.all(np.isfinite(A)):
+        raise InputError("A: expected finite entries, found NaN/inf")
+    return A.astype(np.float64, copy=False)
+
+
+@dataclass(frozen=True)
+class Spectrum:
+    """Singular values of ``A`` and what follows from them.
+
+    Attributes
+    ----------
+    singular_values : (min(m, n),) float
+        Descending.
+    rank : int
+        Numerical rank: singular values above ``threshold``.
+    threshold : float
+        ``s_max * max(m, n) * eps(float64)``.
+    condition_number : float
+        ``s_max / s_min`` over all n columns; ``inf`` when rank-deficient.
+    zero_columns : int
+        Columns of A that are all zero (voxels no path reaches).
+    n_columns : int
+    """
+
+    singular_values: np.ndarray
+    rank: int
+    threshold: float
+    condition_number: float
+    zero_columns: int
+    n_columns: int
+
+    @property
+    def full_rank(self):
+        return self.rank == self.n_columns
+
+
+def spectrum(A):
+    """Singular values, numerical rank and condition number of ``A`` (dense SVD).
+
+    Parameters
+    ----------
+    A : (m, n) array or scipy.sparse matrix
+
+    Returns
+    -------
+    spec : Spectrum
+    """
+    A = _dense(A)
+    m, n = A.shape
+    s = np.linalg.svd(A, compute_uv=False) if A.size else np.zeros(0)
+    smax = float(s[0]) if s.size else 0.0
+    thr = smax * max(m, n) * np.finfo(np.float64).eps
+    rank = int(np.count_nonzero(s > thr))
+    zero_cols = int(np.count_nonzero(~np.any(A != 0, axis=0)))
+    if rank < n:
+        cond = np.inf
+    else:
+        cond = smax / float(s[-1])
+    return Spectrum(singular_values=s, rank=rank, threshold=thr, condition_number=cond,
+                    zero_columns=zero_cols, n_columns=n)
+
+
+def mutual_coherence(A):
+    """Largest normalised inner product between two different columns of ``A``.
+
+    All-zero columns are left out (with a warning): they have no direction.
+
+    Returns
+    -------
+    mu : float
+        In [0, 1]; 1 when two columns are parallel. 0 for fewer than two columns.
+    """
+    A = _dense(A)
+    norms = np.linalg.norm(A, axis=0)
+    keep = norms > 0
+    if np.count_nonzero(~keep):
+        warnings.warn(f"mutual_coherence: {np.count_nonzero(~keep)} all-zero columns "
+                      f"(voxels no path reaches) left out", RuntimeWarning, stacklevel=2)
+    U = A[:, keep] / norms[keep]
+    if U.shape[1] < 2:
+        return 0.0
+    G = np.abs(U.T @ U)
+    np.fill_diagonal(G, 0.0)
+    return float(min(G.max(), 1.0))
+
+
+def mse_bound(A, sigma, truncate=False):
+    """Per-voxel MSE of the least-squares albedo estimate, ``sigma^2 tr((A^T A)^-1) / n``.
+
+    Parameters
+    ----------
+    A : (m, n) array
+    sigma : float
+        Noise standard deviation.
+    truncate : bool
+        For a rank-deficient A, sum only over the singular values above the rank
+        threshold (the MSE of the recoverable part) instead of returning ``inf``.
+
+    Returns
+    -------
+    mse : float
+        ``inf`` (with a warning) when A is rank-deficient and ``truncate`` is False.
+    spec : Spectrum
+    """
+    if not (np.isfinite(sigma) and sigma >= 0):
+        raise InputError(f"sigma: expected a noise level >= 0, found {sigma}")
+    spec = spectrum(A)
+    s = spec.singular_values[:spec.rank]
+    if spec.rank < spec.n_columns and not truncate:
+        warnings.warn(f"mse_bound: A has numerical rank {spec.rank} < {spec.n_columns} "
+                      f"columns ({spec.zero_columns} all-zero): the MSE is infinite",
+                      RuntimeWarning, stacklevel=2)
+        return np.inf, spec
+    n = max(spec.rank if truncate else spec.n_columns, 1)
+    return float(sigma ** 2 * np.sum(1.0 / s ** 2) / n), spec
+
+
+def mutual_information(A, sigma, sigma_x=1.0):
+    """``1/2 log det(sigma_x^2 A^T A + sigma^2 I) / det(sigma^2 I)``, nats.
+
+    Computed from the singular values (``slogdet`` of the Gram matrix would give the
+    same); finite for any A: a null direction contributes 0.
+    """
+    if not (np.isfinite(sigma) and sigma > 0):
+        raise InputError(f"sigma: expected a noise level > 0, found {sigma}")
+    s = spectrum(A).singular_values
+    return float(0.5 * np.sum(np.log1p((sigma_x * s / sigma) ** 2)))
+
+
+def matched_filter_localize(A, y):
+    """Index of the column that best explains ``y`` (normalised matched filter).
+
+    Parameters
+    ----------
+    A : (m, n) array
+    y : (m,) or (m, R) array
+        One or R measurement vectors.
+
+    Returns
+    -------
+    index : int or (R,) int
+        ``argmax_i a_i . y / |a_i|`` (all-zero columns never win).
+    """
+    A = _dense(A)
+    norms = np.linalg.norm(A, axis=0)
+    score = (A.T @ np.asarray(y, float))
+    score = np.where((norms > 0).reshape((-1,) + (1,) * (score.ndim - 1)),
+                     score / np.where(norms > 0, norms, 1.0).reshape(
+                         (-1,) + (1,) * (score.ndim - 1)), -np.inf)
+    return np.argmax(score, axis=0)
+
+
+def equalize_rows(A, n_rows):
+    """Repeat the rows of ``A`` to ``n_rows`` (the paper's fair comparison of setups).
+
+    Repeating a measurement ``r`` times is the same as measuring ``r`` times longer. When
+    ``n_rows`` is not a multiple of the number of rows, the last copy is partial.
+    """
+    A = _dense(A)
+    m = A.shape[0]
+    if m == 0 or n_rows < m:
+        raise InputError(f"n_rows: expected at least {m} rows, found {n_rows}")
+    reps = int(np.ceil(n_rows / m))
+    return np.tile(A, (reps, 1))[:n_rows]
+
+
+def three_bounce_matrix(voxels, sources, detectors, laser, camera, jitter, bin_width=None,
+                        n_bins=None, t0=None):
+    """Transient transport matrix of the relay-wall (three-bounce) setup.
+
+    Path: laser -> virtual source s' -> voxel x -> virtual detector d' -> camera, time
+    ``(|L - s'| + |s' - x| + |x - d'| + |d' - C|) / c``, amplitude
+    ``1 / (|s' - x|^2 |x - d'|^2)``, spread by a Gaussian of standard deviation
+    ``jitter`` integrated over each bin.
+
+    Parameters
+    ----------
+    voxels : (n, 3) float
+        Voxel centres, metres.
+    sources, detectors : (P, 3), (Q, 3) float
+        Virtual sources and detectors on the wall (any shape), metres.
+    laser, camera : (3,) float
+    jitter : float
+        Seconds (standard deviation).
+    bin_width : float, optional
+        Seconds; default ``jitter / 2``.
+    n_bins, t0 : optional
+        Time axis; default: spanning all path times +- 4 jitter.
+
+    Returns
+    -------
+    A : (P * Q * n_bins, n) float
+        Row index ``(p * Q + q) * n_bins + i``.
+    t0, bin_width : float
+    """
+    from scipy.special import ndtr
+    vox = np.asarray(voxels, float)
+    src = np.asarray(sources, float)
+    det = np.asarray(detectors, float)
+    if not jitter > 0:
+        raise InputError(f"jitter: expected seconds > 0, found {jitter}")
+    bw = jitter / 2 if bin_width is None else float(bin_width)
+    d_sx = np.linalg.norm(src[:, None, :] - vox[None], axis=2)            # (P, n)
+    d_xd = np.linalg.norm(vox[None] - det[:, None, :], axis=2)            # (Q, n)
+    if np.any(d_sx == 0) or np.any(d_xd == 0):
+        raise InputError("voxels: a voxel centre coincides with a source or detector")
+    t = (np.linalg.norm(src - laser, axis=1)[:, None, None] + d_sx[:, None, :]
+         + d_xd[None, :, :] + np.linalg.norm(det - camera, axis=1)[None, :, None]) \
+        / SPEED_OF_LIGHT                                                  # (P, Q, n)
+    amp = 1.0 / (d_sx[:, None, :] ** 2 * d_xd[None, :, :] ** 2)
+    if t0 is None:
+        t0 = float(t.min() - 4 * jitter)
+    if n_bins is None:
+        n_bins = int(np.ceil((t.max() + 4 * jitter - t0) / bw))
+    edges = t0 + bw * np.arange(n_bins + 1)
+    cdf = ndtr((edges[None, None, :, None] - t[:, :, None, :]) / jitter)  # (P,Q,T+1,n)
+    A = amp[:, :, None, :] * np.diff(cdf, axis=2)
+    return A.reshape(-1, vox.shape[0]), float(t0), float(bw)
