@@ -35,7 +35,7 @@ from .geometry import SPEED_OF_LIGHT
 
 __all__ = ["SENSORS", "Spectrum", "spectrum", "mutual_coherence", "mse_bound",
            "mutual_information", "matched_filter_localize", "three_bounce_matrix",
-           "equalize_rows"]
+           "equalize_rows", "spectrum_task"]
 
 #: Sensor presets: Gaussian time-jitter standard deviation, seconds (the paper's streak
 #: camera, SPAD, ICCD and PMD).
@@ -214,8 +214,7 @@ def equalize_rows(A, n_rows):
     return np.tile(A, (reps, 1))[:n_rows]
 
 
-def three_bounce_matrix(voxels, sources, detectors, laser, camera, jitter, bin_width=None,
-                        n_bins=None, t0=None):
+def three_bounce_matrix(voxels, sources, detectors, laser, camera, jitter, bin_width=None):
     """Transient transport matrix of the relay-wall (three-bounce) setup.
 
     Path: laser -> virtual source s' -> voxel x -> virtual detector d' -> camera, time
@@ -234,14 +233,12 @@ def three_bounce_matrix(voxels, sources, detectors, laser, camera, jitter, bin_w
         Seconds (standard deviation).
     bin_width : float, optional
         Seconds; default ``jitter / 2``.
-    n_bins, t0 : optional
-        Time axis; default: spanning all path times +- 4 jitter.
 
     Returns
     -------
-    A : (P * Q * n_bins, n) float
-        Row index ``(p * Q + q) * n_bins + i``.
-    t0, bin_width : float
+    A : (M, n) float
+        For each pair (p, q) in order, the bins of that pair's own time window (its path
+        times +- 5 jitter); rows that no voxel reaches are dropped.
     """
     from scipy.special import ndtr
     vox = np.asarray(voxels, float)
@@ -254,15 +251,64 @@ def three_bounce_matrix(voxels, sources, detectors, laser, camera, jitter, bin_w
     d_xd = np.linalg.norm(vox[None] - det[:, None, :], axis=2)            # (Q, n)
     if np.any(d_sx == 0) or np.any(d_xd == 0):
         raise InputError("voxels: a voxel centre coincides with a source or detector")
-    t = (np.linalg.norm(src - laser, axis=1)[:, None, None] + d_sx[:, None, :]
-         + d_xd[None, :, :] + np.linalg.norm(det - camera, axis=1)[None, :, None]) \
-        / SPEED_OF_LIGHT                                                  # (P, Q, n)
-    amp = 1.0 / (d_sx[:, None, :] ** 2 * d_xd[None, :, :] ** 2)
-    if t0 is None:
-        t0 = float(t.min() - 4 * jitter)
-    if n_bins is None:
-        n_bins = int(np.ceil((t.max() + 4 * jitter - t0) / bw))
-    edges = t0 + bw * np.arange(n_bins + 1)
-    cdf = ndtr((edges[None, None, :, None] - t[:, :, None, :]) / jitter)  # (P,Q,T+1,n)
-    A = amp[:, :, None, :] * np.diff(cdf, axis=2)
-    return A.reshape(-1, vox.shape[0]), float(t0), float(bw)
+    first = np.linalg.norm(src - np.asarray(laser, float), axis=1)
+    last = np.linalg.norm(det - np.asarray(camera, float), axis=1)
+    blocks = []
+    for p in range(len(src)):
+        for q in range(len(det)):
+            t = (first[p] + d_sx[p] + d_xd[q] + last[q]) / SPEED_OF_LIGHT     # (n,)
+            amp = 1.0 / (d_sx[p] ** 2 * d_xd[q] ** 2)
+            t0 = np.floor((t.min() - 5 * jitter) / bw) * bw
+            n_bins = int(np.ceil((t.max() + 5 * jitter - t0) / bw))
+            edges = t0 + bw * np.arange(n_bins + 1)
+            block = amp[None, :] * np.diff(ndtr((edges[:, None] - t[None, :]) / jitter),
+                                           axis=0)
+            blocks.append(block[np.any(block > 1e-12 * block.max(), axis=1)])
+    return np.vstack(blocks)
+
+
+def spectrum_task(sensor, n_detectors, seed, grid=6, n_rows=80_000, side=0.5, distance=1.5,
+                  wall=1.0, n_values=50):
+    """One run of the paper's Fig. 2: coherence and singular values of ``A``.
+
+    The known volume is a cube of ``side`` metres, ``distance`` metres from a square
+    ``wall`` x ``wall`` relay wall (z = 0), voxelised into ``grid^3`` voxels; one virtual
+    source at the wall centre and ``n_detectors`` virtual detectors placed uniformly at
+    random on the wall; laser and camera 1 m behind the wall. Rows are equalised to
+    ``n_rows`` by repetition.
+
+    Parameters
+    ----------
+    sensor : str or float
+        A key of :data:`SENSORS` or a jitter in seconds.
+    n_detectors : int
+    seed : int
+
+    Returns
+    -------
+    result : dict
+        ``coherence``, ``condition_number`` (``None`` when infinite), ``rank``,
+        ``rows``, ``singular_values`` (the largest ``n_values``, divided by the largest).
+    """
+    jitter = SENSORS[sensor] if isinstance(sensor, str) else float(sensor)
+    rng = np.random.default_rng(seed)
+    axis = (np.arange(grid) + 0.5) / grid * side - side / 2
+    vox = np.stack(np.meshgrid(axis, axis, axis + distance, indexing="ij"), -1).reshape(-1, 3)
+    det = np.column_stack([rng.uniform(-wall / 2, wall / 2, (n_detectors, 2)),
+                           np.zeros(n_detectors)])
+    A = three_bounce_matrix(vox, [[0.0, 0.0, 0.0]], det, [0.0, 0.0, -1.0],
+                            [0.1, 0.0, -1.0], jitter)
+    if A.shape[0] < n_rows:
+        A = equalize_rows(A, n_rows)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        spec = spectrum(A)
+        mu = mutual_coherence(A)
+    s = spec.singular_values
+    return {"sensor": sensor, "jitter_s": jitter, "n_detectors": int(n_detectors),
+            "seed": int(seed), "rows": int(A.shape[0]), "voxels": int(A.shape[1]),
+            "coherence": mu, "rank": spec.rank,
+            "condition_number": None if not np.isfinite(spec.condition_number)
+            else float(spec.condition_number),
+            "singular_values": (s[:n_values] / s[0]).tolist() if s.size and s[0] > 0
+            else []}

@@ -177,6 +177,27 @@ def _build_parser():
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_cmd_compare)
 
+    p = sub.add_parser("bounds", help="linear-systems performance bounds (second paper)",
+                       description="Sweep the transport matrix of a relay-wall setup over "
+                                   "sensors and detector counts and report what it can "
+                                   "recover. Experiments: spectrum (mutual coherence and "
+                                   "singular values vs temporal resolution and detector "
+                                   "count, the paper's Fig. 2; 6^3 voxels in a 0.5 m cube "
+                                   "1.5 m from a 1 m wall, rows equalised to 80k).")
+    p.add_argument("--experiment", required=True, choices=("spectrum",),
+                   help="which experiment (the others of the paper are still to come)")
+    p.add_argument("--json", required=True, metavar="OUT.json", help="results")
+    p.add_argument("--png", metavar="OUT.png", help="also plot the results")
+    p.add_argument("--scheduler", default="local",
+                   help="local (a Dask LocalCluster, default), threads, processes, sync, or "
+                        "the address of an existing Dask scheduler")
+    p.add_argument("--repeats", type=int, default=3,
+                   help="random detector placements per configuration (default 3)")
+    p.add_argument("--seed", type=int, default=0, help="sweep seed")
+    p.add_argument("--quick", action="store_true", help="a small sweep (seconds)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_bounds)
+
     p = sub.add_parser("info", help="print a stack's geometry, sizes and time range",
                        description="Read and validate a stack file and describe it.")
     p.add_argument("stack", metavar="STACK")
@@ -438,6 +459,92 @@ def _cmd_compare(args):
     for fig in report["figures"]:
         print(f"wrote {fig}")
     return 0
+
+
+def _cmd_bounds(args):
+    import json
+
+    from .bounds import SENSORS, spectrum_task
+    from .fileio import atomic_path
+    from .sweep import run_sweep
+
+    for name in ("json", "png"):
+        path = getattr(args, name)
+        if path and not path.lower().endswith("." + name):
+            raise InputError(f"--{name}: expected a .{name} file name, found '{path}'")
+        if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+            raise InputError(f"--{name}: folder of '{path}' does not exist")
+    if args.repeats < 1:
+        raise InputError(f"--repeats: expected >= 1, found {args.repeats}")
+    sensors = list(SENSORS)
+    counts = (4, 16) if args.quick else (4, 16, 64)
+    extra = {"grid": 4, "n_rows": 8000} if args.quick else {}
+    tasks = [dict(sensor=sensor, n_detectors=n, **extra) for sensor in sensors
+             for n in counts for _ in range(args.repeats)]
+    t = time.perf_counter()
+    runs = run_sweep(spectrum_task, tasks, scheduler=args.scheduler, seed=args.seed,
+                     progress=not args.quiet)
+    seconds = time.perf_counter() - t
+    summary = []
+    for sensor in sensors:
+        for n in counts:
+            sel = [r for r in runs if r["sensor"] == sensor and r["n_detectors"] == n]
+            conds = [r["condition_number"] for r in sel if r["condition_number"] is not None]
+            summary.append({"sensor": sensor, "jitter_ps": SENSORS[sensor] * 1e12,
+                            "n_detectors": n,
+                            "coherence": float(np.mean([r["coherence"] for r in sel])),
+                            "min_rank": int(min(r["rank"] for r in sel)),
+                            "voxels": sel[0]["voxels"],
+                            "median_condition_number": float(np.median(conds)) if
+                            len(conds) == len(sel) else None})
+    result = {"experiment": "spectrum", "seed": args.seed, "repeats": args.repeats,
+              "tasks": len(tasks), "summary": summary, "runs": runs}
+    with atomic_path(args.json) as tmp:
+        with open(tmp, "w") as fh:
+            json.dump(result, fh, indent=1)
+    print(f"{'sensor':>7} {'jitter':>8} {'detectors':>9} {'coherence':>9} {'rank':>6} "
+          f"{'condition':>10}")
+    for r in summary:
+        cond = "inf" if r["median_condition_number"] is None else \
+            f"{r['median_condition_number']:.3g}"
+        print(f"{r['sensor']:>7} {r['jitter_ps']:>6g}ps {r['n_detectors']:>9} "
+              f"{r['coherence']:>9.4f} {r['min_rank']:>3}/{r['voxels']:<3} {cond:>9}")
+    print(f"wrote {args.json} ({len(tasks)} runs in {seconds:.1f} s, scheduler "
+          f"{args.scheduler})")
+    if args.png:
+        _plot_spectrum(result, args.png)
+        print(f"wrote {args.png}")
+    return 0
+
+
+def _plot_spectrum(result, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .fileio import atomic_path
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    sensors = sorted({r["sensor"] for r in result["summary"]},
+                     key=lambda s: [r["jitter_ps"] for r in result["summary"]
+                                    if r["sensor"] == s][0])
+    for sensor in sensors:
+        rows = [r for r in result["summary"] if r["sensor"] == sensor]
+        ax1.plot([r["n_detectors"] for r in rows], [r["coherence"] for r in rows], "o-",
+                 label=f"{sensor} ({rows[0]['jitter_ps']:g} ps)")
+        run = max((r for r in result["runs"] if r["sensor"] == sensor),
+                  key=lambda r: (r["n_detectors"], -r["seed"]))
+        ax2.semilogy(run["singular_values"], label=f"{sensor}, {run['n_detectors']} det.")
+    ax1.set_xscale("log")
+    ax1.set_xlabel("virtual detectors")
+    ax1.set_ylabel("mutual coherence (lower is better)")
+    ax1.legend(fontsize=8)
+    ax2.set_xlabel("index")
+    ax2.set_ylabel("singular value / largest")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
 
 
 def _pattern_kind(patterns):

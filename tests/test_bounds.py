@@ -39,8 +39,8 @@ def test_noiseless_matched_filter_localisation_is_exact():
     axes = np.linspace(-0.05, 0.05, 4)
     vox = np.stack(np.meshgrid(axes, axes, axes + 1.5, indexing="ij"), -1).reshape(-1, 3)
     det = np.column_stack([rng.uniform(-0.5, 0.5, (16, 2)), np.zeros(16)])
-    A, _, _ = three_bounce_matrix(vox, det[:1], det, [0, 0, -1.0], [0.1, 0, -1.0],
-                                  SENSORS["spad"])
+    A = three_bounce_matrix(vox, det[:1], det, [0, 0, -1.0], [0.1, 0, -1.0],
+                            SENSORS["spad"])
     assert A.shape[1] == len(vox) and np.all(A >= 0)
     idx = matched_filter_localize(A, A)          # every column as a measurement
     np.testing.assert_array_equal(idx, np.arange(len(vox)))
