@@ -35,7 +35,7 @@ from .geometry import SPEED_OF_LIGHT
 
 __all__ = ["SENSORS", "Spectrum", "spectrum", "mutual_coherence", "mse_bound",
            "mutual_information", "matched_filter_localize", "three_bounce_matrix",
-           "equalize_rows", "spectrum_task"]
+           "equalize_rows", "spectrum_task", "localization_task"]
 
 #: Sensor presets: Gaussian time-jitter standard deviation, seconds (the paper's streak
 #: camera, SPAD, ICCD and PMD).
@@ -312,3 +312,53 @@ def spectrum_task(sensor, n_detectors, seed, grid=6, n_rows=80_000, side=0.5, di
             else float(spec.condition_number),
             "singular_values": (s[:n_values] / s[0]).tolist() if s.size and s[0] > 0
             else []}
+
+
+def localization_task(sensor, n_detectors, snr_db, seed, realizations=200, n_rows=80_000,
+                      wall=1.0, distance=1.5, half_width=10, step=None):
+    """One run of the paper's Fig. 3: localisation error of a point scatterer.
+
+    ``n_detectors`` virtual detectors at random on a ``wall`` x ``wall`` relay wall
+    (z = 0), one virtual source at its centre, the point at ``(0, 0, distance)``. The
+    candidate positions are a cube of ``(2 half_width + 1)^3`` points around it with
+    spacing ``step`` (default: c * jitter / 400, so the cube spans +- c * jitter / 40,
+    the scale of the paper's figures). Picks on the cube's faces mean the volume of
+    confusion is larger than the cube: ``saturated`` reports their fraction, and the
+    error is then a lower bound. Each realisation adds white Gaussian noise to the point's response and
+    picks the candidate with the largest normalised matched filter; the error is the RMS
+    distance of the picks to the true point (the "volume of confusion").
+
+    SNR is the peak of the point's response over the noise standard deviation of one
+    measurement; equalising the rows to ``n_rows`` by repetition is the same as dividing
+    the noise by ``sqrt(n_rows / rows)`` (the mean of repeated measurements is sufficient),
+    which is what is done.
+
+    Returns
+    -------
+    result : dict
+        ``error_m``, ``rows``, ``step_m``, and the arguments.
+    """
+    jitter = SENSORS[sensor] if isinstance(sensor, str) else float(sensor)
+    rng = np.random.default_rng(seed)
+    step = SPEED_OF_LIGHT * jitter / 400 if step is None else float(step)
+    offsets = np.arange(-half_width, half_width + 1) * step
+    grid = np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"), -1).reshape(-1, 3)
+    true = np.array([0.0, 0.0, distance])
+    cand = true + grid
+    centre = len(cand) // 2
+    det = np.column_stack([rng.uniform(-wall / 2, wall / 2, (n_detectors, 2)),
+                           np.zeros(n_detectors)])
+    A = three_bounce_matrix(cand, [[0.0, 0.0, 0.0]], det, [0.0, 0.0, -1.0],
+                            [0.1, 0.0, -1.0], jitter)
+    a = A[:, centre]
+    reps = max(n_rows / A.shape[0], 1.0)
+    sigma = a.max() / 10 ** (snr_db / 20) / np.sqrt(reps)
+    y = a[:, None] + sigma * rng.standard_normal((A.shape[0], int(realizations)))
+    picks = matched_filter_localize(A, y)
+    err = np.sqrt(np.mean(np.sum(grid[picks] ** 2, axis=1)))
+    on_face = np.any(np.abs(grid[picks]) >= half_width * step * (1 - 1e-9), axis=1)
+    return {"sensor": sensor, "jitter_s": jitter, "n_detectors": int(n_detectors),
+            "snr_db": float(snr_db), "seed": int(seed), "rows": int(A.shape[0]),
+            "equalized_rows": int(max(n_rows, A.shape[0])), "step_m": step,
+            "error_m": float(err), "grid_half_width_m": float(half_width * step),
+            "saturated": float(np.mean(on_face))}

@@ -183,9 +183,16 @@ def _build_parser():
                                    "recover. Experiments: spectrum (mutual coherence and "
                                    "singular values vs temporal resolution and detector "
                                    "count, the paper's Fig. 2; 6^3 voxels in a 0.5 m cube "
-                                   "1.5 m from a 1 m wall, rows equalised to 80k).")
-    p.add_argument("--experiment", required=True, choices=("spectrum",),
-                   help="which experiment (the others of the paper are still to come)")
+                                   "1.5 m from a 1 m wall, rows equalised to 80k), "
+                                   "localization and detectors (matched-filter localisation "
+                                   "of a point 1.5 m from the wall among 21^3 candidates, "
+                                   "200 noise realisations, Fig. 3).")
+    p.add_argument("--experiment", required=True,
+                   choices=("spectrum", "localization", "detectors"),
+                   help="spectrum: coherence and singular values vs sensor and detectors "
+                        "(Fig. 2); localization: point localisation error vs SNR per sensor, "
+                        "16 detectors (Fig. 3a); detectors: the same vs detector count, SPAD "
+                        "(Fig. 3b)")
     p.add_argument("--json", required=True, metavar="OUT.json", help="results")
     p.add_argument("--png", metavar="OUT.png", help="also plot the results")
     p.add_argument("--scheduler", default="local",
@@ -461,10 +468,39 @@ def _cmd_compare(args):
     return 0
 
 
+_BOUNDS_CLAIMS = {
+    "spectrum": "mutual coherence falls and the spectrum flattens as the temporal "
+                "resolution or the number of virtual detectors grows (the paper's Fig. 2)",
+    "localization": "temporal resolution improves localisation far more than SNR; quoted "
+                    "figures: streak ~10 um, SPAD 100-500 um, PMD ~1 mm (Fig. 3a)",
+    "detectors": "more detectors help with diminishing returns, less than SNR (Fig. 3b)",
+}
+
+
+def _bounds_experiment(name, quick):
+    """(task function, tasks without seeds, keys that define a configuration, metric)."""
+    from .bounds import SENSORS, localization_task, spectrum_task
+    sensors = list(SENSORS)
+    if name == "spectrum":
+        counts = (4, 16) if quick else (4, 16, 64)
+        extra = {"grid": 4, "n_rows": 8000} if quick else {}
+        tasks = [dict(sensor=s, n_detectors=n, **extra) for s in sensors for n in counts]
+        return spectrum_task, tasks, ("sensor", "n_detectors"), "coherence"
+    snrs = (0.0, 20.0) if quick else (0.0, 10.0, 20.0, 30.0, 40.0)
+    extra = {"realizations": 50, "half_width": 6} if quick else {}
+    if name == "localization":
+        tasks = [dict(sensor=s, n_detectors=16, snr_db=x, **extra) for s in sensors
+                 for x in snrs]
+        return localization_task, tasks, ("sensor", "snr_db"), "error_m"
+    counts = (4, 16) if quick else (4, 8, 16, 32, 64, 128)
+    tasks = [dict(sensor="spad", n_detectors=n, snr_db=x, **extra) for n in counts
+             for x in snrs]
+    return localization_task, tasks, ("n_detectors", "snr_db"), "error_m"
+
+
 def _cmd_bounds(args):
     import json
 
-    from .bounds import SENSORS, spectrum_task
     from .fileio import atomic_path
     from .sweep import run_sweep
 
@@ -476,71 +512,74 @@ def _cmd_bounds(args):
             raise InputError(f"--{name}: folder of '{path}' does not exist")
     if args.repeats < 1:
         raise InputError(f"--repeats: expected >= 1, found {args.repeats}")
-    sensors = list(SENSORS)
-    counts = (4, 16) if args.quick else (4, 16, 64)
-    extra = {"grid": 4, "n_rows": 8000} if args.quick else {}
-    tasks = [dict(sensor=sensor, n_detectors=n, **extra) for sensor in sensors
-             for n in counts for _ in range(args.repeats)]
+    function, configs, keys, metric = _bounds_experiment(args.experiment, args.quick)
+    tasks = [dict(c) for c in configs for _ in range(args.repeats)]
     t = time.perf_counter()
-    runs = run_sweep(spectrum_task, tasks, scheduler=args.scheduler, seed=args.seed,
+    runs = run_sweep(function, tasks, scheduler=args.scheduler, seed=args.seed,
                      progress=not args.quiet)
     seconds = time.perf_counter() - t
     summary = []
-    for sensor in sensors:
-        for n in counts:
-            sel = [r for r in runs if r["sensor"] == sensor and r["n_detectors"] == n]
-            conds = [r["condition_number"] for r in sel if r["condition_number"] is not None]
-            summary.append({"sensor": sensor, "jitter_ps": SENSORS[sensor] * 1e12,
-                            "n_detectors": n,
-                            "coherence": float(np.mean([r["coherence"] for r in sel])),
-                            "min_rank": int(min(r["rank"] for r in sel)),
-                            "voxels": sel[0]["voxels"],
-                            "median_condition_number": float(np.median(conds)) if
-                            len(conds) == len(sel) else None})
-    result = {"experiment": "spectrum", "seed": args.seed, "repeats": args.repeats,
-              "tasks": len(tasks), "summary": summary, "runs": runs}
+    for c in configs:
+        sel = [r for r in runs if all(r[k] == c[k] for k in keys)]
+        row = {k: c[k] for k in keys}
+        row[metric] = float(np.mean([r[metric] for r in sel]))
+        if "rank" in sel[0]:
+            row["min_rank"] = int(min(r["rank"] for r in sel))
+            row["voxels"] = sel[0]["voxels"]
+            conds = [r["condition_number"] for r in sel]
+            row["median_condition_number"] = None if None in conds else float(
+                np.median(conds))
+        if "saturated" in sel[0]:
+            row["saturated"] = float(np.mean([r["saturated"] for r in sel]))
+        summary.append(row)
+    result = {"experiment": args.experiment, "seed": args.seed, "repeats": args.repeats,
+              "paper_claim": _BOUNDS_CLAIMS[args.experiment], "tasks": len(tasks),
+              "summary": summary, "runs": runs}
     with atomic_path(args.json) as tmp:
         with open(tmp, "w") as fh:
             json.dump(result, fh, indent=1)
-    print(f"{'sensor':>7} {'jitter':>8} {'detectors':>9} {'coherence':>9} {'rank':>6} "
-          f"{'condition':>10}")
+    cols = list(summary[0])
+    print("  ".join(f"{c:>12}" for c in cols))
     for r in summary:
-        cond = "inf" if r["median_condition_number"] is None else \
-            f"{r['median_condition_number']:.3g}"
-        print(f"{r['sensor']:>7} {r['jitter_ps']:>6g}ps {r['n_detectors']:>9} "
-              f"{r['coherence']:>9.4f} {r['min_rank']:>3}/{r['voxels']:<3} {cond:>9}")
+        cells = []
+        for c in cols:
+            v = r[c]
+            if c == "error_m":
+                cells.append(f"{v * 1e6:>10.4g}um")
+            elif isinstance(v, float):
+                cells.append(f"{v:>12.4g}")
+            else:
+                cells.append(f"{str(v):>12}")
+        print("  ".join(cells))
+    print(f"paper: {_BOUNDS_CLAIMS[args.experiment]}")
     print(f"wrote {args.json} ({len(tasks)} runs in {seconds:.1f} s, scheduler "
           f"{args.scheduler})")
     if args.png:
-        _plot_spectrum(result, args.png)
+        _plot_bounds(result, keys, metric, args.png)
         print(f"wrote {args.png}")
     return 0
 
 
-def _plot_spectrum(result, path):
+def _plot_bounds(result, keys, metric, path):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from .fileio import atomic_path
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    sensors = sorted({r["sensor"] for r in result["summary"]},
-                     key=lambda s: [r["jitter_ps"] for r in result["summary"]
-                                    if r["sensor"] == s][0])
-    for sensor in sensors:
-        rows = [r for r in result["summary"] if r["sensor"] == sensor]
-        ax1.plot([r["n_detectors"] for r in rows], [r["coherence"] for r in rows], "o-",
-                 label=f"{sensor} ({rows[0]['jitter_ps']:g} ps)")
-        run = max((r for r in result["runs"] if r["sensor"] == sensor),
-                  key=lambda r: (r["n_detectors"], -r["seed"]))
-        ax2.semilogy(run["singular_values"], label=f"{sensor}, {run['n_detectors']} det.")
-    ax1.set_xscale("log")
-    ax1.set_xlabel("virtual detectors")
-    ax1.set_ylabel("mutual coherence (lower is better)")
-    ax1.legend(fontsize=8)
-    ax2.set_xlabel("index")
-    ax2.set_ylabel("singular value / largest")
-    ax2.legend(fontsize=8)
+    series, xkey = keys
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for value in dict.fromkeys(r[series] for r in result["summary"]):
+        rows = [r for r in result["summary"] if r[series] == value]
+        ax.plot([r[xkey] for r in rows], [r[metric] for r in rows], "o-",
+                label=f"{series} {value}")
+    if xkey == "n_detectors":
+        ax.set_xscale("log")
+    if metric == "error_m":
+        ax.set_yscale("log")
+    ax.set_xlabel(xkey)
+    ax.set_ylabel(metric)
+    ax.set_title(result["experiment"], fontsize=9)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")

@@ -86,3 +86,14 @@ def test_equalize_rows_and_bad_input():
         spectrum(np.array([[np.nan, 1.0]]))
     with pytest.raises(InputError, match="sigma"):
         mse_bound(A, -1.0)
+
+
+def test_localization_error_follows_snr_and_temporal_resolution():
+    from shadowcarve.bounds import localization_task
+    kw = dict(n_detectors=16, seed=0, realizations=60, half_width=6)
+    spad = [localization_task("spad", snr_db=x, **kw)["error_m"] for x in (0, 20, 60)]
+    assert spad[0] > spad[1] > spad[2]
+    assert spad[2] == 0.0                       # noise-free in effect: exact
+    streak = localization_task("streak", snr_db=20, **kw)["error_m"]
+    pmd = localization_task("pmd", snr_db=20, **kw)["error_m"]
+    assert streak < spad[1] < pmd

@@ -43,3 +43,12 @@ def test_bounds_command_writes_json(tmp_path, capsys):
 def test_bounds_bad_arguments(tmp_path, bad):
     assert main(["bounds", "--experiment", "spectrum", "--json", str(tmp_path / "o.json")]
                 + bad) == 2
+
+
+@pytest.mark.parametrize("experiment", ["localization", "detectors"])
+def test_localization_experiments_run(tmp_path, experiment):
+    out = tmp_path / "o.json"
+    assert main(["bounds", "--experiment", experiment, "--json", str(out), "--quick",
+                 "--scheduler", "sync", "--repeats", "1", "--quiet"]) == 0
+    result = json.loads(out.read_text())
+    assert all(r["error_m"] >= 0 for r in result["runs"]) and result["paper_claim"]
