@@ -73,7 +73,7 @@ def run_sweep(function, tasks, scheduler="local", seed=0, progress=True, n_worke
     if scheduler == "local":
         import os
         cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1,
-                               threads_per_worker=1, processes=True, dashboard_address=None,
+                               threads_per_worker=1, processes=True, dashboard_address=":0",
                                silence_logs=40)
         client = Client(cluster)
     else:
