@@ -35,7 +35,7 @@ from .geometry import SPEED_OF_LIGHT
 
 __all__ = ["SENSORS", "Spectrum", "spectrum", "mutual_coherence", "mse_bound",
            "mutual_information", "matched_filter_localize", "three_bounce_matrix",
-           "equalize_rows", "spectrum_task", "localization_task"]
+           "equalize_rows", "spectrum_task", "localization_task", "photometric_task"]
 
 #: Sensor presets: Gaussian time-jitter standard deviation, seconds (the paper's streak
 #: camera, SPAD, ICCD and PMD).
@@ -362,3 +362,54 @@ def localization_task(sensor, n_detectors, snr_db, seed, realizations=200, n_row
             "equalized_rows": int(max(n_rows, A.shape[0])), "step_m": step,
             "error_m": float(err), "grid_half_width_m": float(half_width * step),
             "saturated": float(np.mean(on_face))}
+
+
+def photometric_task(sensor, n_detectors, seed, grid=12, snr=10.0, n_rows=80_000, side=0.5,
+                     distance=1.5, wall=1.0):
+    """One run of the paper's Fig. 4: per-voxel MSE of least-squares albedos.
+
+    A ``grid^3`` volume (``side`` metres, ``distance`` from the wall), one virtual source
+    at the wall centre and ``n_detectors`` at random on it. With white noise, the
+    pseudo-inverse estimate ``x_hat = A^+ y`` is unbiased and its error does not depend
+    on the albedos, so its expected per-voxel MSE is exactly ``sigma^2 tr((A^T A)^-1) / n``
+    (the mean over the paper's 100 realisations of ``x ~ U[0, 1]`` estimates the same
+    number); it is computed from the eigenvalues of the Gram matrix, accumulated detector by
+    detector. ``sigma`` is the mean measurement of ``x = 0.5`` over ``snr``; equalising to
+    ``n_rows`` rows divides the noise variance by ``n_rows / rows``.
+
+    Returns
+    -------
+    result : dict
+        ``mse`` (``None`` when A is rank-deficient: infinite), ``rank``, ``rows``,
+        ``mse_truncated`` (over the recoverable part) and the arguments.
+    """
+    jitter = SENSORS[sensor] if isinstance(sensor, str) else float(sensor)
+    rng = np.random.default_rng(seed)
+    axis = (np.arange(grid) + 0.5) / grid * side - side / 2
+    vox = np.stack(np.meshgrid(axis, axis, axis + distance, indexing="ij"), -1).reshape(-1, 3)
+    det = np.column_stack([rng.uniform(-wall / 2, wall / 2, (n_detectors, 2)),
+                           np.zeros(n_detectors)])
+    n = len(vox)
+    gram = np.zeros((n, n))
+    rows = 0
+    signal = 0.0
+    for q in range(n_detectors):
+        A = three_bounce_matrix(vox, [[0.0, 0.0, 0.0]], det[q:q + 1], [0.0, 0.0, -1.0],
+                                [0.1, 0.0, -1.0], jitter)
+        gram += A.T @ A
+        rows += A.shape[0]
+        signal += 0.5 * A.sum()
+    sigma = signal / rows / snr
+    reps = max(n_rows / rows, 1.0)
+    lam = np.linalg.eigvalsh(gram) * reps
+    lam_max = float(lam[-1])
+    # the SVD rank threshold s_max * max(m, n) * eps, on eigenvalues s^2 of the Gram matrix
+    thr = lam_max * (max(rows, n) * np.finfo(np.float64).eps) ** 2
+    good = lam > thr
+    rank = int(np.count_nonzero(good))
+    trunc = float(sigma ** 2 * np.sum(1.0 / lam[good]) / max(rank, 1))
+    return {"sensor": sensor, "jitter_s": jitter, "n_detectors": int(n_detectors),
+            "seed": int(seed), "snr": float(snr), "rows": int(rows),
+            "equalized_rows": int(max(rows, n_rows)), "voxels": n, "rank": rank,
+            "mse": trunc if rank == n else None, "mse_truncated": trunc,
+            "condition_number": float(np.sqrt(lam_max / lam[0])) if rank == n else None}

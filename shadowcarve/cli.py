@@ -188,11 +188,12 @@ def _build_parser():
                                    "of a point 1.5 m from the wall among 21^3 candidates, "
                                    "200 noise realisations, Fig. 3).")
     p.add_argument("--experiment", required=True,
-                   choices=("spectrum", "localization", "detectors"),
+                   choices=("spectrum", "localization", "detectors", "photometric"),
                    help="spectrum: coherence and singular values vs sensor and detectors "
                         "(Fig. 2); localization: point localisation error vs SNR per sensor, "
                         "16 detectors (Fig. 3a); detectors: the same vs detector count, SPAD "
-                        "(Fig. 3b)")
+                        "(Fig. 3b); photometric: albedo MSE of the pseudo-inverse vs detector "
+                        "count, SPAD vs ICCD, 12^3 voxels (Fig. 4)")
     p.add_argument("--json", required=True, metavar="OUT.json", help="results")
     p.add_argument("--png", metavar="OUT.png", help="also plot the results")
     p.add_argument("--scheduler", default="local",
@@ -474,12 +475,14 @@ _BOUNDS_CLAIMS = {
     "localization": "temporal resolution improves localisation far more than SNR; quoted "
                     "figures: streak ~10 um, SPAD 100-500 um, PMD ~1 mm (Fig. 3a)",
     "detectors": "more detectors help with diminishing returns, less than SNR (Fig. 3b)",
+    "photometric": "for a given albedo MSE a SPAD needs far fewer detectors than an ICCD; at "
+                   "SNR 10 more than 500 SPAD detectors bring little (Fig. 4)",
 }
 
 
 def _bounds_experiment(name, quick):
     """(task function, tasks without seeds, keys that define a configuration, metric)."""
-    from .bounds import SENSORS, localization_task, spectrum_task
+    from .bounds import SENSORS, localization_task, photometric_task, spectrum_task
     sensors = list(SENSORS)
     if name == "spectrum":
         counts = (4, 16) if quick else (4, 16, 64)
@@ -492,6 +495,12 @@ def _bounds_experiment(name, quick):
         tasks = [dict(sensor=s, n_detectors=16, snr_db=x, **extra) for s in sensors
                  for x in snrs]
         return localization_task, tasks, ("sensor", "snr_db"), "error_m"
+    if name == "photometric":
+        counts = (8, 32) if quick else (16, 32, 64, 128, 256)
+        extra = {"grid": 6} if quick else {}
+        tasks = [dict(sensor=s, n_detectors=n, **extra) for s in ("spad", "iccd")
+                 for n in counts]
+        return photometric_task, tasks, ("sensor", "n_detectors"), "mse_truncated"
     counts = (4, 16) if quick else (4, 8, 16, 32, 64, 128)
     tasks = [dict(sensor="spad", n_detectors=n, snr_db=x, **extra) for n in counts
              for x in snrs]
@@ -529,6 +538,10 @@ def _cmd_bounds(args):
             conds = [r["condition_number"] for r in sel]
             row["median_condition_number"] = None if None in conds else float(
                 np.median(conds))
+        if "mse" in sel[0]:
+            row["min_rank"] = int(min(r["rank"] for r in sel))
+            row["voxels"] = sel[0]["voxels"]
+            row["full_rank_runs"] = sum(r["mse"] is not None for r in sel)
         if "saturated" in sel[0]:
             row["saturated"] = float(np.mean([r["saturated"] for r in sel]))
         summary.append(row)

@@ -97,3 +97,22 @@ def test_localization_error_follows_snr_and_temporal_resolution():
     streak = localization_task("streak", snr_db=20, **kw)["error_m"]
     pmd = localization_task("pmd", snr_db=20, **kw)["error_m"]
     assert streak < spad[1] < pmd
+
+
+def test_photometric_mse_matches_monte_carlo_pseudo_inverse():
+    from shadowcarve.bounds import photometric_task
+    r = photometric_task("spad", 6, seed=2, grid=3, snr=10.0, n_rows=1)
+    assert r["mse"] is not None and r["rank"] == 27
+    # Monte Carlo with the same A: x ~ U[0, 1], y = A x + noise, x_hat = pinv(A) y
+    rng = np.random.default_rng(2)
+    axis = (np.arange(3) + 0.5) / 3 * 0.5 - 0.25
+    vox = np.stack(np.meshgrid(axis, axis, axis + 1.5, indexing="ij"), -1).reshape(-1, 3)
+    det = np.column_stack([rng.uniform(-0.5, 0.5, (6, 2)), np.zeros(6)])
+    A = np.vstack([three_bounce_matrix(vox, [[0, 0, 0]], det[q:q + 1], [0, 0, -1.0],
+                                       [0.1, 0, -1.0], SENSORS["spad"]) for q in range(6)])
+    sigma = 0.5 * A.sum() / A.shape[0] / 10.0
+    mc = np.random.default_rng(9)
+    x = mc.random((27, 4000))
+    y = A @ x + sigma * mc.standard_normal((A.shape[0], 4000))
+    x_hat = np.linalg.pinv(A) @ y
+    assert np.mean((x_hat - x) ** 2) == pytest.approx(r["mse"], rel=0.05)
