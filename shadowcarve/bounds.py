@@ -267,6 +267,19 @@ def three_bounce_matrix(voxels, sources, detectors, laser, camera, jitter, bin_w
     return np.vstack(blocks)
 
 
+def _relay_setup(sensor, n_detectors, seed, grid, side, distance, wall):
+    """Jitter, voxel centres of a ``grid^3`` cube of ``side`` metres ``distance`` from the
+    wall (z = 0), and ``n_detectors`` virtual detectors at random on the ``wall`` x
+    ``wall`` square."""
+    jitter = SENSORS[sensor] if isinstance(sensor, str) else float(sensor)
+    rng = np.random.default_rng(seed)
+    axis = (np.arange(grid) + 0.5) / grid * side - side / 2
+    vox = np.stack(np.meshgrid(axis, axis, axis + distance, indexing="ij"), -1).reshape(-1, 3)
+    det = np.column_stack([rng.uniform(-wall / 2, wall / 2, (n_detectors, 2)),
+                           np.zeros(n_detectors)])
+    return jitter, vox, det
+
+
 def spectrum_task(sensor, n_detectors, seed, grid=6, n_rows=80_000, side=0.5, distance=1.5,
                   wall=1.0, n_values=50):
     """One run of the paper's Fig. 2: coherence and singular values of ``A``.
@@ -290,12 +303,7 @@ def spectrum_task(sensor, n_detectors, seed, grid=6, n_rows=80_000, side=0.5, di
         ``coherence``, ``condition_number`` (``None`` when infinite), ``rank``,
         ``rows``, ``singular_values`` (the largest ``n_values``, divided by the largest).
     """
-    jitter = SENSORS[sensor] if isinstance(sensor, str) else float(sensor)
-    rng = np.random.default_rng(seed)
-    axis = (np.arange(grid) + 0.5) / grid * side - side / 2
-    vox = np.stack(np.meshgrid(axis, axis, axis + distance, indexing="ij"), -1).reshape(-1, 3)
-    det = np.column_stack([rng.uniform(-wall / 2, wall / 2, (n_detectors, 2)),
-                           np.zeros(n_detectors)])
+    jitter, vox, det = _relay_setup(sensor, n_detectors, seed, grid, side, distance, wall)
     A = three_bounce_matrix(vox, [[0.0, 0.0, 0.0]], det, [0.0, 0.0, -1.0],
                             [0.1, 0.0, -1.0], jitter)
     if A.shape[0] < n_rows:
@@ -383,12 +391,7 @@ def photometric_task(sensor, n_detectors, seed, grid=12, snr=10.0, n_rows=80_000
         ``mse`` (``None`` when A is rank-deficient: infinite), ``rank``, ``rows``,
         ``mse_truncated`` (over the recoverable part) and the arguments.
     """
-    jitter = SENSORS[sensor] if isinstance(sensor, str) else float(sensor)
-    rng = np.random.default_rng(seed)
-    axis = (np.arange(grid) + 0.5) / grid * side - side / 2
-    vox = np.stack(np.meshgrid(axis, axis, axis + distance, indexing="ij"), -1).reshape(-1, 3)
-    det = np.column_stack([rng.uniform(-wall / 2, wall / 2, (n_detectors, 2)),
-                           np.zeros(n_detectors)])
+    jitter, vox, det = _relay_setup(sensor, n_detectors, seed, grid, side, distance, wall)
     n = len(vox)
     gram = np.zeros((n, n))
     rows = 0

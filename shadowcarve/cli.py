@@ -314,14 +314,18 @@ def _check_reconstruction_args(args):
         raise InputError(f"--footprint: expected a scale > 0, found {args.footprint}")
     if args.smooth < 0:
         raise InputError(f"--smooth: expected voxels >= 0, found {args.smooth}")
-    volume = None
-    if args.volume is not None:
-        v = np.asarray(args.volume, float)
-        if not np.all(np.isfinite(v)) or np.any(v[3:] <= v[:3]):
-            raise InputError(f"--volume: expected xmin ymin zmin xmax ymax zmax with max > "
-                             f"min on every axis, found {v.tolist()}")
-        volume = (v[:3], v[3:])
-    return volume
+    return _volume_arg(args.volume)
+
+
+def _volume_arg(values):
+    """``--volume`` as (volume_min, volume_max), or None when not given."""
+    if values is None:
+        return None
+    v = np.asarray(values, float)
+    if not np.all(np.isfinite(v)) or np.any(v[3:] <= v[:3]):
+        raise InputError(f"--volume: expected xmin ymin zmin xmax ymax zmax with max > "
+                         f"min on every axis, found {v.tolist()}")
+    return v[:3], v[3:]
 
 
 def _warn_sparse_rays(geometry, grid, footprint):
@@ -451,12 +455,7 @@ def _cmd_compare(args):
         raise InputError(f"--samples: expected at least 100, found {args.samples}")
     if not os.path.isfile(args.gt):
         raise InputError(f"--gt: no such file '{args.gt}'")
-    volume = None
-    if args.volume is not None:
-        v = np.asarray(args.volume, float)
-        if np.any(v[3:] <= v[:3]):
-            raise InputError(f"--volume: expected max > min on every axis, found {v.tolist()}")
-        volume = (v[:3], v[3:])
+    volume = _volume_arg(args.volume)
     report = compare(args.stack, args.gt, args.report, resolution=args.resolution,
                      volume=volume, n_samples=args.samples, taus=args.taus,
                      progress=not args.quiet, footprint=args.footprint, solver=args.solver)
