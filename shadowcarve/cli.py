@@ -178,38 +178,99 @@ def _build_parser():
     p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("bounds", help="linear-systems performance bounds (second paper)",
-                       description="Sweep the transport matrix of a relay-wall setup over "
-                                   "sensors and detector counts and report what it can "
-                                   "recover. Experiments: spectrum (mutual coherence and "
-                                   "singular values vs temporal resolution and detector "
-                                   "count, the paper's Fig. 2; 6^3 voxels in a 0.5 m cube "
-                                   "1.5 m from a 1 m wall, rows equalised to 80k), "
-                                   "localization and detectors (matched-filter localisation "
-                                   "of a point 1.5 m from the wall among 21^3 candidates, "
-                                   "200 noise realisations, Fig. 3).")
+                       description="Sweep the transport matrix of a setup and report what it "
+                                   "can recover, with the papers' claims checked against the "
+                                   "numbers. Relay-wall (three-bounce) experiments: a "
+                                   "voxelised cube (default 6^3 for spectrum, 12^3 for "
+                                   "photometric) of 0.5 m, 1.5 m from a 1 m x 1 m wall, one "
+                                   "virtual source at the wall centre, virtual detectors "
+                                   "at random (or --placement grid, or drawn from "
+                                   "--wall-points), rows equalised to 80k by repetition. "
+                                   "Two-bounce: the shadow operator of a two-wall setup "
+                                   "(default 10 x 6 spots, 20 x 14 detectors, an 8^3 cube "
+                                   "of 0.4 m between the walls; or --geometry STACK).")
     p.add_argument("--experiment", required=True,
-                   choices=("spectrum", "localization", "detectors", "photometric"),
+                   choices=("spectrum", "localization", "detectors", "photometric",
+                            "two-bounce"),
                    help="spectrum: coherence and singular values vs sensor and detectors "
                         "(Fig. 2); localization: point localisation error vs SNR per sensor, "
-                        "16 detectors (Fig. 3a); detectors: the same vs detector count, SPAD "
-                        "(Fig. 3b); photometric: albedo MSE of the pseudo-inverse vs detector "
-                        "count, SPAD vs ICCD, 12^3 voxels (Fig. 4)")
+                        "16 detectors, 21^3 candidates, 200 noise realisations (Fig. 3a); "
+                        "detectors: the same vs detector count, SPAD (Fig. 3b); photometric: "
+                        "albedo MSE of the pseudo-inverse vs detector count, SPAD vs ICCD, "
+                        "12^3 voxels (Fig. 4); two-bounce: rank, coherence and occupancy MSE "
+                        "of the shadow operator vs sensor and number of multiplexed "
+                        "measurements K")
     p.add_argument("--json", required=True, metavar="OUT.json", help="results")
     p.add_argument("--png", metavar="OUT.png", help="also plot the results")
     p.add_argument("--scheduler", default="local",
                    help="local (a Dask LocalCluster, default), threads, processes, sync, or "
                         "the address of an existing Dask scheduler")
     p.add_argument("--repeats", type=int, default=3,
-                   help="random detector placements per configuration (default 3)")
+                   help="random detector placements per configuration (default 3; "
+                        "two-bounce is deterministic and runs once)")
     p.add_argument("--seed", type=int, default=0, help="sweep seed")
+    p.add_argument("--sensors", nargs="+", metavar="NAME|SECONDS",
+                   help="sensors to sweep: streak (2 ps), spad (50 ps), iccd (200 ps), pmd "
+                        "(1000 ps), a jitter in seconds (e.g. 30e-12), or, for two-bounce, "
+                        "intensity")
+    p.add_argument("--detectors", type=int, nargs="+", metavar="N",
+                   help="numbers of virtual detectors to sweep (relay wall)")
+    p.add_argument("--snr-db", type=float, nargs="+", metavar="DB",
+                   help="SNRs to sweep (localization, detectors)")
+    p.add_argument("--snr", type=float, metavar="RATIO",
+                   help="linear SNR for photometric and two-bounce (default 10)")
+    p.add_argument("--measurements", type=int, nargs="+", metavar="K",
+                   help="numbers of multiplexed measurements to sweep (two-bounce; spots "
+                        "grouped strided, default 60 30 15 8 4 2 1)")
+    p.add_argument("--placement", choices=("random", "grid"),
+                   help="virtual detector placement on the relay wall (default random)")
+    p.add_argument("--wall-points", metavar="FILE",
+                   help="a relay wall of any shape: (N, 3) points in metres (.npy, or text "
+                        "rows 'x y z'); detectors are drawn from them")
+    p.add_argument("--source", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                   help="virtual source on the relay wall, metres (default 0 0 0)")
+    p.add_argument("--grid", type=int, metavar="N", help="voxels per side of the cube")
+    p.add_argument("--rows", type=int, metavar="M",
+                   help="rows equalised to by repetition (default 80000)")
+    p.add_argument("--geometry", metavar="STACK",
+                   help="two-bounce: take spots, detectors, origins and volume from a "
+                        "stack file (your own setup)")
     p.add_argument("--quick", action="store_true", help="a small sweep (seconds)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_bounds)
 
     p = sub.add_parser("info", help="print a stack's geometry, sizes and time range",
-                       description="Read and validate a stack file and describe it.")
-    p.add_argument("stack", metavar="STACK")
+                       description="Read and validate a file and describe it: a "
+                                   "shadowcarve stack (.npz, .h5), a tal (y-tal HDF5_TAL) "
+                                   "capture (.h5, .hdf5) or the first paper's MATLAB .mat; "
+                                   "tal and .mat files are shown as the stack they convert "
+                                   "to (see convert).")
+    p.add_argument("stack", metavar="FILE")
+    _add_import_args(p, info=True)
     p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("convert", help="convert between stacks, tal captures and .mat",
+                       description="Read IN (a shadowcarve stack .npz/.h5, a tal HDF5_TAL "
+                                   "capture, or the first paper's MATLAB .mat), validate it "
+                                   "and write OUT as a stack (.npz, .h5) or a tal capture "
+                                   "(.h5, .hdf5). Formats come from the file names and "
+                                   "contents, or --from / --to. Field mapping: "
+                                   "docs/interop.md.")
+    p.add_argument("input", metavar="IN")
+    p.add_argument("output", metavar="OUT")
+    p.add_argument("--from", dest="from_fmt", choices=("stack", "tal", "mat"),
+                   help="format of IN (default: detected)")
+    p.add_argument("--to", dest="to_fmt", choices=("stack", "tal"),
+                   help="format of OUT (default: .npz -> stack; .h5/.hdf5 -> stack from "
+                        "tal or .mat; needed for HDF5 output from a stack)")
+    _add_import_args(p)
+    p.add_argument("--dtype", default=None,
+                   help="tal output: stored dtype of H (default: that of the counts; "
+                        "y-tal's reconstructions expect float32)")
+    p.add_argument("--compression", choices=("gzip", "lzf"), default=None,
+                   help="HDF5 output: compress the counts")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_convert)
 
     p = sub.add_parser("demo", help="run the main job on the built-in default scene",
                        description="Synthesise the default scene (a standing figure between "
@@ -468,47 +529,33 @@ def _cmd_compare(args):
     return 0
 
 
-_BOUNDS_CLAIMS = {
-    "spectrum": "mutual coherence falls and the spectrum flattens as the temporal "
-                "resolution or the number of virtual detectors grows (the paper's Fig. 2)",
-    "localization": "temporal resolution improves localisation far more than SNR; quoted "
-                    "figures: streak ~10 um, SPAD 100-500 um, PMD ~1 mm (Fig. 3a)",
-    "detectors": "more detectors help with diminishing returns, less than SNR (Fig. 3b)",
-    "photometric": "for a given albedo MSE a SPAD needs far fewer detectors than an ICCD; at "
-                   "SNR 10 more than 500 SPAD detectors bring little (Fig. 4)",
-}
+def _points_file(path, field):
+    """(N, 3) float from a .npy file or a text file of N rows of x y z."""
+    if not os.path.isfile(path):
+        raise InputError(f"{field}: no such file '{path}'")
+    try:
+        pts = np.load(path) if path.lower().endswith(".npy") else np.loadtxt(path, ndmin=2)
+    except Exception as exc:
+        raise InputError(f"{field}: cannot read '{path}' as .npy or text x y z rows "
+                         f"({exc.__class__.__name__})") from None
+    pts = np.asarray(pts, float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+        raise InputError(f"{field}: expected finite (N, 3) points in metres, found shape "
+                         f"{pts.shape}")
+    return pts
 
 
-def _bounds_experiment(name, quick):
-    """(task function, tasks without seeds, keys that define a configuration, metric)."""
-    from .bounds import SENSORS, localization_task, photometric_task, spectrum_task
-    sensors = list(SENSORS)
-    if name == "spectrum":
-        counts = (4, 16) if quick else (4, 16, 64)
-        extra = {"grid": 4, "n_rows": 8000} if quick else {}
-        tasks = [dict(sensor=s, n_detectors=n, **extra) for s in sensors for n in counts]
-        return spectrum_task, tasks, ("sensor", "n_detectors"), "coherence"
-    snrs = (0.0, 20.0) if quick else (0.0, 10.0, 20.0, 30.0, 40.0)
-    extra = {"realizations": 50, "half_width": 6} if quick else {}
-    if name == "localization":
-        tasks = [dict(sensor=s, n_detectors=16, snr_db=x, **extra) for s in sensors
-                 for x in snrs]
-        return localization_task, tasks, ("sensor", "snr_db"), "error_m"
-    if name == "photometric":
-        counts = (8, 32) if quick else (16, 32, 64, 128, 256)
-        extra = {"grid": 6} if quick else {}
-        tasks = [dict(sensor=s, n_detectors=n, **extra) for s in ("spad", "iccd")
-                 for n in counts]
-        return photometric_task, tasks, ("sensor", "n_detectors"), "mse_truncated"
-    counts = (4, 16) if quick else (4, 8, 16, 32, 64, 128)
-    tasks = [dict(sensor="spad", n_detectors=n, snr_db=x, **extra) for n in counts
-             for x in snrs]
-    return localization_task, tasks, ("n_detectors", "snr_db"), "error_m"
+def _sensor_arg(value):
+    try:
+        return float(value)
+    except ValueError:
+        return value
 
 
 def _cmd_bounds(args):
     import json
 
+    from .bounds import CLAIMS, assess, experiment, summarize
     from .fileio import atomic_path
     from .sweep import run_sweep
 
@@ -520,37 +567,55 @@ def _cmd_bounds(args):
             raise InputError(f"--{name}: folder of '{path}' does not exist")
     if args.repeats < 1:
         raise InputError(f"--repeats: expected >= 1, found {args.repeats}")
-    function, configs, keys, metric = _bounds_experiment(args.experiment, args.quick)
-    tasks = [dict(c) for c in configs for _ in range(args.repeats)]
+    for flag in ("grid", "rows"):
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
+            raise InputError(f"--{flag}: expected >= 1, found {getattr(args, flag)}")
+    if args.snr is not None and not args.snr > 0:
+        raise InputError(f"--snr: expected > 0, found {args.snr}")
+    relay = args.experiment != "two-bounce"
+    if not relay and (args.wall_points or args.source or args.placement):
+        raise InputError("--wall-points/--source/--placement: relay-wall experiments only; "
+                         "for two-bounce use --geometry STACK")
+    if relay and args.geometry:
+        raise InputError("--geometry: the two-bounce experiment only")
+    geometry = None
+    if args.geometry:
+        from .stack import read_stack
+        with read_stack(args.geometry) as st:
+            geometry = st.geometry
+    options = dict(grid=args.grid, n_rows=args.rows, snr=args.snr,
+                   placement=args.placement, source=tuple(args.source) if args.source
+                   else None, geometry=geometry,
+                   wall_points=_points_file(args.wall_points, "--wall-points")
+                   if args.wall_points else None)
+    if args.experiment in ("localization", "detectors", "spectrum"):
+        options.pop("snr")
+    if args.experiment == "spectrum" and args.snr_db:
+        raise InputError("--snr-db: not used by the spectrum experiment")
+    function, configs, keys, metric = experiment(
+        args.experiment, quick=args.quick,
+        sensors=[_sensor_arg(v) for v in args.sensors] if args.sensors else None,
+        detector_counts=args.detectors, snrs_db=args.snr_db,
+        measurements=args.measurements, **options)
+    repeats = 1 if not relay else args.repeats        # the two-wall setup is deterministic
+    tasks = [dict(c) for c in configs for _ in range(repeats)]
     t = time.perf_counter()
     runs = run_sweep(function, tasks, scheduler=args.scheduler, seed=args.seed,
                      progress=not args.quiet)
     seconds = time.perf_counter() - t
-    summary = []
-    for c in configs:
-        sel = [r for r in runs if all(r[k] == c[k] for k in keys)]
-        row = {k: c[k] for k in keys}
-        row[metric] = float(np.mean([r[metric] for r in sel]))
-        if "rank" in sel[0]:
-            row["min_rank"] = int(min(r["rank"] for r in sel))
-            row["voxels"] = sel[0]["voxels"]
-            conds = [r["condition_number"] for r in sel]
-            row["median_condition_number"] = None if None in conds else float(
-                np.median(conds))
-        if "mse" in sel[0]:
-            row["min_rank"] = int(min(r["rank"] for r in sel))
-            row["voxels"] = sel[0]["voxels"]
-            row["full_rank_runs"] = sum(r["mse"] is not None for r in sel)
-        if "saturated" in sel[0]:
-            row["saturated"] = float(np.mean([r["saturated"] for r in sel]))
-        summary.append(row)
-    result = {"experiment": args.experiment, "seed": args.seed, "repeats": args.repeats,
-              "paper_claim": _BOUNDS_CLAIMS[args.experiment], "tasks": len(tasks),
-              "summary": summary, "runs": runs}
+    summary = summarize(args.experiment, runs, configs)
+    checks = assess(args.experiment, summary)
+    setup = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
+             for k, v in options.items() if v is not None and k != "geometry"}
+    if args.geometry:
+        setup["geometry"] = os.path.abspath(args.geometry)
+    result = {"experiment": args.experiment, "seed": args.seed, "repeats": repeats,
+              "options": setup, "paper_claim": CLAIMS[args.experiment],
+              "checks": checks, "tasks": len(tasks), "summary": summary, "runs": runs}
     with atomic_path(args.json) as tmp:
         with open(tmp, "w") as fh:
             json.dump(result, fh, indent=1)
-    cols = list(summary[0])
+    cols = [c for c in summary[0] if c not in ("voxels", "full_rank_runs")]
     print("  ".join(f"{c:>12}" for c in cols))
     for r in summary:
         cells = []
@@ -563,7 +628,10 @@ def _cmd_bounds(args):
             else:
                 cells.append(f"{str(v):>12}")
         print("  ".join(cells))
-    print(f"paper: {_BOUNDS_CLAIMS[args.experiment]}")
+    print(f"paper: {CLAIMS[args.experiment]}")
+    for c in checks:
+        verdict = {True: "agrees", False: "DISAGREES", None: "n/a"}[c["agrees"]]
+        print(f"  [{verdict}] {c['claim']}: {c['evidence']}")
     print(f"wrote {args.json} ({len(tasks)} runs in {seconds:.1f} s, scheduler "
           f"{args.scheduler})")
     if args.png:
@@ -578,18 +646,24 @@ def _plot_bounds(result, keys, metric, path):
     import matplotlib.pyplot as plt
 
     from .fileio import atomic_path
-    series, xkey = keys
+    xkey = keys[1]
+    rows = result["summary"]
+    others = [k for k in rows[0] if k in ("sensor", "n_detectors", "snr_db", "n_measurements")
+              and k != xkey and len(set(r[k] for r in rows)) > 1]
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    for value in dict.fromkeys(r[series] for r in result["summary"]):
-        rows = [r for r in result["summary"] if r[series] == value]
-        ax.plot([r[xkey] for r in rows], [r[metric] for r in rows], "o-",
-                label=f"{series} {value}")
-    if xkey == "n_detectors":
+    for value in dict.fromkeys(tuple(r[k] for k in others) for r in rows):
+        sel = [r for r in rows if tuple(r[k] for k in others) == value]
+        ys = [r[metric] if r.get("min_rank", 1) == r.get("voxels", 1) else np.nan
+              for r in sel]
+        ax.plot([r[xkey] for r in sel], ys, "o-",
+                label=", ".join(f"{k} {v}" for k, v in zip(others, value)))
+    if xkey in ("n_detectors", "n_measurements"):
         ax.set_xscale("log")
-    if metric == "error_m":
+    if metric == "error_m" or metric.startswith("mse"):
         ax.set_yscale("log")
     ax.set_xlabel(xkey)
-    ax.set_ylabel(metric)
+    ax.set_ylabel(metric + (" (rank-deficient: not drawn)" if metric.startswith("mse")
+                            else ""))
     ax.set_title(result["experiment"], fontsize=9)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -608,13 +682,86 @@ def _pattern_kind(patterns):
     return f"grouped, {per.min()}-{per.max()} spots per measurement"
 
 
+def _add_import_args(p, info=False):
+    """Options for inputs that do not hold everything a stack needs (tal, .mat)."""
+    p.add_argument("--irf-fwhm", type=float, default=None, metavar="SECONDS",
+                   help="tal/.mat input: IRF FWHM in seconds (neither format has one; "
+                        "default: the value a shadowcarve-written tal file keeps, else one "
+                        "time bin)")
+    p.add_argument("--laser-origin", type=float, nargs=3, default=None,
+                   metavar=("X", "Y", "Z"),
+                   help="tal/.mat input: laser (galvo) position g in metres, replacing "
+                        "tal's laser_xyz (.mat default: 0 0 0, as the paper's code)")
+    p.add_argument("--camera-origin", type=float, nargs=3, default=None,
+                   metavar=("X", "Y", "Z"),
+                   help="tal/.mat input: SPAD (galvo) position h in metres, replacing "
+                        "tal's sensor_xyz (.mat default: 0 0 0)")
+    p.add_argument("--align", choices=("exact", "nearest"), default=None,
+                   help="tal input whose times leave out |l-g| and |s-h| "
+                        "(t_accounts_first_and_last_bounces false): exact (default) needs "
+                        "each added leg to be whole bins; nearest rounds it (error <= half "
+                        "a bin)" + ("; info shows such files with nearest" if info else ""))
+
+
+def _import_options(args, fmt, info=False):
+    if not fmt.startswith("stack"):
+        opts = {"irf_fwhm": args.irf_fwhm, "laser_origin": args.laser_origin,
+                "camera_origin": args.camera_origin}
+        if fmt == "tal":
+            opts["align"] = args.align or ("nearest" if info else None)
+        elif args.align is not None:
+            raise InputError("--align: applies to tal input only")
+        if args.irf_fwhm is not None and not (np.isfinite(args.irf_fwhm)
+                                              and args.irf_fwhm > 0):
+            raise InputError(f"--irf-fwhm: expected seconds > 0, found {args.irf_fwhm}")
+        return opts
+    given = [name for name in ("irf_fwhm", "laser_origin", "camera_origin", "align")
+             if getattr(args, name) is not None]
+    if given:
+        raise InputError(f"--{given[0].replace('_', '-')}: a shadowcarve stack holds this "
+                         f"itself; the option is for tal and .mat inputs")
+    return {}
+
+
+def _cmd_convert(args):
+    from .interop import convert, detect_format
+    fmt = args.from_fmt or detect_format(args.input)
+    if args.dtype is not None:
+        try:
+            np.dtype(args.dtype)
+        except TypeError:
+            raise InputError(f"--dtype: not a numpy dtype: {args.dtype!r}") from None
+    t = time.perf_counter()
+    info = convert(args.input, args.output, from_fmt=args.from_fmt, to_fmt=args.to_fmt,
+                   compression=args.compression, dtype=args.dtype,
+                   progress=not args.quiet, **_import_options(args, fmt))
+    names = {"stack-npz": "shadowcarve stack", "stack-h5": "shadowcarve stack",
+             "stack": "shadowcarve stack", "tal": "tal capture", "mat": "MATLAB .mat"}
+    print(f"read {args.input} ({names[info['from']]}): K = {info['K']} measurements, "
+          f"L = {info['L']} spots, S = {info['S']} detectors, T = {info['T']} bins, "
+          f"{info['dtype']}")
+    print(f"wrote {args.output} ({names[info['to']]}) in {time.perf_counter() - t:.1f} s")
+    return 0
+
+
 def _cmd_info(args):
-    from .stack import read_stack
-    with read_stack(args.stack) as stack:
+    from .interop import detect_format, mat_header, read_any, tal_header
+    fmt = detect_format(args.stack)
+    opts = _import_options(args, fmt, info=True)
+    label = {"stack-npz": "shadowcarve stack (.npz)", "stack-h5": "shadowcarve stack (HDF5)",
+             "tal": "tal capture (y-tal HDF5_TAL), shown as the stack it converts to",
+             "mat": "the first paper's MATLAB .mat, shown as the stack it converts to"}[fmt]
+    size = os.path.getsize(args.stack)
+    print(f"{args.stack}: {label}, {size / 2**20:.1f} MiB")
+    if fmt == "tal":
+        for line in tal_header(args.stack):
+            print(line)
+    elif fmt == "mat":
+        for line in mat_header(args.stack):
+            print(line)
+    with read_any(args.stack, fmt, **opts) as stack:
         g = stack.geometry
         times = stack.arrival_times()
-        size = os.path.getsize(args.stack)
-        print(f"{args.stack}: shadowcarve stack, {size / 2**20:.1f} MiB")
         print(f"  measurements K = {stack.n_measurements} ({_pattern_kind(stack.patterns)})")
         print(f"  laser spots  L = {stack.n_spots}")
         grid = f" (grid {g.detector_grid[0]} x {g.detector_grid[1]})" if g.detector_grid \
@@ -637,6 +784,9 @@ def _cmd_info(args):
         print(f"  radiance     {g.radiance_model}")
         if stack.extra:
             print(f"  extra fields {', '.join(sorted(stack.extra))}")
+        if "tal_align_error" in stack.extra:
+            print(f"  tal times    legs |l-g|, |s-h| added in whole bins (timing error "
+                  f"<= {float(stack.extra['tal_align_error']) * 1e12:.3g} ps)")
     return 0
 
 

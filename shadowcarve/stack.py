@@ -226,7 +226,8 @@ def _from_fields(fields, transients, source=None, handle=None):
     fmt = fields.get("format")
     if fmt is None:
         raise InputError("field 'format': missing (expected 'shadowcarve.stack/1'); "
-                         "this is not a shadowcarve stack")
+                         "this is not a shadowcarve stack (a tal or .mat capture? "
+                         "'shadowcarve convert' turns it into one)")
     fmt = str(np.asarray(fmt).reshape(()))
     if fmt != FORMAT:
         raise InputError(f"field 'format': expected {FORMAT!r}, found {fmt!r}")
@@ -479,7 +480,8 @@ def _read_npz(path, mmap):
             fields[name] = arr[()] if arr.ndim == 0 and arr.dtype.kind != "U" else arr
         if "format" not in fields:
             raise InputError(f"stack file '{path}': field 'format' missing (expected "
-                             f"{FORMAT!r}); this is not a shadowcarve stack")
+                             f"{FORMAT!r}); this is not a shadowcarve stack (a tal "
+                             "or .mat capture? 'shadowcarve convert' turns it into one)")
         if "transients" not in names:
             raise InputError(f"stack file '{path}': field 'transients' missing")
         transients = _npz_member_memmap(path, zf, "transients.npy") if mmap else None
@@ -511,7 +513,8 @@ def _read_h5(path):
             fields["format"] = f.attrs["format"]
         if "format" not in fields:
             raise InputError(f"stack file '{path}': field 'format' missing (expected "
-                             f"{FORMAT!r}); this is not a shadowcarve stack")
+                             f"{FORMAT!r}); this is not a shadowcarve stack (a tal "
+                             "or .mat capture? 'shadowcarve convert' turns it into one)")
         if "transients" not in f:
             raise InputError(f"stack file '{path}': field 'transients' missing")
         return _from_fields(fields, f["transients"], source=path, handle=f)

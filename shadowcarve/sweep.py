@@ -20,9 +20,13 @@ __all__ = ["task_seeds", "run_sweep"]
 LOCAL_SCHEDULERS = ("threads", "processes", "sync", "synchronous")
 
 
-def _run_one(function, task, seed):
+def _run_one(function, task, seed, limit=True):
     """Run one task with BLAS on one thread: a multi-threaded reduction would change the
-    last bits of the result with the number of threads the scheduler gives the worker."""
+    last bits of the result with the number of threads the scheduler gives the worker.
+    The limit is process-wide, so tasks sharing a process (``limit=False``) run under one
+    limit set around the whole sweep instead."""
+    if not limit:
+        return function(**task, seed=seed)
     from threadpoolctl import threadpool_limits
     with threadpool_limits(limits=1):
         return function(**task, seed=seed)
@@ -61,12 +65,19 @@ def run_sweep(function, tasks, scheduler="local", seed=0, progress=True, n_worke
     tasks = [dict(t) for t in tasks]
     seeds = task_seeds(seed, len(tasks))
     if scheduler in LOCAL_SCHEDULERS:
-        delayed = [dask.delayed(_run_one)(function, t, s) for t, s in zip(tasks, seeds)]
-        if progress:
-            from dask.diagnostics import ProgressBar
-            with ProgressBar(out=__import__("sys").stderr):
-                return list(dask.compute(*delayed, scheduler=scheduler))
-        return list(dask.compute(*delayed, scheduler=scheduler))
+        import contextlib
+
+        from threadpoolctl import threadpool_limits
+        shared = scheduler == "threads"
+        delayed = [dask.delayed(_run_one)(function, t, s, not shared)
+                   for t, s in zip(tasks, seeds)]
+        with contextlib.ExitStack() as stack:
+            if shared:
+                stack.enter_context(threadpool_limits(limits=1))
+            if progress:
+                from dask.diagnostics import ProgressBar
+                stack.enter_context(ProgressBar(out=__import__("sys").stderr))
+            return list(dask.compute(*delayed, scheduler=scheduler))
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None

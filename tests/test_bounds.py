@@ -116,3 +116,98 @@ def test_photometric_mse_matches_monte_carlo_pseudo_inverse():
     y = A @ x + sigma * mc.standard_normal((A.shape[0], 4000))
     x_hat = np.linalg.pinv(A) @ y
     assert np.mean((x_hat - x) ** 2) == pytest.approx(r["mse"], rel=0.05)
+
+
+def test_blockwise_svd_bounds_equal_the_direct_svd():
+    from shadowcarve.bounds import TallSVD, singular_value_bounds
+    rng = np.random.default_rng(11)
+    U, _ = np.linalg.qr(rng.normal(size=(500, 9)))
+    V, _ = np.linalg.qr(rng.normal(size=(9, 9)))
+    s = np.logspace(0, -10, 9)                      # condition number 1e10
+    A = U @ np.diag(s) @ V.T
+    svd = TallSVD(9)
+    for i in range(0, 500, 37):                     # uneven blocks
+        svd.add(A[i:i + 37])
+    assert svd.rows == 500
+    np.testing.assert_allclose(svd.singular_values(), s, rtol=1e-5)
+    out = singular_value_bounds(svd.singular_values(), 500, 9, 0.2, sigma_x=1.5)
+    mse, spec = mse_bound(A, 0.2)
+    assert out["rank"] == 9 and out["mse"] == pytest.approx(mse, rel=1e-4)
+    assert out["condition_number"] == pytest.approx(1e10, rel=1e-4)
+    assert out["mi_nats"] == pytest.approx(mutual_information(A, 0.2, 1.5), rel=1e-9)
+    assert mutual_coherence(svd.r) == pytest.approx(mutual_coherence(A), abs=1e-9)
+    B = A.copy()
+    B[:, 4] = B[:, 1]                               # rank-deficient
+    svd = TallSVD(9)
+    svd.add(B)
+    out = singular_value_bounds(svd.singular_values(), 500, 9, 0.2)
+    assert out["rank"] == 8 and out["mse"] is None and out["condition_number"] is None
+    assert np.isfinite(out["mse_truncated"])
+
+
+def test_detector_placements():
+    from shadowcarve.bounds import place_detectors
+    rng = np.random.default_rng(0)
+    grid = place_detectors(16, rng, "grid", wall=1.0)
+    centres = np.array([-0.375, -0.125, 0.125, 0.375])
+    assert grid.shape == (16, 3) and np.all(grid[:, 2] == 0)
+    np.testing.assert_allclose(np.unique(grid[:, 0]), centres)
+    np.testing.assert_allclose(np.unique(grid[:, 1]), centres)
+    rnd = place_detectors(50, rng, "random", wall=2.0)
+    assert np.all(np.abs(rnd[:, :2]) <= 1.0) and len(np.unique(rnd[:, 0])) == 50
+    # a curved wall given as points: detectors are drawn from them
+    t = np.linspace(0, np.pi / 2, 40)
+    wall = np.column_stack([np.cos(t), np.sin(t), np.zeros(40)])
+    pick = place_detectors(10, rng, "random", wall_points=wall)
+    assert all(np.any(np.all(wall == p, axis=1)) for p in pick)
+    even = place_detectors(40, rng, "grid", wall_points=wall)
+    assert np.array_equal(even, wall)
+    with pytest.raises(InputError, match="n_detectors"):
+        place_detectors(41, rng, "random", wall_points=wall)
+    with pytest.raises(InputError, match="placement"):
+        place_detectors(4, rng, "spiral")
+
+
+def test_two_bounce_bounds_of_the_shadow_operator():
+    from shadowcarve.bounds import strided_patterns, two_bounce_task, two_wall_geometry
+    assert strided_patterns(5, 2).tolist() == [[1, 0, 1, 0, 1], [0, 1, 0, 1, 0]]
+    kw = dict(grid=3, side=0.3, spots=(3, 2), detectors=(4, 3), n_rows=1)
+    per_spot = two_bounce_task("streak", 6, 0, **kw)
+    # multiplexed rows are sums of per-ray rows: never more rank than one spot at a time
+    for sensor in ("streak", "pmd", "intensity"):
+        assert two_bounce_task(sensor, 1, 0, **kw)["rank"] <= per_spot["rank"]
+    # one spot per measurement: each transient holds one ray, so the intensity already
+    # has the rank of the ray-voxel incidence
+    assert two_bounce_task("intensity", 6, 0, **kw)["rank"] == per_spot["rank"]
+    # intensity only with every spot on: 12 detectors give 12 numbers for 27 voxels
+    blind = two_bounce_task("intensity", 1, 0, **kw)
+    assert blind["rows"] == 12 and blind["rank"] <= 12 and blind["mse"] is None
+    assert np.isfinite(blind["mse_truncated"]) and per_spot["voxels"] == 27
+    # the rank is that of the ray-voxel incidence: an independent count of the voxels
+    # each ray crosses, by dense sampling of the segments
+    g = two_wall_geometry((3, 2), (4, 3))
+    centre = 0.5 * (g.laser_points.mean(0) + g.detector_points.mean(0))
+    lo = centre - 0.15
+    R = np.zeros((6 * 12, 27))
+    t = np.linspace(0, 1, 20001)[:, None]
+    for i, l in enumerate(g.laser_points):
+        for j, s in enumerate(g.detector_points):
+            p = l + t * (s - l)
+            idx = np.floor((p - lo) / 0.1).astype(int)
+            ok = np.all((idx >= 0) & (idx < 3), axis=1)
+            R[i * 12 + j, np.unique(np.ravel_multi_index(idx[ok].T, (3, 3, 3)))] = 1
+    assert per_spot["rank"] == np.linalg.matrix_rank(R)
+    assert per_spot["zero_columns"] == np.count_nonzero(R.sum(0) == 0)
+
+
+def test_verdicts_follow_the_numbers():
+    from shadowcarve.bounds import assess
+    good = [{"sensor": s, "n_detectors": n, "coherence": c}
+            for s, n, c in [("spad", 4, 0.9), ("spad", 16, 0.8), ("pmd", 4, 0.99),
+                            ("pmd", 16, 0.98)]]
+    assert [c["agrees"] for c in assess("spectrum", good)] == [True, True]
+    bad = [dict(r, coherence=1 - r["coherence"]) for r in good]   # finer is now worse
+    assert [c["agrees"] for c in assess("spectrum", bad)] == [False, False]
+    one_sensor = [r for r in good if r["sensor"] == "spad"]
+    assert [c["claim"] for c in assess("spectrum", one_sensor)] == [
+        "coherence falls with more detectors"]

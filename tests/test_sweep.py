@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 
 from shadowcarve.bounds import spectrum_task
@@ -52,3 +53,69 @@ def test_localization_experiments_run(tmp_path, experiment):
                  "--scheduler", "sync", "--repeats", "1", "--quiet"]) == 0
     result = json.loads(out.read_text())
     assert all(r["error_m"] >= 0 for r in result["runs"]) and result["paper_claim"]
+
+
+def test_two_bounce_experiment_with_custom_placement_options(tmp_path, capsys):
+    out = tmp_path / "tb.json"
+    assert main(["bounds", "--experiment", "two-bounce", "--json", str(out), "--quick",
+                 "--scheduler", "sync", "--quiet", "--sensors", "spad", "intensity",
+                 "--measurements", "12", "1"]) == 0
+    result = json.loads(out.read_text())
+    assert result["repeats"] == 1 and len(result["runs"]) == 4
+    assert {c["agrees"] for c in result["checks"]} <= {True, False, None}
+    rows = {(r["sensor"], r["n_measurements"]): r for r in result["summary"]}
+    assert rows[("intensity", 1)]["min_rank"] < rows[("spad", 1)]["min_rank"]
+    assert "agrees" in capsys.readouterr().out
+    # a relay wall given as points, detectors on a grid of them
+    wall = tmp_path / "wall.txt"
+    xs = np.linspace(-0.5, 0.5, 5)
+    np.savetxt(wall, [[x, y, 0.1 * x * x] for x in xs for y in xs])
+    out2 = tmp_path / "sp.json"
+    assert main(["bounds", "--experiment", "spectrum", "--json", str(out2), "--quick",
+                 "--scheduler", "sync", "--quiet", "--sensors", "spad", "--detectors", "25",
+                 "--wall-points", str(wall), "--placement", "grid", "--repeats", "1"]) == 0
+    assert json.loads(out2.read_text())["options"]["placement"] == "grid"
+
+
+@pytest.mark.parametrize("bad", [["--sensors", "webcam"], ["--wall-points", "nope.npy"],
+                                 ["--grid", "0"], ["--geometry", "x.npz"]])
+def test_bounds_bad_options(tmp_path, bad, capsys):
+    assert main(["bounds", "--experiment", "spectrum", "--json", str(tmp_path / "o.json"),
+                 "--quick", "--scheduler", "sync"] + bad) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+
+
+def test_two_bounce_experiment_on_a_stack_geometry(tmp_path, noiseless_stack_path):
+    from shadowcarve.stack import read_stack
+    out = tmp_path / "own.json"
+    assert main(["bounds", "--experiment", "two-bounce", "--json", str(out), "--scheduler",
+                 "sync", "--quiet", "--sensors", "spad", "--measurements", "1", "--grid",
+                 "3", "--geometry", str(noiseless_stack_path)]) == 0
+    result = json.loads(out.read_text())
+    with read_stack(noiseless_stack_path) as st:
+        g = st.geometry
+    # the rays are the (spot, detector) segments that meet the analysed cube (the
+    # stack's volume centre +- 0.2 m): count them by the slab method
+    c = 0.5 * (g.volume_min + g.volume_max)
+    lo, hi = c - 0.2, c + 0.2
+    a = np.repeat(g.laser_points, g.n_detectors, axis=0)
+    d = np.tile(g.detector_points, (g.n_spots, 1)) - a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - a) / d, (hi - a) / d
+    t_in = np.nanmax(np.where(d != 0, np.minimum(t1, t2), -np.inf), axis=1)
+    t_out = np.nanmin(np.where(d != 0, np.maximum(t1, t2), np.inf), axis=1)
+    inside = np.all((d != 0) | ((a >= lo) & (a <= hi)), axis=1)
+    meets = inside & (np.maximum(t_in, 0) < np.minimum(t_out, 1))
+    assert result["runs"][0]["rays"] == np.count_nonzero(meets) > 0
+    assert result["runs"][0]["voxels"] == 27
+
+
+def test_bounds_json_is_identical_on_a_local_cluster_and_dask_default(tmp_path):
+    files = []
+    for scheduler in ("local", "threads"):       # threads: dask.delayed's default scheduler
+        out = tmp_path / f"{scheduler}.json"
+        assert main(["bounds", "--experiment", "photometric", "--json", str(out), "--quick",
+                     "--scheduler", scheduler, "--quiet", "--repeats", "2"]) == 0
+        files.append(out.read_bytes())
+    assert files[0] == files[1]
