@@ -403,12 +403,12 @@ def _warn_sparse_rays(geometry, grid, footprint):
 def _cmd_carve(args):
     from .carve import carve_stack, write_evidence, write_voxel_grid
     from .mesh import EmptyVolumeError, volume_mesh, write_mesh
-    from .stack import read_stack
+    from .interop import read_any
 
     volume = _check_reconstruction_args(args)
     t = time.perf_counter()
-    stack = read_stack(args.stack)
-    reference = read_stack(args.reference) if args.reference else None
+    stack = read_any(args.stack)
+    reference = read_any(args.reference) if args.reference else None
     t_load = time.perf_counter() - t
     try:
         rays, carving, timings = carve_stack(
@@ -429,9 +429,9 @@ def _cmd_carve(args):
           f"({'time of flight' if rays.tof else 'intensity only'}, alpha = {rays.alpha:.6g} "
           f"from {rays.alpha_source})")
     if rays.alpha_source == "upper envelope":
-        print("note: no ray is alone in its gate, so alpha comes from the brightest "
-              "transients and is low if none is fully lit; give --alpha if it is known",
-              file=sys.stderr)
+        print("note: fewer than 200 lit rays are alone in their gates, so alpha comes from "
+              "the brightest transients and is low if none is fully lit; give --alpha if "
+              "it is known", file=sys.stderr)
     v = carving.counts
     print(f"voxels ({'x'.join(map(str, grid.shape))}, {grid.voxel_size * 1e3:.3g} mm, "
           f"{carving.mode}): {v['occupied']} occupied, {v['empty']} empty, "
@@ -463,7 +463,7 @@ def _cmd_backproject(args):
     from .carve import write_voxel_grid
     from .fileio import atomic_path
     from .mesh import EmptyVolumeError, volume_mesh, write_mesh
-    from .stack import read_stack
+    from .interop import read_any
 
     volume = _check_reconstruction_args(args)
     if args.volume_out and not args.volume_out.lower().endswith(".npy"):
@@ -471,7 +471,7 @@ def _cmd_backproject(args):
     if args.iterations < 1:
         raise InputError(f"--iterations: expected >= 1, found {args.iterations}")
     t = time.perf_counter()
-    stack = read_stack(args.stack)
+    stack = read_any(args.stack)
     t_load = time.perf_counter() - t
     t = time.perf_counter()
     try:
@@ -580,8 +580,8 @@ def _cmd_bounds(args):
         raise InputError("--geometry: the two-bounce experiment only")
     geometry = None
     if args.geometry:
-        from .stack import read_stack
-        with read_stack(args.geometry) as st:
+        from .interop import read_any
+        with read_any(args.geometry) as st:
             geometry = st.geometry
     options = dict(grid=args.grid, n_rows=args.rows, snr=args.snr,
                    placement=args.placement, source=tuple(args.source) if args.source

@@ -84,7 +84,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     from .fileio import atomic_path
     from .mesh import write_mesh
     from .metrics import DEFAULT_TAUS, grid_occupancy, surface_metrics, volume_metrics
-    from .stack import ground_truth_paths, read_stack
+    from .interop import read_any
+    from .stack import ground_truth_paths
 
     taus = DEFAULT_TAUS if taus is None else tuple(taus)
     try:
@@ -94,7 +95,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     if not isinstance(gt, trimesh.Trimesh) or len(gt.faces) == 0:
         raise InputError(f"--gt: expected a triangle mesh in '{gt_path}', found none")
     os.makedirs(report_dir, exist_ok=True)
-    stack = read_stack(stack_path)
+    stack = read_any(stack_path)
     vis_path = ground_truth_paths(stack_path)["visibility"]
     visibility = np.load(vis_path) if os.path.isfile(vis_path) else None
     rows, volumes, meshes = [], {}, {}
