@@ -30,9 +30,7 @@ $(TAL_STAMP):
 setup: $(STAMP)
 
 bench: $(STAMP)
-	$(VENV)/bin/python benchmarks/bench_synth.py
-	$(VENV)/bin/python benchmarks/bench_carve.py
-	$(VENV)/bin/python benchmarks/bench_backproject.py
+	$(VENV)/bin/python benchmarks/run.py
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	sh scripts/setup.sh "$(PYTHON)" "$(VENV)"

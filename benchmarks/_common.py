@@ -41,13 +41,22 @@ def table(rows, columns):
         print("  ".join(v.rjust(w) for v, w in zip(row, widths)))
 
 
-def write_json(name, payload):
-    """Write ``payload`` with the machine description to ``results/NAME.json``."""
-    os.makedirs(RESULTS, exist_ok=True)
+def _plain(value):
+    """JSON for NumPy scalars and arrays (json.dump's ``default``)."""
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def write_json(name, payload, folder=None):
+    """Write ``payload`` with the machine description to ``results/NAME.json`` (or to
+    ``folder/NAME.json``)."""
+    folder = RESULTS if folder is None else folder
+    os.makedirs(folder, exist_ok=True)
     payload = dict(payload, machine=machine(), date=time.strftime("%Y-%m-%d %H:%M:%S"))
-    path = os.path.join(RESULTS, name + ".json")
+    path = os.path.join(folder, name + ".json")
     with open(path + ".tmp", "w") as fh:
-        json.dump(payload, fh, indent=2)
+        json.dump(payload, fh, indent=2, default=_plain)
     os.replace(path + ".tmp", path)
     return path
 
@@ -84,3 +93,225 @@ def run_cli_measured(argv):
     lines = proc.stdout.splitlines()
     peak = [int(x.split()[1]) for x in lines if x.startswith("__MAXRSS__")][0] / 1024.0
     return wall, peak, "\n".join(x for x in lines if not x.startswith("__MAXRSS__"))
+
+
+# ---------------------------------------------------------------------------------------
+# helpers of the trade-off benchmarks (run.py, bench_pareto/scaling/skips/tradeoff)
+
+def load_average():
+    """(1, 5, 15)-minute load averages of this machine (os.getloadavg)."""
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def fit_exponent(x, y):
+    """Slope of log(y) against log(x) (least squares, numpy.polyfit): y ~ x^slope."""
+    import numpy as np
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    keep = (x > 0) & (y > 0)
+    if keep.sum() < 2:
+        return float("nan")
+    return float(np.polyfit(np.log(x[keep]), np.log(y[keep]), 1)[0])
+
+
+def best_time(fn, repeats=3):
+    """Smallest wall time of ``repeats`` calls of ``fn()`` and the last result."""
+    best, out = float("inf"), None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def peak_traced(fn):
+    """Peak of the memory NumPy and Python allocate during ``fn()`` (tracemalloc), MiB.
+
+    Counts arrays and Python objects, not memory-mapped file pages nor numba's small
+    per-thread scratch arrays.
+    """
+    import tracemalloc
+    tracemalloc.start()
+    try:
+        fn()
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    return peak / 2**20
+
+
+def sweep(function, tasks, scheduler="sync", progress=False):
+    """:func:`shadowcarve.sweep.run_sweep` for a function of a benchmark script.
+
+    The benchmark modules are not an installed package, so they are sent to Dask workers
+    by value (cloudpickle) rather than by reference.
+    """
+    import cloudpickle
+
+    from shadowcarve.sweep import run_sweep
+    module = sys.modules.get(function.__module__)
+    if module is not None and function.__module__ != "__main__":
+        cloudpickle.register_pickle_by_value(module)
+        cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    return run_sweep(function, tasks, scheduler=scheduler, seed=0, progress=progress)
+
+
+class Tee:
+    """Copy everything printed inside ``with Tee(path):`` to a text file as well."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __enter__(self):
+        os.makedirs(os.path.dirname(self.path) or ".", exist_ok=True)
+        self._fh = open(self.path + ".tmp", "w")
+        self._stdout = sys.stdout
+        outer = self
+
+        class _Both:
+            def write(self, s):
+                outer._stdout.write(s)
+                outer._fh.write(s)
+
+            def flush(self):
+                outer._stdout.flush()
+                outer._fh.flush()
+
+        sys.stdout = _Both()
+        return self
+
+    def __exit__(self, *exc):
+        sys.stdout = self._stdout
+        self._fh.close()
+        os.replace(self.path + ".tmp", self.path)
+
+
+_SCENES = {}
+
+
+def scene_mesh(name, geometry, fill=0.8):
+    """A data_synth scene (name or mesh file) placed in the geometry's volume."""
+    from data_synth import load_scene, place_in_volume
+    if name not in _SCENES:
+        _SCENES[name] = load_scene(name)
+    return place_in_volume(_SCENES[name], geometry.volume_min, geometry.volume_max,
+                           fill=fill)
+
+
+def row_patterns(laser_grid, n_measurements):
+    """(K, L) uint8: K groups of spots taken along the rows of the laser grid.
+
+    Spot ``iu * nv + iv`` sits at column iu (along y, horizontal) and row iv (z); the
+    spots are ordered row by row and cut into K consecutive groups, so the spots on
+    together are horizontal neighbours, as in the first paper's multiplexed captures.
+    """
+    import numpy as np
+    nu, nv = laser_grid
+    L, K = nu * nv, int(n_measurements)
+    order = np.array([iu * nv + iv for iv in range(nv) for iu in range(nu)])
+    pat = np.zeros((K, L), np.uint8)
+    pat[np.arange(L) * K // L, order] = 1
+    return pat
+
+
+_WARM = []
+
+
+def warm_up():
+    """Run every reconstruction once on a tiny stack, so that numba's cached kernels are
+    loaded before anything is timed (once per process)."""
+    if _WARM:
+        return
+    import tempfile
+
+    import numpy as np
+    from data_synth import TwoWallSetup, grouped_patterns, synthesize
+    from shadowcarve import read_stack
+    from shadowcarve.backproject import backproject_stack
+    from shadowcarve.carve import carve_stack
+    from shadowcarve.mesh import volume_mesh
+    setup = TwoWallSetup(laser_grid=(4, 3), detector_grid=(8, 6))
+    g = setup.geometry()
+    mesh = scene_mesh("sphere", g, 0.4)
+    with tempfile.TemporaryDirectory() as folder:
+        for K, noiseless in ((12, False), (3, False), (12, True)):
+            path = os.path.join(folder, f"w{K}{noiseless}.npz")
+            synthesize(mesh, g, path, patterns=grouped_patterns(12, K), photons=200.0,
+                       dark=0.01, noiseless=noiseless, progress=False,
+                       dtype=np.float64 if noiseless else None)
+            stack = read_stack(path)
+            for tof in (True, False):
+                _, c, _ = carve_stack(stack, resolution=16, tof=tof)
+                backproject_stack(stack, resolution=16, tof=tof)
+            volume_mesh(c.solid(), c.grid.origin, c.grid.voxel_size)
+            stack.close()
+    _WARM.append(True)
+
+
+def reconstruct(stack, method, tof, resolution, footprint=None):
+    """Reconstruct a stack with ``method`` ('carve' or 'backproject'), time it, mesh it.
+
+    ``footprint`` (carving only): thick rays, see :func:`shadowcarve.carve.carve`.
+
+    Returns
+    -------
+    out : dict
+        ``grid``, ``occupied`` (bool volume), ``mesh`` (trimesh or None when nothing is
+        occupied), ``seconds`` (carve_stack / backproject_stack: gating and carving, or
+        the whole backprojection), ``mesh_s`` (cavity fill and marching cubes).
+    """
+    from shadowcarve.backproject import backproject_stack
+    from shadowcarve.carve import carve_stack
+    from shadowcarve.mesh import EmptyVolumeError, volume_mesh
+    t = time.perf_counter()
+    if method == "carve":
+        rays, res, tm = carve_stack(stack, resolution=resolution, tof=tof,
+                                    footprint=footprint)
+        seconds = time.perf_counter() - t
+        t = time.perf_counter()
+        field, level = res.solid(), 0.5
+        extra = {"unknown_rays": int((rays.state == 0).sum()),
+                 "gating_s": tm["gating"], "carving_s": tm["carving"]}
+    else:
+        res = backproject_stack(stack, resolution=resolution, tof=tof)
+        seconds = time.perf_counter() - t
+        t = time.perf_counter()
+        field, level = res.value, res.threshold
+        extra = {}
+    try:
+        mesh = volume_mesh(field, res.grid.origin, res.grid.voxel_size, level=level)
+    except EmptyVolumeError:
+        mesh = None
+    return dict(extra, grid=res.grid, occupied=res.occupied, mesh=mesh, seconds=seconds,
+                mesh_s=time.perf_counter() - t)
+
+
+def score(rec, truth, hull, gt_mesh, n_samples):
+    """Scores of a :func:`reconstruct` result: Chamfer-L1 (mm), F@10mm, IoU to the truth
+    and to the exact visual hull (see shadowcarve.report for the conventions)."""
+    from shadowcarve.metrics import surface_metrics, volume_metrics
+    out = {"iou": volume_metrics(rec["occupied"], truth)["iou"],
+           "iou_hull": volume_metrics(rec["occupied"], hull)["iou"]}
+    if rec["mesh"] is None or len(rec["mesh"].faces) == 0:
+        out.update(chamfer_mm=float("nan"), fscore_10mm=0.0)
+    else:
+        m = surface_metrics(rec["mesh"], gt_mesh, n_samples=n_samples)
+        out.update(chamfer_mm=1e3 * m["chamfer_l1"], fscore_10mm=m["fscore@10mm"])
+    return out
+
+
+def truth_and_hull(mesh, geometry, visibility, grid, footprint=None):
+    """Ground-truth occupancy of voxel centres and the exact visual hull of the true
+    visibility (exact carving of every segment, with thick rays when ``footprint`` is
+    given, as ``shadowcarve compare`` does) on ``grid``."""
+    from shadowcarve.carve import carve
+    from shadowcarve.gating import ShadowRays
+    from shadowcarve.metrics import grid_occupancy
+    truth = grid_occupancy(mesh, grid)
+    hull = carve(ShadowRays.from_visibility(geometry, visibility), grid,
+                 mode="exact", footprint=footprint).occupied
+    return truth, hull
+
+
+def rounded(row, digits=4):
+    """A copy of a dict with its floats rounded (for tables and JSON)."""
+    return {k: (round(v, digits) if isinstance(v, float) else v) for k, v in row.items()}

@@ -160,6 +160,9 @@ class ShadowOperator:
     t0, bin_width, sigma : float
         Seconds.
     tof : bool
+    outside : (offsets (K, S + 1) int, taus (R', ) float, weights (R',) float), optional
+        The rays of the spots that are on but that miss the grid: they add light to the
+        unoccluded transient (:meth:`unoccluded`) though no voxel can block it.
     """
 
     grid: object
@@ -178,6 +181,7 @@ class ShadowOperator:
     bin_width: float
     sigma: float
     tof: bool = True
+    outside: tuple = None
 
     @property
     def shape(self):
@@ -223,6 +227,27 @@ class ShadowOperator:
                             self.t0, self.bin_width, out)
         else:
             np.add.at(out[:, 0], self.ray_s[sl], amps)
+        return out
+
+    def unoccluded(self, k):
+        """Expected transients of measurement k with nothing in the way, (S, T), per unit
+        alpha: the pulses of every ray on in k, also those that miss the grid."""
+        out = self.pulses(k, np.ones(self._rays_of(k).stop - self._rays_of(k).start))
+        if self.outside is None:
+            return out
+        offsets, taus, weights = self.outside
+        lo, hi = offsets[k, 0], offsets[k, -1]
+        if hi == lo:
+            return out
+        if self.tof:
+            extra = np.zeros_like(out)
+            _pulses_forward(np.ascontiguousarray(offsets[k] - lo),
+                            np.ascontiguousarray(taus[lo:hi]),
+                            np.ascontiguousarray(weights[lo:hi]), self.sigma, self.t0,
+                            self.bin_width, extra)
+            return out + extra
+        np.add.at(out[:, 0], np.repeat(np.arange(self.n_detectors), np.diff(offsets[k])),
+                  weights[lo:hi])
         return out
 
     def matched_filter(self, k, transients):
@@ -339,12 +364,23 @@ def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, t
     starts = geometry.laser_points[ray_l]
     ends = geometry.detector_points[ray_s]
     keep = rays_in_box(starts, ends, grid.origin, grid.upper)   # rays missing the grid
+
+    def offsets_of(ks, ss):
+        counts = np.zeros((K, S), np.int64)
+        np.add.at(counts, (ks, ss), 1)
+        offsets = np.zeros((K, S + 1), np.int64)
+        offsets[:, 1:] = np.cumsum(counts, axis=1)
+        offsets += np.concatenate([[0], np.cumsum(counts.sum(axis=1))[:-1]])[:, None]
+        return offsets
+
+    miss = ~keep
+    outside = None
+    if miss.any():
+        outside = (offsets_of(ray_k[miss], ray_s[miss]),
+                   np.ascontiguousarray(times[ray_l[miss], ray_s[miss]]),
+                   np.ascontiguousarray(weights[ray_l[miss], ray_s[miss]]))
     ray_k, ray_l, ray_s = ray_k[keep], ray_l[keep], ray_s[keep]
-    counts = np.zeros((K, S), np.int64)
-    np.add.at(counts, (ray_k, ray_s), 1)
-    offsets = np.zeros((K, S + 1), np.int64)
-    offsets[:, 1:] = np.cumsum(counts, axis=1)
-    offsets += np.concatenate([[0], np.cumsum(counts.sum(axis=1))[:-1]])[:, None]
+    offsets = offsets_of(ray_k, ray_s)
     return ShadowOperator(
         grid=grid, starts=np.ascontiguousarray(starts[keep]),
         ends=np.ascontiguousarray(ends[keep]), ray_k=ray_k, ray_s=ray_s, ray_l=ray_l,
@@ -352,7 +388,7 @@ def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, t
         weights=np.ascontiguousarray(weights[ray_l, ray_s]), offsets=offsets,
         n_measurements=K, n_detectors=S, n_bins=int(n_bins) if tof else 1,
         t0=float(t0) if tof else 0.0, bin_width=float(bin_width) if tof else 1.0,
-        sigma=irf_sigma(irf_fwhm), tof=bool(tof))
+        sigma=irf_sigma(irf_fwhm), tof=bool(tof), outside=outside)
 
 
 # ---------------------------------------------------------------------------------------
@@ -414,8 +450,7 @@ def _data_terms(op, stack, dark, progress):
         n = sl.stop - sl.start
         if n == 0:
             continue
-        i0 = op.pulses(k, np.ones(n))
-        m0[sl] = op.matched_filter(k, i0)
+        m0[sl] = op.matched_filter(k, op.unoccluded(k))
         counts = stack.measurement(k)
         if op.tof:
             m1[sl] = op.matched_filter(k, counts)
@@ -519,8 +554,7 @@ def solve_bounded(op, stack, dark, alpha, x0=None, method="pgd", iterations=20,
     K = op.n_measurements
 
     def shadow_transient(k):
-        sl = op._rays_of(k)
-        i0 = op.pulses(k, np.ones(sl.stop - sl.start))
+        i0 = op.unoccluded(k)
         counts = stack.measurement(k).astype(np.float64)
         if not op.tof:
             counts = counts.sum(axis=1, keepdims=True)

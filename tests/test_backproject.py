@@ -119,3 +119,24 @@ def test_bounded_solvers_stay_in_bounds_and_lower_the_residual(noiseless_stack_p
     def residual(v):
         return np.linalg.norm(op.forward(v.ravel()) - y)
     assert residual(res.value) < residual(bp.value)
+
+
+def test_unoccluded_transient_includes_rays_that_miss_the_grid(small_geometry):
+    from data_synth import grouped_patterns
+    from shadowcarve.backproject import shadow_operator
+    from shadowcarve.geometry import path_times
+    from shadowcarve.voxels import Grid
+    patterns = grouped_patterns(small_geometry.n_spots, 3)
+    taus = path_times(small_geometry)
+    t0, bw = taus.min() - 1e-9, 16e-12
+    n_bins = int((np.ptp(taus) + 2e-9) / bw)
+    small = Grid(origin=[-0.05, -0.05, -0.05], voxel_size=0.025, shape=(4, 4, 4))
+    huge = Grid(origin=[-5.0, -5.0, -5.0], voxel_size=1.0, shape=(10, 10, 10))
+    for tof in (True, False):
+        a = shadow_operator(small_geometry, patterns, small, n_bins, t0, bw, 128e-12, tof)
+        b = shadow_operator(small_geometry, patterns, huge, n_bins, t0, bw, 128e-12, tof)
+        assert len(b.taus) == small_geometry.n_spots * small_geometry.n_detectors
+        assert len(a.taus) < len(b.taus) and a.outside is not None and b.outside is None
+        for k in range(len(patterns)):
+            np.testing.assert_allclose(a.unoccluded(k), b.unoccluded(k), rtol=1e-12,
+                                       atol=1e-15)

@@ -124,3 +124,50 @@ def test_nearly_coincident_arrivals_are_finite(stack_from_visibility):
     assert np.all(np.isfinite(rays.evidence))
     np.testing.assert_array_equal(rays.state[:, 0], [0, 0])      # one of two: unknown
     np.testing.assert_array_equal(rays.state[:, 1], [-1, -1])
+
+
+def test_rays_along_faces_edges_and_through_corners_in_carving_and_the_operator():
+    """Segments lying in a voxel face, along a voxel edge and through voxel corners reach
+    carving and the shadow operator with the voxels of the half-open rule (brute force),
+    finite, whichever stage traverses them."""
+    from shadowcarve.carve import count_ray_evidence
+    from shadowcarve.voxels import Grid
+    grid = Grid(origin=[0, 0, 0], voxel_size=0.125, shape=(4, 4, 4))   # exact in binary
+    spot = np.array([-0.125, 0.25, 0.25])
+    dets = np.array([[0.625, 0.25, 0.25],        # along the edge y = z = 0.25
+                     [0.625, 0.25, 0.0625],      # in the face y = 0.25
+                     [0.625, 1.0, 1.0],          # through voxel corners (diagonal)
+                     [0.625, 0.25, 0.5]])        # in the face y = 0.25, ending on z = 0.5
+    starts = np.repeat(spot[None], len(dets), axis=0)
+    lo = grid.centers().reshape(-1, 3) - grid.voxel_size / 2
+    want = np.zeros((len(dets), grid.n_voxels), bool)
+    for r, b in enumerate(dets):
+        d = b - spot
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (lo - spot) / d, (lo + grid.voxel_size - spot) / d
+        par = d == 0
+        inside = (spot >= lo) & (spot < lo + grid.voxel_size)
+        enter = np.maximum(np.where(par, np.where(inside, -np.inf, np.inf),
+                                    np.minimum(t1, t2)).max(axis=1), 0)
+        leave = np.minimum(np.where(par, np.where(inside, np.inf, -np.inf),
+                                    np.maximum(t1, t2)).min(axis=1), 1)
+        want[r] = (leave - enter) * np.linalg.norm(d) > 1e-9
+    assert want.sum(axis=1).tolist() == [4, 4, 1, 4]
+    _, shadow = count_ray_evidence(starts, dets, np.zeros(len(dets)), grid)
+    np.testing.assert_array_equal(shadow.ravel(), want.sum(axis=0))
+    # a lit ray with the cube rule (lit_radius >= sqrt(3)/2) carves the same voxels
+    lit, _ = count_ray_evidence(starts, dets, np.ones(len(dets)), grid, lit_radius=0.9)
+    np.testing.assert_array_equal(lit.ravel(), want.sum(axis=0))
+    g = Geometry(laser_origin=[0.3, -1.5, 0], camera_origin=[-0.3, -1.5, 0],
+                 laser_points=spot[None], detector_points=dets)
+    from shadowcarve import path_times
+    taus = path_times(g)
+    op = shadow_operator(g, np.ones((1, 1)), grid, int((np.ptp(taus) + 2e-9) / 10e-12),
+                         taus.min() - 1e-9, 10e-12, 128e-12)
+    sums = op.ray_sums(np.ones(grid.n_voxels))
+    np.testing.assert_array_equal(sums, want.sum(axis=1)[op.ray_s])
+    y = np.random.default_rng(0).random((1, len(dets), op.n_bins))
+    assert np.all(np.isfinite(op.adjoint(y)))
+    # each ray's pulse (mass ~1 inside the window) times the voxels it crosses
+    np.testing.assert_allclose(op.forward(np.ones(grid.n_voxels))[0].sum(axis=1)
+                               / radiance_weights(g)[0], want.sum(axis=1), rtol=1e-6)

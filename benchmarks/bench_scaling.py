@@ -1,0 +1,234 @@
+"""How the cost of each stage grows with the work: voxels, rays, time bins.
+
+  voxels   resolution N = 32 .. 256 at fixed rays (every segment of the paper setup,
+           10 x 6 spots x 80 x 55 detectors, decided from the true visibility of the
+           mannequin). Timed separately: the carving traversal kernel alone (the numba
+           DDA, outputs preallocated), ``count_ray_evidence`` (the kernel plus its
+           per-thread N^3 accumulators and their sum), the whole ``carve`` call (plus the
+           N^3 decisions), meshing (cavity fill + marching cubes, N^3), and the
+           backprojection's R^T (``ShadowOperator.ray_backproject``). Voxel visits = the
+           sum over rays of the voxels each crosses (rays x voxels per ray).
+  rays     detector grid 10 x 7 .. 160 x 110 (60 spots: 4,200 .. 1,056,000 rays) at 128^3:
+           the same kernels, and gating (``gate_stack``) of a per-spot stack up to
+           80 x 55 detectors.
+  bins     bin width 64 .. 4 ps (112 .. 1,792 bins) at a fixed 128 ps IRF: gating and
+           backprojection of per-spot stacks of 40 x 28 detectors.
+
+Times are the best of 3 (5 for the traversal kernel, 2 for stacks), measured serially;
+peak memory is what NumPy and Python allocate in the call (tracemalloc), measured in a
+separate run. Exponents are
+least-squares slopes of log(time) against log(work) (numpy.polyfit).
+
+Usage (or through benchmarks/run.py): python benchmarks/bench_scaling.py [--quick]
+"""
+
+import argparse
+import os
+import sys
+import tempfile
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common as C  # noqa: E402
+
+
+def sizes(quick):
+    if quick:
+        return {"voxels": ((40, 28), (32, 64, 128)), "rays": (64, ((10, 7), (20, 14),
+                                                                    (40, 28))),
+                "bins": ((10, 7), (32.0, 16.0, 8.0)), "gating_max_detectors": 300,
+                "repeats": 2}
+    return {"voxels": ((80, 55), (32, 48, 64, 96, 128, 192, 256)),
+            "rays": (128, ((10, 7), (20, 14), (40, 28), (80, 55), (160, 110))),
+            "bins": ((80, 55), (64.0, 32.0, 16.0, 8.0, 4.0)), "gating_max_detectors": 4400,
+            "repeats": 3}
+
+
+def _geometry(detector_grid, scene):
+    from data_synth import TwoWallSetup, segment_visibility
+    g = TwoWallSetup(laser_grid=(10, 6), detector_grid=tuple(detector_grid)).geometry()
+    mesh = C.scene_mesh(scene, g)
+    return g, mesh, segment_visibility(mesh, g.laser_points, g.detector_points)
+
+
+def _visits(starts, ends, grid):
+    """Total number of voxels crossed by the segments (count-only DDA pass)."""
+    from shadowcarve.voxels import _lists_kernel
+    nx, ny, nz = grid.shape
+    counts = np.zeros(len(starts) + 1, np.int64)
+    e_i, e_f = np.empty(0, np.int64), np.empty(0)
+    _lists_kernel(np.ascontiguousarray(starts), np.ascontiguousarray(ends),
+                  np.asarray(grid.origin, float), grid.voxel_size, nx, ny, nz, True, counts,
+                  e_i, e_f, e_f)
+    return int(counts.sum())
+
+
+def _carving_costs(geometry, visibility, grid, repeats=3):
+    """Times (s) and peaks (MiB) of the carving and R^T stages for one grid."""
+    import numba
+
+    from shadowcarve.backproject import shadow_operator
+    from shadowcarve.carve import _count_kernel, carve, count_ray_evidence, rays_in_box
+    from shadowcarve.gating import ShadowRays
+    from shadowcarve.mesh import volume_mesh
+    rays = ShadowRays.from_visibility(geometry, visibility)
+    ll, ss = np.nonzero(rays.state != 0)
+    a, b = rays.laser_points[ll], rays.detector_points[ss]
+    ins = rays_in_box(a, b, grid.origin, grid.upper)
+    a, b = np.ascontiguousarray(a[ins]), np.ascontiguousarray(b[ins])
+    lit = (rays.state[ll, ss][ins] > 0).astype(np.float32)
+    nx, ny, nz = grid.shape
+    chunks = max(1, min(numba.get_num_threads(), len(a) // 1024 + 1))
+    lit_out = np.zeros((chunks, grid.n_voxels), np.float32)
+    shadow_out = np.zeros((chunks, grid.n_voxels), np.uint32)
+    origin = np.asarray(grid.origin, float)
+
+    def traverse():
+        _count_kernel(a, b, lit, origin, grid.voxel_size, nx, ny, nz, 0.5 * grid.voxel_size,
+                      lit_out, shadow_out)
+    t_trav = np.inf
+    for _ in range(repeats + 2):         # cheap, and the quantity the exponent is about
+        lit_out[:] = 0
+        shadow_out[:] = 0
+        t_trav = min(t_trav, C.best_time(traverse, 1)[0])
+    del lit_out, shadow_out
+    t_count, _ = C.best_time(lambda: count_ray_evidence(a, b, lit, grid), repeats)
+    t_carve, carving = C.best_time(lambda: carve(rays, grid, mode="exact"), repeats)
+    t_mesh, _ = C.best_time(lambda: volume_mesh(carving.solid(), grid.origin,
+                                                grid.voxel_size), max(repeats - 1, 1))
+    op = shadow_operator(geometry, np.eye(geometry.n_spots), grid, 1, 0.0, 1.0, 1.0,
+                         tof=False)
+    values = np.ones(len(op.taus))
+    t_rt, _ = C.best_time(lambda: op.ray_backproject(values), repeats)
+    return {"rays": int(len(a)), "visits": _visits(a, b, grid),
+            "traverse_s": t_trav, "count_s": t_count, "carve_s": t_carve, "mesh_s": t_mesh,
+            "bp_RT_s": t_rt,
+            "carve_peak_mib": C.peak_traced(lambda: carve(rays, grid, mode="exact")),
+            "bp_RT_peak_mib": C.peak_traced(lambda: op.ray_backproject(values))}
+
+
+def _stack_costs(geometry, mesh, folder, bin_ps, seed, bp_resolution=64, repeats=2):
+    """Gating and backprojection times of a synthesised per-spot stack."""
+    from data_synth import synthesize
+    from shadowcarve import read_stack
+    from shadowcarve.backproject import backproject_stack
+    from shadowcarve.gating import gate_stack
+    path = os.path.join(folder, "s.npz")
+    synthesize(mesh, geometry, path, photons=1000.0, dark=0.002, seed=seed % 2**32,
+               bin_width=bin_ps * 1e-12, irf_fwhm=128e-12, progress=False)
+    stack = read_stack(path)
+    t_gate, _ = C.best_time(lambda: gate_stack(stack), repeats)
+    t_bp, _ = C.best_time(lambda: backproject_stack(stack, resolution=bp_resolution),
+                          repeats)
+    out = {"n_bins": stack.n_bins, "gate_s": t_gate, "bp_s": t_bp,
+           "gate_peak_mib": C.peak_traced(lambda: gate_stack(stack)),
+           "stack_mib": os.path.getsize(path) / 2**20}
+    stack.close()
+    os.remove(path)
+    return out
+
+
+def scaling_task(kind, value, detector_grid, resolution, scene, gating, repeats, seed):
+    """One point of a scaling curve (see the module docstring). Returns a dict."""
+    from shadowcarve.voxels import grid_for_volume
+    C.warm_up()
+    geometry, mesh, visibility = _geometry(detector_grid, scene)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, resolution)
+    row = {"kind": kind, "value": value, "resolution": resolution,
+           "detectors": f"{detector_grid[0]}x{detector_grid[1]}",
+           "segments": int(visibility.size)}
+    with tempfile.TemporaryDirectory() as folder:
+        if kind in ("voxels", "rays"):
+            row.update(_carving_costs(geometry, visibility, grid, repeats))
+            row["ns_per_visit"] = 1e9 * row["traverse_s"] / max(row["visits"], 1)
+            row["voxels_per_ray"] = row["visits"] / max(row["rays"], 1)
+        if kind == "rays" and gating:
+            row.update(_stack_costs(geometry, mesh, folder, 8.0, seed,
+                                    repeats=min(repeats, 2)))
+        if kind == "bins":
+            row.update(_stack_costs(geometry, mesh, folder, float(value), seed,
+                                    repeats=min(repeats, 2)))
+    return C.rounded(row, 5)
+
+
+def _fits(rows, x, ys):
+    return {y: round(C.fit_exponent([r[x] for r in rows if y in r],
+                                    [r[y] for r in rows if y in r]), 3) for y in ys}
+
+
+def run(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin", progress=False):
+    sz = sizes(quick)
+    vgrid, resolutions = sz["voxels"]
+    rres, dgrids = sz["rays"]
+    bgrid, widths = sz["bins"]
+    rep = sz["repeats"]
+    tasks = ([dict(kind="voxels", value=n, detector_grid=vgrid, resolution=n, scene=scene,
+                   gating=False, repeats=rep) for n in resolutions]
+             + [dict(kind="rays", value=f"{d[0]}x{d[1]}", detector_grid=d, resolution=rres,
+                     scene=scene, gating=d[0] * d[1] <= sz["gating_max_detectors"],
+                     repeats=rep) for d in dgrids]
+             + [dict(kind="bins", value=w, detector_grid=bgrid, resolution=64, scene=scene,
+                     gating=True, repeats=rep) for w in widths])
+    rows = C.sweep(scaling_task, tasks, scheduler=scheduler, progress=progress)
+    vox = [r for r in rows if r["kind"] == "voxels"]
+    ray = [r for r in rows if r["kind"] == "rays"]
+    bins = [r for r in rows if r["kind"] == "bins"]
+    stages = ["traverse_s", "count_s", "carve_s", "mesh_s", "bp_RT_s"]
+    print(f"\n-- against voxels: resolution N at fixed rays ({vgrid[0]}x{vgrid[1]} "
+          f"detectors, 60 spots) --")
+    C.table(vox, ["resolution", "rays", "visits", "voxels_per_ray", "traverse_s",
+                  "ns_per_visit", "count_s", "carve_s", "mesh_s", "bp_RT_s",
+                  "carve_peak_mib", "bp_RT_peak_mib"])
+    fits = {"voxels_vs_N": _fits(vox, "resolution", ["visits"] + stages
+                                 + ["carve_peak_mib", "bp_RT_peak_mib"]),
+            "voxels_vs_visits": _fits(vox, "visits", ["traverse_s", "count_s", "carve_s",
+                                                      "bp_RT_s"])}
+    print(f"\n-- against rays: detector grid at fixed {rres}^3 --")
+    C.table(ray, ["detectors", "rays", "visits", "voxels_per_ray", "traverse_s",
+                  "ns_per_visit", "count_s", "carve_s", "bp_RT_s", "carve_peak_mib",
+                  "gate_s", "gate_peak_mib", "stack_mib"])
+    fits["rays_vs_rays"] = _fits(ray, "rays", ["visits", "traverse_s", "count_s", "carve_s",
+                                               "bp_RT_s", "carve_peak_mib", "gate_s",
+                                               "bp_s"])
+    print(f"\n-- against time bins: bin width at a fixed 128 ps IRF ({bgrid[0]}x{bgrid[1]} "
+          f"detectors, per-spot stacks; backprojection at 64^3) --")
+    C.table(bins, ["value", "n_bins", "gate_s", "bp_s", "gate_peak_mib", "stack_mib"])
+    fits["bins_vs_bins"] = _fits(bins, "n_bins", ["gate_s", "bp_s", "gate_peak_mib"])
+    print("\n-- fitted exponents: time ~ work^p (log-log least squares) --")
+    frows = [{"against": k, "quantity": q, "exponent": v} for k, d in fits.items()
+             for q, v in d.items()]
+    C.table(frows, ["against", "quantity", "exponent"])
+    print("\nCarving cost per ray grows with the voxels it crosses (traverse_s against N "
+          "~ N^1, as the visits), not with all voxels (N^3); the N^3 parts are the "
+          "accumulators and decisions in count_s/carve_s and marching cubes in mesh_s.")
+    return {"rows": rows, "exponents": fits,
+            "columns": {"traverse_s": "numba DDA carving kernel alone, outputs "
+                                      "preallocated",
+                        "count_s": "count_ray_evidence: kernel + per-thread N^3 "
+                                   "accumulators and their sum",
+                        "carve_s": "carve(): rays_in_box + count_ray_evidence + N^3 "
+                                   "decisions", "mesh_s": "solid() + marching cubes",
+                        "bp_RT_s": "backprojection R^T (ray_backproject) of one value "
+                                   "per ray", "visits": "sum over rays of voxels crossed",
+                        "gate_s": "gate_stack of a per-spot Poisson stack",
+                        "bp_s": "backproject_stack at 64^3",
+                        "*_peak_mib": "tracemalloc peak of the call"}}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--scheduler", default="sync")
+    ap.add_argument("--scene", default="mannequin")
+    ap.add_argument("--out", default=C.RESULTS)
+    args = ap.parse_args()
+    payload = run(args.quick, args.scheduler, args.out, args.scene)
+    print("wrote", C.write_json("scaling_quick" if args.quick else "scaling", payload,
+                                args.out))
+
+
+if __name__ == "__main__":
+    import warnings
+    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
+    main()

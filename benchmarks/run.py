@@ -1,0 +1,130 @@
+"""shadowcarve benchmarks: one entry point for what each method costs and what it gets.
+
+Sections (default: pareto scaling skips tradeoff):
+  pareto       run time against error (Chamfer-L1, F-score, IoU to the ground truth and
+               to the exact visual hull) of carving (thin and thick rays) and
+               backprojection, ToF and intensity only, over resolution, number of
+               measurements, temporal resolution (bins, IRF) and photon budget; the
+               Pareto front as a plot (bench_pareto.py).
+  scaling      time and peak memory against voxels, rays and time bins, with fitted
+               exponents; carving separated from gating and meshing (bench_scaling.py).
+  skips        each "skip what the scene does not need" measure on and off: time and
+               whether the result is the same (bench_skips.py).
+  tradeoff     the first paper's supplement Figs. 2 (measurements against temporal
+               resolution, 128^3) and 3 (spatial against temporal resolution, 8
+               measurements) for a box scene, as panel figures and metric heat maps
+               (bench_tradeoff.py).
+  carve, backproject, synth
+               the older per-stage scripts (bench_carve.py, bench_backproject.py,
+               bench_synth.py), run as they are in a child process with --quick passed
+               on; they write their own JSON.
+
+Each section prints its tables and writes OUT/NAME.json and OUT/NAME.txt (NAME with a
+_quick suffix in quick mode), plus its PNG figures. The JSON holds the machine, the load
+average before and after (os.getloadavg) and the scheduler.
+
+Timing: the parameter sweeps go through shadowcarve.sweep.run_sweep. The default
+scheduler is "sync": tasks run one after another in this process, so each timing has the
+machine to itself (as far as other users allow: see the load). Parallel schedulers
+("threads", "processes", "local", a scheduler address) finish sooner but tasks timed side
+by side on the same cores slow each other down, so their timings are not comparable.
+
+Usage:
+  python benchmarks/run.py --quick                 # ~30 s on 2 cores (load ~1.5)
+  python benchmarks/run.py                         # the full run, ~15 minutes
+  python benchmarks/run.py --only scaling skips --out /tmp/bench
+"""
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common as C  # noqa: E402
+
+NEW = ("pareto", "scaling", "skips", "tradeoff")
+OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
+       "synth": "bench_synth.py"}
+
+TIMING_NOTE = ("Times are wall-clock seconds measured serially (scheduler 'sync') unless "
+               "the scheduler says otherwise; the machine may have been shared with other "
+               "work while they were taken: see load_before / load_after (1, 5, 15-minute "
+               "load averages; a load above the number of cores means the timings are "
+               "inflated and noisy, parallel numba kernels most).")
+
+
+def _module(name):
+    import importlib
+    return importlib.import_module({"pareto": "bench_pareto", "scaling": "bench_scaling",
+                                    "skips": "bench_skips",
+                                    "tradeoff": "bench_tradeoff"}[name])
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(
+        description=__doc__.splitlines()[0],
+        epilog=__doc__.split("\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true",
+                    help="small configurations: about a minute in all")
+    ap.add_argument("--only", nargs="+", choices=list(NEW) + list(OLD), default=list(NEW),
+                    metavar="SECTION", help=f"sections to run: {' '.join(NEW)} (default) "
+                                            f"and {' '.join(OLD)}")
+    ap.add_argument("--scheduler", default="sync",
+                    help="run_sweep scheduler: sync (default: honest timings), threads, "
+                         "processes, local, or a Dask scheduler address")
+    ap.add_argument("--scene", default="mannequin",
+                    help="scene of pareto/scaling/skips: box, sphere, torus, mannequin or "
+                         "a mesh file (tradeoff always uses the box)")
+    ap.add_argument("--out", default=C.RESULTS, help="folder of the results "
+                                                     "(default benchmarks/results)")
+    ap.add_argument("--quiet", action="store_true",
+                    help="no progress bars (they go to stderr, not into the .txt tables)")
+    args = ap.parse_args(argv)
+    import warnings
+    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
+    os.makedirs(args.out, exist_ok=True)
+    suffix = "_quick" if args.quick else ""
+    command = " ".join(["python", "benchmarks/run.py"] + (argv if argv is not None
+                                                          else sys.argv[1:]))
+    m = C.machine()
+    print(f"shadowcarve benchmarks ({'quick' if args.quick else 'full'}), scheduler "
+          f"{args.scheduler!r}; machine: {m['cpu']}, {m['cores']} cores; load average "
+          f"{C.load_average()}")
+    start = time.perf_counter()
+    for name in args.only:
+        t = time.perf_counter()
+        load_before = C.load_average()
+        if name in OLD:
+            script = os.path.join(os.path.dirname(os.path.abspath(__file__)), OLD[name])
+            print(f"\n== {name} ({OLD[name]}, its own JSON) ==", flush=True)
+            subprocess.run([sys.executable, script] + (["--quick"] if args.quick else []),
+                           check=True)
+            continue
+        with C.Tee(os.path.join(args.out, name + suffix + ".txt")):
+            print(f"== {name}{' (quick)' if args.quick else ''}: {command}")
+            print(f"machine: {C.machine()}")
+            print(f"scheduler {args.scheduler!r}; load average before {load_before}")
+            if args.scheduler != "sync":
+                print("note: tasks ran in parallel, so their timings interfere")
+            C.warm_up()
+            payload = _module(name).run(quick=args.quick, scheduler=args.scheduler,
+                                        out=args.out, scene=args.scene,
+                                        progress=not args.quiet)
+            seconds = time.perf_counter() - t
+            load_after = C.load_average()
+            print(f"\nsection time {seconds:.1f} s; load average after {load_after}")
+            print(TIMING_NOTE)
+        payload = dict(payload, section=name, quick=args.quick, scheduler=args.scheduler,
+                       command=command, section_seconds=round(seconds, 1),
+                       load_before=load_before, load_after=load_after,
+                       timing_note=TIMING_NOTE)
+        print("wrote", C.write_json(name + suffix, payload, args.out), flush=True)
+    print(f"\nall sections: {time.perf_counter() - start:.1f} s; load average "
+          f"{C.load_average()}")
+
+
+if __name__ == "__main__":
+    main()
