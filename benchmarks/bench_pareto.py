@@ -26,7 +26,6 @@ Usage (or through benchmarks/run.py):
   python benchmarks/bench_pareto.py [--quick] [--scheduler sync] [--scene mannequin]
 """
 
-import argparse
 import os
 import sys
 import tempfile
@@ -103,6 +102,11 @@ def pareto_task(scene, laser_grid, detector_grid, K, bin_ps, irf_ps, photons, da
     return rows
 
 
+def _miss(row):
+    """1 - IoU, or NaN (off every front) for a run that gave no mesh."""
+    return 1 - row["iou"] if np.isfinite(row["chamfer_mm"]) else np.nan
+
+
 def pareto_front(points):
     """Indices of the non-dominated points of (cost, error) pairs (both minimised)."""
     pts = np.asarray(points, float)
@@ -133,7 +137,7 @@ def plot(rows, path, title):
     fig, axes_ = plt.subplots(1, 2, figsize=(11, 4.4))
     for ax, key, ylabel in ((axes_[0], "chamfer_mm", "Chamfer-L1 to ground truth (mm)"),
                             (axes_[1], "one_minus_iou", "1 - IoU to ground truth")):
-        vals = [(r["total_s"], r["chamfer_mm"] if key == "chamfer_mm" else 1 - r["iou"])
+        vals = [(r["total_s"], r["chamfer_mm"] if key == "chamfer_mm" else _miss(r))
                 for r in rows]
         for name, (color, marker, filled) in style.items():
             sel = [v for v, r in zip(vals, rows) if r["method"] == name]
@@ -197,7 +201,7 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin", progres
             distinct.append(r)
     front = [distinct[i] for i in pareto_front([(r["total_s"], r["chamfer_mm"])
                                                 for r in distinct])]
-    front_iou = [distinct[i] for i in pareto_front([(r["total_s"], 1 - r["iou"])
+    front_iou = [distinct[i] for i in pareto_front([(r["total_s"], _miss(r))
                                                     for r in distinct])]
     print("\n-- Pareto front, time (reconstruction + mesh) against Chamfer-L1 --")
     C.table(front, ["method", "axis", "resolution", "K", "bin_ps", "irf_ps", "photons",
@@ -225,18 +229,10 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin", progres
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--scheduler", default="sync")
-    ap.add_argument("--scene", default="mannequin")
-    ap.add_argument("--out", default=C.RESULTS)
-    args = ap.parse_args()
-    payload = run(args.quick, args.scheduler, args.out, args.scene)
-    print("wrote", C.write_json("pareto_quick" if args.quick else "pareto", payload,
-                                args.out))
+    """Run this section alone, through the one entry point (same options)."""
+    import run as entry
+    entry.main(["--only", "pareto", *sys.argv[1:]])
 
 
 if __name__ == "__main__":
-    import warnings
-    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
     main()

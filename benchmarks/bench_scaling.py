@@ -22,7 +22,6 @@ least-squares slopes of log(time) against log(work) (numpy.polyfit).
 Usage (or through benchmarks/run.py): python benchmarks/bench_scaling.py [--quick]
 """
 
-import argparse
 import os
 import sys
 import tempfile
@@ -217,18 +216,10 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin", progres
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--scheduler", default="sync")
-    ap.add_argument("--scene", default="mannequin")
-    ap.add_argument("--out", default=C.RESULTS)
-    args = ap.parse_args()
-    payload = run(args.quick, args.scheduler, args.out, args.scene)
-    print("wrote", C.write_json("scaling_quick" if args.quick else "scaling", payload,
-                                args.out))
+    """Run this section alone, through the one entry point (same options)."""
+    import run as entry
+    entry.main(["--only", "scaling", *sys.argv[1:]])
 
 
 if __name__ == "__main__":
-    import warnings
-    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
     main()

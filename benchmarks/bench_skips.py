@@ -7,6 +7,8 @@ results are compared:
 
   rays missing the volume     on: rays_in_box rejects them before the DDA; off: every
                               ray goes to the kernel (whose own slab test rejects it).
+                              In backprojection: the operator drops them, so their
+                              matched filters are never computed; off: it holds them.
   traversal clipped to volume on: rays are traversed only inside the reconstruction box;
                               off: the whole space between the walls is carved at the
                               same voxel size and cropped to the box.
@@ -31,7 +33,6 @@ results are compared:
 Usage (or through benchmarks/run.py): python benchmarks/bench_skips.py [--quick]
 """
 
-import argparse
 import dataclasses
 import json
 import os
@@ -219,6 +220,37 @@ def skip_bins(folder, per_spot, repeats, seed):
     return rows
 
 
+def skip_missing_operator(folder, multiplexed, resolution, repeats, seed):
+    """Rays missing the volume in backprojection: the operator drops them (on) or holds
+    them all (off: rays_in_box patched to keep every ray), A^T y on a tight box."""
+    from unittest import mock
+
+    from shadowcarve import read_stack
+    from shadowcarve.backproject import shadow_operator
+    from shadowcarve.voxels import grid_for_volume
+    stack = read_stack(multiplexed)
+    g = stack.geometry
+    grid = grid_for_volume([-0.2, -0.1, -0.35], [0.2, 0.1, 0.35], resolution)
+    args = (g, stack.patterns, grid, stack.n_bins, stack.t0, stack.bin_width,
+            stack.irf_fwhm)
+    op_on = shadow_operator(*args)
+    with mock.patch("shadowcarve.carve.rays_in_box",
+                    lambda starts, ends, lo, hi: np.ones(len(starts), bool)):
+        op_off = shadow_operator(*args)
+    y = np.stack([stack.measurement(k).astype(np.float64)
+                  for k in range(stack.n_measurements)])
+    t_on, r_on = C.best_time(lambda: op_on.adjoint(y), repeats)
+    t_off, r_off = C.best_time(lambda: op_off.adjoint(y), repeats)
+    err = float(np.max(np.abs(r_on - r_off)) / max(np.max(np.abs(r_on)), 1e-300))
+    stack.close()
+    return [{"measure": "rays missing the volume, A^T y (a tight box)",
+             "stage": "backprojection", "on_s": t_on, "off_s": t_off,
+             "work_on": f"{len(op_on.taus)} rays", "work_off": f"{len(op_off.taus)} rays",
+             "same_result": err < 1e-12,
+             "note": f"K = {stack.n_measurements}; the matched filters of missing rays are "
+                     f"not computed; max relative difference {err:.1e}"}]
+
+
 def skip_spots(folder, multiplexed, resolution, repeats, seed):
     from shadowcarve import read_stack
     from shadowcarve.backproject import shadow_operator
@@ -364,6 +396,9 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin", progres
                  dict(measure="skip_clipping", kwargs=dict(common, resolution=res)),
                  dict(measure="skip_bins", kwargs=dict(folder=folder, per_spot=per_spot,
                                                        repeats=rep)),
+                 dict(measure="skip_missing_operator",
+                      kwargs=dict(folder=folder, multiplexed=multiplexed, resolution=res,
+                                  repeats=rep)),
                  dict(measure="skip_spots", kwargs=dict(folder=folder,
                                                         multiplexed=multiplexed,
                                                         resolution=res, repeats=rep)),
@@ -387,18 +422,10 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin", progres
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--scheduler", default="sync")
-    ap.add_argument("--scene", default="mannequin")
-    ap.add_argument("--out", default=C.RESULTS)
-    args = ap.parse_args()
-    payload = run(args.quick, args.scheduler, args.out, args.scene)
-    print("wrote", C.write_json("skips_quick" if args.quick else "skips", payload,
-                                args.out))
+    """Run this section alone, through the one entry point (same options)."""
+    import run as entry
+    entry.main(["--only", "skips", *sys.argv[1:]])
 
 
 if __name__ == "__main__":
-    import warnings
-    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
     main()

@@ -21,7 +21,6 @@ Writes tradeoff[_quick].json and tradeoff_{fig2,fig3}_{carve,backproject,metrics
   python benchmarks/bench_tradeoff.py [--quick] [--only fig2 fig3]
 """
 
-import argparse
 import os
 import sys
 import tempfile
@@ -283,18 +282,10 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, only=("fig2", "fig3"),
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--scheduler", default="sync")
-    ap.add_argument("--only", nargs="+", choices=("fig2", "fig3"), default=("fig2", "fig3"))
-    ap.add_argument("--out", default=C.RESULTS)
-    args = ap.parse_args()
-    payload = run(args.quick, args.scheduler, args.out, args.only)
-    print("wrote", C.write_json("tradeoff_quick" if args.quick else "tradeoff", payload,
-                                args.out))
+    """Run this section alone, through the one entry point (same options)."""
+    import run as entry
+    entry.main(["--only", "tradeoff", *sys.argv[1:]])
 
 
 if __name__ == "__main__":
-    import warnings
-    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
     main()

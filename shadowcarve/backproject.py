@@ -294,7 +294,7 @@ class ShadowOperator:
         from .voxels import segment_voxel_lists
         offsets, index, _, _ = segment_voxel_lists(self.starts, self.ends, self.grid)
         per_ray = np.diff(offsets)
-        K, S, T = self.n_measurements, self.n_detectors, self.n_bins
+        S, T = self.n_detectors, self.n_bins
         rows, cols, vals = [], [], []
         total = 0
         for r in range(len(self.taus)):

@@ -5,7 +5,7 @@ from data_synth import TwoWallSetup, mannequin, place_in_volume, synthesize
 from shadowcarve import read_stack
 from shadowcarve.carve import (carve, carve_stack, count_ray_evidence, to_open3d,
                                write_evidence, write_voxel_grid)
-from shadowcarve.gating import ShadowRays, gate_stack
+from shadowcarve.gating import ShadowRays
 from shadowcarve.metrics import grid_occupancy, inside_voxels
 from shadowcarve.voxels import grid_for_volume
 

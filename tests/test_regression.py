@@ -211,7 +211,7 @@ def _dense_backprojection(g, stack, grid, dark, tof):
     ks, ls, ss = ks[keep], ls[keep], ss[keep]
     lp, dp = g.laser_points[ls], g.detector_points[ss]
     M = crossing_matrix(lp, dp, grid).astype(float)
-    w, tau = w_all[keep], tau_all[keep]
+    w = w_all[keep]
     T = stack.n_bins
     data = np.asarray(stack.transients, float)
     if tof:

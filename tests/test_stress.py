@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import trimesh
 
-from data_synth import TwoWallSetup
 from shadowcarve import Geometry, InputError, radiance_weights
 from shadowcarve.backproject import shadow_operator
 from shadowcarve.carve import carve
