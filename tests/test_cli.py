@@ -148,3 +148,17 @@ def test_compare_writes_report_and_figures(tmp_path, small_stack, capsys):
     (tmp_path / "bad.ply").write_text("not a mesh")
     assert main(["compare", str(small_stack), "--gt", str(tmp_path / "bad.ply"), "--report",
                  str(rep), "--quiet"]) == 2
+
+
+def test_reconstruction_commands_read_tal_directly(tmp_path, noiseless_stack_path):
+    tal_path = tmp_path / "capture.hdf5"
+    assert main(["convert", str(noiseless_stack_path), str(tal_path), "--to", "tal",
+                 "--quiet"]) == 0
+    for name, src in (("stack", noiseless_stack_path), ("tal", tal_path)):
+        assert main(["carve", str(src), "--out", str(tmp_path / f"{name}.ply"),
+                     "--evidence", str(tmp_path / f"{name}.npz"), "--resolution", "24",
+                     "--quiet"]) == 0
+    a, b = np.load(tmp_path / "stack.npz"), np.load(tmp_path / "tal.npz")
+    assert set(a.files) == set(b.files)
+    for key in a.files:
+        np.testing.assert_array_equal(a[key], b[key])

@@ -610,16 +610,3 @@ def test_cli_errors_are_one_line(tmp_path, capsys, small_setup):
         "empty.h5", "junk.h5", "junk.mat", "notes.txt", "s.npz", "znlos.hdf5"]
 
 
-
-def test_reconstruction_commands_read_tal_directly(tmp_path, noiseless_stack_path):
-    tal_path = tmp_path / "capture.hdf5"
-    assert main(["convert", str(noiseless_stack_path), str(tal_path), "--to", "tal",
-                 "--quiet"]) == 0
-    for name, src in (("stack", noiseless_stack_path), ("tal", tal_path)):
-        assert main(["carve", str(src), "--out", str(tmp_path / f"{name}.ply"),
-                     "--evidence", str(tmp_path / f"{name}.npz"), "--resolution", "24",
-                     "--quiet"]) == 0
-    a, b = np.load(tmp_path / "stack.npz"), np.load(tmp_path / "tal.npz")
-    assert set(a.files) == set(b.files)
-    for key in a.files:
-        np.testing.assert_array_equal(a[key], b[key])
