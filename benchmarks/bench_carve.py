@@ -1,4 +1,4 @@
-"""Carving benchmarks: speed and memory at paper scale, multiplexing, photon noise, skips.
+"""Carving benchmarks: speed and memory at paper scale, multiplexing, photon noise.
 
 Sections (all by default; pick with --only):
   speed      gating + carving + marching cubes of a paper-scale per-spot stack
@@ -8,10 +8,9 @@ Sections (all by default; pick with --only):
              time of flight against intensity only.
   noise      robust carving under Poisson noise: recall of the voxels inside the object
              (no holes drilled) and IoU to the noiseless carving, per photon budget.
-  skips      what each "skip what the scene does not need" measure saves.
 
 Writes benchmarks/results/carve.json. Usage:
-  python benchmarks/bench_carve.py [--quick] [--only speed multiplex noise skips]
+  python benchmarks/bench_carve.py [--quick] [--only speed multiplex noise]
 """
 
 import argparse
@@ -155,62 +154,7 @@ def noise(folder, quick):
     return rows
 
 
-def skips(folder, quick):
-    from shadowcarve import read_stack
-    from shadowcarve.carve import count_ray_evidence, default_volume, rays_in_box
-    from shadowcarve.gating import _read_range, gate_stack, irf_sigma
-    from shadowcarve.geometry import path_times
-    from shadowcarve.voxels import grid_for_volume
-    geometry, mesh = _scene()
-    path, _ = _synth(folder, "skips", geometry, mesh, photons=1000.0, dark=0.002)
-    stack = read_stack(path)
-    rays = gate_stack(stack)
-    rows = []
-    # 1. rays that miss the volume are rejected by a slab test, never traversed
-    grid = grid_for_volume(*default_volume(stack.geometry), 128)
-    ll, ss = np.nonzero(rays.state != 0)
-    a, b = rays.laser_points[ll], rays.detector_points[ss]
-    lit = (rays.state[ll, ss] > 0).astype(np.float32)
-    tight = grid_for_volume(np.array([-0.2, -0.1, -0.35]), np.array([0.2, 0.1, 0.35]), 128)
-    for label, g in (("volume 0.8 m box", grid), ("tight box around object", tight)):
-        ins = rays_in_box(a, b, g.origin, g.upper)
-        count_ray_evidence(a[ins], b[ins], lit[ins], g)           # warm
-        t = time.perf_counter()
-        ins = rays_in_box(a, b, g.origin, g.upper)
-        count_ray_evidence(a[ins], b[ins], lit[ins], g)
-        t_on = time.perf_counter() - t
-        t = time.perf_counter()
-        count_ray_evidence(a, b, lit, g)                          # every ray to the kernel
-        t_off = time.perf_counter() - t
-        rows.append({"measure": f"rays missing the volume ({label})",
-                     "effect": f"{np.count_nonzero(~ins)} of {len(ins)} rays skipped",
-                     "on_s": round(t_on, 3), "off_s": round(t_off, 3)})
-    # 2. bins outside every gate are never read
-    times = path_times(stack.geometry)
-    sigma = irf_sigma(stack.irf_fwhm)
-    read = sum(np.subtract(*_read_range(times[stack.spots_on(k)], sigma, 3.0, stack.t0,
-                                        stack.bin_width, stack.n_bins)[::-1])
-               for k in range(stack.n_measurements))
-    total = stack.n_measurements * stack.n_bins
-    rows.append({"measure": "bins outside every gate of a measurement not read",
-                 "effect": f"{100 * read / total:.1f}% of bins read",
-                 "on_s": "", "off_s": ""})
-    # 3. unknown rays and rays of spots that are off are never traversed
-    rows.append({"measure": "unknown rays / spots off in a measurement",
-                 "effect": f"{int(np.count_nonzero(rays.state == 0))} unknown rays skipped; "
-                           f"only spots on in measurement k are gated for it",
-                 "on_s": "", "off_s": ""})
-    # 4. one measurement at a time: peak memory of the carve command vs stack size
-    wall, peak, _ = run_cli_measured(["carve", path, "--out",
-                                      os.path.join(folder, "skip.ply"), "--quiet"])
-    rows.append({"measure": "stack memory-mapped, read one measurement at a time",
-                 "effect": f"peak RSS {peak:.0f} MiB for a {os.path.getsize(path) / 2**20:.0f}"
-                           f" MiB stack", "on_s": round(wall, 2), "off_s": ""})
-    table(rows, ["measure", "effect", "on_s", "off_s"])
-    return rows
-
-
-SECTIONS = {"speed": speed, "multiplex": multiplex, "noise": noise, "skips": skips}
+SECTIONS = {"speed": speed, "multiplex": multiplex, "noise": noise}
 
 
 def main():

@@ -68,3 +68,27 @@ def sphere_visibility(small_geometry, sphere_mesh):
     from data_synth import segment_visibility
     return segment_visibility(sphere_mesh, small_geometry.laser_points,
                               small_geometry.detector_points)
+
+
+def assert_same_stack(a, b, ignore=()):
+    """Two stacks hold the same geometry, patterns, timing, counts (values and dtype)
+    and extra fields (those named in ``ignore`` aside), bit for bit."""
+    ga, gb = a.geometry, b.geometry
+    for name in ("laser_origin", "camera_origin", "laser_points", "detector_points",
+                 "volume_min", "volume_max", "laser_normals", "detector_normals"):
+        va, vb = getattr(ga, name), getattr(gb, name)
+        assert (va is None) == (vb is None), name
+        if va is not None:
+            np.testing.assert_array_equal(va, vb, err_msg=name)
+    assert ga.detector_grid == gb.detector_grid
+    assert ga.radiance_model == gb.radiance_model
+    np.testing.assert_array_equal(a.patterns, b.patterns)
+    assert (a.bin_width, a.t0, a.irf_fwhm) == (b.bin_width, b.t0, b.irf_fwhm)
+    assert a.transients.dtype == b.transients.dtype
+    np.testing.assert_array_equal(np.asarray(a.transients), np.asarray(b.transients))
+    ka = {k for k in a.extra if k not in ignore}
+    assert ka == {k for k in b.extra if k not in ignore}
+    for key in ka:
+        va, vb = np.asarray(a.extra[key]), np.asarray(b.extra[key])
+        assert va.dtype == vb.dtype, key
+        np.testing.assert_array_equal(va, vb, err_msg=key)

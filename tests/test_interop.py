@@ -17,6 +17,7 @@ import yaml
 
 from shadowcarve import SPEED_OF_LIGHT, InputError, TransientStack, path_times, write_stack
 from shadowcarve.cli import main
+from conftest import assert_same_stack
 from shadowcarve.interop import (GRID_FORMATS, H_FORMATS, detect_format, read_any, read_mat,
                                  read_tal, write_tal)
 
@@ -40,26 +41,7 @@ def _stack(geometry, K="eye", T=40, dtype=np.uint16, seed=0, **changes):
 
 
 def _assert_same_stack(a, b, ignore=("tal_layout",)):
-    ga, gb = a.geometry, b.geometry
-    for name in ("laser_origin", "camera_origin", "laser_points", "detector_points",
-                 "volume_min", "volume_max", "laser_normals", "detector_normals"):
-        va, vb = getattr(ga, name), getattr(gb, name)
-        assert (va is None) == (vb is None), name
-        if va is not None:
-            np.testing.assert_array_equal(va, vb, err_msg=name)
-    assert ga.detector_grid == gb.detector_grid
-    assert ga.radiance_model == gb.radiance_model
-    np.testing.assert_array_equal(a.patterns, b.patterns)
-    assert (a.bin_width, a.t0, a.irf_fwhm) == (b.bin_width, b.t0, b.irf_fwhm)
-    assert a.transients.dtype == b.transients.dtype
-    np.testing.assert_array_equal(np.asarray(a.transients), np.asarray(b.transients))
-    ka = {k for k in a.extra if k not in ignore}
-    kb = {k for k in b.extra if k not in ignore}
-    assert ka == kb
-    for key in ka:
-        va, vb = np.asarray(a.extra[key]), np.asarray(b.extra[key])
-        assert va.dtype == vb.dtype, key
-        np.testing.assert_array_equal(va, vb, err_msg=key)
+    assert_same_stack(a, b, ignore)
 
 
 def _h5_fields(path):

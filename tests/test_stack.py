@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from shadowcarve import FORMAT, InputError, StackWriter, TransientStack, read_stack, write_stack
+from conftest import assert_same_stack
 
 
 def _stack(geometry, K=None, T=40, dtype=np.uint16, seed=0, **changes):
@@ -22,22 +23,7 @@ def _stack(geometry, K=None, T=40, dtype=np.uint16, seed=0, **changes):
 
 
 def _same(a, b):
-    ga, gb = a.geometry, b.geometry
-    for name in ("laser_origin", "camera_origin", "laser_points", "detector_points",
-                 "volume_min", "volume_max", "laser_normals", "detector_normals"):
-        va, vb = getattr(ga, name), getattr(gb, name)
-        assert (va is None) == (vb is None), name
-        if va is not None:
-            np.testing.assert_array_equal(va, vb, err_msg=name)
-    assert ga.detector_grid == gb.detector_grid
-    assert ga.radiance_model == gb.radiance_model
-    np.testing.assert_array_equal(a.patterns, b.patterns)
-    assert (a.bin_width, a.t0, a.irf_fwhm) == (b.bin_width, b.t0, b.irf_fwhm)
-    assert b.transients.dtype == a.transients.dtype
-    np.testing.assert_array_equal(np.asarray(a.transients), np.asarray(b.transients))
-    assert set(a.extra) == set(b.extra)
-    for key in a.extra:
-        np.testing.assert_array_equal(np.asarray(a.extra[key]), np.asarray(b.extra[key]))
+    assert_same_stack(a, b)
 
 
 @pytest.mark.parametrize("ext", [".npz", ".h5"])
