@@ -92,3 +92,17 @@ def assert_same_stack(a, b, ignore=()):
         va, vb = np.asarray(a.extra[key]), np.asarray(b.extra[key])
         assert va.dtype == vb.dtype, key
         np.testing.assert_array_equal(va, vb, err_msg=key)
+
+
+def segment_in_boxes(a, d, lo, hi):
+    """Entry and exit parameters of segments ``a + t d`` (t in [0, 1]) in the half-open
+    boxes ``[lo, hi)``, by the slab method (a segment parallel to an axis is inside only
+    where ``lo <= a < hi``). Broadcasts over leading axes: (..., 3) -> (...,), (...,).
+    The segment meets a box over a positive length where ``leave > enter``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (lo - a) / d, (hi - a) / d
+    par = d == 0
+    inside = (a >= lo) & (a < hi)
+    tmin = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
+    tmax = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
+    return np.maximum(tmin.max(axis=-1), 0.0), np.minimum(tmax.min(axis=-1), 1.0)

@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from conftest import segment_in_boxes
 from data_synth import TwoWallSetup, mannequin, place_in_volume, synthesize
 from shadowcarve import read_stack
 from shadowcarve.carve import (carve, carve_stack, count_ray_evidence, to_open3d,
@@ -23,14 +24,7 @@ def brute_force_hull(starts, ends, lit, grid, lit_radius=0.5):
     shadowed = np.zeros(len(c), bool)
     for a, b, is_lit in zip(starts, ends, lit):
         d = b - a
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t1, t2 = (lo - a) / d, (hi - a) / d
-        par = d == 0
-        inside = (a >= lo) & (a < hi)
-        enter = np.maximum(np.where(par, np.where(inside, -np.inf, np.inf),
-                                    np.minimum(t1, t2)).max(axis=1), 0)
-        leave = np.minimum(np.where(par, np.where(inside, np.inf, -np.inf),
-                                    np.maximum(t1, t2)).min(axis=1), 1)
+        enter, leave = segment_in_boxes(a, d, lo, hi)
         crossed = (leave - enter) * np.linalg.norm(d) > 1e-9
         if is_lit:
             t = np.clip((c - a) @ d / (d @ d), 0, 1)

@@ -14,6 +14,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.special import ndtr
 
+from conftest import segment_in_boxes
 from data_synth import TwoWallSetup, grouped_patterns, synthesize
 from shadowcarve import read_stack
 from shadowcarve.backproject import backproject_stack
@@ -51,24 +52,11 @@ def scene(tmp_path_factory):
 # ---------------------------------------------------------------------------------------
 # independent references
 
-def _slab(a, d, lo, hi):
-    """Entry and exit parameters of segments a + t d (t in [0, 1]) in boxes [lo, hi)
-    (half-open: a segment parallel to an axis is inside only for lo <= a < hi).
-    Broadcasts over leading axes."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t1, t2 = (lo - a) / d, (hi - a) / d
-    par = d == 0
-    inside = (a >= lo) & (a < hi)
-    tmin = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
-    tmax = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
-    return np.maximum(tmin.max(axis=-1), 0.0), np.minimum(tmax.min(axis=-1), 1.0)
-
-
 def analytic_visibility(g):
     """(L, S): True where the segment l -> s does not pass through the box's interior."""
     a = g.laser_points[:, None, :]
     d = g.detector_points[None, :, :] - a
-    enter, leave = _slab(a, d, BOX_LO, BOX_HI)
+    enter, leave = segment_in_boxes(a, d, BOX_LO, BOX_HI)
     return ~(leave - enter > 1e-12)
 
 
@@ -84,7 +72,7 @@ def crossing_matrix(starts, ends, grid):
     d = ends - starts
     out = np.empty((len(starts), len(lo)), bool)
     for r in range(len(starts)):
-        enter, leave = _slab(starts[r], d[r], lo, hi)
+        enter, leave = segment_in_boxes(starts[r], d[r], lo, hi)
         out[r] = (leave - enter) * np.linalg.norm(d[r]) > 1e-9 * grid.voxel_size
     return out
 
@@ -206,7 +194,7 @@ def _dense_backprojection(g, stack, grid, dark, tof):
                + np.linalg.norm(dp_all - lp_all, axis=1)
                + np.linalg.norm(dp_all - g.camera_origin, axis=1)) / C_LIGHT
     ks_all, ss_all = ks, ss
-    enter, leave = _slab(lp_all, dp_all - lp_all, grid.origin, grid.upper)
+    enter, leave = segment_in_boxes(lp_all, dp_all - lp_all, grid.origin, grid.upper)
     keep = enter < leave
     ks, ls, ss = ks[keep], ls[keep], ss[keep]
     lp, dp = g.laser_points[ls], g.detector_points[ss]

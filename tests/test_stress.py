@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from conftest import segment_in_boxes
 from shadowcarve import Geometry, InputError, radiance_weights
 from shadowcarve.backproject import shadow_operator
 from shadowcarve.carve import carve
@@ -142,14 +143,7 @@ def test_rays_along_faces_edges_and_through_corners_in_carving_and_the_operator(
     want = np.zeros((len(dets), grid.n_voxels), bool)
     for r, b in enumerate(dets):
         d = b - spot
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t1, t2 = (lo - spot) / d, (lo + grid.voxel_size - spot) / d
-        par = d == 0
-        inside = (spot >= lo) & (spot < lo + grid.voxel_size)
-        enter = np.maximum(np.where(par, np.where(inside, -np.inf, np.inf),
-                                    np.minimum(t1, t2)).max(axis=1), 0)
-        leave = np.minimum(np.where(par, np.where(inside, np.inf, -np.inf),
-                                    np.maximum(t1, t2)).min(axis=1), 1)
+        enter, leave = segment_in_boxes(spot, d, lo, lo + grid.voxel_size)
         want[r] = (leave - enter) * np.linalg.norm(d) > 1e-9
     assert want.sum(axis=1).tolist() == [4, 4, 1, 4]
     _, shadow = count_ray_evidence(starts, dets, np.zeros(len(dets)), grid)

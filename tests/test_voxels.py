@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from conftest import segment_in_boxes
 from shadowcarve import InputError
 from shadowcarve.voxels import Grid, grid_for_volume, segment_voxel_lists
 
@@ -10,14 +11,7 @@ def brute_force_crossed(a, b, grid, min_length=1e-9):
     lo = grid.centers().reshape(-1, 3) - grid.voxel_size / 2
     hi = lo + grid.voxel_size
     d = b - a
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t1, t2 = (lo - a) / d, (hi - a) / d
-    par = d == 0
-    inside = (a >= lo) & (a < hi)
-    tmin = np.where(par, np.where(inside, -np.inf, np.inf), np.minimum(t1, t2))
-    tmax = np.where(par, np.where(inside, np.inf, -np.inf), np.maximum(t1, t2))
-    enter = np.maximum(tmin.max(axis=1), 0.0)
-    leave = np.minimum(tmax.min(axis=1), 1.0)
+    enter, leave = segment_in_boxes(a, d, lo, hi)
     return set(np.flatnonzero((leave - enter) * np.linalg.norm(d) > min_length).tolist())
 
 
