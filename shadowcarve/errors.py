@@ -10,7 +10,32 @@ __all__ = ["InputError", "as_array", "as_points", "as_positive_scalar"]
 
 
 class InputError(ValueError):
-    """Bad input: a field with the wrong shape, type or value, or an unreadable file."""
+    """Bad input: a field with the wrong shape, type or value, or an unreadable file.
+
+    ``InputError(param, detail)`` names the parameter (the Python argument, e.g.
+    ``"alpha"``, or a file field such as ``"field 'transients'"``) and says what was
+    expected and what was found; ``str(err)`` is ``"param: detail"``. The command line maps
+    ``param`` to its flag in one place (:mod:`shadowcarve.cli`), so a Python user never reads
+    about flags they did not pass. ``InputError(message)`` (one argument) has no parameter.
+
+    Attributes
+    ----------
+    param : str or None
+    detail : str
+    """
+
+    def __init__(self, *args):
+        if len(args) == 2:
+            param, detail = args
+        elif len(args) == 1:
+            param, detail = None, args[0]
+        else:
+            raise TypeError("InputError(param, detail) or InputError(message)")
+        self.param, self.detail = param, str(detail)
+        super().__init__(f"{param}: {detail}" if param else str(detail))
+
+    def __reduce__(self):
+        return (type(self), (self.param, self.detail) if self.param else (self.detail,))
 
 
 def _describe(arr):
