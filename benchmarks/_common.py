@@ -247,42 +247,28 @@ def warm_up():
     _WARM.append(True)
 
 
-def reconstruct(stack, method, tof, resolution, footprint=None):
-    """Reconstruct a stack with ``method`` ('carve' or 'backproject'), time it, mesh it.
-
-    ``footprint`` (carving only): thick rays, see :func:`shadowcarve.carve.carve`.
+def reconstruct(stack, method, tof, resolution, **options):
+    """:func:`shadowcarve.pipeline.reconstruct` of a stack, as the benchmark tables need it.
 
     Returns
     -------
     out : dict
         ``grid``, ``occupied`` (bool volume), ``mesh`` (trimesh or None when nothing is
-        occupied), ``seconds`` (carve_stack / backproject_stack: gating and carving, or
-        the whole backprojection), ``mesh_s`` (cavity fill and marching cubes).
+        occupied), ``seconds`` (the method: gating and carving, or the whole
+        backprojection), ``mesh_s`` (cavity fill and marching cubes), and for carving
+        ``unknown_rays``, ``gating_s``, ``carving_s``.
     """
-    from shadowcarve.backproject import backproject_stack
-    from shadowcarve.carve import carve_stack
-    from shadowcarve.mesh import EmptyVolumeError, volume_mesh
+    from shadowcarve.pipeline import reconstruct as run
     t = time.perf_counter()
-    if method == "carve":
-        rays, res, tm = carve_stack(stack, resolution=resolution, tof=tof,
-                                    footprint=footprint)
-        seconds = time.perf_counter() - t
-        t = time.perf_counter()
-        field, level = res.solid(), 0.5
-        extra = {"unknown_rays": int((rays.state == 0).sum()),
-                 "gating_s": tm["gating"], "carving_s": tm["carving"]}
-    else:
-        res = backproject_stack(stack, resolution=resolution, tof=tof)
-        seconds = time.perf_counter() - t
-        t = time.perf_counter()
-        field, level = res.value, res.threshold
-        extra = {}
-    try:
-        mesh = volume_mesh(field, res.grid.origin, res.grid.voxel_size, level=level)
-    except EmptyVolumeError:
-        mesh = None
-    return dict(extra, grid=res.grid, occupied=res.occupied, mesh=mesh, seconds=seconds,
-                mesh_s=time.perf_counter() - t)
+    rec = run(stack, method, resolution=resolution, tof=tof, **options)
+    total = time.perf_counter() - t
+    mesh_s = rec.timings.get("mesh", 0.0)
+    extra = {}
+    if rec.rays is not None:
+        extra = {"unknown_rays": int((rec.rays.state == 0).sum()),
+                 "gating_s": rec.timings["gating"], "carving_s": rec.timings["carving"]}
+    return dict(extra, grid=rec.grid, occupied=rec.occupied, mesh=rec.mesh,
+                seconds=total - mesh_s, mesh_s=mesh_s)
 
 
 def score(rec, truth, hull, gt_mesh, n_samples):
@@ -301,15 +287,11 @@ def score(rec, truth, hull, gt_mesh, n_samples):
 
 def truth_and_hull(mesh, geometry, visibility, grid, footprint=None):
     """Ground-truth occupancy of voxel centres and the exact visual hull of the true
-    visibility (exact carving of every segment, with thick rays when ``footprint`` is
-    given, as ``shadowcarve compare`` does) on ``grid``."""
-    from shadowcarve.carve import carve
-    from shadowcarve.gating import ShadowRays
+    visibility on ``grid`` (:func:`shadowcarve.pipeline.exact_hull`, with thick rays when
+    ``footprint`` is given, as ``shadowcarve compare`` does)."""
     from shadowcarve.metrics import grid_occupancy
-    truth = grid_occupancy(mesh, grid)
-    hull = carve(ShadowRays.from_visibility(geometry, visibility), grid,
-                 mode="exact", footprint=footprint).occupied
-    return truth, hull
+    from shadowcarve.pipeline import exact_hull
+    return grid_occupancy(mesh, grid), exact_hull(geometry, visibility, grid, footprint)
 
 
 def rounded(row, digits=4):

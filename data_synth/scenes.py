@@ -77,8 +77,48 @@ def mannequin(resolution=96):
     return mesh
 
 
+def _figure():
+    """A chair-like figure of overlapping watertight parts, concatenated as they are (the
+    parts interpenetrate: ray parity over the whole mesh is wrong, winding numbers are
+    right)."""
+    c = trimesh.creation
+    seat = c.box((0.5, 0.5, 0.08))
+    back = c.box((0.08, 0.5, 0.55)).apply_translation((-0.21, 0.0, 0.3))
+    legs = [c.cylinder(0.035, 0.45).apply_translation((x, y, -0.22))
+            for x in (-0.2, 0.2) for y in (-0.2, 0.2)]
+    knob = c.icosphere(3, 0.09).apply_translation((-0.21, 0.0, 0.6))
+    return trimesh.util.concatenate([seat, back, knob] + legs)
+
+
+def _blob(seed=3):
+    """A scanned-looking blob: a lumpy closed surface with surface noise."""
+    rng = np.random.default_rng(seed)
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=0.5)
+    n = mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True)
+    r = 1.0 + 0.22 * np.sin(3 * n[:, 0] + 1) * np.cos(2 * n[:, 1]) \
+        + 0.15 * np.sin(5 * n[:, 2] + 2) + 0.01 * rng.standard_normal(len(n))
+    return trimesh.Trimesh(mesh.vertices * r[:, None], mesh.faces, process=True)
+
+
+def _plate():
+    """A thin object: a flat ring 6 % of its diameter thick, standing, turned 20 degrees
+    from the walls."""
+    ring = trimesh.creation.annulus(r_min=0.28, r_max=0.5, height=0.06, sections=64)
+    ring.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+    ring.apply_transform(trimesh.transformations.rotation_matrix(0.35, [0, 0, 1]))
+    return ring
+
+
+def _pair():
+    """Two separate objects: a box and a sphere 0.3 units apart."""
+    box = trimesh.creation.box((0.4, 0.4, 0.6)).apply_translation((0.0, -0.35, 0.0))
+    ball = trimesh.creation.icosphere(3, 0.22).apply_translation((0.0, 0.35, 0.1))
+    return trimesh.util.concatenate([box, ball])
+
+
 #: Built-in scenes by name.
-SCENES = {"box": _box, "sphere": _sphere, "torus": _torus, "mannequin": mannequin}
+SCENES = {"box": _box, "sphere": _sphere, "torus": _torus, "mannequin": mannequin,
+          "figure": _figure, "blob": _blob, "plate": _plate, "pair": _pair}
 
 
 def make_scene(name):

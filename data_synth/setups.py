@@ -71,6 +71,20 @@ class TwoWallSetup:
     bin_width: float = 8e-12
     irf_fwhm: float = 128e-12
 
+    @classmethod
+    def scaled(cls, wall_gap, **changes):
+        """The default setup with every length scaled by ``wall_gap / 1.2`` (walls,
+        grids' extents, origins and volume), then ``changes`` applied."""
+        default = cls()
+        k = float(wall_gap) / default.wall_gap
+        sc = lambda v: tuple((np.asarray(v, float) * k).tolist())  # noqa: E731
+        return cls(wall_gap=float(wall_gap), laser_extent=tuple(map(sc, default.laser_extent)),
+                   detector_extent=tuple(map(sc, default.detector_extent)),
+                   laser_origin=sc(default.laser_origin),
+                   camera_origin=sc(default.camera_origin),
+                   volume_min=sc(default.volume_min), volume_max=sc(default.volume_max),
+                   **changes)
+
     def geometry(self, lambertian=False):
         """The :class:`shadowcarve.Geometry` of this setup.
 

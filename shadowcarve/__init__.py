@@ -1,29 +1,62 @@
 """shadowcarve: two-bounce (shadow-based) non-line-of-sight imaging.
 
-One module per stage of the pipeline:
+The pipeline, one module or subpackage per stage (``docs/architecture.md``):
 
+- :mod:`~shadowcarve.io`: transient stacks (``.npz``, ``.h5``), tal captures and the first
+  paper's ``.mat`` files, format detection and conversion, atomic writes;
 - :mod:`~shadowcarve.geometry`: the setup (frozen :class:`Geometry`), times of flight,
   radiance weights;
-- :mod:`~shadowcarve.stack`: the transient-stack file format (``.npz`` / ``.h5``);
 - :mod:`~shadowcarve.gating`: transients -> lit / shadowed / unknown shadow rays;
 - :mod:`~shadowcarve.voxels`: the voxel grid and the segment-voxel rule (exact DDA);
-- :mod:`~shadowcarve.carve`: the visual hull of the rays (exact or robust), Open3D grids;
-- :mod:`~shadowcarve.backproject`: the shadow operator ``A`` and ``f = A^T I_s``;
+- reconstruction methods: :mod:`~shadowcarve.carve` (the visual hull of the rays, exact or
+  robust), :mod:`~shadowcarve.backproject` (the shadow operator ``A`` and ``f = A^T I_s``);
+- :mod:`~shadowcarve.pipeline`: :func:`reconstruct` (stack -> method -> field -> mesh), the
+  one function the commands, ``compare`` and the benchmarks call;
 - :mod:`~shadowcarve.mesh`: marching cubes and mesh export;
-- :mod:`~shadowcarve.metrics`: Chamfer, Hausdorff, F-score, IoU;
-- :mod:`~shadowcarve.bounds`: what a system can recover at all (spectrum, MSE, MI);
-- :mod:`~shadowcarve.report` and :mod:`~shadowcarve.cli`: ``compare`` and the commands.
+- :mod:`~shadowcarve.metrics`: Chamfer, Hausdorff, F-score, IoU, ground-truth occupancy;
+- :mod:`~shadowcarve.report`: ``compare``, tables and figures;
+- apart: :mod:`~shadowcarve.bounds` (what a system can recover at all) and
+  :mod:`~shadowcarve.sweep` (Dask sweeps); the synthesizer is the separate package
+  ``data_synth``, which this package never imports.
 
+The main verbs are importable from the top level; they load their modules on first use
+(numba kernels compile or load from cache then), so ``import shadowcarve`` is cheap.
 Units are SI everywhere: metres and seconds.
 """
 
-from .errors import InputError
-from .geometry import SPEED_OF_LIGHT, Geometry, path_times, radiance_weights, segment_lengths
-from .stack import (FORMAT, StackWriter, TransientStack, ground_truth_paths, read_stack,
-                    write_stack)
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["InputError", "SPEED_OF_LIGHT", "Geometry", "path_times", "radiance_weights",
-           "segment_lengths", "FORMAT", "StackWriter", "TransientStack", "ground_truth_paths",
-           "read_stack", "write_stack", "__version__"]
+#: public name -> module that defines it (loaded on first access)
+_EXPORTS = {
+    "InputError": "errors",
+    "SPEED_OF_LIGHT": "geometry", "Geometry": "geometry", "path_times": "geometry",
+    "radiance_weights": "geometry", "segment_lengths": "geometry",
+    "FORMAT": "io", "StackWriter": "io", "TransientStack": "io",
+    "ground_truth_paths": "io", "read_stack": "io", "write_stack": "io", "read_any": "io",
+    "detect_format": "io", "convert": "io",
+    "gate_stack": "gating", "ShadowRays": "gating",
+    "Grid": "voxels", "grid_for_volume": "voxels",
+    "carve_stack": "carve",
+    "backproject_stack": "backproject", "shadow_operator": "backproject",
+    "reconstruct": "pipeline", "exact_hull": "pipeline", "Reconstruction": "pipeline",
+    "METHODS": "pipeline",
+    "volume_mesh": "mesh", "write_mesh": "mesh",
+    "surface_metrics": "metrics", "volume_metrics": "metrics", "grid_occupancy": "metrics",
+    "compare": "report",
+}
+
+__all__ = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'shadowcarve' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

@@ -15,6 +15,7 @@ import time
 import numpy as np
 
 from .errors import InputError
+from .pipeline import exact_hull, reconstruct
 
 __all__ = ["METHODS", "compare"]
 
@@ -24,36 +25,8 @@ METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
            ("backproject-intensity", "backproject", False))
 
 
-def _exact_hull(geometry, visibility, grid, footprint=None):
-    from .carve import carve
-    from .gating import ShadowRays
-    rays = ShadowRays.from_visibility(geometry, visibility)
-    return carve(rays, grid, mode="exact", footprint=footprint).occupied
-
-
-def _reconstruct(stack, kind, tof, resolution, volume, progress, options):
-    from .backproject import backproject_stack
-    from .carve import carve_stack
-    from .mesh import EmptyVolumeError, volume_mesh
-    t = time.perf_counter()
-    if kind == "carve":
-        _, result, _ = carve_stack(stack, resolution=resolution, volume=volume, tof=tof,
-                                   progress=progress, footprint=options.get("footprint"))
-        occupied, field, level = result.occupied, result.solid(), 0.5
-    else:
-        result = backproject_stack(stack, resolution=resolution, volume=volume, tof=tof,
-                                   solver=options.get("solver", "bp"), progress=progress)
-        occupied, field, level = result.occupied, result.value, result.threshold
-    seconds = time.perf_counter() - t
-    try:
-        mesh = volume_mesh(field, result.grid.origin, result.grid.voxel_size, level=level)
-    except EmptyVolumeError:
-        mesh = None
-    return result.grid, occupied, mesh, seconds
-
-
 def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samples=100_000,
-            taus=None, progress=False, footprint=None, solver="bp"):
+            taus=None, progress=False, footprint=None, solver="bp", smooth=0.0):
     """Run every method on a stack, score it and write the report.
 
     Parameters
@@ -74,6 +47,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         hull is then computed with the same rays.
     solver : str
         Backprojection solver.
+    smooth : float
+        Gaussian smoothing before marching cubes, voxels (every method).
 
     Returns
     -------
@@ -88,6 +63,10 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     from .stack import ground_truth_paths
 
     taus = DEFAULT_TAUS if taus is None else tuple(taus)
+    if int(n_samples) != n_samples or n_samples < 100:
+        raise InputError("n_samples", f"expected an integer >= 100, found {n_samples}")
+    if not os.path.isfile(str(gt_path)):
+        raise InputError("gt_path", f"no such file '{gt_path}'")
     try:
         gt = trimesh.load(str(gt_path), force="mesh")
     except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
@@ -100,15 +79,17 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     visibility = np.load(vis_path) if os.path.isfile(vis_path) else None
     rows, volumes, meshes = [], {}, {}
     grid = truth = hull = None
+    options = {"carve": {"footprint": footprint}, "backproject": {"solver": solver}}
     for name, kind, tof in METHODS:
-        g, occupied, mesh, seconds = _reconstruct(stack, kind, tof, resolution, volume,
-                                                  progress,
-                                                  {"footprint": footprint, "solver": solver})
+        rec = reconstruct(stack, kind, resolution=resolution, volume=volume, tof=tof,
+                          smooth=smooth, progress=progress, **options[kind])
+        occupied, mesh = rec.occupied, rec.mesh
+        seconds = sum(v for k, v in rec.timings.items() if k != "mesh")
         if grid is None:
-            grid = g
+            grid = rec.grid
             truth = grid_occupancy(gt, grid)
             if visibility is not None:
-                hull = _exact_hull(stack.geometry, visibility, grid, footprint)
+                hull = exact_hull(stack.geometry, visibility, grid, footprint)
         row = {"method": name, "seconds": round(seconds, 3),
                "occupied_voxels": int(occupied.sum())}
         row.update({f"volume_{k}": v for k, v in volume_metrics(occupied, truth).items()})
@@ -143,6 +124,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         with open(tmp, "w") as fh:
             fh.write(_markdown(report))
     stack.close()
+    report["written"] = [os.path.join(report_dir, n) for n in ("report.json", "report.md")] \
+        + figures
     return report
 
 

@@ -1,0 +1,178 @@
+"""``shadowcarve synth`` and ``shadowcarve demo``: the synthesizer's commands, plugged into
+the ``shadowcarve`` command through the entry-point group ``shadowcarve.commands``.
+
+They live here so that the reconstruction library never imports the synthesizer.
+"""
+
+import os
+import time
+
+import numpy as np
+
+from shadowcarve.errors import InputError
+from shadowcarve.io import read_any
+from shadowcarve.pipeline import reconstruct, write_reconstruction
+
+from .render import synthesize
+from .scenes import SCENES, load_scene, place_in_volume
+from .setups import TwoWallSetup, grouped_patterns
+
+__all__ = ["register_synth", "register_demo", "synth_from_options"]
+
+#: synth's options and their defaults (the demo uses them as they are)
+DEFAULTS = dict(scene="mannequin", multiplex=None, multiplex_order="strided", photons=1000.0,
+                dark=0.002, noiseless=False, seed=0, bin_width=8e-12, irf_fwhm=128e-12,
+                laser_grid=(10, 6), detector_grid=(80, 55), wall_gap=1.2, fill=0.6,
+                no_fit=False, lambertian=False)
+
+
+def _add_synth_args(p):
+    d = DEFAULTS
+    p.add_argument("--scene", default=d["scene"],
+                   help="built-in scene (box, sphere, torus, mannequin) or a mesh file "
+                        "trimesh reads (default: mannequin)")
+    p.add_argument("--measurements", "--multiplex", dest="multiplex", type=int, metavar="K",
+                   default=None,
+                   help="number of measurements K: the L spots are split into K groups and "
+                        "each measurement has one group on, so about L/K spots are on at "
+                        "once (default: K = L, one spot per measurement; 1 = all spots at "
+                        "once, fully multiplexed). --multiplex is the old name")
+    p.add_argument("--multiplex-order", choices=("strided", "contiguous"),
+                   default=d["multiplex_order"],
+                   help="how spots are grouped (strided: spots k, k+K, ... together)")
+    for flag, kind, meta, text in (
+            ("--photons", float, "N", "expected photons of the mean unoccluded segment "
+                                      "(default 1000)"),
+            ("--dark", float, "D", "expected dark/ambient counts per bin and detector "
+                                   "(default 0.002)"),
+            ("--seed", int, "S", "seed of the photon noise (default 0)"),
+            ("--bin-width", float, "SECONDS", "time bin width in seconds (default 8e-12)"),
+            ("--irf-fwhm", float, "SECONDS", "FWHM of the Gaussian instrument response in "
+                                             "seconds (default 128e-12)"),
+            ("--wall-gap", float, "METRES", "distance between the walls (default 1.2)"),
+            ("--fill", float, "FRACTION", "largest extent of the object relative to the "
+                                          "volume's smallest side (default 0.6)")):
+        p.add_argument(flag, type=kind, metavar=meta, help=text,
+                       default=d[flag[2:].replace("-", "_")])
+    p.add_argument("--noiseless", action="store_true",
+                   help="write expected counts (float32) instead of a Poisson draw")
+    p.add_argument("--laser-grid", type=int, nargs=2, default=d["laser_grid"],
+                   metavar=("NU", "NV"), help="laser spots along y and z (default 10 6)")
+    p.add_argument("--detector-grid", type=int, nargs=2, default=d["detector_grid"],
+                   metavar=("NU", "NV"), help="detector points along y and z (default 80 55)")
+    p.add_argument("--no-fit", action="store_true",
+                   help="keep a mesh file's own scale and position (metres)")
+    p.add_argument("--lambertian", action="store_true",
+                   help="include Lambertian cosine factors at both walls")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _check(options):
+    for name in ("laser_grid", "detector_grid"):
+        nu, nv = options[name]
+        if nu < 1 or nv < 1:
+            raise InputError(name, f"expected two integers >= 1, found {nu} {nv}")
+    for name in ("wall_gap", "bin_width", "irf_fwhm", "photons"):
+        if not (np.isfinite(options[name]) and options[name] > 0):
+            raise InputError(name, f"expected a number > 0, found {options[name]}")
+    if not (np.isfinite(options["dark"]) and options["dark"] >= 0):
+        raise InputError("dark", f"expected counts per bin >= 0, found {options['dark']}")
+    if not 0 < options["fill"] <= 1:
+        raise InputError("fill", f"expected a fraction in (0, 1], found {options['fill']}")
+
+
+def synth_from_options(out, progress=True, **options):
+    """Synthesise a stack from synth's options (see :data:`DEFAULTS`) into ``out``.
+
+    Returns
+    -------
+    info : dict
+        As :func:`data_synth.render.synthesize`.
+    """
+    o = dict(DEFAULTS, **options)
+    _check(o)
+    setup = TwoWallSetup.scaled(o["wall_gap"], laser_grid=tuple(o["laser_grid"]),
+                                detector_grid=tuple(o["detector_grid"]),
+                                bin_width=o["bin_width"], irf_fwhm=o["irf_fwhm"])
+    geometry = setup.geometry(lambertian=o["lambertian"])
+    try:
+        mesh = load_scene(o["scene"])
+    except ValueError as err:
+        raise InputError("scene", str(err)) from None
+    if not (o["no_fit"] and o["scene"] not in SCENES):
+        mesh = place_in_volume(mesh, geometry.volume_min, geometry.volume_max, o["fill"])
+    K = geometry.n_spots if o["multiplex"] is None else o["multiplex"]
+    try:
+        patterns = grouped_patterns(geometry.n_spots, K, o["multiplex_order"])
+    except ValueError as err:
+        raise InputError("multiplex", str(err).split(": ", 1)[-1]) from None
+    return synthesize(mesh, geometry, out, patterns=patterns, photons=o["photons"],
+                      dark=o["dark"], noiseless=o["noiseless"], seed=o["seed"],
+                      bin_width=o["bin_width"], irf_fwhm=o["irf_fwhm"], progress=progress)
+
+
+def _cmd_synth(args):
+    t = time.perf_counter()
+    options = {k: getattr(args, k) for k in DEFAULTS}
+    info = synth_from_options(args.out, progress=not args.quiet, **options)
+    print(f"wrote {info['paths']['stack']} ({info['n_bins']} bins of "
+          f"{args.bin_width * 1e12:g} ps from t0 = {info['t0'] * 1e9:.4f} ns, {info['dtype']}, "
+          f"{100 * info['lit_fraction']:.1f}% of segments lit) in "
+          f"{time.perf_counter() - t:.1f} s")
+    print(f"wrote {info['paths']['mesh']} (ground-truth mesh)")
+    print(f"wrote {info['paths']['visibility']} (true visibility, (L, S) bool)")
+    return 0
+
+
+def _cmd_demo(args):
+    os.makedirs(args.out, exist_ok=True)
+    t = time.perf_counter()
+    info = synth_from_options(os.path.join(args.out, "scene.npz"), progress=not args.quiet)
+    print(f"synthesised the default scene in {time.perf_counter() - t:.1f} s")
+    outputs = {"mesh_path": os.path.join(args.out, "carved.ply"),
+               "voxels_path": os.path.join(args.out, "carved_voxels.ply"),
+               "evidence_path": os.path.join(args.out, "carved_evidence.npz")}
+    t = time.perf_counter()
+    with read_any(info["paths"]["stack"]) as stack:
+        rec = reconstruct(stack, "carve", progress=not args.quiet)
+    if rec.mesh is None:
+        raise InputError("the demo's carving is empty")
+    write_reconstruction(rec, **outputs)
+    print(f"carved it at {'x'.join(map(str, rec.grid.shape))} in "
+          f"{time.perf_counter() - t:.1f} s ({rec.settings})")
+    print("demo outputs:")
+    for label, path in (("transient stack", info["paths"]["stack"]),
+                        ("ground-truth mesh", info["paths"]["mesh"]),
+                        ("true visibility", info["paths"]["visibility"]),
+                        ("carved mesh", outputs["mesh_path"]),
+                        ("carved voxel grid", outputs["voxels_path"]),
+                        ("carving evidence", outputs["evidence_path"])):
+        print(f"  {label:<18} {path}")
+    return 0
+
+
+def register_synth(subparsers):
+    """Add ``synth`` to the ``shadowcarve`` command's sub-parsers."""
+    p = subparsers.add_parser(
+        "synth", help="synthesise a transient stack from a mesh",
+        description="Render two-bounce shadow transients of a scene between two walls "
+                    "(exact ray casting, Gaussian IRF integrated over bins, Poisson noise) "
+                    "and write the stack, the ground-truth mesh (.gt.ply) and the true "
+                    "visibility (.visibility.npy) beside it.")
+    p.add_argument("--out", required=True, metavar="STACK", help="output .npz or .h5")
+    _add_synth_args(p)
+    p.set_defaults(func=_cmd_synth, subparser=p)
+
+
+def register_demo(subparsers):
+    """Add ``demo`` to the ``shadowcarve`` command's sub-parsers."""
+    p = subparsers.add_parser(
+        "demo", help="run the main job on the built-in default scene",
+        description="Synthesise the default scene (a standing figure between two walls, the "
+                    "papers' 10 x 6 spots and 80 x 55 detectors, 1000 photons per segment), "
+                    "reconstruct it with the default carve command and print what was "
+                    "written.")
+    p.add_argument("--out", default=os.path.join("out", "demo"), metavar="DIR",
+                   help="output folder (default out/demo)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_demo, subparser=p)

@@ -1,0 +1,121 @@
+"""Remove what no evidence supports: occupied fragments that explain no shadow.
+
+A carving (or any occupancy volume) keeps every voxel that no lit ray rules out. Where the
+rays are sparse, e.g. near the volume's edges, that leaves fragments: small groups of
+voxels that every shadowed ray through them also crosses the object itself. Such a
+fragment explains no measurement; removing it changes no ray's predicted state.
+
+The rule, per connected component (26-connected) of the occupied voxels: its **support**
+is the number of shadowed rays that cross it and no other component. A component with
+support below ``min_rays`` is removed. A second object in the scene casts shadows of its
+own (rays blocked by it alone), so it keeps its support and stays; a cavity-free object
+cut into two by a sliver of unobserved voxels also keeps both halves when each half alone
+blocks some rays. Rays are traversed with the exact segment-voxel rule
+(:mod:`shadowcarve.voxels`).
+"""
+
+import numba
+import numpy as np
+from scipy import ndimage
+
+from .errors import InputError
+from .voxels import ray_voxels
+
+__all__ = ["component_support", "remove_unsupported"]
+
+
+@numba.njit(parallel=True, cache=True)
+def _two_labels(starts, ends, labels, origin, h, nx, ny, nz, first, second):
+    m = nx + ny + nz + 3
+    for r in numba.prange(starts.shape[0]):
+        bi = np.empty(m, np.int64)
+        bijk = np.empty((m, 3), np.int64)
+        b0 = np.empty(m)
+        b1 = np.empty(m)
+        n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+        a = -1
+        b = -1
+        for q in range(n):
+            lab = labels[bi[q]]
+            if lab == 0 or lab == a:
+                continue
+            if a < 0:
+                a = lab
+            else:
+                b = lab
+                break
+        first[r] = a
+        second[r] = b
+
+
+def component_support(occupied, grid, starts, ends):
+    """Label the occupied components and count the rays that cross exactly one of them.
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+    grid : Grid
+    starts, ends : (N, 3) float
+        The shadowed rays (spot, detector point), metres.
+
+    Returns
+    -------
+    labels : (nx, ny, nz) int32
+        0 outside, 1..n the components (26-connected).
+    support : (n + 1,) int64
+        ``support[c]``: rays that cross component c and no other; ``support[0] = 0``.
+    """
+    occupied = np.asarray(occupied, bool)
+    if occupied.shape != grid.shape:
+        raise InputError("occupied", f"expected shape {grid.shape}, found {occupied.shape}")
+    starts = np.ascontiguousarray(starts, float)
+    ends = np.ascontiguousarray(ends, float)
+    if starts.ndim != 2 or starts.shape[1:] != (3,) or ends.shape != starts.shape:
+        raise InputError("starts", f"expected starts and ends of one shape (N, 3), found "
+                                   f"{starts.shape} and {ends.shape}")
+    labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3), bool))
+    labels = labels.astype(np.int32)
+    first = np.empty(len(starts), np.int64)
+    second = np.empty(len(starts), np.int64)
+    nx, ny, nz = grid.shape
+    _two_labels(starts, ends, labels.ravel(), np.asarray(grid.origin, float),
+                float(grid.voxel_size), nx, ny, nz, first, second)
+    alone = (first > 0) & (second < 0)
+    support = np.bincount(first[alone], minlength=n + 1).astype(np.int64)
+    support[0] = 0
+    return labels, support
+
+
+def remove_unsupported(occupied, grid, starts, ends, min_rays=3):
+    """Drop the occupied components that fewer than ``min_rays`` shadowed rays need.
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+    grid : Grid
+    starts, ends : (N, 3) float
+        Shadowed rays, metres.
+    min_rays : int
+        Support a component needs to stay (see the module docstring). The best-supported
+        component always stays.
+
+    Returns
+    -------
+    kept : (nx, ny, nz) bool
+    info : dict
+        ``components`` (before), ``removed``, ``removed_voxels``, ``kept_support`` (the
+        support of each kept component, largest first).
+    """
+    if not (np.isfinite(min_rays) and min_rays >= 0):
+        raise InputError("min_rays", f"expected a count >= 0, found {min_rays}")
+    labels, support = component_support(occupied, grid, starts, ends)
+    n = len(support) - 1
+    keep = support >= min_rays
+    keep[0] = False
+    if n and not keep.any():
+        keep[1 + int(np.argmax(support[1:]))] = True
+    kept = keep[labels]
+    info = {"components": int(n), "removed": int(n - keep.sum()),
+            "removed_voxels": int(np.count_nonzero(occupied) - np.count_nonzero(kept)),
+            "kept_support": sorted((int(s) for s in support[keep]), reverse=True)}
+    return kept, info

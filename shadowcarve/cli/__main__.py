@@ -1,0 +1,6 @@
+"""``python -m shadowcarve.cli``."""
+import sys
+
+from . import main
+
+sys.exit(main())

@@ -1,0 +1,118 @@
+"""One small function per command: read the parsed arguments, call the library, print."""
+
+import sys
+import time
+
+from ..io import convert as convert_file
+from ..io import describe, detect_format, import_options, read_any
+from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct, summary,
+                        write_reconstruction)
+
+__all__ = ["carve", "backproject", "compare", "bounds", "info", "convert"]
+
+IMPORT_KEYS = ("irf_fwhm", "laser_origin", "camera_origin", "align")
+
+
+def _print_notes(notes):
+    for note in notes:
+        print(f"note: {note}", file=sys.stderr)
+
+
+def _reconstruct_command(args, method, outputs, options):
+    """Shared by carve and backproject: check every output first, reconstruct, write."""
+    check_outputs({"stack": args.stack, "reference": options.get("reference")}, outputs)
+    volume = check_volume(args.volume)
+    t = time.perf_counter()
+    stack = read_any(args.stack)
+    if options.get("reference"):
+        options["reference"] = read_any(options["reference"])
+    load = time.perf_counter() - t
+    try:
+        rec = reconstruct(stack, method, resolution=args.resolution, volume=volume,
+                          tof=not args.no_tof, smooth=args.smooth, progress=not args.quiet,
+                          **options)
+    finally:
+        stack.close()
+        if options.get("reference") is not None:
+            options["reference"].close()
+    lines, notes = summary(rec, stack.geometry)
+    print("\n".join(lines))
+    _print_notes(notes)
+    if rec.mesh is None:
+        print(f"shadowcarve {args.command}: nothing is occupied, so there is no mesh to "
+              f"write (nothing was written; see --min-evidence, --alpha, --threshold)",
+              file=sys.stderr)
+        return 1
+    for path, what in write_reconstruction(rec, **outputs):
+        print(f"wrote {path} ({what})")
+    print("time: " + ", ".join([f"load {load:.2f} s"] + [
+        f"{k.replace('_', ' ')} {v:.2f} s" for k, v in rec.timings.items()]))
+    return 0
+
+
+def carve(args):
+    options = {name: getattr(args, name) for name in METHODS["carve"].options}
+    return _reconstruct_command(args, "carve", {"mesh_path": args.out,
+                                                "voxels_path": args.voxels,
+                                                "evidence_path": args.evidence}, options)
+
+
+def backproject(args):
+    options = {name: getattr(args, name) for name in METHODS["backproject"].options}
+    return _reconstruct_command(args, "backproject", {"mesh_path": args.out,
+                                                      "voxels_path": args.voxels,
+                                                      "field_path": args.volume_out},
+                                options)
+
+
+def compare(args):
+    from ..report import compare as run_compare, table_lines
+    report = run_compare(args.stack, args.gt, args.report, resolution=args.resolution,
+                         volume=check_volume(args.volume), n_samples=args.samples,
+                         taus=args.taus, progress=not args.quiet, footprint=args.footprint,
+                         solver=args.solver, smooth=args.smooth)
+    print("\n".join(table_lines(report)))
+    for path in report["written"]:
+        print(f"wrote {path}")
+    return 0
+
+
+def bounds(args):
+    from ..bounds import plot, run, table_lines
+    options = {k: getattr(args, k) for k in (
+        "scheduler", "repeats", "seed", "sensors", "detectors", "snr_db", "snr",
+        "measurements", "placement", "wall_points", "source", "grid", "rows", "geometry",
+        "quick")}
+    check_outputs({}, {"json_path": (args.json, ".json"), "png_path": (args.png, ".png")})
+    t = time.perf_counter()
+    result = run(args.experiment, json_path=args.json, progress=not args.quiet, **options)
+    print("\n".join(table_lines(result)))
+    print(f"wrote {args.json} ({result['tasks']} runs in {time.perf_counter() - t:.1f} s, "
+          f"scheduler {args.scheduler})")
+    if args.png:
+        plot(result, args.png)
+        print(f"wrote {args.png}")
+    return 0
+
+
+def info(args):
+    fmt = detect_format(args.stack)
+    opts = import_options(fmt, info=True, **{k: getattr(args, k) for k in IMPORT_KEYS})
+    print("\n".join(describe(args.stack, **opts)))
+    return 0
+
+
+def convert(args):
+    fmt = args.from_fmt or detect_format(args.input)
+    t = time.perf_counter()
+    info = convert_file(args.input, args.output, from_fmt=args.from_fmt, to_fmt=args.to_fmt,
+                        compression=args.compression, dtype=args.dtype,
+                        progress=not args.quiet,
+                        **import_options(fmt, **{k: getattr(args, k) for k in IMPORT_KEYS}))
+    names = {"stack-npz": "shadowcarve stack", "stack-h5": "shadowcarve stack",
+             "stack": "shadowcarve stack", "tal": "tal capture", "mat": "MATLAB .mat"}
+    print(f"read {args.input} ({names[info['from']]}): K = {info['K']} measurements, "
+          f"L = {info['L']} spots, S = {info['S']} detectors, T = {info['T']} bins, "
+          f"{info['dtype']}")
+    print(f"wrote {args.output} ({names[info['to']]}) in {time.perf_counter() - t:.1f} s")
+    return 0

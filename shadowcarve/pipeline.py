@@ -1,0 +1,340 @@
+"""The reconstruction pipeline: one function from a stack to a scored-ready result.
+
+Every caller (the ``carve`` and ``backproject`` commands, ``compare``, the benchmarks and
+the demo) goes through :func:`reconstruct`::
+
+    stack --method--> field on a voxel grid --level--> occupied voxels --mesh--> Reconstruction
+
+A reconstruction method is one module with a function
+``run(stack, *, resolution, volume, tof, progress, **options) -> MethodOutput`` and one
+entry in :data:`METHODS`. The pipeline builds nothing a method does not need: the mesh
+only when asked for, the exact hull only when the true visibility is given.
+"""
+
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .backproject import backproject_stack
+from .carve import carve, carve_stack, ray_spacing, write_evidence, write_voxel_grid
+from .errors import InputError
+from .gating import ShadowRays
+from .mesh import MESH_EXTENSIONS, EmptyVolumeError, volume_mesh, write_mesh
+from .voxels import Grid
+
+__all__ = ["Method", "MethodOutput", "Reconstruction", "METHODS", "reconstruct",
+           "exact_hull", "write_reconstruction", "check_outputs", "check_volume", "summary"]
+
+#: file name endings of the outputs :func:`write_reconstruction` writes, by parameter
+OUTPUT_TYPES = {"mesh_path": MESH_EXTENSIONS, "voxels_path": (".ply",),
+                "evidence_path": (".npz",), "field_path": (".npy",)}
+
+
+@dataclass(frozen=True, eq=False)
+class MethodOutput:
+    """What a reconstruction method returns to the pipeline.
+
+    Attributes
+    ----------
+    grid : Grid
+    field : (nx, ny, nz) float or bool
+        The scalar field that is meshed at ``level`` (occupancy, f, probability).
+    level : float
+    occupied : (nx, ny, nz) bool
+    unobserved : (nx, ny, nz) bool
+        Voxels no ray constrains.
+    result : object
+        The method's own result (:class:`~shadowcarve.carve.Carving`,
+        :class:`~shadowcarve.backproject.Backprojection`, ...).
+    rays : ShadowRays or None
+        The gated rays, for methods that gate.
+    timings : dict
+        Seconds per stage of the method.
+    settings : dict
+        The options as resolved (e.g. a mode chosen automatically).
+    """
+
+    grid: Grid
+    field: np.ndarray
+    level: float
+    occupied: np.ndarray
+    unobserved: np.ndarray
+    result: object
+    rays: ShadowRays = None
+    timings: dict = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class Reconstruction(MethodOutput):
+    """A :class:`MethodOutput` with its method's name and its mesh.
+
+    Attributes
+    ----------
+    method : str
+    mesh : trimesh.Trimesh or None
+        Metres; None when nothing is occupied or the mesh was not asked for.
+    """
+
+    method: str = ""
+    mesh: object = None
+
+
+@dataclass(frozen=True)
+class Method:
+    """A registered reconstruction method.
+
+    Attributes
+    ----------
+    name : str
+    run : callable
+        ``run(stack, *, resolution, volume, tof, progress, **options) -> MethodOutput``.
+    options : tuple of str
+        The keyword options ``run`` accepts beyond the common ones.
+    summary : str
+    """
+
+    name: str
+    run: Callable
+    options: tuple
+    summary: str
+
+
+def _run_carve(stack, *, resolution, volume, tof, progress, **options):
+    rays, carving, timings = carve_stack(stack, resolution=resolution, volume=volume,
+                                         tof=tof, progress=progress, **options)
+    return MethodOutput(grid=carving.grid, field=carving.solid(), level=0.5,
+                        occupied=carving.occupied, unobserved=carving.unobserved,
+                        result=carving, rays=rays, timings=timings,
+                        settings={"mode": carving.mode})
+
+
+def _run_backproject(stack, *, resolution, volume, tof, progress, **options):
+    t = time.perf_counter()
+    res = backproject_stack(stack, resolution=resolution, volume=volume, tof=tof,
+                            progress=progress, **options)
+    return MethodOutput(grid=res.grid, field=res.value, level=res.threshold,
+                        occupied=res.occupied, unobserved=res.unobserved, result=res,
+                        timings={"backprojection": time.perf_counter() - t},
+                        settings={"solver": res.solver, "threshold": res.threshold})
+
+
+#: name -> Method; add a method by adding an entry here.
+METHODS = {
+    "carve": Method("carve", _run_carve,
+                    ("mode", "alpha", "gate_sigmas", "min_evidence", "reference",
+                     "lit_radius", "miss_prob", "false_alarm", "prior", "threshold",
+                     "footprint"),
+                    "ToF-gated shadow rays carve the visual hull (exact or robust)"),
+    "backproject": Method("backproject", _run_backproject,
+                          ("alpha", "threshold", "solver", "iterations"),
+                          "normalised linear backprojection of the shadow transient"),
+}
+
+
+def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
+                smooth=0.0, mesh=True, progress=False, **options):
+    """Reconstruct a stack with one method and mesh the result.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    method : str
+        A key of :data:`METHODS`.
+    resolution : int
+        Voxels along the longest side of the volume.
+    volume : ((3,) float, (3,) float), optional
+        ``(volume_min, volume_max)`` in metres; default
+        :func:`shadowcarve.carve.default_volume`.
+    tof : bool
+        Use time of flight (False: intensity only).
+    smooth : float
+        Gaussian smoothing of the field before marching cubes, voxels.
+    mesh : bool
+        Extract the mesh (marching cubes).
+    progress : bool
+    **options
+        The method's own options (``METHODS[method].options``).
+
+    Returns
+    -------
+    reconstruction : Reconstruction
+        ``timings`` holds the method's stages and ``mesh`` (seconds).
+    """
+    if method not in METHODS:
+        raise InputError("method", f"expected one of {', '.join(METHODS)}, found {method!r}")
+    spec = METHODS[method]
+    unknown = sorted(set(options) - set(spec.options))
+    if unknown:
+        raise InputError(unknown[0], f"not an option of the {method} method (it takes "
+                                     f"{', '.join(spec.options)})")
+    if not (np.isfinite(smooth) and smooth >= 0):
+        raise InputError("smooth", f"expected voxels >= 0, found {smooth}")
+    out = spec.run(stack, resolution=resolution, volume=volume, tof=tof, progress=progress,
+                   **options)
+    timings = dict(out.timings)
+    surface = None
+    if mesh:
+        t = time.perf_counter()
+        try:
+            surface = volume_mesh(out.field, out.grid.origin, out.grid.voxel_size,
+                                  level=out.level, smooth=smooth)
+        except EmptyVolumeError:
+            surface = None
+        timings["mesh"] = time.perf_counter() - t
+    fields = {name: getattr(out, name) for name in MethodOutput.__dataclass_fields__}
+    fields.update(timings=timings, settings=dict(out.settings, smooth=float(smooth)))
+    return Reconstruction(method=method, mesh=surface, **fields)
+
+
+def exact_hull(geometry, visibility, grid, footprint=None):
+    """The exact visual hull of the true visibility on a grid: the best any carving of
+    these rays can reach.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    visibility : (L, S) bool
+        True where segment l -> s is unblocked.
+    grid : Grid
+    footprint : float or (float, float), optional
+        Thick rays, as in :func:`shadowcarve.carve.carve`.
+
+    Returns
+    -------
+    hull : (nx, ny, nz) bool
+    """
+    rays = ShadowRays.from_visibility(geometry, visibility)
+    return carve(rays, grid, mode="exact", footprint=footprint).occupied
+
+
+def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=None,
+                         field_path=None):
+    """Write a reconstruction's outputs, each atomically.
+
+    Parameters
+    ----------
+    rec : Reconstruction
+    mesh_path : str, optional
+        The mesh (.ply .obj .stl .glb .off); nothing is written when it is None.
+    voxels_path : str, optional
+        The occupied voxels as an Open3D ``VoxelGrid`` (.ply).
+    evidence_path : str, optional
+        Carving only: per-voxel evidence and per-ray decisions (.npz).
+    field_path : str, optional
+        The field (nx, ny, nz) as float32 ``.npy``.
+
+    Returns
+    -------
+    written : list of (str, str)
+        (path, what) for each file written.
+    """
+    from .fileio import atomic_path
+    written = []
+    if voxels_path:
+        write_voxel_grid(rec, voxels_path)
+        written.append((voxels_path, "voxel grid"))
+    if evidence_path:
+        if rec.rays is None:
+            raise InputError("evidence_path", f"the {rec.method} method keeps no ray "
+                                              f"evidence")
+        write_evidence(rec.result, rec.rays, evidence_path)
+        written.append((evidence_path, "evidence"))
+    if field_path:
+        with atomic_path(field_path) as tmp:
+            np.save(tmp, np.asarray(rec.field, np.float32))
+        written.append((field_path, "volume f, float32"))
+    if mesh_path and rec.mesh is not None:
+        write_mesh(rec.mesh, mesh_path)
+        written.append((mesh_path, f"mesh, {len(rec.mesh.vertices)} vertices, "
+                                   f"{len(rec.mesh.faces)} faces"))
+    return written
+
+
+def check_outputs(inputs, outputs):
+    """Check every output path before any work starts.
+
+    Parameters
+    ----------
+    inputs : dict of str -> str or None
+        Parameter name -> input path (None: not given).
+    outputs : dict of str -> str or (str, tuple of str) or None
+        Parameter name -> output path, or (path, allowed endings); the endings default to
+        :data:`OUTPUT_TYPES` for the parameter.
+
+    Raises
+    ------
+    InputError
+        An output with the wrong ending, in a folder that does not exist, equal to an
+        input (it would be overwritten) or to another output.
+    """
+    seen = {os.path.realpath(p): name for name, p in inputs.items() if p}
+    for name, value in outputs.items():
+        path, endings = value if isinstance(value, tuple) else (value, OUTPUT_TYPES.get(name))
+        if not path:
+            continue
+        if endings and not str(path).lower().endswith(tuple(endings)):
+            raise InputError(name, f"expected a file name ending in {' '.join(endings)}, "
+                                   f"found '{path}'")
+        folder = os.path.dirname(os.path.abspath(path))
+        if not os.path.isdir(folder):
+            raise InputError(name, f"folder {folder} does not exist")
+        real = os.path.realpath(path)
+        if real in seen:
+            raise InputError(name, f"'{path}' is also given as {seen[real]}; refusing to "
+                                   f"overwrite it")
+        seen[real] = name
+
+
+def check_volume(volume):
+    """``(volume_min, volume_max)`` from six numbers ``xmin ymin zmin xmax ymax zmax``
+    (metres) or a pair of 3-vectors; None stays None."""
+    if volume is None:
+        return None
+    v = np.asarray(volume, float).reshape(-1)
+    if v.size != 6 or not np.all(np.isfinite(v)) or np.any(v[3:] <= v[:3]):
+        raise InputError("volume", f"expected xmin ymin zmin xmax ymax zmax (metres) with "
+                                   f"max > min on every axis, found {v.tolist()}")
+    return v[:3], v[3:]
+
+
+def summary(rec, geometry):
+    """What a reconstruction found, as text.
+
+    Returns
+    -------
+    lines : list of str
+        Rays (for methods that gate), voxels and settings.
+    notes : list of str
+        Warnings worth a user's attention (sparse rays, alpha from a weak estimate).
+    """
+    grid, lines, notes = rec.grid, [], []
+    if rec.rays is not None:
+        c, r = rec.rays.counts, rec.rays
+        lines.append(f"rays: {c['lit']} lit, {c['shadowed']} shadowed, {c['unknown']} unknown "
+                     f"({'time of flight' if r.tof else 'intensity only'}, alpha = "
+                     f"{r.alpha:.6g} from {r.alpha_source})")
+        if r.alpha_source == "upper envelope":
+            notes.append("fewer than 200 lit rays are alone in their gates, so alpha comes "
+                         "from the brightest transients and is low if none is fully lit; "
+                         "give alpha if it is known")
+    if rec.method == "backproject":
+        res = rec.result
+        lines.append(f"backprojection ({res.solver}): alpha = {res.alpha:.6g} "
+                     f"({res.alpha_source}), threshold {res.threshold:.3f}")
+    shape = "x".join(map(str, grid.shape))
+    lines.append(f"voxels ({shape}, {grid.voxel_size * 1e3:.3g} mm, {rec.method}"
+                 + "".join(f", {k} {v}" for k, v in rec.settings.items() if k != "smooth")
+                 + f"): {int(rec.occupied.sum())} occupied, {int(rec.unobserved.sum())} "
+                   f"unobserved")
+    spot, det = ray_spacing(geometry)
+    fan = 0.5 * min(spot, det)   # spacing of the rays of one spot / detector mid-way
+    if rec.method == "carve" and grid.voxel_size < 0.75 * fan and \
+            rec.result.params.get("footprint_m") is None:
+        notes.append(f"voxels ({grid.voxel_size * 1e3:.2g} mm) are finer than the rays "
+                     f"(about {fan * 1e3:.2g} mm apart mid-way): expect holes and unobserved "
+                     f"voxels; use footprint (thick rays) or a lower resolution")
+    return lines, notes
