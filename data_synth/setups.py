@@ -1,5 +1,9 @@
 """Two-wall capture setups and laser patterns.
 
+The geometry and the patterns are built by the library (:func:`shadowcarve.geometry.
+two_wall_geometry`, :mod:`shadowcarve.patterns`); this module holds the synthesizer's
+setup record and re-exports them.
+
 The default follows the papers' experiment: two parallel walls 1.2 m apart (imaging wall
 at x = -0.6 m, illumination wall at x = +0.6 m), a 10 x 6 laser grid on the illumination
 wall, an 80 x 55 detector grid on the imaging wall, laser and SPAD about 1.5 m in front
@@ -9,34 +13,10 @@ span 11.3-17.8 ns (about 810 bins of 8 ps). Every number can be changed.
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from shadowcarve.geometry import Geometry
+from shadowcarve.geometry import two_wall_geometry, wall_grid
+from shadowcarve.patterns import grouped_patterns, per_spot_patterns
 
 __all__ = ["TwoWallSetup", "wall_grid", "per_spot_patterns", "grouped_patterns"]
-
-
-def wall_grid(x, y_range, z_range, nu, nv):
-    """Points of an ``nu x nv`` grid on the wall plane ``x = const``.
-
-    Parameters
-    ----------
-    x : float
-        Wall position, metres.
-    y_range, z_range : (2,) float
-        Extent of the grid (first and last point), metres.
-    nu, nv : int
-        Points along y and along z.
-
-    Returns
-    -------
-    points : (nu * nv, 3) float
-        Index ``iu * nv + iv``.
-    """
-    ys = np.linspace(y_range[0], y_range[1], nu) if nu > 1 else np.array([np.mean(y_range)])
-    zs = np.linspace(z_range[0], z_range[1], nv) if nv > 1 else np.array([np.mean(z_range)])
-    yy, zz = np.meshgrid(ys, zs, indexing="ij")
-    return np.stack([np.full(yy.size, float(x)), yy.ravel(), zz.ravel()], axis=1)
 
 
 @dataclass(frozen=True)
@@ -79,50 +59,7 @@ class TwoWallSetup:
         lambertian : bool
             Declare the Lambertian radiance model (wall normals face the gap).
         """
-        half = 0.5 * self.wall_gap
-        lp = wall_grid(half, *self.laser_extent, *self.laser_grid)
-        dp = wall_grid(-half, *self.detector_extent, *self.detector_grid)
-        return Geometry(
-            laser_origin=self.laser_origin, camera_origin=self.camera_origin,
-            laser_points=lp, detector_points=dp,
-            detector_grid=np.asarray(self.detector_grid, dtype=np.int64),
-            volume_min=self.volume_min, volume_max=self.volume_max,
-            laser_normals=np.tile([-1.0, 0.0, 0.0], (len(lp), 1)),
-            detector_normals=np.tile([1.0, 0.0, 0.0], (len(dp), 1)),
-            radiance_model="lambertian" if lambertian else "inverse_square")
-
-
-def per_spot_patterns(n_spots):
-    """(L, L) uint8 identity: one spot per measurement."""
-    return np.eye(n_spots, dtype=np.uint8)
-
-
-def grouped_patterns(n_spots, n_measurements, order="strided"):
-    """Split L spots into K groups, one group on per measurement.
-
-    Parameters
-    ----------
-    n_spots : int
-        L.
-    n_measurements : int
-        K, between 1 (fully multiplexed) and L (one spot per measurement).
-    order : {'strided', 'contiguous'}
-        ``'strided'`` puts spots ``k, k+K, k+2K, ...`` in group k (spread over the grid,
-        so their arrival times differ); ``'contiguous'`` puts neighbouring spot indices
-        together (with the grid index ``iu * nv + iv``: spots along one grid column).
-
-    Returns
-    -------
-    patterns : (K, L) uint8
-    """
-    L, K = int(n_spots), int(n_measurements)
-    if not 1 <= K <= L:
-        raise ValueError(f"multiplex: expected 1 <= K <= L = {L} measurements, found {K}")
-    pat = np.zeros((K, L), dtype=np.uint8)
-    if order == "strided":
-        pat[np.arange(L) % K, np.arange(L)] = 1
-    elif order == "contiguous":
-        pat[np.arange(L) * K // L, np.arange(L)] = 1
-    else:
-        raise ValueError(f"order: expected 'strided' or 'contiguous', found {order!r}")
-    return pat
+        return two_wall_geometry(self.laser_grid, self.detector_grid, self.wall_gap,
+                                 self.laser_extent, self.detector_extent, self.laser_origin,
+                                 self.camera_origin, self.volume_min, self.volume_max,
+                                 lambertian)

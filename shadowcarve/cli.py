@@ -529,22 +529,6 @@ def _cmd_compare(args):
     return 0
 
 
-def _points_file(path, field):
-    """(N, 3) float from a .npy file or a text file of N rows of x y z."""
-    if not os.path.isfile(path):
-        raise InputError(f"{field}: no such file '{path}'")
-    try:
-        pts = np.load(path) if path.lower().endswith(".npy") else np.loadtxt(path, ndmin=2)
-    except Exception as exc:
-        raise InputError(f"{field}: cannot read '{path}' as .npy or text x y z rows "
-                         f"({exc.__class__.__name__})") from None
-    pts = np.asarray(pts, float)
-    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
-        raise InputError(f"{field}: expected finite (N, 3) points in metres, found shape "
-                         f"{pts.shape}")
-    return pts
-
-
 def _sensor_arg(value):
     try:
         return float(value)
@@ -555,9 +539,8 @@ def _sensor_arg(value):
 def _cmd_bounds(args):
     import json
 
-    from .bounds import CLAIMS, assess, experiment, summarize
+    from . import bounds
     from .fileio import atomic_path
-    from .sweep import run_sweep
 
     for name in ("json", "png"):
         path = getattr(args, name)
@@ -565,111 +548,31 @@ def _cmd_bounds(args):
             raise InputError(f"--{name}: expected a .{name} file name, found '{path}'")
         if path and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise InputError(f"--{name}: folder of '{path}' does not exist")
-    if args.repeats < 1:
-        raise InputError(f"--repeats: expected >= 1, found {args.repeats}")
-    for flag in ("grid", "rows"):
-        if getattr(args, flag) is not None and getattr(args, flag) < 1:
-            raise InputError(f"--{flag}: expected >= 1, found {getattr(args, flag)}")
-    if args.snr is not None and not args.snr > 0:
-        raise InputError(f"--snr: expected > 0, found {args.snr}")
-    relay = args.experiment != "two-bounce"
-    if not relay and (args.wall_points or args.source or args.placement):
-        raise InputError("--wall-points/--source/--placement: relay-wall experiments only; "
-                         "for two-bounce use --geometry STACK")
-    if relay and args.geometry:
-        raise InputError("--geometry: the two-bounce experiment only")
-    geometry = None
-    if args.geometry:
-        from .interop import read_any
-        with read_any(args.geometry) as st:
-            geometry = st.geometry
-    options = dict(grid=args.grid, n_rows=args.rows, snr=args.snr,
-                   placement=args.placement, source=tuple(args.source) if args.source
-                   else None, geometry=geometry,
-                   wall_points=_points_file(args.wall_points, "--wall-points")
-                   if args.wall_points else None)
-    if args.experiment in ("localization", "detectors", "spectrum"):
-        options.pop("snr")
-    if args.experiment == "spectrum" and args.snr_db:
-        raise InputError("--snr-db: not used by the spectrum experiment")
-    function, configs, keys, metric = experiment(
-        args.experiment, quick=args.quick,
-        sensors=[_sensor_arg(v) for v in args.sensors] if args.sensors else None,
-        detector_counts=args.detectors, snrs_db=args.snr_db,
-        measurements=args.measurements, **options)
-    repeats = 1 if not relay else args.repeats        # the two-wall setup is deterministic
-    tasks = [dict(c) for c in configs for _ in range(repeats)]
     t = time.perf_counter()
-    runs = run_sweep(function, tasks, scheduler=args.scheduler, seed=args.seed,
-                     progress=not args.quiet)
+    result = bounds.run(
+        args.experiment, scheduler=args.scheduler, quick=args.quick, seed=args.seed,
+        repeats=args.repeats, progress=not args.quiet,
+        sensors=[_sensor_arg(v) for v in args.sensors] if args.sensors else None,
+        detector_counts=args.detectors, snrs_db=args.snr_db, measurements=args.measurements,
+        grid=args.grid, n_rows=args.rows, snr=args.snr, placement=args.placement,
+        source=args.source, geometry=args.geometry, wall_points=args.wall_points)
     seconds = time.perf_counter() - t
-    summary = summarize(args.experiment, runs, configs)
-    checks = assess(args.experiment, summary)
-    setup = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
-             for k, v in options.items() if v is not None and k != "geometry"}
-    if args.geometry:
-        setup["geometry"] = os.path.abspath(args.geometry)
-    result = {"experiment": args.experiment, "seed": args.seed, "repeats": repeats,
-              "options": setup, "paper_claim": CLAIMS[args.experiment],
-              "checks": checks, "tasks": len(tasks), "summary": summary, "runs": runs}
     with atomic_path(args.json) as tmp:
         with open(tmp, "w") as fh:
             json.dump(result, fh, indent=1)
-    cols = [c for c in summary[0] if c not in ("voxels", "full_rank_runs")]
-    print("  ".join(f"{c:>12}" for c in cols))
-    for r in summary:
-        cells = []
-        for c in cols:
-            v = r[c]
-            if c == "error_m":
-                cells.append(f"{v * 1e6:>10.4g}um")
-            elif isinstance(v, float):
-                cells.append(f"{v:>12.4g}")
-            else:
-                cells.append(f"{str(v):>12}")
-        print("  ".join(cells))
-    print(f"paper: {CLAIMS[args.experiment]}")
-    for c in checks:
-        verdict = {True: "agrees", False: "DISAGREES", None: "n/a"}[c["agrees"]]
-        print(f"  [{verdict}] {c['claim']}: {c['evidence']}")
-    print(f"wrote {args.json} ({len(tasks)} runs in {seconds:.1f} s, scheduler "
+    for line in bounds.table_lines(result):
+        print(line)
+    print(f"wrote {args.json} ({result['tasks']} runs in {seconds:.1f} s, scheduler "
           f"{args.scheduler})")
     if args.png:
-        _plot_bounds(result, keys, metric, args.png)
+        _plot_bounds(result, args.png)
         print(f"wrote {args.png}")
     return 0
 
 
-def _plot_bounds(result, keys, metric, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .fileio import atomic_path
-    xkey = keys[1]
-    rows = result["summary"]
-    others = [k for k in rows[0] if k in ("sensor", "n_detectors", "snr_db", "n_measurements")
-              and k != xkey and len(set(r[k] for r in rows)) > 1]
-    fig, ax = plt.subplots(figsize=(5.5, 4))
-    for value in dict.fromkeys(tuple(r[k] for k in others) for r in rows):
-        sel = [r for r in rows if tuple(r[k] for k in others) == value]
-        ys = [r[metric] if r.get("min_rank", 1) == r.get("voxels", 1) else np.nan
-              for r in sel]
-        ax.plot([r[xkey] for r in sel], ys, "o-",
-                label=", ".join(f"{k} {v}" for k, v in zip(others, value)))
-    if xkey in ("n_detectors", "n_measurements"):
-        ax.set_xscale("log")
-    if metric == "error_m" or metric.startswith("mse"):
-        ax.set_yscale("log")
-    ax.set_xlabel(xkey)
-    ax.set_ylabel(metric + (" (rank-deficient: not drawn)" if metric.startswith("mse")
-                            else ""))
-    ax.set_title(result["experiment"], fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
+def _plot_bounds(result, path):
+    from . import bounds
+    bounds.plot(result, path)
 
 
 def _pattern_kind(patterns):

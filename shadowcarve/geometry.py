@@ -15,7 +15,7 @@ import numpy as np
 from .errors import InputError, as_array, as_points
 
 __all__ = ["SPEED_OF_LIGHT", "Geometry", "path_times", "segment_lengths", "radiance_weights",
-           "RADIANCE_MODELS"]
+           "RADIANCE_MODELS", "wall_grid", "two_wall_geometry"]
 
 #: Speed of light in vacuum, m/s.
 SPEED_OF_LIGHT = 299_792_458.0
@@ -213,3 +213,68 @@ def radiance_weights(geometry, spots=None):
         cos_s = -np.einsum("msk,sk->ms", unit, geometry.detector_normals)
         w = w * np.clip(cos_l, 0.0, None) * np.clip(cos_s, 0.0, None)
     return w
+
+
+def wall_grid(x, y_range, z_range, nu, nv):
+    """Points of an ``nu x nv`` grid on the wall plane ``x = const``.
+
+    Parameters
+    ----------
+    x : float
+        Wall position, metres.
+    y_range, z_range : (2,) float
+        Extent of the grid (first and last point), metres.
+    nu, nv : int
+        Points along y and along z (one point: the middle of the extent).
+
+    Returns
+    -------
+    points : (nu * nv, 3) float
+        Index ``iu * nv + iv``.
+    """
+    ys = np.linspace(y_range[0], y_range[1], nu) if nu > 1 else np.array([np.mean(y_range)])
+    zs = np.linspace(z_range[0], z_range[1], nv) if nv > 1 else np.array([np.mean(z_range)])
+    yy, zz = np.meshgrid(ys, zs, indexing="ij")
+    return np.stack([np.full(yy.size, float(x)), yy.ravel(), zz.ravel()], axis=1)
+
+
+def two_wall_geometry(laser_grid=(10, 6), detector_grid=(80, 55), wall_gap=1.2,
+                      laser_extent=((-0.4, 0.4), (-0.24, 0.24)),
+                      detector_extent=((-0.5, 0.5), (-0.35, 0.35)),
+                      laser_origin=(0.3, -1.5, 0.0), camera_origin=(-0.3, -1.5, 0.0),
+                      volume_min=None, volume_max=None, lambertian=False):
+    """The papers' two-wall shadow setup as a :class:`Geometry` (metres).
+
+    Illumination wall at ``x = +wall_gap/2`` with a ``laser_grid`` of spots, imaging wall
+    at ``x = -wall_gap/2`` with a ``detector_grid`` of points (:func:`wall_grid`: first
+    and last point on the extents); wall normals face the gap.
+
+    Parameters
+    ----------
+    laser_grid, detector_grid : (int, int)
+        Points along y and z.
+    wall_gap : float
+        Distance between the walls, metres.
+    laser_extent, detector_extent : ((y0, y1), (z0, z1))
+        Extents of the two grids, metres.
+    laser_origin, camera_origin : (3,) float
+        Metres.
+    volume_min, volume_max : (3,) float, optional
+        Box known to hold the hidden object (default: none).
+    lambertian : bool
+        Declare the Lambertian radiance model instead of ``inverse_square``.
+
+    Returns
+    -------
+    geometry : Geometry
+    """
+    half = 0.5 * wall_gap
+    lp = wall_grid(half, *laser_extent, *laser_grid)
+    dp = wall_grid(-half, *detector_extent, *detector_grid)
+    return Geometry(laser_origin=laser_origin, camera_origin=camera_origin,
+                    laser_points=lp, detector_points=dp,
+                    detector_grid=tuple(int(v) for v in detector_grid),
+                    volume_min=volume_min, volume_max=volume_max,
+                    laser_normals=np.tile([-1.0, 0.0, 0.0], (len(lp), 1)),
+                    detector_normals=np.tile([1.0, 0.0, 0.0], (len(dp), 1)),
+                    radiance_model="lambertian" if lambertian else "inverse_square")
