@@ -211,3 +211,32 @@ def test_verdicts_follow_the_numbers():
     one_sensor = [r for r in good if r["sensor"] == "spad"]
     assert [c["claim"] for c in assess("spectrum", one_sensor)] == [
         "coherence falls with more detectors"]
+
+
+def test_quoted_error_check_leaves_saturated_points_out():
+    from shadowcarve.bounds import assess
+    from shadowcarve.bounds.claims import quoted_error_check
+    rows = [{"sensor": "streak", "snr_db": 0.0, "error_m": 12e-6, "saturated": 0.98},
+            {"sensor": "streak", "snr_db": 20.0, "error_m": 2e-6, "saturated": 0.0}]
+    # only the saturated 0 dB point is in the quoted 5-20 um: a lower bound, no evidence
+    check = quoted_error_check(rows, "streak", 5e-6, 20e-6)
+    assert check["agrees"] is False
+    assert "0 dB 12 um (saturated)" in check["evidence"] and "left out" in check["evidence"]
+    rows[1]["error_m"] = 8e-6                   # an unsaturated point in range
+    check = quoted_error_check(rows, "streak", 5e-6, 20e-6)
+    assert check["agrees"] is True and "in range at 20 dB" in check["evidence"]
+    every = [dict(r, saturated=0.5) for r in rows]
+    assert quoted_error_check(every, "streak", 5e-6, 20e-6)["agrees"] is None
+    assert [c["agrees"] for c in assess("localization", rows)] == [True]
+
+
+def test_quick_subsampling_of_a_geometry(small_geometry):
+    from shadowcarve.bounds.two_bounce import subsample_geometry
+    g = subsample_geometry(small_geometry, 5, (6, 4))
+    assert g.n_spots == 5 and g.detector_grid == (6, 4) and g.n_detectors == 24
+    # evenly spaced: the first and last spot and detector are kept, so is the extent
+    np.testing.assert_array_equal(g.laser_points[[0, -1]], small_geometry.laser_points[[0, -1]])
+    np.testing.assert_array_equal(g.detector_points[[0, -1]],
+                                  small_geometry.detector_points[[0, -1]])
+    assert len(g.detector_normals) == 24
+    assert subsample_geometry(small_geometry, 100, (100, 100)) is small_geometry

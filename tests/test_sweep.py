@@ -119,3 +119,17 @@ def test_bounds_json_is_identical_on_a_local_cluster_and_dask_default(tmp_path):
                      "--scheduler", scheduler, "--quiet", "--repeats", "2"]) == 0
         files.append(out.read_bytes())
     assert files[0] == files[1]
+
+
+def test_quick_two_bounce_on_a_stack_geometry_subsamples_it(tmp_path, noiseless_stack_path,
+                                                            capsys):
+    out = tmp_path / "quick.json"
+    assert main(["bounds", "--experiment", "two-bounce", "--json", str(out), "--quick",
+                 "--scheduler", "sync", "--quiet", "--sensors", "spad", "--measurements",
+                 "12", "1", "--geometry", str(noiseless_stack_path)]) == 0
+    result = json.loads(out.read_text())
+    # the stack's 12 spots and 16 x 12 detectors, cut to the quick 12 spots, 12 x 8 grid
+    assert result["quick_geometry"] == {"spots": [12, 12], "detectors": [96, 192],
+                                        "detector_grid": [12, 8]}
+    assert all(r["rays"] <= 12 * 96 and r["voxels"] == 125 for r in result["runs"])
+    assert "subsampled evenly to 12 spots and 96 detectors" in capsys.readouterr().out

@@ -62,6 +62,16 @@ def _log_range(values):
     return float(np.log10(v.max() / v.min())) if v.size > 1 else 0.0
 
 
+def _levels(summary, key):
+    """The values of ``key`` in the summary, ascending."""
+    return sorted(set(r[key] for r in summary))
+
+
+def _table(summary, key, metric, first="sensor"):
+    """(row[first], row[key]) -> row[metric]."""
+    return {(r[first], r[key]): r[metric] for r in summary}
+
+
 def _sensor_order(summary):
     """Sensors present, finest first (``intensity`` last)."""
     names = list(dict.fromkeys(r["sensor"] for r in summary))
@@ -70,9 +80,8 @@ def _sensor_order(summary):
 
 def _spectrum(summary):
     checks = []
-    sensors = _sensor_order(summary)
-    counts = sorted(set(r["n_detectors"] for r in summary))
-    mu = {(r["sensor"], r["n_detectors"]): r["coherence"] for r in summary}
+    sensors, counts = _sensor_order(summary), _levels(summary, "n_detectors")
+    mu = _table(summary, "n_detectors", "coherence")
     if len(sensors) > 1:
         ok = all(mu[(a, n)] <= mu[(b, n)] + 1e-9 for n in counts
                  for a, b in zip(sensors, sensors[1:]))
@@ -115,9 +124,8 @@ def quoted_error_check(summary, sensor, lo, hi):
 
 def _localization(summary):
     checks = []
-    sensors = _sensor_order(summary)
-    snrs = sorted(set(r["snr_db"] for r in summary))
-    err = {(r["sensor"], r["snr_db"]): r["error_m"] for r in summary}
+    sensors, snrs = _sensor_order(summary), _levels(summary, "snr_db")
+    err = _table(summary, "snr_db", "error_m")
     if len(sensors) > 1:
         ok = all(err[(a, x)] <= err[(b, x)] for x in snrs
                  for a, b in zip(sensors, sensors[1:]))
@@ -144,9 +152,8 @@ def _localization(summary):
 
 def _detectors(summary):
     checks = []
-    counts = sorted(set(r["n_detectors"] for r in summary))
-    snrs = sorted(set(r["snr_db"] for r in summary))
-    err = {(r["n_detectors"], r["snr_db"]): r["error_m"] for r in summary}
+    counts, snrs = _levels(summary, "n_detectors"), _levels(summary, "snr_db")
+    err = _table(summary, "snr_db", "error_m", first="n_detectors")
     unsat = [x for x in snrs
              if not any(is_saturated(r) for r in summary if r["snr_db"] == x)]
     if len(counts) > 2 and unsat:
@@ -185,7 +192,7 @@ def _photometric(summary):
     checks = []
     sensors = _sensor_order(summary)
     mse = _mse_table(summary, "n_detectors")
-    counts = sorted(set(r["n_detectors"] for r in summary))
+    counts = _levels(summary, "n_detectors")
     if len(sensors) > 1:
         fine, coarse = sensors[0], sensors[-1]
         ok = all(mse[(fine, n)] < mse[(coarse, n)] for n in counts)
@@ -224,9 +231,9 @@ def _photometric(summary):
 def _two_bounce(summary):
     checks = []
     sensors = _sensor_order(summary)
-    ks = sorted(set(r["n_measurements"] for r in summary), reverse=True)
+    ks = _levels(summary, "n_measurements")[::-1]
     mse = _mse_table(summary, "n_measurements")
-    rank = {(r["sensor"], r["n_measurements"]): r["min_rank"] for r in summary}
+    rank = _table(summary, "n_measurements", "min_rank")
     tofs = [s for s in sensors if s != "intensity"]
     if not (len(ks) > 1 and tofs):
         return checks

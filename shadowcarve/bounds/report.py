@@ -66,8 +66,9 @@ def _series(ax, rows, xkey, metric):
     """One line, saturated points hollow. Returns its colour and whether a point was
     saturated."""
     xs = np.asarray([r[xkey] for r in rows], float)
-    ys = np.asarray([r[metric] if r.get("min_rank", 1) == r.get("voxels", 1) else np.nan
-                     for r in rows], float)
+    drawn = [not metric.startswith("mse") or r.get("min_rank", 1) == r.get("voxels", 1)
+             for r in rows]                   # an infinite MSE is not drawn
+    ys = np.asarray([r[metric] if ok else np.nan for r, ok in zip(rows, drawn)], float)
     sat = np.array([is_saturated(r) for r in rows], bool)
     (line,) = ax.plot(xs, ys, "-")
     colour = line.get_color()
@@ -94,6 +95,7 @@ def plot(result, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
+    from matplotlib.ticker import NullLocator, ScalarFormatter
 
     ex = EXPERIMENTS[result["experiment"]]
     xkey, metric, rows = ex.keys[1], ex.metric, result["summary"]
@@ -112,10 +114,13 @@ def plot(result, path):
                               markerfacecolor="white", label="saturated: lower bound"))
     if xkey in ("n_detectors", "n_measurements"):
         ax.set_xscale("log")
+        ax.set_xticks(sorted(set(r[xkey] for r in rows)))
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_locator(NullLocator())
     if metric == "error_m" or metric.startswith("mse"):
         ax.set_yscale("log")
     ax.set_xlabel(AXIS_LABELS[xkey])
-    ax.set_ylabel(ex.metric_label + (" (rank-deficient: not drawn)"
+    ax.set_ylabel(ex.metric_label + ("\n(rank-deficient: not drawn)"
                                      if metric.startswith("mse") else ""))
     ax.set_title(result["experiment"], fontsize=9)
     ax.legend(handles=handles, fontsize=7)
