@@ -44,9 +44,16 @@ def two_bounce_task(sensor, n_measurements, seed, grid=8, snr=10.0, n_rows=80_00
         K, 1 (all spots on) to L (one spot per measurement).
     seed : int
         Unused (the setup is deterministic); kept for the sweep runner.
+    grid : int
+        Voxels per side of the analysed cube of ``side`` metres.
+    snr : float
+        Linear SNR.
+    n_rows : int
+        Rows equalised to by repetition.
+    spots, detectors : (int, int)
+        Grids of the default setup (:func:`shadowcarve.geometry.two_wall_geometry`).
     geometry : Geometry, optional
-        Your own setup (e.g. ``read_stack(path).geometry``); default
-        :func:`two_wall_geometry` with ``spots`` and ``detectors``.
+        Your own setup (e.g. ``read_stack(path).geometry``) instead of the default.
     center : (3,) float, optional
         Centre of the analysed cube, metres (default the geometry's volume centre, or the
         midpoint between the two walls' centroids).
