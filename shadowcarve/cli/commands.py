@@ -4,7 +4,7 @@ import sys
 import time
 
 from ..io import convert as convert_file
-from ..io import describe, detect_format, import_options, read_any
+from ..io import describe, detect_format, import_options, read_any, write_json
 from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct, summary,
                         write_reconstruction)
 
@@ -77,20 +77,30 @@ def compare(args):
     return 0
 
 
+def _sensor(value):
+    try:
+        return float(value)
+    except ValueError:
+        return value
+
+
 def bounds(args):
-    from ..bounds import plot, run, table_lines
-    options = {k: getattr(args, k) for k in (
-        "scheduler", "repeats", "seed", "sensors", "detectors", "snr_db", "snr",
-        "measurements", "placement", "wall_points", "source", "grid", "rows", "geometry",
-        "quick")}
-    check_outputs({}, {"json_path": (args.json, ".json"), "png_path": (args.png, ".png")})
+    from .. import bounds as sweep
+    check_outputs({}, {"json": (args.json, (".json",)), "png": (args.png, (".png",))})
     t = time.perf_counter()
-    result = run(args.experiment, json_path=args.json, progress=not args.quiet, **options)
-    print("\n".join(table_lines(result)))
+    result = sweep.run(
+        args.experiment, scheduler=args.scheduler, quick=args.quick, seed=args.seed,
+        repeats=args.repeats, progress=not args.quiet,
+        sensors=[_sensor(v) for v in args.sensors] if args.sensors else None,
+        detector_counts=args.detectors, snrs_db=args.snr_db, measurements=args.measurements,
+        grid=args.grid, n_rows=args.rows, snr=args.snr, placement=args.placement,
+        source=args.source, geometry=args.geometry, wall_points=args.wall_points)
+    write_json(result, args.json)
+    print("\n".join(sweep.table_lines(result)))
     print(f"wrote {args.json} ({result['tasks']} runs in {time.perf_counter() - t:.1f} s, "
           f"scheduler {args.scheduler})")
     if args.png:
-        plot(result, args.png)
+        sweep.plot(result, args.png)
         print(f"wrote {args.png}")
     return 0
 
