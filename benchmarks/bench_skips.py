@@ -170,7 +170,7 @@ def _long_window(path, out, pad_factor, dark, seed):
     """The stack at ``path`` with ``pad_factor`` times its bins of dark counts added before
     and after (Poisson, placed as a Poisson total spread uniformly), written to ``out``."""
     from shadowcarve import read_stack
-    from shadowcarve.stack import StackWriter
+    from shadowcarve.io import StackWriter
     st = read_stack(path)
     S, T = st.n_detectors, st.n_bins
     pad = pad_factor * T

@@ -60,7 +60,7 @@ from scipy.signal import oaconvolve
 from scipy.special import ndtr
 
 from shadowcarve.geometry import SPEED_OF_LIGHT, path_times
-from shadowcarve.stack import TransientStack, write_stack
+from shadowcarve.io import TransientStack, write_stack
 
 from .render import _count_dtype, alpha_for_photons, fwhm_to_sigma, time_window
 

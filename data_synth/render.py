@@ -12,8 +12,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from shadowcarve.geometry import path_times, radiance_weights
-from shadowcarve.fileio import atomic_path
-from shadowcarve.stack import StackWriter, ground_truth_paths
+from shadowcarve.io import StackWriter, atomic_path, ground_truth_paths
 
 __all__ = ["segment_visibility", "time_window", "fwhm_to_sigma", "expected_transient",
            "alpha_for_photons", "synthesize", "ground_truth_paths"]

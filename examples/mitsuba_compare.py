@@ -351,7 +351,7 @@ def main(argv=None):
     for q, v in rows:
         say(f"{q:58s} {v}")
     if args.json:
-        from shadowcarve.fileio import atomic_path
+        from shadowcarve.io import atomic_path
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with atomic_path(args.json) as tmp_json:
             with open(tmp_json, "w") as fh:

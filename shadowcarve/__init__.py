@@ -4,7 +4,8 @@ One module per stage of the pipeline:
 
 - :mod:`~shadowcarve.geometry`: the setup (frozen :class:`Geometry`), times of flight,
   radiance weights;
-- :mod:`~shadowcarve.stack`: the transient-stack file format (``.npz`` / ``.h5``);
+- :mod:`~shadowcarve.io`: all file I/O: the transient stack and its files (``.npz`` /
+  ``.h5``), tal captures, the first paper's ``.mat``, atomic writes;
 - :mod:`~shadowcarve.gating`: transients -> lit / shadowed / unknown shadow rays;
 - :mod:`~shadowcarve.voxels`: the voxel grid and the segment-voxel rule (exact DDA);
 - :mod:`~shadowcarve.carve`: the visual hull of the rays (exact or robust), Open3D grids;
@@ -19,8 +20,8 @@ Units are SI everywhere: metres and seconds.
 
 from .errors import InputError
 from .geometry import SPEED_OF_LIGHT, Geometry, path_times, radiance_weights, segment_lengths
-from .stack import (FORMAT, StackWriter, TransientStack, ground_truth_paths, read_stack,
-                    write_stack)
+from .io import (FORMAT, StackWriter, TransientStack, ground_truth_paths, read_stack,
+                 write_stack)
 
 __version__ = "0.1.0"
 

@@ -444,7 +444,7 @@ def write_voxel_grid(carving, path):
     """Write the occupied voxels with ``open3d.io.write_voxel_grid`` (PLY), atomically."""
     import open3d as o3d
 
-    from .fileio import atomic_path
+    from .io import atomic_path
 
     if not str(path).lower().endswith(".ply"):
         raise InputError(f"voxel grid path '{path}': expected a .ply file name")
@@ -462,7 +462,7 @@ def write_evidence(carving, rays, path):
     ``ray_state`` (L, S) int8 (+1 lit, -1 shadowed, 0 unknown), ``ray_evidence`` (L, S)
     nats, ``alpha``.
     """
-    from .fileio import atomic_path
+    from .io import atomic_path
 
     if not str(path).lower().endswith(".npz"):
         raise InputError(f"evidence path '{path}': expected a .npz file name")

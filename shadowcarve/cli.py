@@ -11,8 +11,12 @@ import time
 import numpy as np
 
 from .errors import InputError
+from .io import atomic_path, convert, describe, detect_format, read_any, read_points
 
 __all__ = ["main"]
+
+#: Library parameter names whose flag is not ``--`` + the name with ``-`` for ``_``.
+_FLAGS = {"to_fmt": "--to", "from_fmt": "--from", "fmt": "--from"}
 
 
 def _add_synth_args(p):
@@ -403,7 +407,6 @@ def _warn_sparse_rays(geometry, grid, footprint):
 def _cmd_carve(args):
     from .carve import carve_stack, write_evidence, write_voxel_grid
     from .mesh import EmptyVolumeError, volume_mesh, write_mesh
-    from .interop import read_any
 
     volume = _check_reconstruction_args(args)
     t = time.perf_counter()
@@ -461,9 +464,7 @@ def _cmd_carve(args):
 def _cmd_backproject(args):
     from .backproject import backproject_stack
     from .carve import write_voxel_grid
-    from .fileio import atomic_path
     from .mesh import EmptyVolumeError, volume_mesh, write_mesh
-    from .interop import read_any
 
     volume = _check_reconstruction_args(args)
     if args.volume_out and not args.volume_out.lower().endswith(".npy"):
@@ -529,22 +530,6 @@ def _cmd_compare(args):
     return 0
 
 
-def _points_file(path, field):
-    """(N, 3) float from a .npy file or a text file of N rows of x y z."""
-    if not os.path.isfile(path):
-        raise InputError(f"{field}: no such file '{path}'")
-    try:
-        pts = np.load(path) if path.lower().endswith(".npy") else np.loadtxt(path, ndmin=2)
-    except Exception as exc:
-        raise InputError(f"{field}: cannot read '{path}' as .npy or text x y z rows "
-                         f"({exc.__class__.__name__})") from None
-    pts = np.asarray(pts, float)
-    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
-        raise InputError(f"{field}: expected finite (N, 3) points in metres, found shape "
-                         f"{pts.shape}")
-    return pts
-
-
 def _sensor_arg(value):
     try:
         return float(value)
@@ -556,7 +541,6 @@ def _cmd_bounds(args):
     import json
 
     from .bounds import CLAIMS, assess, experiment, summarize
-    from .fileio import atomic_path
     from .sweep import run_sweep
 
     for name in ("json", "png"):
@@ -580,13 +564,12 @@ def _cmd_bounds(args):
         raise InputError("--geometry: the two-bounce experiment only")
     geometry = None
     if args.geometry:
-        from .interop import read_any
         with read_any(args.geometry) as st:
             geometry = st.geometry
     options = dict(grid=args.grid, n_rows=args.rows, snr=args.snr,
                    placement=args.placement, source=tuple(args.source) if args.source
                    else None, geometry=geometry,
-                   wall_points=_points_file(args.wall_points, "--wall-points")
+                   wall_points=read_points(args.wall_points, "wall_points")
                    if args.wall_points else None)
     if args.experiment in ("localization", "detectors", "spectrum"):
         options.pop("snr")
@@ -645,7 +628,6 @@ def _plot_bounds(result, keys, metric, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .fileio import atomic_path
     xkey = keys[1]
     rows = result["summary"]
     others = [k for k in rows[0] if k in ("sensor", "n_detectors", "snr_db", "n_measurements")
@@ -670,16 +652,6 @@ def _plot_bounds(result, keys, metric, path):
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png")
     plt.close(fig)
-
-
-def _pattern_kind(patterns):
-    K, L = patterns.shape
-    per = patterns.sum(axis=1)
-    if K == L and np.all(per == 1):
-        return "one spot per measurement"
-    if K == 1:
-        return "fully multiplexed"
-    return f"grouped, {per.min()}-{per.max()} spots per measurement"
 
 
 def _add_import_args(p, info=False):
@@ -724,7 +696,6 @@ def _import_options(args, fmt, info=False):
 
 
 def _cmd_convert(args):
-    from .interop import convert, detect_format
     fmt = args.from_fmt or detect_format(args.input)
     if args.dtype is not None:
         try:
@@ -732,9 +703,16 @@ def _cmd_convert(args):
         except TypeError:
             raise InputError(f"--dtype: not a numpy dtype: {args.dtype!r}") from None
     t = time.perf_counter()
-    info = convert(args.input, args.output, from_fmt=args.from_fmt, to_fmt=args.to_fmt,
-                   compression=args.compression, dtype=args.dtype,
-                   progress=not args.quiet, **_import_options(args, fmt))
+    try:
+        info = convert(args.input, args.output, from_fmt=args.from_fmt, to_fmt=args.to_fmt,
+                       compression=args.compression, dtype=args.dtype,
+                       progress=not args.quiet, **_import_options(args, fmt))
+    except InputError as err:
+        if err.param != "to_fmt" or args.to_fmt is not None:
+            raise
+        # the only to_fmt error without --to: an HDF5 output of a stack input
+        raise InputError(f"output '{args.output}': an HDF5 file can be a shadowcarve stack "
+                         f"or a tal capture; say which with --to stack or --to tal") from None
     names = {"stack-npz": "shadowcarve stack", "stack-h5": "shadowcarve stack",
              "stack": "shadowcarve stack", "tal": "tal capture", "mat": "MATLAB .mat"}
     print(f"read {args.input} ({names[info['from']]}): K = {info['K']} measurements, "
@@ -745,48 +723,9 @@ def _cmd_convert(args):
 
 
 def _cmd_info(args):
-    from .interop import detect_format, mat_header, read_any, tal_header
-    fmt = detect_format(args.stack)
-    opts = _import_options(args, fmt, info=True)
-    label = {"stack-npz": "shadowcarve stack (.npz)", "stack-h5": "shadowcarve stack (HDF5)",
-             "tal": "tal capture (y-tal HDF5_TAL), shown as the stack it converts to",
-             "mat": "the first paper's MATLAB .mat, shown as the stack it converts to"}[fmt]
-    size = os.path.getsize(args.stack)
-    print(f"{args.stack}: {label}, {size / 2**20:.1f} MiB")
-    if fmt == "tal":
-        for line in tal_header(args.stack):
-            print(line)
-    elif fmt == "mat":
-        for line in mat_header(args.stack):
-            print(line)
-    with read_any(args.stack, fmt, **opts) as stack:
-        g = stack.geometry
-        times = stack.arrival_times()
-        print(f"  measurements K = {stack.n_measurements} ({_pattern_kind(stack.patterns)})")
-        print(f"  laser spots  L = {stack.n_spots}")
-        grid = f" (grid {g.detector_grid[0]} x {g.detector_grid[1]})" if g.detector_grid \
-            else ""
-        print(f"  detectors    S = {stack.n_detectors}{grid}")
-        print(f"  bins         T = {stack.n_bins} of {stack.bin_width * 1e12:g} ps, "
-              f"IRF FWHM {stack.irf_fwhm * 1e12:g} ps, counts {stack.transients.dtype}")
-        print(f"  time window  {stack.t0 * 1e9:.4f} - {stack.t_end * 1e9:.4f} ns")
-        outside = np.count_nonzero((times < stack.t0) | (times >= stack.t_end))
-        print(f"  arrivals     {times.min() * 1e9:.4f} - {times.max() * 1e9:.4f} ns"
-              + (f"  ({outside} of {times.size} outside the window!)" if outside else ""))
-        print(f"  laser origin {np.round(g.laser_origin, 4).tolist()} m, camera origin "
-              f"{np.round(g.camera_origin, 4).tolist()} m")
-        for name, pts in (("spots", g.laser_points), ("detectors", g.detector_points)):
-            print(f"  {name:<10}   bounds {np.round(pts.min(0), 4).tolist()} - "
-                  f"{np.round(pts.max(0), 4).tolist()} m")
-        if g.has_volume:
-            print(f"  volume       {np.round(g.volume_min, 4).tolist()} - "
-                  f"{np.round(g.volume_max, 4).tolist()} m")
-        print(f"  radiance     {g.radiance_model}")
-        if stack.extra:
-            print(f"  extra fields {', '.join(sorted(stack.extra))}")
-        if "tal_align_error" in stack.extra:
-            print(f"  tal times    legs |l-g|, |s-h| added in whole bins (timing error "
-                  f"<= {float(stack.extra['tal_align_error']) * 1e12:.3g} ps)")
+    opts = _import_options(args, detect_format(args.stack), info=True)
+    for line in describe(args.stack, **opts):
+        print(line)
     return 0
 
 
@@ -819,6 +758,29 @@ def _cmd_demo(args):
     return 0
 
 
+def _flag_message(err, parser):
+    """``err`` with its parameter named by its command-line flag (where it has one)."""
+    param = err.param
+    if not param:
+        return str(err)
+    flag = _FLAGS.get(param)
+    if flag is None and param.isidentifier():
+        flag = "--" + param.replace("_", "-")
+        flag = flag if flag in _option_strings(parser) else None
+    return f"{flag}: {err.detail}" if flag else str(err)
+
+
+def _option_strings(parser):
+    """Every flag of ``parser`` and of its subcommands."""
+    out = set()
+    for action in parser._actions:
+        out.update(action.option_strings)
+        if isinstance(action.choices, dict):
+            for sub in action.choices.values():
+                out |= _option_strings(sub)
+    return out
+
+
 def main(argv=None):
     """Entry point of the ``shadowcarve`` command; returns the exit status."""
     import warnings
@@ -832,7 +794,8 @@ def main(argv=None):
     try:
         return args.func(args)
     except InputError as err:
-        print(f"shadowcarve {args.command}: error: {err}", file=sys.stderr)
+        print(f"shadowcarve {args.command}: error: {_flag_message(err, parser)}",
+              file=sys.stderr)
         return 2
     except OSError as err:
         print(f"shadowcarve {args.command}: error: {err}", file=sys.stderr)

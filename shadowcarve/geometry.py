@@ -108,7 +108,10 @@ class Geometry:
                 if np.any(length < 1e-12):
                     raise InputError(f"field '{name}': expected non-zero normals, "
                                      f"found {int(np.sum(length < 1e-12))} zero vectors")
-                put(name, _readonly(nrm / length[:, None]))
+                unit = nrm / length[:, None]
+                # normals already unit to rounding (a file's own) are kept bit-exact:
+                # dividing by their length would move the last bit of some of them
+                put(name, _readonly(nrm if np.max(np.abs(unit - nrm)) <= 4e-16 else unit))
         if self.radiance_model not in RADIANCE_MODELS:
             raise InputError(f"field 'radiance_model': expected one of {RADIANCE_MODELS}, "
                              f"found {self.radiance_model!r}")

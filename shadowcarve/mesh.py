@@ -120,7 +120,7 @@ def write_mesh(mesh, path):
     mesh : trimesh.Trimesh
     path : str
     """
-    from .fileio import atomic_path
+    from .io import atomic_path
 
     ext = check_mesh_path(path)
     with atomic_path(path) as tmp:

@@ -81,11 +81,9 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     """
     import trimesh
 
-    from .fileio import atomic_path
+    from .io import atomic_path, ground_truth_paths, read_any
     from .mesh import write_mesh
     from .metrics import DEFAULT_TAUS, grid_occupancy, surface_metrics, volume_metrics
-    from .interop import read_any
-    from .stack import ground_truth_paths
 
     taus = DEFAULT_TAUS if taus is None else tuple(taus)
     try:
@@ -204,7 +202,7 @@ def _plot_volumes(volumes, truth, hull, grid, folder):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .fileio import atomic_path
+    from .io import atomic_path
 
     names = list(volumes) + (["exact visual hull"] if hull is not None else [])
     vols = list(volumes.values()) + ([hull] if hull is not None else [])
@@ -239,7 +237,7 @@ def _plot_meshes(meshes, gt, folder, max_faces=15000):
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    from .fileio import atomic_path
+    from .io import atomic_path
 
     items = [("ground truth", gt)] + list(meshes.items())
     fig = plt.figure(figsize=(3.2 * len(items), 3.6))

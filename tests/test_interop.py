@@ -18,8 +18,8 @@ import yaml
 from shadowcarve import SPEED_OF_LIGHT, InputError, TransientStack, path_times, write_stack
 from shadowcarve.cli import main
 from conftest import assert_same_stack
-from shadowcarve.interop import (GRID_FORMATS, H_FORMATS, detect_format, read_any, read_mat,
-                                 read_tal, write_tal)
+from shadowcarve.io import detect_format, read_any, read_mat, read_tal, write_tal
+from shadowcarve.io.tal import GRID_FORMATS, H_FORMATS
 
 C = SPEED_OF_LIGHT
 

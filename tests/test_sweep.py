@@ -87,7 +87,7 @@ def test_bounds_bad_options(tmp_path, bad, capsys):
 
 
 def test_two_bounce_experiment_on_a_stack_geometry(tmp_path, noiseless_stack_path):
-    from shadowcarve.stack import read_stack
+    from shadowcarve.io import read_stack
     out = tmp_path / "own.json"
     assert main(["bounds", "--experiment", "two-bounce", "--json", str(out), "--scheduler",
                  "sync", "--quiet", "--sensors", "spad", "--measurements", "1", "--grid",

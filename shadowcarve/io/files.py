@@ -7,7 +7,7 @@ import contextlib
 import os
 import tempfile
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["atomic_path", "new_temp_path", "publish"]
 

@@ -1,0 +1,27 @@
+"""All file input and output, one module per format (as trimesh's ``exchange``).
+
+- :mod:`.stack`: the :class:`TransientStack` and the checks of its fields;
+- :mod:`.stackfile`: reading and writing stack files (:func:`read_stack`,
+  :func:`write_stack`, :class:`StackWriter`), as ``.npz`` (:mod:`.npz`, memory-mapped)
+  or HDF5 (:mod:`.hdf5`, sliced); the schema is in ``docs/format.md``;
+- :mod:`.tal`: y-tal ``HDF5_TAL`` captures, read and written (``docs/interop.md``);
+- :mod:`.mat`: the first paper's MATLAB ``.mat`` files, read;
+- :mod:`.formats`: any of them: :func:`detect_format`, :func:`read_any`, :func:`convert`,
+  :func:`describe`; and :func:`read_points`;
+- :mod:`.files`: atomic output (:func:`atomic_path`).
+
+Nothing here imports numba or Open3D; h5py, SciPy and PyYAML are imported when a file
+needs them. Units: metres and seconds.
+"""
+
+from .files import atomic_path
+from .formats import FORMATS, convert, describe, detect_format, read_any, read_points
+from .mat import mat_header, read_mat
+from .stack import FORMAT, TransientStack, pattern_kind
+from .stackfile import StackWriter, ground_truth_paths, read_stack, stack_format_of, write_stack
+from .tal import read_tal, tal_header, write_tal
+
+__all__ = ["TransientStack", "FORMAT", "read_stack", "write_stack", "StackWriter",
+           "ground_truth_paths", "stack_format_of", "FORMATS", "detect_format", "read_any",
+           "convert", "read_tal", "write_tal", "tal_header", "read_mat", "mat_header",
+           "atomic_path", "describe", "read_points", "pattern_kind"]

@@ -1,0 +1,289 @@
+"""Any input format: detection, reading, conversion and the summary ``shadowcarve info``
+prints.
+
+Formats: shadowcarve stacks (``.npz`` / ``.h5``, :mod:`.stackfile`), tal captures
+(:mod:`.tal`) and the first paper's ``.mat`` (:mod:`.mat`, import only).
+"""
+
+import os
+import zipfile
+
+import numpy as np
+
+from ..errors import InputError
+from .mat import mat_header, mat_version, read_mat
+from .stack import FORMAT, pattern_kind
+from .stackfile import H5_EXTENSIONS, read_stack, stack_format_of, write_stack
+from .tal import read_tal, tal_header, write_tal
+
+__all__ = ["FORMATS", "detect_format", "read_any", "convert", "describe", "read_points"]
+
+#: What :func:`detect_format` returns.
+FORMATS = ("stack-npz", "stack-h5", "tal", "mat")
+
+
+def detect_format(path):
+    """Which format a file holds, from its name and its content.
+
+    Parameters
+    ----------
+    path : str
+
+    Returns
+    -------
+    fmt : {'stack-npz', 'stack-h5', 'tal', 'mat'}
+
+    Raises
+    ------
+    InputError
+        A missing file, an unknown extension, or a file of none of these formats.
+    """
+    path = str(path)
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in (".npz", ".mat") + H5_EXTENSIONS:
+        raise InputError(f"input file '{path}': unknown extension {ext!r}; expected .npz, "
+                         f".h5 or .hdf5 (stack or tal capture) or .mat")
+    if not os.path.isfile(path):
+        raise InputError(f"input file '{path}': no such file")
+    if ext == ".npz":
+        if not zipfile.is_zipfile(path):
+            raise InputError(f"input file '{path}': not a zip (.npz) file, so not a "
+                             f"shadowcarve stack")
+        return "stack-npz"
+    if ext == ".mat":
+        if mat_version(path) is None:
+            raise InputError(f"input file '{path}': no MATLAB 5.0 / 7.3 MAT-file header; "
+                             f"not a MATLAB .mat file")
+        return "mat"
+    if ext in H5_EXTENSIONS:
+        import h5py  # lazy: only HDF5 files need it
+        try:
+            f = h5py.File(path, "r")
+        except OSError as err:
+            raise InputError(f"input file '{path}': not a readable HDF5 file "
+                             f"({err})") from None
+        with f:
+            fmt = f.attrs.get("format")
+            if fmt is None and "format" in f and isinstance(f["format"], h5py.Dataset):
+                fmt = f["format"][()]
+            if isinstance(fmt, bytes):
+                fmt = fmt.decode()
+            if fmt is not None:
+                if str(fmt) != FORMAT:
+                    raise InputError(f"input file '{path}': field 'format' is {fmt!r}, "
+                                     f"expected {FORMAT!r}")
+                return "stack-h5"
+            if "H" in f and "H_format" in f:
+                return "tal"
+            keys = sorted(f.keys())
+            if "data" in f and "cameraGridPositions" in f:
+                raise InputError(f"input file '{path}': a Z-NLOS (HDF5_ZNLOS) dataset; "
+                                 f"convert it to HDF5_TAL with y-tal first "
+                                 f"(tal.io.read_capture, then tal.io.write_capture)")
+            raise InputError(f"input file '{path}': HDF5 with neither a shadowcarve stack "
+                             f"(no 'format' = {FORMAT!r}) nor a tal capture (no 'H' and "
+                             f"'H_format'); found {keys[:8]}")
+    raise InputError(f"input file '{path}': unknown extension {ext!r}; expected .npz, .h5 "
+                     f"or .hdf5 (stack or tal capture) or .mat")
+
+
+def read_any(path, fmt=None, **options):
+    """Read a stack, a tal capture or a ``.mat`` file as a :class:`TransientStack`.
+
+    Parameters
+    ----------
+    path : str
+    fmt : {None, 'stack', 'tal', 'mat'}
+        Format to read; None detects it (:func:`detect_format`).
+    **options
+        Passed to :func:`read_tal` or :func:`read_mat` (``irf_fwhm``, ``laser_origin``,
+        ``camera_origin``, ``align``); a stack takes none of them.
+
+    Returns
+    -------
+    stack : TransientStack
+    """
+    kind = detect_format(path) if fmt is None else fmt
+    options = {k: v for k, v in options.items() if v is not None}
+    if kind.startswith("stack"):
+        given = sorted(k for k, v in options.items() if v is not None)
+        if given:
+            raise InputError(f"options {given}: a shadowcarve stack holds these itself; "
+                             f"they apply to tal and .mat inputs only")
+        return read_stack(path)
+    if kind == "tal":
+        return read_tal(path, **options)
+    if kind == "mat":
+        options.pop("align", None)
+        return read_mat(path, **options)
+    raise InputError("fmt", f"expected one of stack, tal, mat, found {fmt!r}")
+
+
+def _output_format(kind, dst, to_fmt, dtype):
+    """The output format of :func:`convert` (``'stack'`` or ``'tal'``), checked."""
+    ext = os.path.splitext(dst)[1].lower()
+    if to_fmt is None:
+        if ext == ".npz":
+            to_fmt = "stack"
+        elif ext == ".mat":
+            to_fmt = "mat"
+        elif ext in H5_EXTENSIONS:
+            if kind.startswith("stack"):
+                raise InputError("to_fmt", f"output '{dst}': an HDF5 file can be a "
+                                 f"shadowcarve stack or a tal capture; say which "
+                                 f"(to_fmt='stack' or 'tal')")
+            to_fmt = "stack"
+        else:
+            raise InputError(f"output '{dst}': unknown extension {ext!r}; expected .npz, "
+                             f".h5 or .hdf5")
+    if to_fmt == "mat":
+        raise InputError(f"output '{dst}': the first paper's .mat is read only (import); "
+                         f"write a .npz/.h5 stack or a tal capture")
+    if to_fmt == "tal" and ext not in H5_EXTENSIONS:
+        raise InputError(f"output '{dst}': a tal capture is HDF5; expected a .h5 or .hdf5 "
+                         f"file name, found {ext!r}")
+    if to_fmt == "stack":
+        stack_format_of(dst)
+    if to_fmt not in ("stack", "tal"):
+        raise InputError("to_fmt", f"expected stack or tal, found {to_fmt!r}")
+    if to_fmt == "stack" and dtype is not None:
+        raise InputError("dtype", "applies to tal output only")
+    return to_fmt
+
+
+def convert(src, dst, from_fmt=None, to_fmt=None, compression=None, dtype=None,
+            progress=False, **options):
+    """Read ``src`` in any format and write ``dst`` as a stack or a tal capture.
+
+    Parameters
+    ----------
+    src, dst : str
+    from_fmt : {None, 'stack', 'tal', 'mat'}
+        None: detected (:func:`detect_format`).
+    to_fmt : {None, 'stack', 'tal'}
+        None: ``.npz`` -> stack; ``.h5`` / ``.hdf5`` -> stack when ``src`` is tal or mat,
+        and an error asking for ``to_fmt`` when ``src`` is a stack (both are HDF5).
+    compression : {None, 'gzip', 'lzf'}
+        HDF5 compression of the counts.
+    dtype : numpy dtype, optional
+        tal only: stored dtype of ``H``.
+    progress : bool
+        Show a progress bar over measurements.
+    **options
+        :func:`read_tal` / :func:`read_mat` options.
+
+    Returns
+    -------
+    info : dict
+        ``from``, ``to`` and the stack's sizes.
+    """
+    src, dst = str(src), str(dst)
+    if os.path.abspath(src) == os.path.abspath(dst):
+        raise InputError(f"output '{dst}': the same file as the input")
+    kind = detect_format(src) if from_fmt is None else from_fmt
+    if from_fmt == "stack":
+        stack_format_of(src)
+    to_fmt = _output_format(kind, dst, to_fmt, dtype)
+    with read_any(src, None if from_fmt is None else kind, **options) as stack:
+        if to_fmt == "tal":
+            write_tal(stack, dst, dtype=dtype, compression=compression, progress=progress)
+        else:
+            write_stack(stack, dst, compression=compression, progress=progress)
+        return {"from": kind, "to": to_fmt, "K": stack.n_measurements, "L": stack.n_spots,
+                "S": stack.n_detectors, "T": stack.n_bins,
+                "dtype": str(stack.transients.dtype)}
+
+
+_LABELS = {"stack-npz": "shadowcarve stack (.npz)", "stack-h5": "shadowcarve stack (HDF5)",
+           "tal": "tal capture (y-tal HDF5_TAL), shown as the stack it converts to",
+           "mat": "the first paper's MATLAB .mat, shown as the stack it converts to"}
+
+
+def _pattern_text(patterns):
+    kind = pattern_kind(patterns)
+    if kind in ("identity", "permutation"):
+        return "one spot per measurement"
+    if kind == "multiplexed":
+        return "fully multiplexed"
+    per = patterns.sum(axis=1)
+    return f"grouped, {per.min()}-{per.max()} spots per measurement"
+
+
+def _stack_lines(stack):
+    """The lines of :func:`describe` about the stack itself."""
+    g = stack.geometry
+    times = stack.arrival_times()
+    grid = f" (grid {g.detector_grid[0]} x {g.detector_grid[1]})" if g.detector_grid else ""
+    outside = np.count_nonzero((times < stack.t0) | (times >= stack.t_end))
+    lines = [
+        f"  measurements K = {stack.n_measurements} ({_pattern_text(stack.patterns)})",
+        f"  laser spots  L = {stack.n_spots}",
+        f"  detectors    S = {stack.n_detectors}{grid}",
+        f"  bins         T = {stack.n_bins} of {stack.bin_width * 1e12:g} ps, "
+        f"IRF FWHM {stack.irf_fwhm * 1e12:g} ps, counts {stack.transients.dtype}",
+        f"  time window  {stack.t0 * 1e9:.4f} - {stack.t_end * 1e9:.4f} ns",
+        f"  arrivals     {times.min() * 1e9:.4f} - {times.max() * 1e9:.4f} ns"
+        + (f"  ({outside} of {times.size} outside the window!)" if outside else ""),
+        f"  laser origin {np.round(g.laser_origin, 4).tolist()} m, camera origin "
+        f"{np.round(g.camera_origin, 4).tolist()} m"]
+    for name, pts in (("spots", g.laser_points), ("detectors", g.detector_points)):
+        lines.append(f"  {name:<10}   bounds {np.round(pts.min(0), 4).tolist()} - "
+                     f"{np.round(pts.max(0), 4).tolist()} m")
+    if g.has_volume:
+        lines.append(f"  volume       {np.round(g.volume_min, 4).tolist()} - "
+                     f"{np.round(g.volume_max, 4).tolist()} m")
+    lines.append(f"  radiance     {g.radiance_model}")
+    if stack.extra:
+        lines.append(f"  extra fields {', '.join(sorted(stack.extra))}")
+    if "tal_align_error" in stack.extra:
+        lines.append(f"  tal times    legs |l-g|, |s-h| added in whole bins (timing error "
+                     f"<= {float(stack.extra['tal_align_error']) * 1e12:.3g} ps)")
+    return lines
+
+
+def describe(path, **import_options):
+    """The lines ``shadowcarve info`` prints about a file of any format.
+
+    Parameters
+    ----------
+    path : str
+    **import_options
+        :func:`read_any` options for a tal or ``.mat`` file (``irf_fwhm``,
+        ``laser_origin``, ``camera_origin``, ``align``).
+
+    Returns
+    -------
+    lines : list of str
+        The format and size, a tal or ``.mat`` file's own fields, then the stack it
+        reads as: sizes, times (seconds shown as ps / ns), geometry (metres).
+    """
+    fmt = detect_format(path)
+    size = os.path.getsize(path)
+    lines = [f"{path}: {_LABELS[fmt]}, {size / 2**20:.1f} MiB"]
+    if fmt == "tal":
+        lines += tal_header(path)
+    elif fmt == "mat":
+        lines += mat_header(path)
+    with read_any(path, fmt, **import_options) as stack:
+        lines += _stack_lines(stack)
+    return lines
+
+
+def read_points(path, param):
+    """``(N, 3)`` float points (metres) from a ``.npy`` file or a text file of rows x y z.
+
+    ``param`` names the parameter the file was given for, in errors.
+    """
+    path = str(path)
+    if not os.path.isfile(path):
+        raise InputError(param, f"no such file '{path}'")
+    try:
+        pts = np.load(path) if path.lower().endswith(".npy") else np.loadtxt(path, ndmin=2)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is one input error
+        raise InputError(param, f"cannot read '{path}' as .npy or text x y z rows "
+                         f"({exc.__class__.__name__})") from None
+    pts = np.asarray(pts, float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+        raise InputError(param, f"expected finite (N, 3) points in metres, found shape "
+                         f"{pts.shape}")
+    return pts

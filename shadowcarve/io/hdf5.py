@@ -1,0 +1,89 @@
+"""Stack files as HDF5 (``.h5`` / ``.hdf5``): chunked transients, sliced on read.
+
+The schema is in ``docs/format.md``. h5py is imported when a file is opened (it is not
+needed to import shadowcarve).
+"""
+
+import numpy as np
+
+from ..errors import InputError
+from .stack import FORMAT, stack_from_fields
+
+__all__ = ["H5Sink", "read_h5"]
+
+
+class H5Sink:
+    """The HDF5 side of :class:`~shadowcarve.io.StackWriter`.
+
+    Parameters
+    ----------
+    path : str
+        The (temporary) file to write.
+    fields : dict of ndarray
+        Every field but the transients.
+    dtype : numpy dtype
+    shape : (K, S, T) tuple of int
+    compression : {None, 'gzip', 'lzf'}
+    """
+
+    def __init__(self, path, fields, dtype, shape, compression=None):
+        import h5py  # lazy: only HDF5 files need it
+        self._h5 = h5py.File(path, "w")
+        for name, arr in fields.items():
+            arr = np.asarray(arr)
+            if arr.dtype.kind == "U":
+                self._h5.create_dataset(name, data=str(arr.reshape(())) if arr.ndim == 0
+                                        else arr.astype(object), dtype=h5py.string_dtype())
+            else:
+                self._h5.create_dataset(name, data=arr)
+        self._h5.attrs["format"] = FORMAT
+        K, S, T = shape
+        dtype = np.dtype(dtype)
+        rows = max(1, min(S, (1 << 20) // max(T * dtype.itemsize, 1)))
+        self._ds = self._h5.create_dataset("transients", shape=tuple(shape), dtype=dtype,
+                                           chunks=(1, rows, T), compression=compression)
+
+    def write(self, k, block):
+        """Store measurement ``k``, ``(S, T)`` counts."""
+        self._ds[k] = block
+
+    def close(self):
+        self._h5.close()
+
+
+def _decoded(value):
+    if isinstance(value, bytes):
+        return np.array(value.decode())
+    if isinstance(value, np.ndarray) and value.dtype == object:
+        return np.array([v.decode() if isinstance(v, bytes) else v for v in
+                         value.ravel()]).reshape(value.shape)
+    return value
+
+
+def _stack_of_open_file(f, path):
+    import h5py  # lazy: only HDF5 files need it
+    fields = {name: _decoded(ds[()]) for name, ds in f.items()
+              if name != "transients" and isinstance(ds, h5py.Dataset)}
+    if "format" not in fields and "format" in f.attrs:
+        fields["format"] = f.attrs["format"]
+    if "format" not in fields:
+        raise InputError(f"stack file '{path}': field 'format' missing (expected "
+                         f"{FORMAT!r}); this is not a shadowcarve stack (a tal "
+                         "or .mat capture? 'shadowcarve convert' turns it into one)")
+    if "transients" not in f:
+        raise InputError(f"stack file '{path}': field 'transients' missing")
+    return stack_from_fields(fields, f["transients"], source=path, closer=f.close)
+
+
+def read_h5(path):
+    """Read an HDF5 stack; the file stays open until the stack is closed."""
+    import h5py  # lazy: only HDF5 files need it
+    try:
+        f = h5py.File(path, "r")
+    except OSError as err:
+        raise InputError(f"stack file '{path}': not a readable HDF5 file ({err})") from None
+    try:
+        return _stack_of_open_file(f, path)
+    except BaseException:
+        f.close()
+        raise

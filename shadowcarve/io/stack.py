@@ -1,0 +1,276 @@
+"""The transient stack: measured (or synthesised) SPAD histograms with their geometry.
+
+A stack holds, for K measurements (each with a pattern of laser spots on), the photon
+counts of S detector points over T time bins, plus the geometry needed to interpret them.
+It is read and written as ``.npz`` (uncompressed zip of ``.npy`` members, memory-mapped on
+read) and as HDF5 (``.h5``/``.hdf5``, sliced on read). The schema is in ``docs/format.md``.
+
+Times are total path times from the laser, ``(|l-g| + |s-l| + |s-h|) / c``, in seconds;
+bin ``i`` covers ``[t0 + i*bin_width, t0 + (i+1)*bin_width)``.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError, as_array, as_positive_scalar
+from ..geometry import Geometry, path_times
+
+__all__ = ["FORMAT", "TransientStack", "check_patterns", "check_transients", "header_fields",
+           "stack_from_fields", "pattern_kind", "PATTERN_KINDS", "STACK_FIELDS"]
+
+#: Value of the ``format`` field of every stack file.
+FORMAT = "shadowcarve.stack/1"
+
+_GEOMETRY_FIELDS = ("laser_origin", "camera_origin", "laser_points", "detector_points",
+                    "detector_grid", "volume_min", "volume_max", "laser_normals",
+                    "detector_normals", "radiance_model")
+_SCALAR_FIELDS = ("bin_width", "t0", "irf_fwhm")
+#: The fields of a stack file that are not extra fields.
+STACK_FIELDS = frozenset(_GEOMETRY_FIELDS + _SCALAR_FIELDS + ("format", "patterns",
+                                                              "transients"))
+#: What :func:`pattern_kind` returns.
+PATTERN_KINDS = ("identity", "permutation", "multiplexed", "grouped")
+
+
+def check_patterns(patterns, n_spots):
+    """``(K, L)`` read-only uint8 patterns: 0/1, K >= 1, every spot on somewhere, every
+    measurement with a spot on; InputError otherwise."""
+    pat = as_array("patterns", patterns, shape=(None, n_spots), dtype=None)
+    if pat.dtype.kind not in "biuf":
+        raise InputError(f"field 'patterns': expected 0/1 numbers, found dtype {pat.dtype}")
+    if pat.shape[0] == 0:
+        raise InputError("field 'patterns': expected at least one measurement (K >= 1), "
+                         "found K = 0")
+    if not np.all((pat == 0) | (pat == 1)):
+        bad = np.unique(pat[(pat != 0) & (pat != 1)])[:5]
+        raise InputError(f"field 'patterns': expected values in {{0, 1}}, found "
+                         f"{bad.tolist()}")
+    pat = pat.astype(np.uint8)
+    never = np.flatnonzero(pat.sum(axis=0) == 0)
+    if never.size:
+        raise InputError(f"field 'patterns': expected every spot on in some measurement, "
+                         f"found spot(s) {never[:10].tolist()} never on (drop them from "
+                         f"laser_points)")
+    empty = np.flatnonzero(pat.sum(axis=1) == 0)
+    if empty.size:
+        raise InputError(f"field 'patterns': expected at least one spot on per measurement, "
+                         f"found measurement(s) {empty[:10].tolist()} with none")
+    pat.flags.writeable = False
+    return pat
+
+
+def check_transients(transients, n_meas, n_det, scan=True):
+    """Check ``(K, S, T)`` counts: shape, dtype and (``scan``) finite values >= 0, reading
+    one measurement at a time."""
+    shape = tuple(getattr(transients, "shape", ()))
+    dtype = np.dtype(getattr(transients, "dtype", np.float64))
+    if len(shape) != 3 or shape[0] != n_meas or shape[1] != n_det or shape[2] < 1:
+        raise InputError(f"field 'transients': expected shape (K, S, T) = ({n_meas}, {n_det}, "
+                         f"T>=1) from patterns and detector_points, found {shape}")
+    if dtype.kind not in "iuf":
+        raise InputError(f"field 'transients': expected integer or float counts, "
+                         f"found dtype {dtype}")
+    if scan and dtype.kind in "if":
+        for k in range(n_meas):
+            block = np.asarray(transients[k])
+            if dtype.kind == "f" and not np.all(np.isfinite(block)):
+                n = int(np.count_nonzero(~np.isfinite(block)))
+                raise InputError(f"field 'transients': expected finite counts, found {n} "
+                                 f"NaN/inf in measurement {k}")
+            if np.any(block < 0):
+                raise InputError(f"field 'transients': expected counts >= 0, found minimum "
+                                 f"{block.min()} in measurement {k}")
+
+
+@dataclass(frozen=True, eq=False)
+class TransientStack:
+    """K measurements of S detector transients of T bins, with their geometry.
+
+    Parameters
+    ----------
+    geometry : Geometry
+        Spots, detector points, laser and camera positions (metres).
+    patterns : (K, L) uint8
+        1 where spot l is on during measurement k.
+    transients : (K, S, T) array_like of int or float
+        Photon counts. May be a ``numpy.memmap`` or an ``h5py.Dataset``: only
+        ``transients[k]`` is ever read at once.
+    bin_width : float
+        Width of a time bin, seconds.
+    t0 : float
+        Start time of bin 0, seconds.
+    irf_fwhm : float
+        Full width at half maximum of the instrument response, seconds.
+    extra : dict
+        Unknown fields of the file, kept for writing back unchanged.
+    source : str, optional
+        The file the stack was read from.
+    closer : callable, optional
+        Called (no arguments) by :meth:`close`: closes the open file behind lazily read
+        ``transients`` (an HDF5 dataset or a tal ``H``). None for arrays in memory and
+        memory maps.
+    """
+
+    geometry: Geometry
+    patterns: np.ndarray
+    transients: object
+    bin_width: float
+    t0: float
+    irf_fwhm: float
+    extra: dict = field(default_factory=dict)
+    source: str = None
+    closer: object = field(default=None, repr=False)
+
+    def __post_init__(self):
+        if not isinstance(self.geometry, Geometry):
+            raise InputError("field 'geometry': expected a shadowcarve.Geometry")
+        put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731
+        put("patterns", check_patterns(self.patterns, self.geometry.n_spots))
+        put("bin_width", as_positive_scalar("bin_width", self.bin_width))
+        put("irf_fwhm", as_positive_scalar("irf_fwhm", self.irf_fwhm))
+        t0 = as_array("t0", self.t0, shape=())
+        put("t0", float(t0))
+        if not isinstance(self.transients, np.ndarray) and not hasattr(self.transients,
+                                                                       "shape"):
+            put("transients", np.asarray(self.transients))
+        check_transients(self.transients, self.patterns.shape[0], self.geometry.n_detectors)
+
+    # sizes -------------------------------------------------------------------------------
+    @property
+    def n_measurements(self):
+        """K."""
+        return self.patterns.shape[0]
+
+    @property
+    def n_spots(self):
+        """L."""
+        return self.geometry.n_spots
+
+    @property
+    def n_detectors(self):
+        """S."""
+        return self.geometry.n_detectors
+
+    @property
+    def n_bins(self):
+        """T."""
+        return int(self.transients.shape[2])
+
+    @property
+    def bin_edges(self):
+        """(T + 1,) float: bin edges, seconds."""
+        return self.t0 + self.bin_width * np.arange(self.n_bins + 1)
+
+    @property
+    def t_end(self):
+        """End of the last bin, seconds."""
+        return self.t0 + self.bin_width * self.n_bins
+
+    def measurement(self, k):
+        """Counts of measurement ``k``, ``(S, T)`` in the stored dtype."""
+        return np.asarray(self.transients[k])
+
+    def spots_on(self, k):
+        """Indices of the spots on during measurement ``k``."""
+        return np.flatnonzero(self.patterns[k])
+
+    def arrival_times(self):
+        """(L, S) float: arrival time of every segment l -> s, seconds."""
+        return path_times(self.geometry)
+
+    def close(self):
+        """Close the file behind a lazily read stack (HDF5); harmless otherwise."""
+        if self.closer is not None:
+            self.closer()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def with_transients(self, transients, **changes):
+        """A copy with other transients (and optionally other fields)."""
+        kw = dict(geometry=self.geometry, patterns=self.patterns, transients=transients,
+                  bin_width=self.bin_width, t0=self.t0, irf_fwhm=self.irf_fwhm,
+                  extra=dict(self.extra))
+        kw.update(changes)
+        return TransientStack(**kw)
+
+
+# ---------------------------------------------------------------------------------------
+# fields <-> objects
+
+def header_fields(stack_or_parts):
+    """The small fields of a stack (everything but transients) as a dict of arrays.
+
+    ``stack_or_parts`` is ``(geometry, patterns, bin_width, t0, irf_fwhm, extra)``.
+    """
+    geom, patterns, bw, t0, irf, extra = stack_or_parts
+    out = {"format": np.array(FORMAT)}
+    for name in _GEOMETRY_FIELDS:
+        value = getattr(geom, name)
+        if value is None or (name == "radiance_model" and value == "inverse_square"):
+            continue
+        if name == "detector_grid":
+            value = np.asarray(value, dtype=np.int64)
+        elif name == "radiance_model":
+            value = np.array(value)
+        out[name] = np.asarray(value)
+    out["patterns"] = np.asarray(patterns, dtype=np.uint8)
+    out["bin_width"] = np.float64(bw)
+    out["t0"] = np.float64(t0)
+    out["irf_fwhm"] = np.float64(irf)
+    for name, value in extra.items():
+        if name in STACK_FIELDS:
+            continue
+        arr = np.asarray(value)
+        if arr.dtype == object:
+            raise InputError(f"field '{name}': extra fields must be numbers or strings, "
+                             f"found {type(value).__name__}")
+        out[name] = arr
+    return out
+
+
+def stack_from_fields(fields, transients, source=None, closer=None):
+    """A :class:`TransientStack` from the fields of a stack file (validated)."""
+    fmt = fields.get("format")
+    if fmt is None:
+        raise InputError("field 'format': missing (expected 'shadowcarve.stack/1'); "
+                         "this is not a shadowcarve stack (a tal or .mat capture? "
+                         "'shadowcarve convert' turns it into one)")
+    fmt = str(np.asarray(fmt).reshape(()))
+    if fmt != FORMAT:
+        raise InputError(f"field 'format': expected {FORMAT!r}, found {fmt!r}")
+    for name in ("laser_origin", "camera_origin", "laser_points", "detector_points",
+                 "patterns") + _SCALAR_FIELDS:
+        if name not in fields:
+            raise InputError(f"field '{name}': missing from the stack file")
+    geo = {name: fields[name] for name in _GEOMETRY_FIELDS if name in fields}
+    if "radiance_model" in geo:
+        geo["radiance_model"] = str(np.asarray(geo["radiance_model"]).reshape(()))
+    geometry = Geometry(**geo)
+    extra = {k: v for k, v in fields.items() if k not in STACK_FIELDS}
+    return TransientStack(geometry=geometry, patterns=fields["patterns"],
+                          transients=transients, bin_width=fields["bin_width"],
+                          t0=fields["t0"], irf_fwhm=fields["irf_fwhm"], extra=extra,
+                          source=source, closer=closer)
+
+
+def pattern_kind(patterns):
+    """What kind of multiplexing ``(K, L)`` 0/1 patterns are (one of :data:`PATTERN_KINDS`).
+
+    ``'identity'``: K = L, spot k on in measurement k; ``'permutation'``: K = L, one spot
+    per measurement in another order; ``'multiplexed'``: K = 1, every spot on at once;
+    ``'grouped'``: anything else (several spots in each of several measurements).
+    """
+    patterns = np.asarray(patterns)
+    K, L = patterns.shape
+    if K == L and np.array_equal(patterns, np.eye(L, dtype=patterns.dtype)):
+        return "identity"
+    if K == L and np.all(patterns.sum(axis=1) == 1):
+        return "permutation"
+    if K == 1:
+        return "multiplexed"
+    return "grouped"

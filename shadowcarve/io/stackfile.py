@@ -1,0 +1,205 @@
+"""Reading and writing stack files, ``.npz`` (:mod:`.npz`) or HDF5 (:mod:`.hdf5`).
+
+Times are total path times from the laser, ``(|l-g| + |s-l| + |s-h|) / c``, in seconds;
+bin ``i`` covers ``[t0 + i*bin_width, t0 + (i+1)*bin_width)``. The schema is in
+``docs/format.md``.
+"""
+
+import os
+
+import numpy as np
+
+from ..errors import InputError, as_positive_scalar
+from .files import new_temp_path, publish
+from .hdf5 import H5Sink, read_h5
+from .npz import NpzSink, read_npz
+from .stack import check_patterns, header_fields
+
+__all__ = ["StackWriter", "read_stack", "write_stack", "stack_format_of",
+           "ground_truth_paths", "NPZ_EXTENSIONS", "H5_EXTENSIONS"]
+
+#: File name extensions of the two stack formats (lower case).
+NPZ_EXTENSIONS = (".npz",)
+H5_EXTENSIONS = (".h5", ".hdf5")
+
+
+def ground_truth_paths(stack_path):
+    """Where ground truth lives beside a stack (written by ``shadowcarve synth``).
+
+    ``scene.npz`` -> ``{"mesh": "scene.gt.ply", "visibility": "scene.visibility.npy"}``;
+    the visibility is (L, S) bool, True where the segment l -> s is lit.
+    """
+    stem = os.path.splitext(str(stack_path))[0]
+    return {"mesh": stem + ".gt.ply", "visibility": stem + ".visibility.npy"}
+
+
+def stack_format_of(path):
+    """``'npz'`` or ``'h5'`` from the file name; InputError for anything else."""
+    ext = os.path.splitext(str(path))[1].lower()
+    if ext in NPZ_EXTENSIONS:
+        return "npz"
+    if ext in H5_EXTENSIONS:
+        return "h5"
+    raise InputError(f"stack path '{path}': expected a .npz, .h5 or .hdf5 file name, "
+                     f"found extension {ext!r}")
+
+
+def _check_block(counts, shape, dtype):
+    """``(S, T)`` counts of one measurement, checked and cast to ``dtype``."""
+    K, S, T = shape
+    block = np.asarray(counts)
+    if block.shape != (S, T):
+        raise InputError(f"field 'transients': expected measurement of shape ({S}, {T}), "
+                         f"found {block.shape}")
+    if dtype.kind in "iu" and block.dtype.kind == "f":
+        if not np.all(np.isfinite(block)):
+            raise InputError("field 'transients': expected finite counts, found NaN/inf")
+    if block.dtype.kind in "if" and block.size and block.min() < 0:
+        raise InputError(f"field 'transients': expected counts >= 0, found {block.min()}")
+    if dtype.kind in "iu" and block.size:
+        top = np.iinfo(dtype).max
+        if block.max() > top:
+            raise InputError(f"field 'transients': count {block.max()} does not fit "
+                             f"{dtype} (max {top})")
+    return np.ascontiguousarray(block, dtype=dtype)
+
+
+class StackWriter:
+    """Write a stack measurement by measurement, atomically.
+
+    The file appears at ``path`` only when the writer closes without error; until then
+    it is a temporary file in the same folder, removed on failure.
+
+    Parameters
+    ----------
+    path : str
+        ``.npz`` or ``.h5`` / ``.hdf5``.
+    geometry : Geometry
+    patterns : (K, L) int
+    n_bins : int
+        T.
+    bin_width, t0, irf_fwhm : float
+        Seconds.
+    dtype : numpy dtype
+        Stored dtype of the counts.
+    extra : dict, optional
+        Extra fields to store.
+    compression : {None, 'gzip', 'lzf'}
+        HDF5 only: compression of the transients dataset (``.npz`` is always stored
+        uncompressed so that it can be memory-mapped).
+
+    Examples
+    --------
+    >>> with StackWriter("s.npz", geom, patterns, 512, 8e-12, 1e-8, 1.28e-10,
+    ...                  np.uint16) as w:                             # doctest: +SKIP
+    ...     for k in range(K):
+    ...         w.write(counts_of_measurement_k)
+    """
+
+    def __init__(self, path, geometry, patterns, n_bins, bin_width, t0, irf_fwhm, dtype,
+                 extra=None, compression=None):
+        self.path = str(path)
+        self.kind = stack_format_of(path)
+        self.dtype = np.dtype(dtype)
+        if self.dtype.kind not in "iuf":
+            raise InputError(f"field 'transients': expected an integer or float dtype, "
+                             f"found {self.dtype}")
+        patterns = check_patterns(patterns, geometry.n_spots)
+        self.fields = header_fields((geometry, patterns, as_positive_scalar(
+            "bin_width", bin_width), float(t0), as_positive_scalar("irf_fwhm", irf_fwhm),
+            extra or {}))
+        if int(n_bins) < 1:
+            raise InputError(f"field 'transients': expected T >= 1 bins, found {n_bins}")
+        self.shape = (patterns.shape[0], geometry.n_detectors, int(n_bins))
+        self.compression = compression
+        self._k = 0
+        self._tmp = new_temp_path(self.path)
+        try:
+            self._sink = (NpzSink(self._tmp, self.fields, self.dtype, self.shape)
+                          if self.kind == "npz" else
+                          H5Sink(self._tmp, self.fields, self.dtype, self.shape,
+                                 compression=self.compression))
+        except BaseException:
+            os.unlink(self._tmp)
+            raise
+
+    def write(self, counts):
+        """Append measurement ``k`` (the next one), ``(S, T)`` counts."""
+        K = self.shape[0]
+        if self._k >= K:
+            raise InputError(f"field 'transients': all {K} measurements already written")
+        self._sink.write(self._k, _check_block(counts, self.shape, self.dtype))
+        self._k += 1
+
+    def close(self):
+        """Finish the file and move it into place."""
+        K = self.shape[0]
+        if self._k != K:
+            self.abort()
+            raise InputError(f"field 'transients': {self._k} of {K} measurements written")
+        self._sink.close()
+        publish(self._tmp, self.path)
+
+    def abort(self):
+        """Drop the temporary file."""
+        try:
+            self._sink.close()
+        except Exception:  # noqa: BLE001 - the file is being thrown away
+            pass
+        if os.path.exists(self._tmp):
+            os.unlink(self._tmp)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def write_stack(stack, path, compression=None, progress=False):
+    """Write ``stack`` to ``path`` (``.npz`` or ``.h5``), atomically.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    path : str
+    compression : {None, 'gzip', 'lzf'}
+        HDF5 compression of the transients.
+    progress : bool
+        Show a progress bar over measurements.
+    """
+    from tqdm import tqdm  # lazy: only for the progress bar
+    with StackWriter(path, stack.geometry, stack.patterns, stack.n_bins, stack.bin_width,
+                     stack.t0, stack.irf_fwhm, stack.transients.dtype, extra=stack.extra,
+                     compression=compression) as w:
+        for k in tqdm(range(stack.n_measurements), desc="stack", unit="meas",
+                      disable=not progress):
+            w.write(stack.measurement(k))
+
+
+def read_stack(path, mmap=True):
+    """Read and validate a stack file.
+
+    Integer counts stay in their stored dtype; ``.npz`` transients are memory-mapped
+    (when stored uncompressed) and HDF5 transients are read one measurement at a time,
+    so a stack larger than memory can be processed measurement by measurement.
+
+    Parameters
+    ----------
+    path : str
+        ``.npz``, ``.h5`` or ``.hdf5``.
+    mmap : bool
+        Memory-map ``.npz`` transients (default) instead of loading them.
+
+    Returns
+    -------
+    stack : TransientStack
+    """
+    path = str(path)
+    kind = stack_format_of(path)
+    if not os.path.isfile(path):
+        raise InputError(f"stack file '{path}': no such file")
+    return read_npz(path, mmap) if kind == "npz" else read_h5(path)
