@@ -130,8 +130,8 @@ def _output_format(kind, dst, to_fmt, dtype):
         elif ext in H5_EXTENSIONS:
             if kind.startswith("stack"):
                 raise InputError("to_fmt", f"output '{dst}': an HDF5 file can be a "
-                                 f"shadowcarve stack or a tal capture; say which "
-                                 f"(to_fmt='stack' or 'tal')")
+                                 f"shadowcarve stack or a tal capture; say which: "
+                                 f"'stack' or 'tal'")
             to_fmt = "stack"
         else:
             raise InputError(f"output '{dst}': unknown extension {ext!r}; expected .npz, "

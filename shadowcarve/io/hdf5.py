@@ -7,24 +7,15 @@ needed to import shadowcarve).
 import numpy as np
 
 from ..errors import InputError
-from .stack import FORMAT, stack_from_fields
+from .stack import FORMAT, check_stack_file, stack_from_fields
 
 __all__ = ["H5Sink", "read_h5"]
 
 
 class H5Sink:
-    """The HDF5 side of :class:`~shadowcarve.io.StackWriter`.
-
-    Parameters
-    ----------
-    path : str
-        The (temporary) file to write.
-    fields : dict of ndarray
-        Every field but the transients.
-    dtype : numpy dtype
-    shape : (K, S, T) tuple of int
-    compression : {None, 'gzip', 'lzf'}
-    """
+    """The HDF5 side of :class:`~shadowcarve.io.StackWriter`: the parameters of
+    :class:`~shadowcarve.io.npz.NpzSink`, and ``compression`` (None, 'gzip' or 'lzf') of
+    the chunked transients dataset."""
 
     def __init__(self, path, fields, dtype, shape, compression=None):
         import h5py  # lazy: only HDF5 files need it
@@ -66,12 +57,7 @@ def _stack_of_open_file(f, path):
               if name != "transients" and isinstance(ds, h5py.Dataset)}
     if "format" not in fields and "format" in f.attrs:
         fields["format"] = f.attrs["format"]
-    if "format" not in fields:
-        raise InputError(f"stack file '{path}': field 'format' missing (expected "
-                         f"{FORMAT!r}); this is not a shadowcarve stack (a tal "
-                         "or .mat capture? 'shadowcarve convert' turns it into one)")
-    if "transients" not in f:
-        raise InputError(f"stack file '{path}': field 'transients' missing")
+    check_stack_file(fields, "transients" in f, path)
     return stack_from_fields(fields, f["transients"], source=path, closer=f.close)
 
 

@@ -9,7 +9,7 @@ import zipfile
 import numpy as np
 
 from ..errors import InputError
-from .stack import FORMAT, stack_from_fields
+from .stack import check_stack_file, stack_from_fields
 
 __all__ = ["NpzSink", "read_npz", "npz_member_memmap"]
 
@@ -95,12 +95,7 @@ def read_npz(path, mmap=True):
     with zf:
         names = [n[:-4] for n in zf.namelist() if n.endswith(".npy")]
         fields = _small_fields(zf, names)
-        if "format" not in fields:
-            raise InputError(f"stack file '{path}': field 'format' missing (expected "
-                             f"{FORMAT!r}); this is not a shadowcarve stack (a tal "
-                             "or .mat capture? 'shadowcarve convert' turns it into one)")
-        if "transients" not in names:
-            raise InputError(f"stack file '{path}': field 'transients' missing")
+        check_stack_file(fields, "transients" in names, path)
         transients = npz_member_memmap(path, zf, "transients.npy") if mmap else None
         if transients is None:  # compressed member or mmap off: load in its stored dtype
             with zf.open("transients.npy") as fh:

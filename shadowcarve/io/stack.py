@@ -17,7 +17,8 @@ from ..errors import InputError, as_array, as_positive_scalar
 from ..geometry import Geometry, path_times
 
 __all__ = ["FORMAT", "TransientStack", "check_patterns", "check_transients", "header_fields",
-           "stack_from_fields", "pattern_kind", "PATTERN_KINDS", "STACK_FIELDS"]
+           "stack_from_fields", "check_stack_file", "pattern_kind", "PATTERN_KINDS",
+           "STACK_FIELDS"]
 
 #: Value of the ``format`` field of every stack file.
 FORMAT = "shadowcarve.stack/1"
@@ -231,6 +232,16 @@ def header_fields(stack_or_parts):
                              f"found {type(value).__name__}")
         out[name] = arr
     return out
+
+
+def check_stack_file(fields, has_transients, path):
+    """InputError unless a file's fields have ``format`` and it has ``transients``."""
+    if "format" not in fields:
+        raise InputError(f"stack file '{path}': field 'format' missing (expected "
+                         f"{FORMAT!r}); this is not a shadowcarve stack (a tal "
+                         "or .mat capture? 'shadowcarve convert' turns it into one)")
+    if not has_transients:
+        raise InputError(f"stack file '{path}': field 'transients' missing")
 
 
 def stack_from_fields(fields, transients, source=None, closer=None):

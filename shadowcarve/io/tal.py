@@ -167,7 +167,7 @@ def _tal_origins(raw, laser_origin, camera_origin, path):
         if value is None:
             raise InputError(name, f"tal file '{path}': field '{key}': missing; it is "
                              f"needed for the {'first' if key == 'laser_xyz' else 'last'} "
-                             f"leg of every path (give {name}, X Y Z in metres)")
+                             f"leg of every path; give it (X Y Z, metres)")
         value = np.asarray(value, dtype=float).reshape(-1)
         if value.shape != (3,):
             raise InputError(f"tal file '{path}': field '{key}': expected (3,), found "
@@ -202,7 +202,7 @@ def _leg_shifts(raw, lasers, sensors, origins, K, align, path):
         raise InputError("align", f"tal file '{path}': times leave out |l-g| and |s-h| "
                          f"(t_accounts_first_and_last_bounces = False) and adding them "
                          f"is not a whole number of bins (up to {err:.3f} bins off); "
-                         f"use align='nearest' to move each transient by the nearest "
+                         f"use 'nearest' to move each transient by the nearest "
                          f"whole bin, a timing error of at most "
                          f"{err * dt_m / SPEED_OF_LIGHT * 1e12:.3g} ps")
     whole = whole.astype(np.int64)
