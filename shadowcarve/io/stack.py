@@ -2,8 +2,8 @@
 
 A stack holds, for K measurements (each with a pattern of laser spots on), the photon
 counts of S detector points over T time bins, plus the geometry needed to interpret them.
-It is read and written as ``.npz`` (uncompressed zip of ``.npy`` members, memory-mapped on
-read) and as HDF5 (``.h5``/``.hdf5``, sliced on read). The schema is in ``docs/format.md``.
+Its files, ``.npz`` (memory-mapped on read) or HDF5 (sliced on read), are read and written
+by :mod:`shadowcarve.io.stackfile`; the schema is in ``docs/format.md``.
 
 Times are total path times from the laser, ``(|l-g| + |s-l| + |s-h|) / c``, in seconds;
 bin ``i`` covers ``[t0 + i*bin_width, t0 + (i+1)*bin_width)``.
