@@ -22,6 +22,7 @@ from .backproject import backproject_stack
 from .carve import carve, carve_stack, ray_spacing, write_evidence, write_voxel_grid
 from .errors import InputError
 from .gating import ShadowRays
+from .io import atomic_path
 from .mesh import MESH_EXTENSIONS, EmptyVolumeError, volume_mesh, write_mesh
 from .voxels import Grid
 
@@ -232,7 +233,6 @@ def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=No
     written : list of (str, str)
         (path, what) for each file written.
     """
-    from .fileio import atomic_path
     written = []
     if voxels_path:
         write_voxel_grid(rec, voxels_path)

@@ -22,8 +22,7 @@ Metres and seconds throughout.
 from ..geometry import two_wall_geometry  # noqa: F401
 from ..patterns import strided_patterns  # noqa: F401
 from .claims import CLAIMS, assess
-from .experiments import (EXPERIMENTS, Experiment, experiment, read_points,  # noqa: F401
-                          run, summarize)
+from .experiments import EXPERIMENTS, Experiment, experiment, run, summarize  # noqa: F401
 from .linalg import (Spectrum, TallSVD, equalize_rows, matched_filter_localize,  # noqa: F401
                      mse_bound, mutual_coherence, mutual_information, singular_value_bounds,
                      spectrum)

@@ -11,14 +11,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
-from ..interop import read_any
+from ..io import read_any, read_points
 from ..sweep import run_sweep
 from .claims import CLAIMS, assess
 from .relay import SENSORS, localization_task, photometric_task, sensor_jitter, spectrum_task
 from .two_bounce import prepare_two_bounce, two_bounce_task
 
-__all__ = ["Experiment", "EXPERIMENTS", "SWEPT", "experiment", "summarize", "run",
-           "read_points"]
+__all__ = ["Experiment", "EXPERIMENTS", "SWEPT", "experiment", "summarize", "run"]
 
 #: Parameters a sweep may vary, and the argument of :func:`experiment` that overrides each.
 SWEPT = {"sensor": "sensors", "n_detectors": "detector_counts", "snr_db": "snrs_db",
@@ -213,22 +212,6 @@ def summarize(name, runs, configs):
     return summary
 
 
-def read_points(path, param="wall_points"):
-    """(N, 3) float points, metres, from a ``.npy`` file or a text file of rows ``x y z``."""
-    if not os.path.isfile(path):
-        raise InputError(param, f"no such file '{path}'")
-    try:
-        pts = np.load(path) if path.lower().endswith(".npy") else np.loadtxt(path, ndmin=2)
-    except Exception as exc:
-        raise InputError(param, f"cannot read '{path}' as .npy or text x y z rows "
-                                f"({exc.__class__.__name__})") from None
-    pts = np.asarray(pts, float)
-    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
-        raise InputError(param, f"expected finite (N, 3) points in metres, found shape "
-                                f"{pts.shape}")
-    return pts
-
-
 def _check_run(ex, repeats, grid, n_rows, snr, relay_options, geometry):
     """The checks of :func:`run`'s arguments, before any file is read."""
     if repeats < 1:
@@ -297,7 +280,7 @@ def run(name, scheduler="local", quick=False, seed=0, repeats=3, progress=True,
         any shape as (N, 3) points in metres or a file of them (:func:`read_points`).
     geometry : Geometry or str, optional
         ``two-bounce``: your own setup, or a stack file (any format
-        :func:`shadowcarve.interop.read_any` reads) to take it from.
+        :func:`shadowcarve.io.read_any` reads) to take it from.
     **options
         Further task options (e.g. ``side``, ``distance``, ``realizations``).
 
@@ -318,7 +301,7 @@ def run(name, scheduler="local", quick=False, seed=0, repeats=3, progress=True,
         with read_any(geometry) as st:
             g = st.geometry
     if isinstance(wall_points, (str, os.PathLike)):
-        wall_points = read_points(wall_points)
+        wall_points = read_points(wall_points, "wall_points")
     opts = dict(grid=grid, n_rows=n_rows, snr=snr if "snr" in ex.options else None,
                 placement=placement, source=None if source is None else tuple(source),
                 geometry=g, wall_points=wall_points, **options)

@@ -5,7 +5,7 @@ matplotlib is imported when a plot is drawn (an optional, heavy import).
 
 import numpy as np
 
-from ..fileio import atomic_path
+from ..io import atomic_path
 from .claims import is_saturated
 from .experiments import EXPERIMENTS, SWEPT
 

@@ -21,7 +21,8 @@ ALIASES = {"mesh_path": "--out", "voxels_path": "--voxels", "evidence_path": "--
            "n_samples": "--samples", "to_fmt": "--to", "from_fmt": "--from",
            "volume_min": "--volume", "volume_max": "--volume", "tof": "--no-tof",
            "n_rows": "--rows", "detector_counts": "--detectors", "snrs_db": "--snr-db",
-           "wall_points": "--wall-points", "stack_path": "STACK", "path": "FILE"}
+           "wall_points": "--wall-points", "fmt": "--from", "stack_path": "STACK",
+           "path": "FILE"}
 
 
 def plugins():
@@ -38,7 +39,7 @@ def flag_of(param, parser):
     for action in parser._actions if parser else ():
         if action.dest == param and action.option_strings:
             return "/".join(s for s in action.option_strings if s.startswith("--"))
-    return "--" + param.replace("_", "-")
+    return param                      # not a flag of this command: the name as it is
 
 
 def _parser_for(argv):

@@ -4,12 +4,13 @@ A reader never sees a half-written file, and a failed write leaves nothing behin
 """
 
 import contextlib
+import json
 import os
 import tempfile
 
-from .errors import InputError
+from ..errors import InputError
 
-__all__ = ["atomic_path", "new_temp_path", "publish"]
+__all__ = ["atomic_path", "new_temp_path", "publish", "write_json"]
 
 
 def new_temp_path(path):
@@ -48,3 +49,15 @@ def atomic_path(path):
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def write_json(payload, path, indent=1):
+    """Write ``payload`` (JSON-serialisable; NumPy arrays and scalars become lists and
+    numbers) to ``path`` atomically."""
+    def plain(value):
+        if hasattr(value, "tolist"):
+            return value.tolist()
+        raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+    with atomic_path(path) as tmp:
+        with open(tmp, "w") as fh:
+            json.dump(payload, fh, indent=indent, default=plain)
