@@ -13,6 +13,8 @@ span 11.3-17.8 ns (about 810 bins of 8 ps). Every number can be changed.
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from shadowcarve.geometry import two_wall_geometry, wall_grid
 from shadowcarve.patterns import grouped_patterns, per_spot_patterns
 

@@ -277,8 +277,9 @@ def check_outputs(inputs, outputs):
         if not path:
             continue
         if endings and not str(path).lower().endswith(tuple(endings)):
-            raise InputError(name, f"expected a file name ending in {' '.join(endings)}, "
-                                   f"found '{path}'")
+            ext = os.path.splitext(str(path))[1].lower()
+            raise InputError(name, f"expected a file name ending in {', '.join(endings)}, "
+                                   f"found '{path}' (extension {ext!r})")
         folder = os.path.dirname(os.path.abspath(path))
         if not os.path.isdir(folder):
             raise InputError(name, f"folder {folder} does not exist")
