@@ -53,11 +53,11 @@ def _geometry(detector_grid, scene):
 
 def _visits(starts, ends, grid):
     """Total number of voxels crossed by the segments (count-only DDA pass)."""
-    from shadowcarve.voxels import _lists_kernel
+    from shadowcarve._kernels import segment_lists
     nx, ny, nz = grid.shape
     counts = np.zeros(len(starts) + 1, np.int64)
     e_i, e_f = np.empty(0, np.int64), np.empty(0)
-    _lists_kernel(np.ascontiguousarray(starts), np.ascontiguousarray(ends),
+    segment_lists(np.ascontiguousarray(starts), np.ascontiguousarray(ends),
                   np.asarray(grid.origin, float), grid.voxel_size, nx, ny, nz, True, counts,
                   e_i, e_f, e_f)
     return int(counts.sum())
@@ -65,10 +65,9 @@ def _visits(starts, ends, grid):
 
 def _carving_costs(geometry, visibility, grid, repeats=3):
     """Times (s) and peaks (MiB) of the carving and R^T stages for one grid."""
-    import numba
-
+    from shadowcarve._kernels import count_thin, n_chunks
     from shadowcarve.backproject import shadow_operator
-    from shadowcarve.carve import _count_kernel, carve, count_ray_evidence, rays_in_box
+    from shadowcarve.carve import carve, count_ray_evidence, rays_in_box
     from shadowcarve.gating import ShadowRays
     from shadowcarve.mesh import volume_mesh
     rays = ShadowRays.from_visibility(geometry, visibility)
@@ -78,14 +77,14 @@ def _carving_costs(geometry, visibility, grid, repeats=3):
     a, b = np.ascontiguousarray(a[ins]), np.ascontiguousarray(b[ins])
     lit = (rays.state[ll, ss][ins] > 0).astype(np.float32)
     nx, ny, nz = grid.shape
-    chunks = max(1, min(numba.get_num_threads(), len(a) // 1024 + 1))
+    chunks = n_chunks(len(a))
     lit_out = np.zeros((chunks, grid.n_voxels), np.float32)
     shadow_out = np.zeros((chunks, grid.n_voxels), np.uint32)
     origin = np.asarray(grid.origin, float)
 
     def traverse():
-        _count_kernel(a, b, lit, origin, grid.voxel_size, nx, ny, nz, 0.5 * grid.voxel_size,
-                      lit_out, shadow_out)
+        count_thin(a, b, lit, origin, grid.voxel_size, nx, ny, nz, 0.5 * grid.voxel_size,
+                   lit_out, shadow_out)
     t_trav = np.inf
     for _ in range(repeats + 2):         # cheap, and the quantity the exponent is about
         lit_out[:] = 0

@@ -59,10 +59,10 @@ import numpy as np
 from scipy.signal import oaconvolve
 from scipy.special import ndtr
 
-from shadowcarve.geometry import SPEED_OF_LIGHT, path_times
+from shadowcarve.geometry import IRF_TAIL, SPEED_OF_LIGHT, irf_sigma, path_times
 from shadowcarve.stack import TransientStack, write_stack
 
-from .render import _count_dtype, alpha_for_photons, fwhm_to_sigma, time_window
+from .render import _count_dtype, alpha_for_photons, time_window
 
 __all__ = ["load_mitsuba", "render_mitsuba", "irf_from_subbins", "wall_rectangles"]
 
@@ -74,8 +74,6 @@ _INSTALL_HINT = ("install the optional extra with `pip install 'shadowcarve[mits
 
 #: Variants tried in order when none is set (CPU first; mono is ~3x cheaper than rgb).
 VARIANTS = ("llvm_ad_mono", "llvm_ad_rgb", "cuda_ad_mono", "cuda_ad_rgb")
-
-_TAIL = 6.0  # IRF integrated over +-6 sigma, as in data_synth.render
 
 
 def load_mitsuba(variant=None):
@@ -285,8 +283,8 @@ def irf_from_subbins(hist, t0, bin_width, oversampling, n_bins, irf_fwhm):
     Q = M // osf
     if Q < n_bins:
         raise ValueError(f"hist: expected at least {n_bins * osf} sub-bins, found {M}")
-    sigma = fwhm_to_sigma(irf_fwhm)
-    R = int(np.ceil(_TAIL * sigma / bin_width)) + 1
+    sigma = irf_sigma(irf_fwhm)
+    R = int(np.ceil(IRF_TAIL * sigma / bin_width)) + 1
     m = np.arange(-R, R + 1)
     out = np.zeros((S, Q + 2 * R))
     for p in range(osf):

@@ -11,19 +11,15 @@ each bin. Dark / ambient counts are a constant rate per bin; noise is Poisson.
 import numpy as np
 from scipy.special import ndtr
 
-from shadowcarve.geometry import path_times, radiance_weights
+from shadowcarve.geometry import IRF_TAIL, irf_sigma, path_times, radiance_weights
 from shadowcarve.fileio import atomic_path
 from shadowcarve.stack import StackWriter, ground_truth_paths
 
 __all__ = ["segment_visibility", "time_window", "fwhm_to_sigma", "expected_transient",
            "alpha_for_photons", "synthesize", "ground_truth_paths"]
 
-_TAIL = 6.0  # the IRF is integrated over +-6 sigma (mass outside: 2e-9)
-
-
-def fwhm_to_sigma(fwhm):
-    """Standard deviation of a Gaussian with the given FWHM."""
-    return fwhm / (2.0 * np.sqrt(2.0 * np.log(2.0)))
+#: Standard deviation of a Gaussian with the given FWHM (the library's IRF model).
+fwhm_to_sigma = irf_sigma
 
 
 def segment_visibility(mesh, laser_points, detector_points, block_rays=2_000_000):
@@ -79,7 +75,7 @@ def time_window(times, bin_width, irf_fwhm, margin_bins=2):
     n_bins : int
     """
     times = np.asarray(times, dtype=float)
-    pad = _TAIL * fwhm_to_sigma(irf_fwhm) + margin_bins * bin_width
+    pad = IRF_TAIL * irf_sigma(irf_fwhm) + margin_bins * bin_width
     t0 = np.floor((times.min() - pad) / bin_width) * bin_width
     n_bins = int(np.ceil((times.max() + pad - t0) / bin_width))
     return float(t0), n_bins
@@ -114,15 +110,15 @@ def expected_transient(times, amplitudes, t0, bin_width, n_bins, irf_fwhm, out=N
     S = times.shape[1]
     if out is None:
         out = np.zeros((S, n_bins))
-    sigma = fwhm_to_sigma(irf_fwhm)
-    width = min(int(np.ceil(2 * _TAIL * sigma / bin_width)) + 2, n_bins)
+    sigma = irf_sigma(irf_fwhm)
+    width = min(int(np.ceil(2 * IRF_TAIL * sigma / bin_width)) + 2, n_bins)
     steps = np.arange(width + 1)
     for tau, amp in zip(times, amplitudes):
         rows = np.flatnonzero(amp > 0)
         if rows.size == 0:
             continue
         tau, amp = tau[rows], amp[rows]
-        start = np.floor((tau - _TAIL * sigma - t0) / bin_width).astype(np.int64)
+        start = np.floor((tau - IRF_TAIL * sigma - t0) / bin_width).astype(np.int64)
         start = np.clip(start, 0, n_bins - width)
         edges = t0 + (start[:, None] + steps[None, :]) * bin_width
         cdf = ndtr((edges - tau[:, None]) / sigma)
@@ -197,7 +193,7 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
     amps = alpha * radiance_weights(geometry) * visible
     if dtype is None:
         peak = float(np.diff(ndtr(np.array([-0.5, 0.5]) * bin_width /
-                                  fwhm_to_sigma(irf_fwhm)))[0])
+                                  irf_sigma(irf_fwhm)))[0])
         per_meas = max(float(amps[np.flatnonzero(p)].sum(axis=0).max()) for p in patterns)
         dtype = np.float32 if noiseless else _count_dtype(per_meas * peak + dark)
     rng = np.random.default_rng(seed)

@@ -14,6 +14,8 @@ One module per stage of the pipeline:
 - :mod:`~shadowcarve.bounds`: what a system can recover at all (spectrum, MSE, MI);
 - :mod:`~shadowcarve.report` and :mod:`~shadowcarve.cli`: ``compare`` and the commands.
 
+The numba kernels behind these modules live in one private place, ``shadowcarve._kernels``.
+
 Units are SI everywhere: metres and seconds.
 """
 

@@ -35,102 +35,17 @@ Iterative solvers (:func:`solve_bounded`) minimise ``||A x - I_s / alpha||^2`` o
 :class:`scipy.sparse.linalg.LinearOperator` (``lsq``).
 """
 
-import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from ._kernels import TAIL, n_chunks, pulses_adjoint, pulses_forward, ray_spread, ray_sums
 from .errors import InputError
-from .gating import dark_levels, irf_sigma
-from .geometry import path_times, radiance_weights
-from .voxels import ray_voxels
+from .gating import dark_levels
+from .geometry import irf_sigma, path_times, radiance_weights
 
 __all__ = ["ShadowOperator", "shadow_operator", "Backprojection", "backproject_stack",
            "solve_bounded", "auto_threshold"]
-
-_TAIL = 6.0
-
-
-# ---------------------------------------------------------------------------------------
-# kernels
-
-@numba.njit(cache=True)
-def _phi(x):
-    return 0.5 * math.erfc(-x * 0.7071067811865476)
-
-
-@numba.njit(cache=True)
-def _window(tau, sigma, t0, bw, nb):
-    a = int(math.floor((tau - _TAIL * sigma - t0) / bw))
-    b = int(math.floor((tau + _TAIL * sigma - t0) / bw)) + 1
-    return max(a, 0), min(b, nb)
-
-
-@numba.njit(parallel=True, cache=True)
-def _ray_sums(starts, ends, origin, h, nx, ny, nz, volume, out):
-    """out[r] = sum of ``volume`` (flat) over the voxels ray r crosses."""
-    m = nx + ny + nz + 3
-    for r in numba.prange(starts.shape[0]):
-        bi = np.empty(m, np.int64)
-        bijk = np.empty((m, 3), np.int64)
-        b0 = np.empty(m)
-        b1 = np.empty(m)
-        n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
-        acc = 0.0
-        for q in range(n):
-            acc += volume[bi[q]]
-        out[r] = acc
-
-
-@numba.njit(parallel=True, cache=True)
-def _ray_spread(starts, ends, origin, h, nx, ny, nz, values, out):
-    """out[c, v] += values[r] for every voxel v that ray r crosses (rows c per thread)."""
-    n_rays = starts.shape[0]
-    chunks = out.shape[0]
-    m = nx + ny + nz + 3
-    for c in numba.prange(chunks):
-        bi = np.empty(m, np.int64)
-        bijk = np.empty((m, 3), np.int64)
-        b0 = np.empty(m)
-        b1 = np.empty(m)
-        for r in range(c * n_rays // chunks, (c + 1) * n_rays // chunks):
-            val = values[r]
-            if val == 0.0:
-                continue
-            n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
-            for q in range(n):
-                out[c, bi[q]] += val
-
-
-@numba.njit(parallel=True, cache=True)
-def _pulses_forward(offsets, taus, amps, sigma, t0, bw, out):
-    """out[s, :] += amps[r] * IRF_r for the rays r of detector s (CSR ``offsets``)."""
-    S, nb = out.shape
-    for s in numba.prange(S):
-        for r in range(offsets[s], offsets[s + 1]):
-            amp = amps[r]
-            if amp == 0.0:
-                continue
-            a, b = _window(taus[r], sigma, t0, bw, nb)
-            for i in range(a, b):
-                out[s, i] += amp * (_phi((t0 + (i + 1) * bw - taus[r]) / sigma)
-                                    - _phi((t0 + i * bw - taus[r]) / sigma))
-
-
-@numba.njit(parallel=True, cache=True)
-def _pulses_adjoint(ray_s, taus, weights, y, sigma, t0, bw, out):
-    """out[r] = w[r] * sum_i y[s(r), i] IRF_r(i): each ray's matched filter."""
-    nb = y.shape[1]
-    for r in numba.prange(taus.shape[0]):
-        a, b = _window(taus[r], sigma, t0, bw, nb)
-        s = ray_s[r]
-        acc = 0.0
-        for i in range(a, b):
-            acc += float(y[s, i]) * (_phi((t0 + (i + 1) * bw - taus[r]) / sigma)
-                                     - _phi((t0 + i * bw - taus[r]) / sigma))
-        out[r] = weights[r] * acc
-
 
 # ---------------------------------------------------------------------------------------
 # the operator
@@ -189,6 +104,9 @@ class ShadowOperator:
         return (self.n_measurements * self.n_detectors * self.n_bins, self.grid.n_voxels)
 
     def _rays_of(self, k):
+        if not (isinstance(k, (int, np.integer)) and 0 <= k < self.n_measurements):
+            raise InputError("k", f"expected a measurement index in 0.."
+                                  f"{self.n_measurements - 1}, found {k!r}")
         lo, hi = self.offsets[k, 0], self.offsets[k, -1]
         return slice(lo, hi)
 
@@ -201,29 +119,36 @@ class ShadowOperator:
                              f"{vol.size}")
         out = np.empty(len(self.taus))
         nx, ny, nz = self.grid.shape
-        _ray_sums(self.starts, self.ends, self.grid.origin, self.grid.voxel_size, nx, ny, nz,
-                  vol, out)
+        ray_sums(self.starts, self.ends, self.grid.origin, self.grid.voxel_size, nx, ny, nz,
+                 vol, out)
         return out
 
     def ray_backproject(self, values):
         """``R^T v``: (n_voxels,) sum over the rays crossing each voxel of their value."""
         values = np.ascontiguousarray(values, dtype=np.float64)
-        chunks = max(1, min(numba.get_num_threads(), len(values) // 1024 + 1))
+        if values.shape != self.taus.shape:
+            raise InputError("values", f"expected shape {self.taus.shape}, one per ray, found "
+                                       f"{values.shape}")
+        chunks = n_chunks(len(values))
         out = np.zeros((chunks, self.grid.n_voxels))
         nx, ny, nz = self.grid.shape
-        _ray_spread(self.starts, self.ends, self.grid.origin, self.grid.voxel_size, nx, ny,
-                    nz, values, out)
+        ray_spread(self.starts, self.ends, self.grid.origin, self.grid.voxel_size, nx, ny,
+                   nz, values, out)
         return out.sum(axis=0)
 
     # P and P^T, one measurement at a time ---------------------------------------------
     def pulses(self, k, ray_values):
         """Transients of measurement k, (S, T), from one value per ray of k."""
         sl = self._rays_of(k)
+        values = np.asarray(ray_values, float)
+        if values.shape != (sl.stop - sl.start,):
+            raise InputError("ray_values", f"expected shape ({sl.stop - sl.start},), one per "
+                                           f"ray of measurement {k}, found {values.shape}")
         out = np.zeros((self.n_detectors, self.n_bins))
-        amps = np.ascontiguousarray(np.asarray(ray_values, float) * self.weights[sl])
+        amps = np.ascontiguousarray(values * self.weights[sl])
         if self.tof:
             offs = np.ascontiguousarray(self.offsets[k] - self.offsets[k, 0])
-            _pulses_forward(offs, np.ascontiguousarray(self.taus[sl]), amps, self.sigma,
+            pulses_forward(offs, np.ascontiguousarray(self.taus[sl]), amps, self.sigma,
                             self.t0, self.bin_width, out)
         else:
             np.add.at(out[:, 0], self.ray_s[sl], amps)
@@ -241,7 +166,7 @@ class ShadowOperator:
             return out
         if self.tof:
             extra = np.zeros_like(out)
-            _pulses_forward(np.ascontiguousarray(offsets[k] - lo),
+            pulses_forward(np.ascontiguousarray(offsets[k] - lo),
                             np.ascontiguousarray(taus[lo:hi]),
                             np.ascontiguousarray(weights[lo:hi]), self.sigma, self.t0,
                             self.bin_width, extra)
@@ -260,7 +185,7 @@ class ShadowOperator:
         if not self.tof:
             return self.weights[sl] * y[self.ray_s[sl], 0]
         out = np.empty(sl.stop - sl.start)
-        _pulses_adjoint(np.ascontiguousarray(self.ray_s[sl]),
+        pulses_adjoint(np.ascontiguousarray(self.ray_s[sl]),
                         np.ascontiguousarray(self.taus[sl]),
                         np.ascontiguousarray(self.weights[sl]), y, self.sigma, self.t0,
                         self.bin_width, out)
@@ -275,6 +200,10 @@ class ShadowOperator:
 
     def adjoint(self, transients):
         """``A^T y``: (n_voxels,) backprojection of (K, S, T) transients."""
+        want = (self.n_measurements, self.n_detectors, self.n_bins)
+        if np.shape(transients) != want:
+            raise InputError("transients", f"expected shape {want}, found "
+                                           f"{np.shape(transients)}")
         values = np.concatenate([self.matched_filter(k, transients[k])
                                  for k in range(self.n_measurements)])
         return self.ray_backproject(values)
@@ -301,9 +230,9 @@ class ShadowOperator:
             if per_ray[r] == 0:
                 continue
             if self.tof:
-                a = max(int(np.floor((self.taus[r] - _TAIL * self.sigma - self.t0)
+                a = max(int(np.floor((self.taus[r] - TAIL * self.sigma - self.t0)
                                      / self.bin_width)), 0)
-                b = min(int(np.floor((self.taus[r] + _TAIL * self.sigma - self.t0)
+                b = min(int(np.floor((self.taus[r] + TAIL * self.sigma - self.t0)
                                      / self.bin_width)) + 1, T)
                 edges = self.t0 + np.arange(a, b + 1) * self.bin_width
                 from scipy.special import ndtr
@@ -327,6 +256,27 @@ class ShadowOperator:
                           shape=self.shape).tocsr()
 
 
+def _check_setup(geometry, patterns, n_bins, t0, bin_width, irf_fwhm, tof):
+    """The patterns as an array, once they and the timing parameters are checked."""
+    pat = np.asarray(patterns)
+    L = geometry.n_spots
+    if pat.ndim != 2 or pat.shape[0] < 1 or pat.shape[1] != L:
+        raise InputError("patterns", f"expected shape (K, {L}) with K >= 1 (one column per "
+                                     f"spot), found shape {pat.shape}")
+    if pat.dtype.kind not in "biuf" or not np.isin(pat, (0, 1)).all():
+        raise InputError("patterns", "expected 0/1 values (spot off / on)")
+    if not np.isfinite(irf_fwhm) or irf_fwhm <= 0:
+        raise InputError("irf_fwhm", f"expected seconds > 0, found {irf_fwhm}")
+    if tof:
+        if int(n_bins) != n_bins or n_bins < 1:
+            raise InputError("n_bins", f"expected an integer >= 1, found {n_bins}")
+        if not np.isfinite(bin_width) or bin_width <= 0:
+            raise InputError("bin_width", f"expected seconds > 0, found {bin_width}")
+        if not np.isfinite(t0):
+            raise InputError("t0", f"expected a finite time in seconds, found {t0}")
+    return pat
+
+
 def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, tof=True):
     """Build the :class:`ShadowOperator` of a setup.
 
@@ -348,7 +298,7 @@ def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, t
     """
     from .carve import rays_in_box
 
-    patterns = np.asarray(patterns)
+    patterns = _check_setup(geometry, patterns, n_bins, t0, bin_width, irf_fwhm, tof)
     K, L = patterns.shape
     S = geometry.n_detectors
     times = path_times(geometry)

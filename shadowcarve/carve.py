@@ -28,14 +28,13 @@ In both modes a voxel crossed by no decided ray (``lit == 0 and shadow == 0``) i
 **unobserved**: it is reported and stored, never called occupied.
 """
 
-import math
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 
+from ._kernels import count_thick, count_thin, hits_box, n_chunks
 from .errors import InputError
-from .voxels import Grid, _clip_box_scalar, _clip_to_box, center_distance2, ray_voxels
+from .voxels import Grid, as_segments
 
 __all__ = ["Carving", "count_ray_evidence", "carve", "default_volume", "ray_spacing",
            "to_open3d", "write_voxel_grid", "write_evidence"]
@@ -99,142 +98,6 @@ class Carving:
                 "unobserved": unobs}
 
 
-@numba.njit(parallel=True, cache=True)
-def _count_kernel(starts, ends, lit_weight, origin, h, nx, ny, nz, r_lit, lit_out, shadow_out):
-    n_rays = starts.shape[0]
-    chunks = lit_out.shape[0]
-    m = nx + ny + nz + 3
-    for c in numba.prange(chunks):
-        bi = np.empty(m, np.int64)
-        bijk = np.empty((m, 3), np.int64)
-        b0 = np.empty(m)
-        b1 = np.empty(m)
-        r2 = r_lit * r_lit
-        for r in range(c * n_rays // chunks, (c + 1) * n_rays // chunks):
-            n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
-            w = lit_weight[r]
-            if w > 0.0:
-                for q in range(n):
-                    if center_distance2(starts[r], ends[r], bijk[q, 0], bijk[q, 1], bijk[q, 2],
-                                        origin, h) <= r2:
-                        lit_out[c, bi[q]] += w
-            else:
-                for q in range(n):
-                    shadow_out[c, bi[q]] += 1
-
-
-@numba.njit(parallel=True, cache=True)
-def _count_kernel_thick(starts, ends, lit_weight, origin, h, shape, r_lit, r0, r1, lit_out,
-                        shadow_out):
-    """Like _count_kernel, for rays of radius r0 + (r1 - r0) t (a cone along the ray).
-
-    Candidate voxels are visited slice by slice along the ray's dominant axis, so each
-    voxel is considered once per ray. A lit ray carves a voxel whose centre lies within
-    max(r_lit, radius) of it; a shadowed ray marks a voxel it crosses or whose centre lies
-    within its radius.
-    """
-    n_rays = starts.shape[0]
-    chunks = lit_out.shape[0]
-    r_max = max(r0, r1, r_lit)
-    ny = shape[1]
-    nz = shape[2]
-    for c in numba.prange(chunks):
-        p0 = np.empty(3)
-        d = np.empty(3)
-        lo = np.empty(3, np.int64)
-        hi = np.empty(3, np.int64)
-        idx = np.empty(3, np.int64)
-        for r in range(c * n_rays // chunks, (c + 1) * n_rays // chunks):
-            dd = 0.0
-            for q in range(3):
-                p0[q] = starts[r, q]
-                d[q] = ends[r, q] - starts[r, q]
-                dd += d[q] * d[q]
-            if dd == 0.0:
-                continue
-            # the segment's bounding box grown by r_max + h, in voxel indices
-            empty = False
-            for q in range(3):
-                a = min(p0[q], p0[q] + d[q]) - r_max - h
-                b = max(p0[q], p0[q] + d[q]) + r_max + h
-                lo[q] = max(int(math.floor((a - origin[q]) / h)), 0)
-                hi[q] = min(int(math.floor((b - origin[q]) / h)), shape[q] - 1)
-                if lo[q] > hi[q]:
-                    empty = True
-            if empty:
-                continue
-            ax = 0
-            if abs(d[1]) > abs(d[ax]):
-                ax = 1
-            if abs(d[2]) > abs(d[ax]):
-                ax = 2
-            b1 = (ax + 1) % 3
-            b2 = (ax + 2) % 3
-            w = lit_weight[r]
-            for i in range(lo[ax], hi[ax] + 1):
-                plane = origin[ax] + (i + 0.5) * h
-                t = (plane - p0[ax]) / d[ax]
-                if t < 0.0:
-                    t = 0.0
-                elif t > 1.0:
-                    t = 1.0
-                q1 = p0[b1] + t * d[b1]
-                q2 = p0[b2] + t * d[b2]
-                # the radius over this slab (the ray advances h / |d_ax| in t across it)
-                dt = h / abs(d[ax])
-                reach = max(r0 + (r1 - r0) * min(t + dt, 1.0),
-                            r0 + (r1 - r0) * max(t - dt, 0.0), r_lit) + h
-                j_lo = max(lo[b1], int(math.floor((q1 - reach - origin[b1]) / h)))
-                j_hi = min(hi[b1], int(math.floor((q1 + reach - origin[b1]) / h)))
-                k_lo = max(lo[b2], int(math.floor((q2 - reach - origin[b2]) / h)))
-                k_hi = min(hi[b2], int(math.floor((q2 + reach - origin[b2]) / h)))
-                idx[ax] = i
-                for j in range(j_lo, j_hi + 1):
-                    idx[b1] = j
-                    for k in range(k_lo, k_hi + 1):
-                        idx[b2] = k
-                        # closest point of the segment to the voxel centre
-                        dot = 0.0
-                        for q in range(3):
-                            dot += (origin[q] + (idx[q] + 0.5) * h - p0[q]) * d[q]
-                        ts = dot / dd
-                        if ts < 0.0:
-                            ts = 0.0
-                        elif ts > 1.0:
-                            ts = 1.0
-                        dist2 = 0.0
-                        for q in range(3):
-                            e = p0[q] + ts * d[q] - (origin[q] + (idx[q] + 0.5) * h)
-                            dist2 += e * e
-                        rad = r0 + (r1 - r0) * ts
-                        flat = (idx[0] * ny + idx[1]) * nz + idx[2]
-                        if w > 0.0:
-                            reach = rad if rad > r_lit else r_lit
-                            if dist2 <= reach * reach:
-                                lit_out[c, flat] += w
-                        else:
-                            hit = dist2 <= rad * rad
-                            if not hit:
-                                ta, tb = _clip_box_scalar(
-                                    p0[0], p0[1], p0[2], d[0], d[1], d[2],
-                                    origin[0] + idx[0] * h, origin[1] + idx[1] * h,
-                                    origin[2] + idx[2] * h, origin[0] + (idx[0] + 1) * h,
-                                    origin[1] + (idx[1] + 1) * h, origin[2] + (idx[2] + 1) * h)
-                                hit = (tb - ta) * math.sqrt(dd) > 1e-9 * h
-                            if hit:
-                                shadow_out[c, flat] += 1
-
-
-@numba.njit(cache=True)
-def _hits_box(starts, ends, lo, hi, out):
-    d = np.empty(3)
-    for r in range(starts.shape[0]):
-        for a in range(3):
-            d[a] = ends[r, a] - starts[r, a]
-        ta, tb = _clip_to_box(starts[r], d, lo, hi)
-        out[r] = ta < tb
-
-
 def count_ray_evidence(starts, ends, lit_weight, grid, lit_radius=0.5, footprint=None):
     """Traverse segments through a grid and sum lit and shadowed evidence per voxel.
 
@@ -261,42 +124,60 @@ def count_ray_evidence(starts, ends, lit_weight, grid, lit_radius=0.5, footprint
     shadow : (nx, ny, nz) uint32
         Number of shadowed rays crossing each voxel.
     """
-    starts = np.ascontiguousarray(starts, dtype=np.float64)
-    ends = np.ascontiguousarray(ends, dtype=np.float64)
+    starts, ends = as_segments(starts, ends)
     weight = np.ascontiguousarray(lit_weight, dtype=np.float32)
-    if starts.shape != ends.shape or starts.ndim != 2 or starts.shape[1] != 3:
-        raise InputError(f"rays: expected starts and ends of shape (N, 3), found "
-                         f"{starts.shape} and {ends.shape}")
     if weight.shape != (len(starts),):
-        raise InputError(f"rays: expected lit weights of shape ({len(starts)},), found "
-                         f"{weight.shape}")
+        raise InputError("lit_weight", f"expected shape ({len(starts)},), one per ray, found "
+                                       f"{weight.shape}")
+    if not np.all(np.isfinite(weight)):
+        raise InputError("lit_weight", "expected finite weights, found NaN or inf")
     if not lit_radius > 0:
         raise InputError(f"lit_radius: expected voxels > 0, found {lit_radius}")
     nx, ny, nz = grid.shape
-    chunks = max(1, min(numba.get_num_threads(), len(starts) // 1024 + 1))
+    chunks = n_chunks(len(starts))
     lit_out = np.zeros((chunks, grid.n_voxels), np.float32)
     shadow_out = np.zeros((chunks, grid.n_voxels), np.uint32)
     if len(starts) and footprint is None:
-        _count_kernel(starts, ends, weight, np.asarray(grid.origin, float), grid.voxel_size,
+        count_thin(starts, ends, weight, np.asarray(grid.origin, float), grid.voxel_size,
                       nx, ny, nz, lit_radius * grid.voxel_size, lit_out, shadow_out)
     elif len(starts):
         r0, r1 = (float(x) for x in footprint)
         if not (r0 >= 0 and r1 >= 0 and np.isfinite(r0 + r1)):
             raise InputError(f"footprint: expected two radii >= 0 in metres, found "
                              f"{footprint}")
-        _count_kernel_thick(starts, ends, weight, np.asarray(grid.origin, float),
-                            grid.voxel_size, np.array(grid.shape, np.int64),
-                            lit_radius * grid.voxel_size, r0, r1, lit_out, shadow_out)
+        count_thick(starts, ends, weight, np.asarray(grid.origin, float), grid.voxel_size,
+                    np.array(grid.shape, np.int64), lit_radius * grid.voxel_size, r0, r1,
+                    lit_out, shadow_out)
     lit = lit_out[0] if chunks == 1 else lit_out.sum(axis=0, dtype=np.float32)
     shadow = shadow_out[0] if chunks == 1 else shadow_out.sum(axis=0, dtype=np.uint32)
     return lit.reshape(grid.shape), shadow.reshape(grid.shape)
 
 
 def rays_in_box(starts, ends, lo, hi):
-    """(N,) bool: which segments enter the box [lo, hi] (the others are never traversed)."""
+    """Which segments enter a box (the others are never traversed).
+
+    Parameters
+    ----------
+    starts, ends : (N, 3) float
+        Segment ends, metres.
+    lo, hi : (3,) float
+        Corners of the box, metres.
+
+    Returns
+    -------
+    inside : (N,) bool
+    """
+    starts, ends = as_segments(starts, ends)
+    corners = []
+    for name, value in (("lo", lo), ("hi", hi)):
+        arr = np.ascontiguousarray(value, dtype=np.float64)
+        if arr.shape != (3,) or np.isnan(arr).any():
+            raise InputError(name, f"expected a corner of shape (3,) in metres, found "
+                                   f"shape {arr.shape}" + (" with NaN" if arr.shape == (3,)
+                                                          else ""))
+        corners.append(arr)
     out = np.empty(len(starts), np.bool_)
-    _hits_box(np.ascontiguousarray(starts, float), np.ascontiguousarray(ends, float),
-              np.asarray(lo, float), np.asarray(hi, float), out)
+    hits_box(starts, ends, corners[0], corners[1], out)
     return out
 
 
@@ -344,15 +225,7 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
     ll, ss = np.nonzero(rays.state != 0)
     starts = rays.laser_points[ll]
     ends = rays.detector_points[ss]
-    radii = None
-    if footprint is not None:
-        if np.ndim(footprint) == 0:
-            if not float(footprint) > 0:
-                raise InputError(f"footprint: expected a scale > 0, found {footprint}")
-            _, det = _spacings(rays.laser_points, rays.detector_points)
-            radii = (0.0, 0.5 * float(footprint) * det)
-        else:
-            radii = tuple(float(x) for x in footprint)
+    radii = _footprint_radii(rays, footprint)
     grow = 0.0 if radii is None else max(radii)     # thick rays reach a little further
     inside = rays_in_box(starts, ends, grid.origin - grow, grid.upper + grow)
     ll, ss, starts, ends = ll[inside], ss[inside], starts[inside], ends[inside]
@@ -362,11 +235,7 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
     if mode == "exact":
         weight = is_lit.astype(np.float32)
     else:
-        # a ray's own miss probability: posterior of "shadowed" given its evidence
-        ev = np.clip(rays.evidence[ll, ss], -50.0, 50.0)
-        eta_ray = np.maximum(1.0 / (1.0 + np.exp(ev)), eta)
-        weight = np.where(is_lit, np.clip(np.log(eta_ray / (1 - xi)) / w_floor, 0.0, 1.0),
-                          0.0)
+        weight = _robust_weights(rays.evidence[ll, ss], is_lit, eta, xi)
     lit, shadow = count_ray_evidence(starts, ends, weight, grid, lit_radius, footprint=radii)
     unobserved = (lit == 0) & (shadow == 0)
     params = {"lit_radius": float(lit_radius), "rays_traversed": int(len(starts)),
@@ -385,6 +254,28 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
                       shadows_per_lit=float(w_floor / -w_shadow))
     return Carving(grid=grid, lit=lit, shadow=shadow, occupied=occupied,
                    unobserved=unobserved, log_odds=log_odds, mode=mode, params=params)
+
+
+def _footprint_radii(rays, footprint):
+    """(r_start, r_end) in metres of the thick rays, or None (see :func:`carve`)."""
+    if footprint is None:
+        return None
+    if np.ndim(footprint) == 0:
+        if not float(footprint) > 0:
+            raise InputError(f"footprint: expected a scale > 0, found {footprint}")
+        _, det = _spacings(rays.laser_points, rays.detector_points)
+        return (0.0, 0.5 * float(footprint) * det)
+    return tuple(float(x) for x in footprint)
+
+
+def _robust_weights(evidence, is_lit, eta, xi):
+    """Confidence weight of each lit ray in [0, 1] (0 for shadowed rays): the log-odds
+    weight of its own miss probability, the posterior of "shadowed" given its evidence
+    (at least ``eta``), relative to a sure lit ray's."""
+    w_floor = np.log(eta / (1 - xi))
+    ev = np.clip(evidence, -50.0, 50.0)
+    eta_ray = np.maximum(1.0 / (1.0 + np.exp(ev)), eta)
+    return np.where(is_lit, np.clip(np.log(eta_ray / (1 - xi)) / w_floor, 0.0, 1.0), 0.0)
 
 
 def default_volume(geometry):

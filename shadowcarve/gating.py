@@ -58,26 +58,19 @@ Intensity only (``tof=False``) integrates each transient over the read bins: eve
 measurement then shares one "bin", so multiplexed spots cannot be told apart.
 """
 
-import math
 from dataclasses import dataclass
 
-import numba
 import numpy as np
+from tqdm import tqdm
 
+from ._kernels import gate_evidence, gate_stats
 from .errors import InputError
-from .geometry import path_times, radiance_weights
+from .geometry import irf_sigma, path_times, radiance_weights
 
 __all__ = ["ShadowRays", "gate_stack", "dark_levels", "irf_sigma"]
 
 _DARK_PSEUDO_BINS = 50.0
 _MIN_ISOLATED = 200
-_MAX_ENUMERATE = 12
-_D_FLOOR = 1e-9
-
-
-def irf_sigma(irf_fwhm):
-    """Standard deviation of the Gaussian IRF with FWHM ``irf_fwhm`` (seconds)."""
-    return irf_fwhm / (2.0 * math.sqrt(2.0 * math.log(2.0)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -149,322 +142,6 @@ class ShadowRays:
                 "unknown": int(np.sum(self.state == 0))}
 
 
-# ---------------------------------------------------------------------------------------
-# kernels
-
-@numba.njit(cache=True)
-def _phi(x):
-    return 0.5 * math.erfc(-x * 0.7071067811865476)
-
-
-@numba.njit(cache=True)
-def _gate(tau, sigma, g, t0, bw, nbins):
-    a = int(math.floor((tau - g * sigma - t0) / bw))
-    b = int(math.floor((tau + g * sigma - t0) / bw)) + 1
-    if a < 0:
-        a = 0
-    if b > nbins:
-        b = nbins
-    return a, b
-
-
-@numba.njit(parallel=True, cache=True)
-def _stats_kernel(counts, taus, weights, sigma, g, t0, bw, out_sum, out_n, gate_sum, gate_n,
-                  expect, iso, ray_sum, ray_n, ray_mass):
-    """Per detector: counts outside / inside the union of its gates, expected mass; per
-    ray: whether its gate overlaps no other gate, and its gated counts and mass."""
-    S, nb = counts.shape
-    m = taus.shape[0]
-    for s in numba.prange(S):
-        mark = np.zeros(nb, np.bool_)
-        ga = np.empty(m, np.int64)
-        gb = np.empty(m, np.int64)
-        e = 0.0
-        for j in range(m):
-            a, b = _gate(taus[j, s], sigma, g, t0, bw, nb)
-            ga[j] = a
-            gb[j] = max(a, b)
-            for i in range(a, b):
-                mark[i] = True
-            mass = 0.0
-            if b > a:
-                mass = (_phi((t0 + b * bw - taus[j, s]) / sigma)
-                        - _phi((t0 + a * bw - taus[j, s]) / sigma))
-            ray_mass[j, s] = weights[j, s] * mass
-            e += weights[j, s] * mass
-        order = np.argsort(ga)
-        prev_hi = -1
-        for q in range(m):
-            j = order[q]
-            alone = ga[j] >= prev_hi and gb[j] > ga[j]
-            if q + 1 < m and ga[order[q + 1]] < gb[j]:
-                alone = False
-            iso[j, s] = alone
-            if gb[j] > prev_hi:
-                prev_hi = gb[j]
-            c = 0.0
-            for i in range(ga[j], gb[j]):
-                c += float(counts[s, i])
-            ray_sum[j, s] = c
-            ray_n[j, s] = gb[j] - ga[j]
-        so = 0.0
-        no = 0
-        si = 0.0
-        ni = 0
-        for i in range(nb):
-            c = float(counts[s, i])
-            if mark[i]:
-                si += c
-                ni += 1
-            else:
-                so += c
-                no += 1
-        out_sum[s] = so
-        out_n[s] = no
-        gate_sum[s] = si
-        gate_n[s] = ni
-        expect[s] = e
-
-
-@numba.njit(cache=True)
-def _nll(n, lam, lo, hi):
-    f = 0.0
-    for i in range(lo, hi):
-        f += lam[i]
-        if n[i] > 0:
-            f -= n[i] * math.log(lam[i])
-    return f
-
-
-@numba.njit(cache=True)
-def _coord_newton(j, v, H, ga, gb, n, lam, fixed):
-    """Minimise the Poisson NLL over v_j in [0, 1] with the others fixed; updates lam."""
-    if fixed[j]:
-        return 0.0
-    old = v[j]
-    x = old
-    for _ in range(3):
-        d1 = 0.0
-        d2 = 0.0
-        for i in range(ga[j], gb[j]):
-            h = H[j, i]
-            if h == 0.0:
-                continue
-            ratio = n[i] / lam[i]
-            d1 += h * (1.0 - ratio)
-            d2 += h * h * ratio / lam[i]
-        if d2 <= 0.0:
-            new = 0.0 if d1 > 0.0 else 1.0
-        else:
-            new = x - d1 / d2
-            if new < 0.0:
-                new = 0.0
-            elif new > 1.0:
-                new = 1.0
-        if new != x:
-            for i in range(ga[j], gb[j]):
-                lam[i] += H[j, i] * (new - x)
-                if lam[i] < _D_FLOOR:
-                    lam[i] = _D_FLOOR
-        if abs(new - x) < 1e-9:
-            x = new
-            break
-        x = new
-    v[j] = x
-    return abs(x - old)
-
-
-@numba.njit(cache=True)
-def _solve(v, H, ga, gb, n, lam, fixed, members, max_sweeps, tol):
-    for _ in range(max_sweeps):
-        change = 0.0
-        for q in range(members.shape[0]):
-            c = _coord_newton(members[q], v, H, ga, gb, n, lam, fixed)
-            if c > change:
-                change = c
-        if change < tol:
-            break
-
-
-@numba.njit(cache=True)
-def _poisson_term(lam, n):
-    if n > 0:
-        return lam - n * math.log(lam)
-    return lam
-
-
-@numba.njit(cache=True)
-def _enumerate_cluster(members, H, la, lb, n, d, llr_out, vis_out):
-    """Exact binary profile likelihoods of a small cluster (Gray-code enumeration).
-
-    Visibility is binary for an opaque object, so for ray r the evidence is
-    ``min_{v in {0,1}^c, v_r = 0} F(v) - min_{v, v_r = 1} F(v)`` with F the Poisson NLL.
-    """
-    c = members.shape[0]
-    width = n.shape[0]
-    lam = np.full(width, d)
-    f = 0.0
-    for i in range(width):
-        f += _poisson_term(lam[i], n[i])
-    best0 = np.full(c, np.inf)
-    best1 = np.full(c, np.inf)
-    best = np.inf
-    best_code = 0
-    code = 0
-    for step in range(1 << c):
-        if step > 0:
-            r = 0  # the bit that changes between Gray codes step-1 and step
-            while not (step >> r) & 1:
-                r += 1
-            j = members[r]
-            sign = 1.0 if not (code >> r) & 1 else -1.0
-            code ^= 1 << r
-            for i in range(la[j], lb[j]):
-                f -= _poisson_term(lam[i], n[i])
-                lam[i] += sign * H[j, i]
-                if lam[i] < d:
-                    lam[i] = d
-                f += _poisson_term(lam[i], n[i])
-        for r in range(c):
-            if (code >> r) & 1:
-                if f < best1[r]:
-                    best1[r] = f
-            elif f < best0[r]:
-                best0[r] = f
-        if f < best:
-            best = f
-            best_code = code
-    for r in range(c):
-        llr_out[members[r]] = best0[r] - best1[r]
-        vis_out[members[r]] = float((best_code >> r) & 1)
-
-
-@numba.njit(parallel=True, cache=True)
-def _gate_kernel(counts, taus, amps, dark, sigma, g, t0, bw, llr, vis, isolated):
-    """Evidence and visibility of every ray of one measurement (see module docstring)."""
-    S, nb = counts.shape
-    m = taus.shape[0]
-    for s in numba.prange(S):
-        d = max(dark[s], _D_FLOOR)
-        order = np.argsort(taus[:, s])
-        ga = np.empty(m, np.int64)
-        gb = np.empty(m, np.int64)
-        for j in range(m):
-            a, b = _gate(taus[j, s], sigma, g, t0, bw, nb)
-            ga[j] = a
-            gb[j] = max(a, b)
-        q = 0
-        while q < m:
-            # cluster: consecutive rays (in time order) whose gates overlap
-            start = q
-            hi = gb[order[q]]
-            q += 1
-            while q < m and ga[order[q]] < hi:
-                if gb[order[q]] > hi:
-                    hi = gb[order[q]]
-                q += 1
-            members = order[start:q]
-            c = members.shape[0]
-            if c == 1:
-                j = members[0]
-                a, b = ga[j], gb[j]
-                A = amps[j, s]
-                tau = taus[j, s]
-                ev = 0.0
-                num = 0.0
-                den = 0.0
-                for i in range(a, b):
-                    h = _phi((t0 + (i + 1) * bw - tau) / sigma) - _phi((t0 + i * bw - tau)
-                                                                        / sigma)
-                    lam1 = d + A * h
-                    nn = float(counts[s, i])
-                    ev += -(lam1 - d)
-                    if nn > 0:
-                        ev += nn * math.log(lam1 / d)
-                    num += nn - d
-                    den += A * h
-                llr[j, s] = ev
-                vis[j, s] = min(max(num / den, 0.0), 1.0) if den > 0 else np.nan
-                isolated[j, s] = True
-                continue
-            # several rays share bins: bounded Poisson fit with profile likelihoods
-            lo = nb
-            up = 0
-            for r in range(c):
-                lo = min(lo, ga[members[r]])
-                up = max(up, gb[members[r]])
-            width = up - lo
-            H = np.zeros((m, width))
-            la = np.empty(m, np.int64)
-            lb = np.empty(m, np.int64)
-            for r in range(c):
-                j = members[r]
-                la[j] = ga[j] - lo
-                lb[j] = gb[j] - lo
-                for i in range(ga[j], gb[j]):
-                    tau = taus[j, s]
-                    H[j, i - lo] = amps[j, s] * (
-                        _phi((t0 + (i + 1) * bw - tau) / sigma)
-                        - _phi((t0 + i * bw - tau) / sigma))
-            n = np.empty(width)
-            for i in range(width):
-                n[i] = float(counts[s, lo + i])
-            if c <= _MAX_ENUMERATE:
-                _enumerate_cluster(members, H, la, lb, n, d, llr[:, s], vis[:, s])
-                for r in range(c):
-                    isolated[members[r], s] = False
-                continue
-            fixed = np.zeros(m, np.bool_)
-            v = np.zeros(m)
-            for r in range(c):
-                v[members[r]] = 1.0
-            lam = np.full(width, d)
-            for r in range(c):
-                j = members[r]
-                for i in range(la[j], lb[j]):
-                    lam[i] += H[j, i]
-            _solve(v, H, la, lb, n, lam, fixed, members, 100, 1e-5)
-            for r in range(c):
-                j = members[r]
-                vis[j, s] = v[j]
-                isolated[j, s] = False
-            vglob = v.copy()
-            lamglob = lam.copy()
-            # profiles: the rays whose gates overlap j's gate are re-fitted
-            for r in range(c):
-                j = members[r]
-                near = np.empty(c, np.int64)
-                nn_ = 0
-                for r2 in range(c):
-                    j2 = members[r2]
-                    if lb[j2] > la[j] and la[j2] < lb[j]:
-                        near[nn_] = j2
-                        nn_ += 1
-                near = near[:nn_]
-                # bins that the near rays touch: elsewhere both hypotheses give the same lam
-                blo = width
-                bhi = 0
-                for r2 in range(nn_):
-                    blo = min(blo, la[near[r2]])
-                    bhi = max(bhi, lb[near[r2]])
-                f = np.empty(2)
-                for hyp in range(2):
-                    v2 = vglob.copy()
-                    lam2 = lamglob.copy()
-                    for i in range(la[j], lb[j]):
-                        lam2[i] += H[j, i] * (hyp - v2[j])
-                        if lam2[i] < _D_FLOOR:
-                            lam2[i] = _D_FLOOR
-                    v2[j] = float(hyp)
-                    fixed[j] = True
-                    _solve(v2, H, la, lb, n, lam2, fixed, near, 20, 1e-4)
-                    fixed[j] = False
-                    f[hyp] = _nll(n, lam2, blo, bhi)
-                llr[j, s] = f[0] - f[1]
-
-
-# ---------------------------------------------------------------------------------------
-
 def _reference_gain(reference, k, taus, weights, sigma, gate_sigmas):
     """(S,) reference counts over modelled counts of transient k (0 where it has none)."""
     st = _transient_stats(reference, k, taus, weights, sigma, gate_sigmas)
@@ -494,7 +171,7 @@ def _alpha_initial(ratios, signal, counts):
 
 
 def _transient_stats(stack, k, taus, weights, sigma, gate_sigmas):
-    """Gate statistics of measurement k (see :func:`_stats_kernel`) and its dark level.
+    """Gate statistics of measurement k (see :func:`gate_stats`) and its dark level.
 
     Only the bins inside the union of the measurement's gates are read.
     """
@@ -507,7 +184,7 @@ def _transient_stats(stack, k, taus, weights, sigma, gate_sigmas):
           "gate_sum": np.zeros(S), "gate_n": np.zeros(S, np.int64), "expect": np.zeros(S),
           "isolated": np.zeros((m, S), np.bool_), "ray_sum": np.zeros((m, S)),
           "ray_n": np.zeros((m, S), np.int64), "ray_mass": np.zeros((m, S))}
-    _stats_kernel(block, np.ascontiguousarray(taus), np.ascontiguousarray(weights), sigma,
+    gate_stats(block, np.ascontiguousarray(taus), np.ascontiguousarray(weights), sigma,
                   gate_sigmas, stack.t0 + lo * stack.bin_width, stack.bin_width,
                   st["out_sum"], st["out_n"], st["gate_sum"], st["gate_n"], st["expect"],
                   st["isolated"], st["ray_sum"], st["ray_n"], st["ray_mass"])
@@ -576,8 +253,6 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
     -------
     rays : ShadowRays
     """
-    from tqdm import tqdm
-
     if not gate_sigmas > 0:
         raise InputError(f"gate_sigmas: expected > 0, found {gate_sigmas}")
     if not min_evidence >= 0:
@@ -585,27 +260,52 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
     if alpha is not None and not (np.isfinite(alpha) and alpha > 0):
         raise InputError(f"alpha: expected a number > 0, found {alpha}")
     geometry = stack.geometry
-    K, L, S, T = stack.n_measurements, stack.n_spots, stack.n_detectors, stack.n_bins
     if reference is not None:
         _check_reference(stack, reference)
     times = path_times(geometry)
     weights = radiance_weights(geometry)
-    gains = np.ones((K, S))     # per transient: reference counts / modelled counts
-    sigma = irf_sigma(stack.irf_fwhm)
-    bw, t0 = stack.bin_width, stack.t0
-    outside = np.count_nonzero((times < t0) | (times >= stack.t_end))
+    _check_arrivals(stack, times)
+    model = (times, weights, irf_sigma(stack.irf_fwhm), gate_sigmas)
+    cal = _calibrate(stack, model, reference, tof, progress)
+    alpha_source = "given"
+    if alpha is None:
+        alpha, alpha_source = _estimate_alpha(cal)
+    ev, vis_sum, seen, iso = _decide(stack, model, cal, alpha, tof, progress)
+
+    L, S = stack.n_spots, stack.n_detectors
+    state = np.zeros((L, S), np.int8)
+    state[ev > min_evidence] = 1
+    state[ev < -min_evidence] = -1
+    state[seen == 0] = 0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        visibility = np.where(seen > 0, vis_sum / np.maximum(seen, 1), np.nan)
+    return ShadowRays(laser_points=geometry.laser_points,
+                      detector_points=geometry.detector_points, state=state, evidence=ev,
+                      visibility=visibility, alpha=float(alpha), dark=cal["dark"],
+                      isolated=iso & (seen > 0), tof=bool(tof), alpha_source=alpha_source)
+
+
+def _check_arrivals(stack, times):
+    """Raise InputError when every arrival time lies outside the stack's time window."""
+    outside = np.count_nonzero((times < stack.t0) | (times >= stack.t_end))
     if outside == times.size:
         raise InputError(f"transients: every arrival time ({times.min() * 1e9:.3f}-"
                          f"{times.max() * 1e9:.3f} ns) lies outside the time window "
-                         f"({t0 * 1e9:.3f}-{stack.t_end * 1e9:.3f} ns); check t0 and "
+                         f"({stack.t0 * 1e9:.3f}-{stack.t_end * 1e9:.3f} ns); check t0 and "
                          f"bin_width (seconds)")
 
-    # pass 1: per transient, the read range, dark level and the alpha statistics
-    ranges = []
-    dark = np.zeros((K, S))
-    ratios = []
-    iso_sig, iso_mass = [], []
-    signal = counts = 0.0
+
+def _calibrate(stack, model, reference, tof, progress):
+    """Pass 1: per transient, the read range, the dark level, the reference gains and
+    the statistics that estimate alpha.
+
+    ``model`` is ``(times (L, S), weights (L, S), sigma, gate_sigmas)``.
+    """
+    times, weights, sigma, gate_sigmas = model
+    K, S, T = stack.n_measurements, stack.n_detectors, stack.n_bins
+    cal = {"ranges": [], "dark": np.zeros((K, S)), "gains": np.ones((K, S)), "ratios": [],
+           "iso_sig": [], "iso_mass": [], "signal": 0.0, "counts": 0.0}
+    gains, dark = cal["gains"], cal["dark"]    # per transient: reference / modelled counts
     for k in tqdm(range(K), desc="gating: dark/alpha", disable=not progress, unit="meas"):
         on = stack.spots_on(k)
         if reference is not None:
@@ -615,34 +315,54 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
                               gate_sigmas)
         dark[k] = st["dark"]
         excess = st["gate_sum"] - dark[k] * st["gate_n"]
-        signal += excess.sum()
-        counts += st["gate_sum"].sum()
+        cal["signal"] += excess.sum()
+        cal["counts"] += st["gate_sum"].sum()
         with np.errstate(divide="ignore", invalid="ignore"):
-            ratios.append(excess / st["expect"])
-        iso_sig.append((st["ray_sum"] - dark[k] * st["ray_n"])[st["isolated"]])
-        iso_mass.append(st["ray_mass"][st["isolated"]])
-        ranges.append(st["range"] if tof else (0, T))   # intensity only: the whole window
+            cal["ratios"].append(excess / st["expect"])
+        cal["iso_sig"].append((st["ray_sum"] - dark[k] * st["ray_n"])[st["isolated"]])
+        cal["iso_mass"].append(st["ray_mass"][st["isolated"]])
+        cal["ranges"].append(st["range"] if tof else (0, T))  # intensity only: all bins
+    return cal
 
-    alpha_source = "given"
-    if alpha is None:
-        alpha = _alpha_initial(np.concatenate(ratios), signal, counts)
-        alpha_source = "upper envelope"
-        sig, mass = np.concatenate(iso_sig), np.concatenate(iso_mass)
-        for _ in range(3):   # the lit isolated rays: ratio near alpha, not near 0
-            with np.errstate(divide="ignore", invalid="ignore"):
-                lit = (mass > 0) & (sig > 0.5 * alpha * mass)
-            if np.count_nonzero(lit) < _MIN_ISOLATED:
-                break
-            alpha = float(sig[lit].sum() / mass[lit].sum())
-            alpha_source = "isolated lit rays"
 
+def _estimate_alpha(cal):
+    """alpha and its source from the statistics of :func:`_calibrate`."""
+    alpha = _alpha_initial(np.concatenate(cal["ratios"]), cal["signal"], cal["counts"])
+    alpha_source = "upper envelope"
+    sig, mass = np.concatenate(cal["iso_sig"]), np.concatenate(cal["iso_mass"])
+    for _ in range(3):   # the lit isolated rays: ratio near alpha, not near 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lit = (mass > 0) & (sig > 0.5 * alpha * mass)
+        if np.count_nonzero(lit) < _MIN_ISOLATED:
+            break
+        alpha = float(sig[lit].sum() / mass[lit].sum())
+        alpha_source = "isolated lit rays"
+    return alpha, alpha_source
+
+
+def _decide(stack, model, cal, alpha, tof, progress):
+    """Pass 2: the evidence of every ray, summed over measurements.
+
+    Returns
+    -------
+    ev, vis_sum : (L, S) float
+        Summed evidence and visibility estimates.
+    seen : (L, S) int
+        Measurements that read the ray.
+    isolated : (L, S) bool
+        Alone in its gate in every measurement.
+    """
+    times, weights, sigma, gate_sigmas = model
+    K, L, S = stack.n_measurements, stack.n_spots, stack.n_detectors
+    bw, t0 = stack.bin_width, stack.t0
+    dark, gains = cal["dark"], cal["gains"]
     ev = np.zeros((L, S))
     vis_sum = np.zeros((L, S))
     seen = np.zeros((L, S), np.int64)
     iso_all = np.ones((L, S), bool)
     for k in tqdm(range(K), desc="gating", disable=not progress, unit="meas"):
         on = stack.spots_on(k)
-        lo, hi = ranges[k]
+        lo, hi = cal["ranges"][k]
         m = len(on)
         if hi <= lo:
             continue
@@ -651,25 +371,14 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
         block = np.asarray(stack.transients[k, :, lo:hi])
         amps = np.ascontiguousarray(alpha * weights[on] * gains[k])
         if tof:
-            _gate_kernel(block, np.ascontiguousarray(times[on]), amps, dark[k], sigma,
-                         gate_sigmas, t0 + lo * bw, bw, llr, vis, isolated)
+            gate_evidence(block, np.ascontiguousarray(times[on]), amps, dark[k], sigma,
+                          gate_sigmas, t0 + lo * bw, bw, llr, vis, isolated)
         else:
             total = block.sum(axis=1, dtype=np.float64)[:, None]
-            _gate_kernel(total, np.full((m, S), 0.5), amps, dark[k] * (hi - lo), 1e-3,
-                         gate_sigmas, 0.0, 1.0, llr, vis, isolated)
+            gate_evidence(total, np.full((m, S), 0.5), amps, dark[k] * (hi - lo), 1e-3,
+                          gate_sigmas, 0.0, 1.0, llr, vis, isolated)
         ev[on] += llr
         vis_sum[on] += np.nan_to_num(vis)
         seen[on] += 1
         iso_all[on] &= isolated
-    iso = iso_all
-
-    state = np.zeros((L, S), np.int8)
-    state[ev > min_evidence] = 1
-    state[ev < -min_evidence] = -1
-    state[seen == 0] = 0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        visibility = np.where(seen > 0, vis_sum / np.maximum(seen, 1), np.nan)
-    return ShadowRays(laser_points=geometry.laser_points,
-                      detector_points=geometry.detector_points, state=state, evidence=ev,
-                      visibility=visibility, alpha=float(alpha), dark=dark,
-                      isolated=iso & (seen > 0), tof=bool(tof), alpha_source=alpha_source)
+    return ev, vis_sum, seen, iso_all

@@ -8,17 +8,22 @@ A laser at ``laser_origin`` (g) lights spots ``l`` on the illumination wall; a S
 All lengths are metres, all times seconds.
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import InputError, as_array, as_points
 
-__all__ = ["SPEED_OF_LIGHT", "Geometry", "path_times", "segment_lengths", "radiance_weights",
-           "RADIANCE_MODELS"]
+__all__ = ["SPEED_OF_LIGHT", "IRF_TAIL", "Geometry", "path_times", "segment_lengths",
+           "radiance_weights", "irf_sigma", "RADIANCE_MODELS"]
 
 #: Speed of light in vacuum, m/s.
 SPEED_OF_LIGHT = 299_792_458.0
+
+#: Half-width, in IRF standard deviations, over which a Gaussian pulse is integrated
+#: (synthesis and the shadow operator; the mass outside is 2e-9).
+IRF_TAIL = 6.0
 
 #: Radiance models a stack can declare: the papers' ``alpha/|l-s|^2`` and the same times
 #: the Lambertian cosines at the spot and at the detector point (needs wall normals).
@@ -213,3 +218,8 @@ def radiance_weights(geometry, spots=None):
         cos_s = -np.einsum("msk,sk->ms", unit, geometry.detector_normals)
         w = w * np.clip(cos_l, 0.0, None) * np.clip(cos_s, 0.0, None)
     return w
+
+
+def irf_sigma(irf_fwhm):
+    """Standard deviation of the Gaussian IRF with FWHM ``irf_fwhm`` (seconds)."""
+    return irf_fwhm / (2.0 * math.sqrt(2.0 * math.log(2.0)))

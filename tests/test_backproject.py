@@ -140,3 +140,27 @@ def test_unoccluded_transient_includes_rays_that_miss_the_grid(small_geometry):
         for k in range(len(patterns)):
             np.testing.assert_allclose(a.unoccluded(k), b.unoccluded(k), rtol=1e-12,
                                        atol=1e-15)
+
+
+def test_operator_checks_its_inputs(small_geometry, small_operator):
+    from shadowcarve import InputError
+    op = small_operator
+    for call, param in ((lambda: op.ray_backproject(np.ones(1)), "values"),
+                        (lambda: op.pulses(0, np.ones(1)), "ray_values"),
+                        (lambda: op.pulses(op.n_measurements, np.ones(1)), "k"),
+                        (lambda: op.adjoint(np.ones((1, 1, 1))), "transients")):
+        with pytest.raises(InputError) as err:
+            call()
+        assert err.value.param == param
+    grid = op.grid
+    L = small_geometry.n_spots
+    good = dict(patterns=np.eye(L), n_bins=300, t0=1.1e-8, bin_width=16e-12,
+                irf_fwhm=128e-12)
+    for name, value in (("patterns", np.eye(L)[:, :-1]), ("patterns", np.full((2, L), 0.5)),
+                        ("n_bins", 0), ("n_bins", -3), ("bin_width", 0.0),
+                        ("irf_fwhm", -1e-12), ("irf_fwhm", 0.0), ("t0", np.nan)):
+        kw = dict(good, **{name: value})
+        with pytest.raises(InputError) as err:
+            shadow_operator(small_geometry, kw["patterns"], grid, kw["n_bins"], kw["t0"],
+                            kw["bin_width"], kw["irf_fwhm"])
+        assert err.value.param == name

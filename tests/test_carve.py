@@ -225,3 +225,23 @@ def test_thick_rays_match_brute_force():
     thick0 = count_ray_evidence(starts, ends, weight, grid, 0.5, footprint=(0.0, 0.0))
     np.testing.assert_array_equal(thin[0], thick0[0])
     np.testing.assert_array_equal(thin[1], thick0[1])
+
+
+def test_rays_in_box_and_count_ray_evidence_check_shapes():
+    from shadowcarve import InputError
+    from shadowcarve.carve import rays_in_box
+    grid = grid_for_volume([0, 0, 0], [1, 1, 1], 4)
+    a, b = np.zeros((10, 3)), np.ones((10, 3))
+    assert rays_in_box(a, b, grid.origin, grid.upper).all()
+    bad = [((np.zeros((10**5, 3)), np.ones((1, 3)), [0, 0, 0], [1, 1, 1]), "ends"),
+           ((np.zeros((10, 2)), np.ones((10, 2)), [0, 0], [1, 1]), "starts"),
+           ((a, b, [0, 0], [1, 1, 1]), "lo"), ((a, b, [0, 0, 0], [1, 1, np.nan]), "hi")]
+    for args, param in bad:
+        with pytest.raises(InputError) as err:
+            rays_in_box(*args)
+        assert err.value.param == param
+    for args, param in (((a, b[:3], np.ones(10)), "ends"), ((a, b, np.ones(9)), "lit_weight"),
+                        ((a, b, np.full(10, np.nan)), "lit_weight")):
+        with pytest.raises(InputError) as err:
+            count_ray_evidence(*args, grid)
+        assert err.value.param == param

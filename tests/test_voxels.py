@@ -71,3 +71,21 @@ def test_grid_for_volume():
             grid_for_volume([0, 0, 0], [1, 1, 1], bad)
     with pytest.raises(InputError, match="volume"):
         grid_for_volume([0, 0, 0], [1, 0, 1], 10)
+
+
+def test_grid_refuses_more_voxels_than_int64_indices():
+    with pytest.raises(InputError, match="shape: expected at most 2\\*\\*63 - 1 voxels"):
+        Grid(origin=[0, 0, 0], voxel_size=1.0, shape=(2**21, 2**21, 2**21))
+    big = Grid(origin=[0, 0, 0], voxel_size=1.0, shape=(2**21, 2**21, 2**20))
+    assert big.n_voxels == 2**62 and isinstance(big.n_voxels, int)
+
+
+def test_segment_lists_check_the_segments():
+    grid = Grid(origin=[0, 0, 0], voxel_size=0.25, shape=(4, 4, 4))
+    a = np.zeros((5, 3))
+    for starts, ends, param in ((a, np.ones((4, 3)), "ends"), (a[:, :2], a[:, :2], "starts"),
+                                (a, np.ones(3), "ends"), ([[0, 0, np.nan]], [[1, 1, 1]],
+                                                          "starts")):
+        with pytest.raises(InputError) as err:
+            segment_voxel_lists(starts, ends, grid)
+        assert err.value.param == param
