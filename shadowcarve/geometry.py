@@ -8,17 +8,22 @@ A laser at ``laser_origin`` (g) lights spots ``l`` on the illumination wall; a S
 All lengths are metres, all times seconds.
 """
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import InputError, as_array, as_points
 
-__all__ = ["SPEED_OF_LIGHT", "Geometry", "path_times", "segment_lengths", "radiance_weights",
-           "RADIANCE_MODELS", "wall_grid", "two_wall_geometry"]
+__all__ = ["SPEED_OF_LIGHT", "IRF_TAIL", "Geometry", "path_times", "segment_lengths",
+           "radiance_weights", "irf_sigma", "RADIANCE_MODELS", "wall_grid", "two_wall_geometry"]
 
 #: Speed of light in vacuum, m/s.
 SPEED_OF_LIGHT = 299_792_458.0
+
+#: Half-width, in IRF standard deviations, over which a Gaussian pulse is integrated
+#: (synthesis and the shadow operator; the mass outside is 2e-9).
+IRF_TAIL = 6.0
 
 #: Radiance models a stack can declare: the papers' ``alpha/|l-s|^2`` and the same times
 #: the Lambertian cosines at the spot and at the detector point (needs wall normals).
@@ -281,3 +286,8 @@ def two_wall_geometry(laser_grid=(10, 6), detector_grid=(80, 55), wall_gap=1.2,
                     laser_normals=np.tile([-1.0, 0.0, 0.0], (len(lp), 1)),
                     detector_normals=np.tile([1.0, 0.0, 0.0], (len(dp), 1)),
                     radiance_model="lambertian" if lambertian else "inverse_square")
+
+
+def irf_sigma(irf_fwhm):
+    """Standard deviation of the Gaussian IRF with FWHM ``irf_fwhm`` (seconds)."""
+    return irf_fwhm / (2.0 * math.sqrt(2.0 * math.log(2.0)))
