@@ -115,7 +115,7 @@ class ShadowOperator:
         """``R x``: (R,) sums of a volume along each ray."""
         vol = np.ascontiguousarray(np.asarray(volume, dtype=np.float64).ravel())
         if vol.size != self.grid.n_voxels:
-            raise InputError(f"volume: expected {self.grid.n_voxels} voxels, found "
+            raise InputError("volume", f"expected {self.grid.n_voxels} voxels, found "
                              f"{vol.size}")
         out = np.empty(len(self.taus))
         nx, ny, nz = self.grid.shape
@@ -180,7 +180,7 @@ class ShadowOperator:
         sl = self._rays_of(k)
         y = np.asarray(transients)
         if y.shape != (self.n_detectors, self.n_bins):
-            raise InputError(f"transients: expected shape ({self.n_detectors}, "
+            raise InputError("transients", f"expected shape ({self.n_detectors}, "
                              f"{self.n_bins}) for measurement {k}, found {y.shape}")
         if not self.tof:
             return self.weights[sl] * y[self.ray_s[sl], 0]
@@ -244,7 +244,7 @@ class ShadowOperator:
             vox = index[offsets[r]:offsets[r + 1]]
             total += len(vox) * len(bins)
             if total > max_entries:
-                raise InputError(f"operator: more than {max_entries} non-zeros; use the "
+                raise InputError("operator", f"more than {max_entries} non-zeros; use the "
                                  f"matrix-free forward/adjoint")
             rows.append(np.repeat(base + bins, len(vox)))
             cols.append(np.tile(vox, len(bins)))
@@ -444,7 +444,7 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
     from .voxels import grid_for_volume
 
     if solver not in ("bp", "pgd", "lsq"):
-        raise InputError(f"solver: expected 'bp', 'pgd' or 'lsq', found {solver!r}")
+        raise InputError("solver", f"expected 'bp', 'pgd' or 'lsq', found {solver!r}")
     vmin, vmax = default_volume(stack.geometry) if volume is None else volume
     grid = grid_for_volume(vmin, vmax, resolution)
     op = shadow_operator(stack.geometry, stack.patterns, grid, stack.n_bins, stack.t0,
@@ -457,12 +457,12 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
     source = "given"
     if alpha is None:
         if not observed.any():
-            raise InputError("volume: no ray crosses the reconstruction volume")
+            raise InputError("volume", "no ray crosses the reconstruction volume")
         alpha = float(np.percentile(b1[observed] / b0[observed], 75))
         source = "backprojected space"
         if not alpha > 0:
-            raise InputError("transients: no signal in the backprojection, so alpha cannot "
-                             "be tuned (give --alpha)")
+            raise InputError("transients", "no signal in the backprojection, so alpha cannot "
+                             "be tuned (give alpha)")
     f = np.zeros(grid.n_voxels)
     f[observed] = np.clip(1.0 - b1[observed] / (alpha * b0[observed]), 0.0, 1.0)
     value = f

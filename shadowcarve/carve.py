@@ -132,7 +132,7 @@ def count_ray_evidence(starts, ends, lit_weight, grid, lit_radius=0.5, footprint
     if not np.all(np.isfinite(weight)):
         raise InputError("lit_weight", "expected finite weights, found NaN or inf")
     if not lit_radius > 0:
-        raise InputError(f"lit_radius: expected voxels > 0, found {lit_radius}")
+        raise InputError("lit_radius", f"expected voxels > 0, found {lit_radius}")
     nx, ny, nz = grid.shape
     chunks = n_chunks(len(starts))
     lit_out = np.zeros((chunks, grid.n_voxels), np.float32)
@@ -143,7 +143,7 @@ def count_ray_evidence(starts, ends, lit_weight, grid, lit_radius=0.5, footprint
     elif len(starts):
         r0, r1 = (float(x) for x in footprint)
         if not (r0 >= 0 and r1 >= 0 and np.isfinite(r0 + r1)):
-            raise InputError(f"footprint: expected two radii >= 0 in metres, found "
+            raise InputError("footprint", f"expected two radii >= 0 in metres, found "
                              f"{footprint}")
         count_thick(starts, ends, weight, np.asarray(grid.origin, float), grid.voxel_size,
                     np.array(grid.shape, np.int64), lit_radius * grid.voxel_size, r0, r1,
@@ -217,7 +217,7 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
     carving : Carving
     """
     if mode not in MODES:
-        raise InputError(f"mode: expected one of {MODES}, found {mode!r}")
+        raise InputError("mode", f"expected one of {MODES}, found {mode!r}")
     for name, value in (("miss_prob", miss_prob), ("false_alarm", false_alarm),
                         ("prior", prior), ("threshold", threshold)):
         if not 0 < value < 1:
@@ -262,7 +262,7 @@ def _footprint_radii(rays, footprint):
         return None
     if np.ndim(footprint) == 0:
         if not float(footprint) > 0:
-            raise InputError(f"footprint: expected a scale > 0, found {footprint}")
+            raise InputError("footprint", f"expected a scale > 0, found {footprint}")
         _, det = _spacings(rays.laser_points, rays.detector_points)
         return (0.0, 0.5 * float(footprint) * det)
     return tuple(float(x) for x in footprint)
@@ -290,8 +290,8 @@ def default_volume(geometry):
     pts = np.vstack([geometry.laser_points, geometry.detector_points])
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     if np.any(hi - lo <= 0):
-        raise InputError("volume: the spots and detector points span no volume (they lie "
-                         "in one plane); give --volume xmin ymin zmin xmax ymax zmax")
+        raise InputError("volume", "the spots and detector points span no volume (they lie "
+                         "in one plane); give volume (xmin, ymin, zmin), (xmax, ymax, zmax)")
     return lo, hi
 
 
@@ -405,7 +405,7 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
     if mode == "auto":
         mode = "robust" if stack.transients.dtype.kind in "iu" else "exact"
     if mode not in MODES:
-        raise InputError(f"mode: expected 'auto', 'exact' or 'robust', found {mode!r}")
+        raise InputError("mode", f"expected 'auto', 'exact' or 'robust', found {mode!r}")
     vmin, vmax = default_volume(stack.geometry) if volume is None else volume
     grid = grid_for_volume(vmin, vmax, resolution)
     t = time.perf_counter()

@@ -14,38 +14,13 @@ blocks some rays. Rays are traversed with the exact segment-voxel rule
 (:mod:`shadowcarve.voxels`).
 """
 
-import numba
 import numpy as np
 from scipy import ndimage
 
+from ._kernels import first_two_labels
 from .errors import InputError
-from .voxels import ray_voxels
 
 __all__ = ["component_support", "remove_unsupported"]
-
-
-@numba.njit(parallel=True, cache=True)
-def _two_labels(starts, ends, labels, origin, h, nx, ny, nz, first, second):
-    m = nx + ny + nz + 3
-    for r in numba.prange(starts.shape[0]):
-        bi = np.empty(m, np.int64)
-        bijk = np.empty((m, 3), np.int64)
-        b0 = np.empty(m)
-        b1 = np.empty(m)
-        n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
-        a = -1
-        b = -1
-        for q in range(n):
-            lab = labels[bi[q]]
-            if lab == 0 or lab == a:
-                continue
-            if a < 0:
-                a = lab
-            else:
-                b = lab
-                break
-        first[r] = a
-        second[r] = b
 
 
 def component_support(occupied, grid, starts, ends):
@@ -78,7 +53,7 @@ def component_support(occupied, grid, starts, ends):
     first = np.empty(len(starts), np.int64)
     second = np.empty(len(starts), np.int64)
     nx, ny, nz = grid.shape
-    _two_labels(starts, ends, labels.ravel(), np.asarray(grid.origin, float),
+    first_two_labels(starts, ends, labels.ravel(), np.asarray(grid.origin, float),
                 float(grid.voxel_size), nx, ny, nz, first, second)
     alone = (first > 0) & (second < 0)
     support = np.bincount(first[alone], minlength=n + 1).astype(np.int64)

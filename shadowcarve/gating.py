@@ -126,7 +126,7 @@ class ShadowRays:
         """
         vis = np.asarray(visibility, bool)
         if vis.shape != (geometry.n_spots, geometry.n_detectors):
-            raise InputError(f"visibility: expected shape ({geometry.n_spots}, "
+            raise InputError("visibility", f"expected shape ({geometry.n_spots}, "
                              f"{geometry.n_detectors}), found {vis.shape}")
         state = np.where(vis, 1, -1).astype(np.int8)
         return cls(laser_points=geometry.laser_points,
@@ -164,8 +164,8 @@ def _alpha_initial(ratios, signal, counts):
     """
     r = ratios[np.isfinite(ratios)]
     if r.size == 0 or np.max(r) <= 0 or signal <= 5.0 * np.sqrt(max(counts, 1.0)):
-        raise InputError("transients: no signal above the dark level in the gates, so alpha "
-                         "cannot be estimated (give --alpha, or check t0/bin_width and the "
+        raise InputError("transients", "no signal above the dark level in the gates, so alpha "
+                         "cannot be estimated (give alpha, or check t0/bin_width and the "
                          "geometry)")
     return float(np.median(r[r >= np.quantile(r, 0.98)]))
 
@@ -210,17 +210,17 @@ def _check_reference(stack, reference):
     for name in ("n_measurements", "n_detectors", "n_bins"):
         a, b = getattr(stack, name), getattr(reference, name)
         if a != b:
-            raise InputError(f"reference: expected {name} = {a} as in the stack, found {b}")
+            raise InputError("reference", f"expected {name} = {a} as in the stack, found {b}")
     for name in ("bin_width", "t0"):
         a, b = getattr(stack, name), getattr(reference, name)
         if not np.isclose(a, b, rtol=1e-9, atol=1e-15):
-            raise InputError(f"reference: expected {name} = {a} s as in the stack, found {b}")
+            raise InputError("reference", f"expected {name} = {a} s as in the stack, found {b}")
     if not np.array_equal(stack.patterns, reference.patterns):
-        raise InputError("reference: expected the same patterns as the stack")
+        raise InputError("reference", "expected the same patterns as the stack")
     for name in ("laser_points", "detector_points", "laser_origin", "camera_origin"):
         a, b = getattr(stack.geometry, name), getattr(reference.geometry, name)
         if a.shape != b.shape or not np.allclose(a, b, rtol=0, atol=1e-6):
-            raise InputError(f"reference: expected the same {name} as the stack (within "
+            raise InputError("reference", f"expected the same {name} as the stack (within "
                              f"1 um)")
 
 
@@ -254,11 +254,11 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
     rays : ShadowRays
     """
     if not gate_sigmas > 0:
-        raise InputError(f"gate_sigmas: expected > 0, found {gate_sigmas}")
+        raise InputError("gate_sigmas", f"expected > 0, found {gate_sigmas}")
     if not min_evidence >= 0:
-        raise InputError(f"min_evidence: expected >= 0 nats, found {min_evidence}")
+        raise InputError("min_evidence", f"expected >= 0 nats, found {min_evidence}")
     if alpha is not None and not (np.isfinite(alpha) and alpha > 0):
-        raise InputError(f"alpha: expected a number > 0, found {alpha}")
+        raise InputError("alpha", f"expected a number > 0, found {alpha}")
     geometry = stack.geometry
     if reference is not None:
         _check_reference(stack, reference)
@@ -289,7 +289,7 @@ def _check_arrivals(stack, times):
     """Raise InputError when every arrival time lies outside the stack's time window."""
     outside = np.count_nonzero((times < stack.t0) | (times >= stack.t_end))
     if outside == times.size:
-        raise InputError(f"transients: every arrival time ({times.min() * 1e9:.3f}-"
+        raise InputError("transients", f"every arrival time ({times.min() * 1e9:.3f}-"
                          f"{times.max() * 1e9:.3f} ns) lies outside the time window "
                          f"({stack.t0 * 1e9:.3f}-{stack.t_end * 1e9:.3f} ns); check t0 and "
                          f"bin_width (seconds)")

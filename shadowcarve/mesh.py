@@ -66,7 +66,7 @@ def volume_mesh(volume, origin, voxel_size, level=0.5, smooth=0.0):
 
     vol = np.asarray(volume, dtype=np.float32)
     if vol.ndim != 3:
-        raise InputError(f"volume: expected a 3D array, found shape {vol.shape}")
+        raise InputError("volume", f"expected a 3D array, found shape {vol.shape}")
     if smooth > 0:
         from scipy.ndimage import gaussian_filter
         vol = gaussian_filter(vol, smooth, mode="constant")

@@ -44,14 +44,14 @@ def sample_surface(mesh, n, seed=0):
     verts = np.asarray(mesh.vertices, dtype=float)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     if len(faces) == 0:
-        raise InputError("mesh: expected triangles, found none")
+        raise InputError("mesh", "expected triangles, found none")
     if not np.all(np.isfinite(verts)):
-        raise InputError("mesh: expected finite vertices, found NaN/inf")
+        raise InputError("mesh", "expected finite vertices, found NaN/inf")
     a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
     area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
     total = area.sum()
     if not total > 0:
-        raise InputError("mesh: expected a surface with area > 0, found a degenerate mesh "
+        raise InputError("mesh", "expected a surface with area > 0, found a degenerate mesh "
                          "(all triangles have zero area)")
     rng = np.random.default_rng(seed)
     tri = rng.choice(len(faces), size=int(n), p=area / total)
@@ -180,7 +180,7 @@ def volume_metrics(occupied, truth):
     occupied = np.asarray(occupied, bool)
     truth = np.asarray(truth, bool)
     if occupied.shape != truth.shape:
-        raise InputError(f"volumes: expected the same shape, found {occupied.shape} and "
+        raise InputError("volumes", f"expected the same shape, found {occupied.shape} and "
                          f"{truth.shape}")
     inter = np.count_nonzero(occupied & truth)
     union = np.count_nonzero(occupied | truth)

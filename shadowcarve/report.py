@@ -68,9 +68,9 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     try:
         gt = trimesh.load(str(gt_path), force="mesh")
     except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
-        raise InputError(f"--gt: unreadable mesh '{gt_path}' ({err})") from None
+        raise InputError("gt_path", f"unreadable mesh '{gt_path}' ({err})") from None
     if not isinstance(gt, trimesh.Trimesh) or len(gt.faces) == 0:
-        raise InputError(f"--gt: expected a triangle mesh in '{gt_path}', found none")
+        raise InputError("gt_path", f"expected a triangle mesh in '{gt_path}', found none")
     os.makedirs(report_dir, exist_ok=True)
     stack = read_any(stack_path)
     vis_path = ground_truth_paths(stack_path)["visibility"]

@@ -103,10 +103,10 @@ def grid_for_volume(volume_min, volume_max, resolution):
     vmax = as_array("volume_max", volume_max, (3,))
     extent = vmax - vmin
     if np.any(extent <= 0):
-        raise InputError(f"volume: expected max > min on every axis, found min "
+        raise InputError("volume", f"expected max > min on every axis, found min "
                          f"{vmin.tolist()} max {vmax.tolist()}")
     if int(resolution) != resolution or resolution < 1:
-        raise InputError(f"resolution: expected an integer >= 1, found {resolution}")
+        raise InputError("resolution", f"expected an integer >= 1, found {resolution}")
     h = float(extent.max()) / int(resolution)
     shape = np.maximum(np.ceil(extent / h - 1e-9), 1).astype(int)
     return Grid(origin=vmin, voxel_size=h, shape=tuple(shape))

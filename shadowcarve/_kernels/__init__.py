@@ -17,13 +17,14 @@ from .gating import (D_FLOOR, MAX_ENUMERATE, coord_newton, enumerate_cluster, fi
                      gate_evidence, gate_stats, poisson_nll, poisson_term)
 from .pulses import TAIL, irf_window, phi, pulses_adjoint, pulses_forward, window_mass
 from .traversal import (RAYS_PER_CHUNK, axis_setup, center_distance2, chunk_range, clip_box,
-                        clip_to_box, dda_scratch, hits_box, n_chunks, ray_spread, ray_sums,
-                        ray_voxels, segment_lists, slab)
+                        clip_to_box, dda_scratch, first_two_labels, hits_box, n_chunks,
+                        ray_spread, ray_sums, ray_voxels, segment_lists, slab)
 
 __all__ = ["count_thick", "count_thin", "D_FLOOR", "MAX_ENUMERATE", "coord_newton",
            "enumerate_cluster", "fit_visibilities", "gate_evidence", "gate_stats",
            "poisson_nll", "poisson_term", "TAIL", "irf_window", "phi", "pulses_adjoint",
            "pulses_forward", "window_mass", "RAYS_PER_CHUNK", "axis_setup",
            "center_distance2", "chunk_range", "clip_box", "clip_to_box", "dda_scratch",
+           "first_two_labels",
            "hits_box", "n_chunks", "ray_spread", "ray_sums", "ray_voxels", "segment_lists",
            "slab"]

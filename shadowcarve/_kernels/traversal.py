@@ -235,3 +235,25 @@ def ray_spread(starts, ends, origin, h, nx, ny, nz, values, out):
             n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
             for q in range(n):
                 out[c, bi[q]] += val
+
+
+@numba.njit(parallel=True, cache=True)
+def first_two_labels(starts, ends, labels, origin, h, nx, ny, nz, first, second):
+    """first[r], second[r] = the first two distinct labels > 0 (flat ``labels``) that ray r
+    crosses, in order; -1 where there are fewer."""
+    for r in numba.prange(starts.shape[0]):
+        bi, bijk, b0, b1 = dda_scratch(nx, ny, nz)
+        n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+        a = -1
+        b = -1
+        for q in range(n):
+            lab = labels[bi[q]]
+            if lab == 0 or lab == a:
+                continue
+            if a < 0:
+                a = lab
+            else:
+                b = lab
+                break
+        first[r] = a
+        second[r] = b

@@ -3,6 +3,7 @@
 import sys
 import time
 
+from ..errors import InputError
 from ..io import convert as convert_file
 from ..io import describe, detect_format, import_options, read_any, write_json
 from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct, summary,
@@ -115,10 +116,16 @@ def info(args):
 def convert(args):
     fmt = args.from_fmt or detect_format(args.input)
     t = time.perf_counter()
-    info = convert_file(args.input, args.output, from_fmt=args.from_fmt, to_fmt=args.to_fmt,
-                        compression=args.compression, dtype=args.dtype,
-                        progress=not args.quiet,
-                        **import_options(fmt, **{k: getattr(args, k) for k in IMPORT_KEYS}))
+    try:
+        info = convert_file(args.input, args.output, from_fmt=args.from_fmt,
+                            to_fmt=args.to_fmt, compression=args.compression, dtype=args.dtype,
+                            progress=not args.quiet,
+                            **import_options(fmt, **{k: getattr(args, k) for k in IMPORT_KEYS}))
+    except InputError as err:      # without --to, the one to_fmt error: HDF5 from a stack
+        if err.param != "to_fmt" or args.to_fmt is not None:
+            raise
+        raise InputError("to_fmt", f"{err.detail.split('; say which')[0]}; say which with "
+                                   f"--to stack or --to tal") from None
     names = {"stack-npz": "shadowcarve stack", "stack-h5": "shadowcarve stack",
              "stack": "shadowcarve stack", "tal": "tal capture", "mat": "MATLAB .mat"}
     print(f"read {args.input} ({names[info['from']]}): K = {info['K']} measurements, "
