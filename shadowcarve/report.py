@@ -15,8 +15,9 @@ import time
 import numpy as np
 
 from .errors import InputError
+from .figures import mesh_figure, volume_figure
 
-__all__ = ["METHODS", "compare"]
+__all__ = ["METHODS", "compare", "table_cells", "table_lines", "report_notes"]
 
 #: (name, kind, time of flight)
 METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
@@ -86,6 +87,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     from .metrics import DEFAULT_TAUS, grid_occupancy, surface_metrics, volume_metrics
     from .interop import read_any
     from .stack import ground_truth_paths
+    # not at the top: report_html imports table_cells and report_notes from this module
+    from .report_html import write_html
 
     taus = DEFAULT_TAUS if taus is None else tuple(taus)
     try:
@@ -133,6 +136,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
                              "visual hull of the true visibility on the same grid"}
     if hull is not None:
         report["exact_hull_iou_to_truth"] = volume_metrics(hull, truth)["iou"]
+    report["one_spot_per_measurement"] = bool(np.all(stack.patterns.sum(axis=1) == 1))
     figures = [_plot_volumes(volumes, truth, hull, grid, report_dir),
                _plot_meshes(meshes, gt, report_dir)]
     report["figures"] = figures
@@ -142,6 +146,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     with atomic_path(os.path.join(report_dir, "report.md")) as tmp:
         with open(tmp, "w") as fh:
             fh.write(_markdown(report))
+    write_html(os.path.join(report_dir, "report.html"), report, meshes, gt, figures)
     stack.close()
     return report
 
@@ -153,119 +158,92 @@ _COLUMNS = [("method", "method", "{}"), ("seconds", "time s", "{:.2f}"),
             ("iou_to_exact_hull", "IoU to exact hull", "{:.3f}")]
 
 
-def table_lines(report):
-    """The report's table as aligned text lines (what the CLI prints)."""
+#: Columns in metres in report.json, shown in millimetres in the tables.
+_MM_COLUMNS = ("chamfer_l1", "hausdorff")
+
+
+def table_cells(report):
+    """The report's table as text cells: distances in mm, times in seconds.
+
+    Returns
+    -------
+    header : list of str
+    rows : list of list of str
+        One row per method; "-" where a method has no value (no mesh).
+    """
     cols = [c for c in _COLUMNS if any(c[0] in r for r in report["methods"])]
-    cells = [[c[1] for c in cols]]
+    rows = []
     for r in report["methods"]:
         line = []
         for key, _, fmt in cols:
             v = r.get(key)
             if v is None:
                 line.append("-")
-            elif key in ("chamfer_l1", "hausdorff"):
-                line.append(fmt.format(1e3 * v))
             else:
-                line.append(fmt.format(v))
-        cells.append(line)
-    widths = [max(len(row[i]) for row in cells) for i in range(len(cols))]
+                line.append(fmt.format(1e3 * v if key in _MM_COLUMNS else v))
+        rows.append(line)
+    return [c[1] for c in cols], rows
+
+
+def table_lines(report):
+    """The report's table as aligned text lines (what the CLI prints)."""
+    header, rows = table_cells(report)
+    cells = [header] + rows
+    widths = [max(len(row[i]) for row in cells) for i in range(len(header))]
     return ["  ".join(v.rjust(w) for v, w in zip(row, widths)) for row in cells]
 
 
+def report_notes(report):
+    """The paragraphs under the report's table: units, conventions and what to read into
+    the numbers (list of str)."""
+    taus = ", ".join(f"{1e3 * t:g}" for t in report["taus_m"])
+    notes = ["Chamfer-L1 = 0.5 (accuracy + completeness), mean unsquared nearest-neighbour "
+             "distances between surface samples; Hausdorff = the largest such distance "
+             "either way; both in millimetres in this table (report.json holds every "
+             f"distance in metres, F-scores at tau = {taus} mm). F@10mm = 2PR/(P+R) of "
+             "samples within 10 mm (fraction). IoU, precision and recall on voxel centres; "
+             "IoU to exact hull = IoU to the visual hull of the true visibility on the same "
+             "grid. Time: seconds of reconstruction (meshing and scoring aside)."]
+    if "exact_hull_iou_to_truth" in report:
+        notes.append(f"The exact visual hull of the true visibility reaches IoU "
+                     f"{report['exact_hull_iou_to_truth']:.3f} with the ground truth on "
+                     f"this grid: the best any carving of these rays can do.")
+    if report.get("one_spot_per_measurement"):
+        notes.append("Every measurement lights one spot (per-spot patterns): each detector's "
+                     "transient then holds the arrival of a single segment, so "
+                     "time-of-flight gating and "
+                     "intensity-only gating see the same isolated rays and decide them "
+                     "alike; carve-tof and carve-intensity then agree. Time of flight "
+                     "tells segments apart when several spots are on at once "
+                     "(multiplexed patterns).")
+    return notes
+
+
 def _markdown(report):
-    cols = [c for c in _COLUMNS if any(c[0] in r for r in report["methods"])]
+    header, rows = table_cells(report)
     out = [f"# shadowcarve compare: {os.path.basename(report['stack'])}", "",
            f"Ground truth `{report['ground_truth']}`, grid {report['grid_shape']} of "
            f"{report['voxel_size_m'] * 1e3:.3g} mm, {report['surface_samples']} surface "
            f"samples per mesh.", "",
-           "| " + " | ".join(c[1] for c in cols) + " |",
-           "|" + "---|" * len(cols)]
-    for r in report["methods"]:
-        vals = []
-        for key, _, fmt in cols:
-            v = r.get(key)
-            vals.append("-" if v is None else fmt.format(1e3 * v if key in (
-                "chamfer_l1", "hausdorff") else v))
-        out.append("| " + " | ".join(vals) + " |")
-    out += ["", report["conventions"] + ".", ""]
-    if "exact_hull_iou_to_truth" in report:
-        out.append(f"The exact visual hull of the true visibility reaches IoU "
-                   f"{report['exact_hull_iou_to_truth']:.3f} with the ground truth on this "
-                   f"grid: the best any carving of these rays can do.")
-        out.append("")
+           "| " + " | ".join(header) + " |",
+           "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(row) + " |" for row in rows]
+    out.append("")
+    for note in report_notes(report):
+        out += [note, ""]
     for fig in report["figures"]:
         out.append(f"![{os.path.basename(fig)}]({os.path.basename(fig)})")
+    out += ["", "Interactive 3D view of the meshes, the table and the figures in one "
+                "page: [report.html](report.html)."]
     return "\n".join(out) + "\n"
 
 
 def _plot_volumes(volumes, truth, hull, grid, folder):
     """Maximum projections of each occupied volume along x, y, z; ground truth outlined."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .fileio import atomic_path
-
-    names = list(volumes) + (["exact visual hull"] if hull is not None else [])
-    vols = list(volumes.values()) + ([hull] if hull is not None else [])
-    fig, axes = plt.subplots(len(vols), 3, figsize=(9, 2.6 * len(vols)), squeeze=False)
-    lo, hi = grid.origin, grid.upper
-    for row, (name, vol) in enumerate(zip(names, vols)):
-        for axis in range(3):
-            ax = axes[row, axis]
-            keep = [a for a in range(3) if a != axis]
-            proj = vol.max(axis=axis).T.astype(float)
-            ext = [lo[keep[0]], hi[keep[0]], lo[keep[1]], hi[keep[1]]]
-            ax.imshow(proj, origin="lower", extent=ext, cmap="Greys", vmin=0, vmax=1)
-            ax.contour(truth.max(axis=axis).T.astype(float), levels=[0.5], colors="tab:red",
-                       linewidths=0.8, extent=ext, origin="lower")
-            ax.set_xlabel("xyz"[keep[0]] + " (m)")
-            ax.set_ylabel("xyz"[keep[1]] + " (m)")
-            ax.set_title(f"{name}: max along {'xyz'[axis]}", fontsize=8)
-            ax.tick_params(labelsize=6)
-    fig.suptitle("occupied voxels (grey), ground truth outline (red)", fontsize=9)
-    fig.tight_layout()
-    path = os.path.join(folder, "volumes.png")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
-    return path
+    return volume_figure(volumes, truth, grid.origin, grid.upper,
+                         os.path.join(folder, "volumes.png"), hull=hull)
 
 
-def _plot_meshes(meshes, gt, folder, max_faces=15000):
-    """A shaded view of each mesh beside the ground truth."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-
-    from .fileio import atomic_path
-
-    items = [("ground truth", gt)] + list(meshes.items())
-    fig = plt.figure(figsize=(3.2 * len(items), 3.6))
-    lo, hi = gt.bounds
-    centre, half = 0.5 * (lo + hi), 0.75 * float(np.max(hi - lo))
-    light = np.array([0.4, -0.8, 0.5]) / np.linalg.norm([0.4, -0.8, 0.5])
-    for i, (name, mesh) in enumerate(items):
-        ax = fig.add_subplot(1, len(items), i + 1, projection="3d")
-        ax.set_title(name, fontsize=9)
-        if mesh is not None and len(mesh.faces):
-            step = max(1, len(mesh.faces) // max_faces)
-            faces = np.asarray(mesh.faces)[::step]
-            tri = np.asarray(mesh.vertices)[faces]
-            normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
-            shade = plt.cm.Greys(0.35 + 0.5 * np.clip(normal @ light, 0, 1))
-            ax.add_collection3d(Poly3DCollection(tri, facecolors=shade, edgecolor="none"))
-        else:
-            ax.text2D(0.3, 0.5, "no mesh", transform=ax.transAxes)
-        for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
-            setter(c - half, c + half)
-        ax.view_init(elev=12, azim=-60)
-        ax.tick_params(labelsize=5)
-    fig.tight_layout()
-    path = os.path.join(folder, "meshes.png")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
-    return path
+def _plot_meshes(meshes, gt, folder):
+    """Shaded views of the ground truth and each mesh, from two viewpoints."""
+    return mesh_figure({"ground truth": gt, **meshes}, os.path.join(folder, "meshes.png"))
