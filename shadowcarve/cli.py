@@ -157,7 +157,8 @@ def _build_parser():
                                    "against the ground truth (Chamfer-L1, Hausdorff, F-score, "
                                    "volumetric IoU, IoU to the exact visual hull when the "
                                    "true visibility is beside the stack); write report.json, "
-                                   "report.md and PNG figures.")
+                                   "report.md, PNG figures and report.html (one "
+                                   "self-contained page with an interactive 3D view).")
     p.add_argument("stack", metavar="STACK", help="transient stack (.npz or .h5)")
     p.add_argument("--gt", required=True, metavar="GT_MESH", help="ground-truth mesh")
     p.add_argument("--report", required=True, metavar="DIR", help="output folder")
@@ -271,6 +272,16 @@ def _build_parser():
                    help="HDF5 output: compress the counts")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_convert)
+
+    p = sub.add_parser("view", help="a PNG of a mesh or a stack, for a quick look",
+                       description="Draw a mesh (shaded, from the imaging wall and from the "
+                                   "side) or a stack (the setup in 3D, the total counts per "
+                                   "detector, one transient) into a PNG; metres and ns.")
+    p.add_argument("path", metavar="MESH_OR_STACK",
+                   help="a mesh (.ply .obj .stl .glb .gltf .off) or a stack, tal capture or "
+                        ".mat file")
+    p.add_argument("--png", required=True, metavar="OUT.png", help="output PNG")
+    p.set_defaults(func=_cmd_view)
 
     p = sub.add_parser("demo", help="run the main job on the built-in default scene",
                        description="Synthesise the default scene (a standing figure between "
@@ -522,10 +533,16 @@ def _cmd_compare(args):
                      progress=not args.quiet, footprint=args.footprint, solver=args.solver)
     for line in table_lines(report):
         print(line)
-    for name in ("report.json", "report.md"):
+    for name in ("report.json", "report.md", "report.html"):
         print(f"wrote {os.path.join(args.report, name)}")
     for fig in report["figures"]:
         print(f"wrote {fig}")
+    return 0
+
+
+def _cmd_view(args):
+    from .figures import view
+    print(f"wrote {view(args.path, args.png)}")
     return 0
 
 

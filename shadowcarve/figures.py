@@ -125,6 +125,14 @@ def _label_axes(ax, fontsize=7):
     ax.tick_params(labelsize=fontsize - 1, pad=0)
 
 
+def _few_depth_ticks(ax, elev, azim):
+    """Three ticks on the axis seen end-on (its labels would crowd together)."""
+    from matplotlib.ticker import MaxNLocator
+
+    depth = int(np.argmax(np.abs(_eye(elev, azim))))
+    (ax.xaxis, ax.yaxis, ax.zaxis)[depth].set_major_locator(MaxNLocator(2))
+
+
 def _draw_mesh(ax, mesh, colour, elev, azim):
     from matplotlib.colors import to_rgb
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
@@ -187,6 +195,7 @@ def mesh_figure(meshes, path, max_faces=20_000, colours=PALETTE, dpi=110):
             ax.set_box_aspect((1, 1, 1))
             ax.view_init(elev=elev, azim=azim)
             _label_axes(ax)
+            _few_depth_ticks(ax, elev, azim)
             if row == 0:
                 ax.set_title(name + _faces_note(mesh, small), fontsize=9)
     fig.tight_layout(rect=(0.03, 0, 1, 1), h_pad=2.5)

@@ -162,3 +162,12 @@ def test_reconstruction_commands_read_tal_directly(tmp_path, noiseless_stack_pat
     assert set(a.files) == set(b.files)
     for key in a.files:
         np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_view_writes_a_png_of_a_stack_or_a_mesh(tmp_path, small_stack, capsys):
+    gt = str(small_stack).replace(".npz", ".gt.ply")
+    for source, png in ((str(small_stack), tmp_path / "stack.png"), (gt, tmp_path / "m.png")):
+        assert main(["view", source, "--png", str(png)]) == 0
+        assert png.stat().st_size > 10_000 and str(png) in capsys.readouterr().out
+    assert main(["view", gt, "--png", str(tmp_path / "m.jpg")]) == 2
+    assert "png" in capsys.readouterr().err
