@@ -826,14 +826,26 @@ def _cmd_demo(args):
     rc = _cmd_carve(parser.parse_args(carve_argv))
     if rc != 0:
         return rc
+    figure_path = _demo_figure(info["paths"]["mesh"], mesh_path,
+                               os.path.join(args.out, "carved.png"))
     print("demo outputs:")
     for label, path in (("transient stack", info["paths"]["stack"]),
                         ("ground-truth mesh", info["paths"]["mesh"]),
                         ("true visibility", info["paths"]["visibility"]),
                         ("carved mesh", mesh_path), ("carved voxel grid", voxel_path),
-                        ("carving evidence", evidence_path)):
+                        ("carving evidence", evidence_path),
+                        ("figure", figure_path)):
         print(f"  {label:<18} {path}")
     return 0
+
+
+def _demo_figure(gt_path, mesh_path, png_path):
+    """The carved mesh beside the ground truth, shaded, from two viewpoints (PNG)."""
+    import trimesh
+
+    from .figures import mesh_figure
+    return mesh_figure({"ground truth": trimesh.load(gt_path, force="mesh"),
+                        "carved": trimesh.load(mesh_path, force="mesh")}, png_path)
 
 
 def main(argv=None):

@@ -18,7 +18,7 @@ __all__ = ["PALETTE", "VIEWS", "decimate", "face_shading", "mesh_figure", "volum
            "stack_figure", "view"]
 
 #: Colours of the meshes, in order: the ground truth first, then the methods.
-PALETTE = ("#b4b4b4", "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
+PALETTE = ("#c0c0c0", "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b",
            "#e377c2", "#17becf")
 
 #: The two viewpoints of :func:`mesh_figure`: (label, elevation, azimuth) in degrees
@@ -102,6 +102,22 @@ def _unit(name, vector):
     return v / np.linalg.norm(v)
 
 
+def _pyplot():
+    """matplotlib.pyplot on the Agg backend (files only, no display)."""
+    import matplotlib  # heavy: only the figures need it
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def _save(fig, path, dpi):
+    """Write ``fig`` to the PNG ``path`` atomically and close it; returns ``path``."""
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    _pyplot().close(fig)
+    return path
+
+
 def _eye(elev, azim):
     """Unit vector from the scene towards matplotlib's camera at (elev, azim) degrees."""
     e, a = np.radians(elev), np.radians(azim)
@@ -139,8 +155,8 @@ def _draw_mesh(ax, mesh, colour, elev, azim):
 
     tri = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
     # light from above and to the left of the camera, plus some ambient light
-    shade = face_shading(tri, _eye(elev + 45.0, azim - 60.0), eye=_eye(elev, azim))
-    rgb = np.clip(np.outer(0.15 + 0.85 * shade, to_rgb(colour)), 0, 1)
+    shade = face_shading(tri, _eye(elev + 25.0, azim - 45.0), eye=_eye(elev, azim))
+    rgb = np.clip(np.outer(0.2 + 0.8 * shade, to_rgb(colour)), 0, 1)
     ax.add_collection3d(Poly3DCollection(tri, facecolors=rgb, edgecolors="none",
                                          linewidths=0))
 
@@ -172,9 +188,7 @@ def mesh_figure(meshes, path, max_faces=20_000, colours=PALETTE, dpi=110):
     -------
     path : str
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     if not meshes:
         raise InputError("meshes", "expected at least one mesh, found none")
@@ -202,10 +216,7 @@ def mesh_figure(meshes, path, max_faces=20_000, colours=PALETTE, dpi=110):
     for row, (label, _, _) in enumerate(VIEWS):
         fig.text(0.008, 1 - (row + 0.5) / len(VIEWS), label, rotation=90, fontsize=9,
                  ha="left", va="center")
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi)
 
 
 def volume_figure(volumes, truth, lower, upper, path, hull=None, dpi=90):
@@ -229,9 +240,7 @@ def volume_figure(volumes, truth, lower, upper, path, hull=None, dpi=90):
     -------
     path : str
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     truth = np.asarray(truth)
     names = list(volumes) + (["exact visual hull"] if hull is not None else [])
@@ -258,10 +267,7 @@ def volume_figure(volumes, truth, lower, upper, path, hull=None, dpi=90):
     fig.suptitle("occupied voxels (black), ground truth outline (red); maximum projections",
                  fontsize=9)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi)
 
 
 def _box_edges(lo, hi):
@@ -330,8 +336,12 @@ def _plot_transient(ax, stack, total_k0):
     edges = stack.bin_edges * 1e9
     ax.stairs(counts, edges, color="k", linewidth=0.8)
     on = stack.spots_on(0)
-    for t in stack.arrival_times()[on, s] * 1e9:
+    arrivals = stack.arrival_times()[on, s] * 1e9
+    for t in arrivals:
         ax.axvline(t, color="tab:red", linewidth=0.6, linestyle="--")
+    if len(arrivals):  # around the arrivals: the pulses are narrow beside the window
+        pad = max(0.25, 4 * stack.irf_fwhm * 1e9)
+        ax.set_xlim(max(edges[0], arrivals.min() - pad), min(edges[-1], arrivals.max() + pad))
     ax.set_xlabel("time (ns)", fontsize=8)
     ax.set_ylabel("counts per bin", fontsize=8)
     ax.tick_params(labelsize=7)
@@ -356,9 +366,7 @@ def stack_figure(stack, path, dpi=100):
     -------
     path : str
     """
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     total = _detector_totals(stack)
     total_k0 = stack.measurement(0).sum(axis=1, dtype=np.float64)
@@ -371,10 +379,7 @@ def stack_figure(stack, path, dpi=100):
                  f"S = {stack.n_detectors} detectors, T = {stack.n_bins} bins of "
                  f"{stack.bin_width * 1e12:g} ps", fontsize=9)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
-    return path
+    return _save(fig, path, dpi)
 
 
 def view(path, png):

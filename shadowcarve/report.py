@@ -5,7 +5,8 @@ backprojection, each with time of flight and intensity only) it reconstructs the
 meshes the result, scores the mesh against the ground truth (:mod:`shadowcarve.metrics`),
 and the volume against the ground truth's occupancy on the same grid and, when the true
 visibility is beside the stack, against the exact visual hull of the rays (the best any
-carving can reach). It writes ``report.json``, ``report.md`` and PNG figures.
+carving can reach). It writes ``report.json``, ``report.md``, PNG figures
+(:mod:`shadowcarve.figures`) and ``report.html`` (:mod:`shadowcarve.report_html`).
 """
 
 import json
