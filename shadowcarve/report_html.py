@@ -86,6 +86,21 @@ def _buttons(names):
                  y=1.0, xanchor="left", yanchor="top", showactive=True)]
 
 
+def _scene_axes(meshes):
+    """Fixed axes around every mesh (showing or hiding one keeps the scale) and their
+    aspect ratio, metres to metres."""
+    boxes = [np.asarray(m.bounds) for m in meshes.values() if m is not None and len(m.faces)]
+    lo = np.min([b[0] for b in boxes], axis=0)
+    hi = np.max([b[1] for b in boxes], axis=0)
+    pad = 0.03 * float(np.max(hi - lo)) + 1e-6
+    lo, hi = lo - pad, hi + pad
+    style = dict(showbackground=True, backgroundcolor="#f6f6f6", gridcolor="#ddd")
+    axes = {f"{a}axis": dict(title=dict(text=f"{a} (m)"), range=[float(lo[i]), float(hi[i])],
+                             autorange=False, **style) for i, a in enumerate("xyz")}
+    ratio = (hi - lo) / np.max(hi - lo)
+    return dict(aspectmode="manual", aspectratio=dict(zip("xyz", map(float, ratio))), **axes)
+
+
 def _scene_html(meshes):
     import plotly.graph_objects as go  # plotting only: the numerics never need plotly
 
@@ -93,15 +108,12 @@ def _scene_html(meshes):
     for trace in traces[2:]:  # at first the ground truth and the first method only
         trace.visible = "legendonly"
     fig = go.Figure(traces)
-    axis = dict(showbackground=True, backgroundcolor="#f6f6f6", gridcolor="#ddd")
     fig.update_layout(
         template="plotly_white", margin=dict(l=0, r=0, t=30, b=0),
         legend=dict(title=dict(text="click: show / hide"), itemsizing="constant"),
         updatemenus=_buttons([t.name for t in traces]),
-        scene=dict(aspectmode="data", xaxis=dict(title=dict(text="x (m)"), **axis),
-                   yaxis=dict(title=dict(text="y (m)"), **axis),
-                   zaxis=dict(title=dict(text="z (m)"), **axis),
-                   camera=dict(eye=dict(x=-1.6, y=-0.9, z=0.6), up=dict(x=0, y=0, z=1))))
+        scene=dict(camera=dict(eye=dict(x=-1.6, y=-0.9, z=0.6), up=dict(x=0, y=0, z=1)),
+                   **_scene_axes(meshes)))
     return fig.to_html(full_html=False, include_plotlyjs=True, div_id="scene",
                        default_height="720px",
                        config={"displaylogo": False, "responsive": True})
