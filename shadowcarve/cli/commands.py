@@ -9,7 +9,7 @@ from ..io import describe, detect_format, import_options, read_any, write_json
 from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct, summary,
                         write_reconstruction)
 
-__all__ = ["carve", "backproject", "compare", "bounds", "info", "convert"]
+__all__ = ["carve", "backproject", "compare", "bounds", "info", "convert", "view"]
 
 IMPORT_KEYS = ("irf_fwhm", "laser_origin", "camera_origin", "align")
 
@@ -132,4 +132,11 @@ def convert(args):
           f"L = {info['L']} spots, S = {info['S']} detectors, T = {info['T']} bins, "
           f"{info['dtype']}")
     print(f"wrote {args.output} ({names[info['to']]}) in {time.perf_counter() - t:.1f} s")
+    return 0
+
+
+def view(args):
+    from ..figures import view as draw
+    check_outputs({"path": args.path}, {"png": (args.png, (".png",))})
+    print(f"wrote {draw(args.path, args.png)}")
     return 0

@@ -190,7 +190,8 @@ def build_parser(plugins=None):
                  "and intensity only, mesh each and score every mesh against the ground truth "
                  "(Chamfer-L1, Hausdorff, F-score, volumetric IoU, IoU to the exact visual "
                  "hull when the true visibility is beside the stack); write report.json, "
-                 "report.md and PNG figures.")
+                 "report.md, PNG figures and report.html (one self-contained page with an "
+                 "interactive 3D view).")
     _add_reconstruction_args(p, out=False)
     p.add_argument("--gt", required=True, metavar="GT_MESH", help="ground-truth mesh")
     p.add_argument("--report", required=True, metavar="DIR", help="output folder")
@@ -233,4 +234,12 @@ def build_parser(plugins=None):
     p.add_argument("--compression", choices=("gzip", "lzf"), default=None,
                    help="HDF5 output: compress the counts")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p = _command(sub, "view", commands.view, "a PNG of a mesh or a stack, for a quick look",
+                 "Draw a mesh (shaded, from the imaging wall and from the side) or a stack "
+                 "(the setup in 3D, the total counts per detector, one transient) into a PNG; "
+                 "metres and ns.")
+    p.add_argument("path", metavar="MESH_OR_STACK",
+                   help="a mesh (.ply .obj .stl .glb .gltf .off) or a stack, tal capture or "
+                        ".mat file")
+    p.add_argument("--png", required=True, metavar="OUT.png", help="output PNG")
     return parser
