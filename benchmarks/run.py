@@ -1,6 +1,6 @@
 """shadowcarve benchmarks: one entry point for what each method costs and what it gets.
 
-Sections (default: pareto scaling skips tradeoff):
+Sections (default: pareto scaling skips tradeoff defaults):
   pareto       run time against error (Chamfer-L1, F-score, IoU to the ground truth and
                to the exact visual hull) of carving (thin and thick rays) and
                backprojection, ToF and intensity only, over resolution, number of
@@ -14,6 +14,10 @@ Sections (default: pareto scaling skips tradeoff):
                resolution, 128^3) and 3 (spatial against temporal resolution, 8
                measurements) for a box scene, as panel figures and metric heat maps
                (bench_tradeoff.py).
+  defaults     the default carve against every setting of its options (footprint, mode,
+               fragment removal, smoothing) on scenes it was not tuned on: a multi-part
+               figure, a blob, a thin ring, two objects, at 80 x 55 and 40 x 28 detectors
+               (bench_defaults.py).
   carve, backproject, synth
                the older per-stage scripts (bench_carve.py, bench_backproject.py,
                bench_synth.py), run as they are in a child process with --quick passed
@@ -44,7 +48,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
-NEW = ("pareto", "scaling", "skips", "tradeoff")
+NEW = ("pareto", "scaling", "skips", "tradeoff", "defaults")
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
 
@@ -59,7 +63,8 @@ def _module(name):
     import importlib
     return importlib.import_module({"pareto": "bench_pareto", "scaling": "bench_scaling",
                                     "skips": "bench_skips",
-                                    "tradeoff": "bench_tradeoff"}[name])
+                                    "tradeoff": "bench_tradeoff",
+                                    "defaults": "bench_defaults"}[name])
 
 
 def main(argv=None):

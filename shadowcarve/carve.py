@@ -28,18 +28,25 @@ In both modes a voxel crossed by no decided ray (``lit == 0 and shadow == 0``) i
 **unobserved**: it is reported and stored, never called occupied.
 """
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ._kernels import count_thick, count_thin, hits_box, n_chunks
+from .cleanup import fill_cavities
 from .errors import InputError
-from .voxels import Grid, as_segments
+from .gating import gate_stack, is_photon_counts
+from .voxels import Grid, as_segments, grid_for_volume
 
-__all__ = ["Carving", "count_ray_evidence", "carve", "default_volume", "ray_spacing",
-           "to_open3d", "write_voxel_grid", "write_evidence"]
+__all__ = ["Carving", "count_ray_evidence", "carve", "carve_stack", "default_volume",
+           "ray_spacing", "auto_footprint", "to_open3d", "write_voxel_grid", "write_evidence"]
 
 MODES = ("exact", "robust")
+
+#: ``footprint='auto'`` uses thick rays when voxels are finer than this fraction of the
+#: rays' spacing mid-way between the walls (see :func:`auto_footprint`).
+AUTO_FOOTPRINT_RATIO = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -74,20 +81,9 @@ class Carving:
     params: dict = field(default_factory=dict)
 
     def solid(self):
-        """(nx, ny, nz) bool: occupied voxels with enclosed cavities filled.
-
-        Voxels inside the object that no ray crosses are unobserved, not occupied; a
-        cavity of such voxels enclosed by occupied ones would give the mesh an inner
-        shell. The mesh is made from this volume instead.
-        """
-        from scipy.ndimage import label
-        space, n = label(~self.occupied)          # components of the non-occupied voxels
-        outside = np.zeros(n + 1, bool)          # components that reach the grid border
-        for face in (space[0], space[-1], space[:, 0], space[:, -1], space[:, :, 0],
-                     space[:, :, -1]):
-            outside[face.ravel()] = True
-        outside[0] = False                        # label 0: the occupied voxels
-        return ~outside[space]
+        """(nx, ny, nz) bool: occupied voxels with enclosed cavities filled
+        (:func:`shadowcarve.cleanup.fill_cavities`); the mesh is made from this volume."""
+        return fill_cavities(self.occupied)
 
     @property
     def counts(self):
@@ -182,7 +178,7 @@ def rays_in_box(starts, ends, lo, hi):
 
 
 def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=0.85,
-          prior=0.5, threshold=0.5, footprint=None):
+          prior=0.5, threshold=0.5, footprint="auto"):
     """Carve a grid with shadow rays.
 
     Parameters
@@ -194,8 +190,10 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
         See the module docstring.
     lit_radius : float
         Voxels; see :func:`count_ray_evidence`.
-    footprint : float or (float, float), optional
-        Thick rays (see :func:`count_ray_evidence`). A single number ``f`` makes each ray
+    footprint : 'auto', float or (float, float), optional
+        Thick rays (see :func:`count_ray_evidence`); ``'auto'``: :func:`auto_footprint`
+        (thick where the voxels are finer than the rays), None: thin rays. A single
+        number ``f`` makes each ray
         the cone from its spot to the detector's pixel: radius 0 at the spot and
         ``f`` times half the detector spacing at the detector point, so that the rays of
         one spot cover the volume without gaps (``f = 1``). Use it when the voxels are
@@ -221,11 +219,11 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
     for name, value in (("miss_prob", miss_prob), ("false_alarm", false_alarm),
                         ("prior", prior), ("threshold", threshold)):
         if not 0 < value < 1:
-            raise InputError(f"{name}: expected a probability in (0, 1), found {value}")
+            raise InputError(name, f"expected a probability in (0, 1), found {value}")
     ll, ss = np.nonzero(rays.state != 0)
     starts = rays.laser_points[ll]
     ends = rays.detector_points[ss]
-    radii = _footprint_radii(rays, footprint)
+    radii = _footprint_radii(rays, footprint, grid)
     grow = 0.0 if radii is None else max(radii)     # thick rays reach a little further
     inside = rays_in_box(starts, ends, grid.origin - grow, grid.upper + grow)
     ll, ss, starts, ends = ll[inside], ss[inside], starts[inside], ends[inside]
@@ -256,8 +254,29 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
                    unobserved=unobserved, log_odds=log_odds, mode=mode, params=params)
 
 
-def _footprint_radii(rays, footprint):
+def auto_footprint(laser_points, detector_points, voxel_size):
+    """The footprint scale the rays need on a grid: 1 (thick rays) where the voxels are
+    finer than the spacing of the rays mid-way between the walls, else None (thin rays).
+
+    Parameters
+    ----------
+    laser_points : (L, 3) float
+    detector_points : (S, 3) float
+    voxel_size : float
+        Metres.
+    """
+    spot, det = _spacings(laser_points, detector_points)
+    fan = 0.5 * min(spot, det)   # spacing of the rays of one spot / detector mid-way
+    return 1.0 if voxel_size < AUTO_FOOTPRINT_RATIO * fan else None
+
+
+def _footprint_radii(rays, footprint, grid):
     """(r_start, r_end) in metres of the thick rays, or None (see :func:`carve`)."""
+    if isinstance(footprint, str):
+        if footprint != "auto":
+            raise InputError("footprint", f"expected 'auto', a scale > 0 or None, found "
+                                          f"{footprint!r}")
+        footprint = auto_footprint(rays.laser_points, rays.detector_points, grid.voxel_size)
     if footprint is None:
         return None
     if np.ndim(footprint) == 0:
@@ -381,8 +400,9 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
     volume : ((3,) float, (3,) float), optional
         ``(volume_min, volume_max)`` in metres; default :func:`default_volume`.
     mode : {'auto', 'exact', 'robust'}
-        ``'auto'``: robust for integer (photon-count) transients, exact for float
-        (expected-count) transients.
+        ``'auto'``: robust for photon counts (integer-valued transients, whatever their
+        dtype: :func:`shadowcarve.gating.is_photon_counts`), exact for expected
+        (noiseless) counts.
     tof : bool
         Gate with time of flight (False: intensity only).
     alpha, gate_sigmas, min_evidence, reference, progress
@@ -397,13 +417,8 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
     timings : dict
         Seconds spent in gating and carving.
     """
-    import time
-
-    from .gating import gate_stack
-    from .voxels import grid_for_volume
-
     if mode == "auto":
-        mode = "robust" if stack.transients.dtype.kind in "iu" else "exact"
+        mode = "robust" if is_photon_counts(stack) else "exact"
     if mode not in MODES:
         raise InputError("mode", f"expected 'auto', 'exact' or 'robust', found {mode!r}")
     vmin, vmax = default_volume(stack.geometry) if volume is None else volume

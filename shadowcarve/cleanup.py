@@ -20,7 +20,7 @@ from scipy import ndimage
 from ._kernels import first_two_labels
 from .errors import InputError
 
-__all__ = ["component_support", "remove_unsupported"]
+__all__ = ["component_support", "remove_unsupported", "fill_cavities"]
 
 
 def component_support(occupied, grid, starts, ends):
@@ -94,3 +94,18 @@ def remove_unsupported(occupied, grid, starts, ends, min_rays=3):
             "removed_voxels": int(np.count_nonzero(occupied) - np.count_nonzero(kept)),
             "kept_support": sorted((int(s) for s in support[keep]), reverse=True)}
     return kept, info
+
+
+def fill_cavities(occupied):
+    """(nx, ny, nz) bool: ``occupied`` with enclosed cavities filled.
+
+    Voxels inside an object that no ray crosses are unobserved, not occupied; a cavity of
+    such voxels enclosed by occupied ones would give the mesh an inner shell.
+    """
+    space, n = ndimage.label(~np.asarray(occupied, bool))   # components of the rest
+    outside = np.zeros(n + 1, bool)          # components that reach the grid border
+    for face in (space[0], space[-1], space[:, 0], space[:, -1], space[:, :, 0],
+                 space[:, :, -1]):
+        outside[face.ravel()] = True
+    outside[0] = False                        # label 0: the occupied voxels
+    return ~outside[space]

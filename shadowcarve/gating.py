@@ -67,7 +67,7 @@ from ._kernels import gate_evidence, gate_stats
 from .errors import InputError
 from .geometry import irf_sigma, path_times, radiance_weights
 
-__all__ = ["ShadowRays", "gate_stack", "dark_levels", "irf_sigma"]
+__all__ = ["is_photon_counts", "ShadowRays", "gate_stack", "dark_levels", "irf_sigma"]
 
 _DARK_PSEUDO_BINS = 50.0
 _MIN_ISOLATED = 200
@@ -193,6 +193,36 @@ def _transient_stats(stack, k, taus, weights, sigma, gate_sigmas):
     d_k = st["out_sum"].sum() / total_n if total_n else 0.0
     st["dark"] = (st["out_sum"] + _DARK_PSEUDO_BINS * d_k) / (st["out_n"] + _DARK_PSEUDO_BINS)
     return st
+
+
+def is_photon_counts(stack, max_measurements=3):
+    """Whether a stack holds photon counts (a Poisson draw) rather than expected counts.
+
+    Decided from the data, not the dtype (tal captures and many pipelines store counts as
+    float32): counts are integer-valued. Integer dtypes are counts; for float stacks up to
+    ``max_measurements`` measurements (first, middle, last) are read and every value must
+    be a non-negative whole number.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    max_measurements : int
+
+    Returns
+    -------
+    counts : bool
+    """
+    kind = stack.transients.dtype.kind
+    if kind in "iub":
+        return True
+    if kind != "f":
+        return False
+    K = stack.n_measurements
+    for k in sorted({0, K // 2, K - 1})[:max_measurements]:
+        x = np.asarray(stack.measurement(k))
+        if np.any(x < 0) or np.any(x != np.round(x)):
+            return False
+    return True
 
 
 def dark_levels(stack, gate_sigmas=3.0):

@@ -20,6 +20,7 @@ import numpy as np
 
 from .backproject import backproject_stack
 from .carve import carve, carve_stack, ray_spacing, write_evidence, write_voxel_grid
+from .cleanup import fill_cavities, remove_unsupported
 from .errors import InputError
 from .gating import ShadowRays
 from .io import atomic_path
@@ -28,6 +29,13 @@ from .voxels import Grid
 
 __all__ = ["Method", "MethodOutput", "Reconstruction", "METHODS", "reconstruct",
            "exact_hull", "write_reconstruction", "check_outputs", "check_volume", "summary"]
+
+#: shadowed rays a connected component of a carving must explain alone to be kept
+#: (:func:`shadowcarve.cleanup.remove_unsupported`); 0 keeps every component
+MIN_SUPPORT = 3
+
+#: smoothing before marching cubes (voxels) when none is given
+DEFAULT_SMOOTH = {"carve": 1.0, "backproject": 0.0}
 
 #: file name endings of the outputs :func:`write_reconstruction` writes, by parameter
 OUTPUT_TYPES = {"mesh_path": MESH_EXTENSIONS, "voxels_path": (".ply",),
@@ -104,13 +112,22 @@ class Method:
     summary: str
 
 
-def _run_carve(stack, *, resolution, volume, tof, progress, **options):
+def _run_carve(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
+               **options):
     rays, carving, timings = carve_stack(stack, resolution=resolution, volume=volume,
                                          tof=tof, progress=progress, **options)
-    return MethodOutput(grid=carving.grid, field=carving.solid(), level=0.5,
-                        occupied=carving.occupied, unobserved=carving.unobserved,
-                        result=carving, rays=rays, timings=timings,
-                        settings={"mode": carving.mode})
+    occupied, settings = carving.occupied, {"mode": carving.mode,
+                                            "footprint_m": carving.params["footprint_m"]}
+    if min_support:
+        t = time.perf_counter()
+        ll, ss = np.nonzero(rays.state < 0)
+        occupied, info = remove_unsupported(occupied, carving.grid, rays.laser_points[ll],
+                                            rays.detector_points[ss], min_support)
+        timings["cleanup"] = time.perf_counter() - t
+        settings["removed_fragments"] = info["removed"]
+    return MethodOutput(grid=carving.grid, field=fill_cavities(occupied), level=0.5,
+                        occupied=occupied, unobserved=carving.unobserved, result=carving,
+                        rays=rays, timings=timings, settings=settings)
 
 
 def _run_backproject(stack, *, resolution, volume, tof, progress, **options):
@@ -128,7 +145,7 @@ METHODS = {
     "carve": Method("carve", _run_carve,
                     ("mode", "alpha", "gate_sigmas", "min_evidence", "reference",
                      "lit_radius", "miss_prob", "false_alarm", "prior", "threshold",
-                     "footprint"),
+                     "footprint", "min_support"),
                     "ToF-gated shadow rays carve the visual hull (exact or robust)"),
     "backproject": Method("backproject", _run_backproject,
                           ("alpha", "threshold", "solver", "iterations"),
@@ -137,7 +154,7 @@ METHODS = {
 
 
 def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
-                smooth=0.0, mesh=True, progress=False, **options):
+                smooth=None, mesh=True, progress=False, **options):
     """Reconstruct a stack with one method and mesh the result.
 
     Parameters
@@ -152,8 +169,9 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
         :func:`shadowcarve.carve.default_volume`.
     tof : bool
         Use time of flight (False: intensity only).
-    smooth : float
-        Gaussian smoothing of the field before marching cubes, voxels.
+    smooth : float, optional
+        Gaussian smoothing of the field before marching cubes, standard deviation in
+        voxels; default :data:`DEFAULT_SMOOTH` of the method (0: none).
     mesh : bool
         Extract the mesh (marching cubes).
     progress : bool
@@ -172,8 +190,9 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
     if unknown:
         raise InputError(unknown[0], f"not an option of the {method} method (it takes "
                                      f"{', '.join(spec.options)})")
-    if not (np.isfinite(smooth) and smooth >= 0):
-        raise InputError("smooth", f"expected voxels >= 0, found {smooth}")
+    smooth = DEFAULT_SMOOTH.get(method, 0.0) if smooth is None else smooth
+    if not (np.isfinite(smooth) and 0 <= smooth <= 16):
+        raise InputError("smooth", f"expected 0 to 16 voxels, found {smooth}")
     out = spec.run(stack, resolution=resolution, volume=volume, tof=tof, progress=progress,
                    **options)
     timings = dict(out.timings)

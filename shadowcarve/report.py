@@ -15,11 +15,17 @@ import time
 
 import numpy as np
 
+from tqdm import tqdm
+
 from .errors import InputError
 from .figures import mesh_figure, volume_figure
+from .io import atomic_path, ground_truth_paths, read_any, write_json
+from .mesh import write_mesh
+from .metrics import DEFAULT_TAUS, grid_occupancy, surface_metrics, volume_metrics
 from .pipeline import exact_hull, reconstruct
 
-__all__ = ["METHODS", "compare", "table_cells", "table_lines", "report_notes"]
+__all__ = ["METHODS", "compare", "report_reconstructions", "score", "load_ground_truth",
+           "table_cells", "table_lines", "report_notes"]
 
 #: (name, kind, time of flight)
 METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
@@ -27,9 +33,118 @@ METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
            ("backproject-intensity", "backproject", False))
 
 
+def load_ground_truth(gt_path):
+    """The ground-truth mesh (any format trimesh reads, metres), checked."""
+    import trimesh
+    if not os.path.isfile(str(gt_path)):
+        raise InputError("gt_path", f"no such file '{gt_path}'")
+    try:
+        gt = trimesh.load(str(gt_path), force="mesh")
+    except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
+        raise InputError("gt_path", f"unreadable mesh '{gt_path}' ({err})") from None
+    if not isinstance(gt, trimesh.Trimesh) or len(gt.faces) == 0:
+        raise InputError("gt_path", f"expected a triangle mesh in '{gt_path}', found none")
+    return gt
+
+
+def score(rec, gt, truth, hull=None, n_samples=100_000, taus=DEFAULT_TAUS):
+    """One table row: a :class:`~shadowcarve.pipeline.Reconstruction` scored against the
+    ground truth (surface metrics of its mesh, volume metrics of its occupied voxels
+    against ``truth`` and, when given, against the exact visual ``hull``)."""
+    seconds = sum(v for k, v in rec.timings.items() if k != "mesh")
+    row = {"seconds": round(seconds, 3), "occupied_voxels": int(rec.occupied.sum())}
+    row.update({f"volume_{k}": v for k, v in volume_metrics(rec.occupied, truth).items()})
+    if hull is not None:
+        row["iou_to_exact_hull"] = volume_metrics(rec.occupied, hull)["iou"]
+    if rec.mesh is not None:
+        row.update(surface_metrics(rec.mesh, gt, n_samples=n_samples, taus=taus))
+    return row
+
+
+def _hull_footprint(recs):
+    """The ray model of the carving among ``recs`` (radii in metres, or None: thin)."""
+    for rec in recs.values():
+        if rec.method == "carve":
+            return rec.result.params.get("footprint_m")
+    return None
+
+
+def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_samples=100_000,
+                           taus=None, progress=False):
+    """Score reconstructions of one stack and write ``report.json``, ``report.md``,
+    ``report.html``, the figures and each method's mesh into ``report_dir``.
+
+    Parameters
+    ----------
+    recs : dict of str -> Reconstruction
+        By method label, all on one grid.
+    stack : TransientStack
+    stack_path, gt_path : str
+        The stack's file (its ``.visibility.npy`` gives the exact hull when present) and
+        the ground-truth mesh, metres.
+    report_dir : str
+        Created if missing.
+    n_samples : int
+        Surface samples per mesh.
+    taus : sequence of float, optional
+        F-score thresholds, metres (default 5, 10, 20 mm).
+
+    Returns
+    -------
+    report : dict
+        What ``report.json`` holds, plus ``written`` (the files written).
+    """
+    # not at the top: report_html imports table_cells and report_notes from this module
+    from .report_html import write_html
+    taus = DEFAULT_TAUS if taus is None else tuple(taus)
+    if int(n_samples) != n_samples or n_samples < 100:
+        raise InputError("n_samples", f"expected an integer >= 100, found {n_samples}")
+    gt = load_ground_truth(gt_path)
+    os.makedirs(report_dir, exist_ok=True)
+    grid = next(iter(recs.values())).grid
+    truth = grid_occupancy(gt, grid)
+    vis_path = ground_truth_paths(stack_path)["visibility"]
+    footprint = _hull_footprint(recs)
+    hull = exact_hull(stack.geometry, np.load(vis_path), grid, footprint) \
+        if os.path.isfile(vis_path) else None
+    rows = []
+    for name, rec in tqdm(recs.items(), desc="scoring", disable=not progress, leave=False):
+        row = dict(method=name, **score(rec, gt, truth, hull, n_samples, taus))
+        if rec.mesh is not None:
+            row["mesh"] = os.path.join(report_dir, f"{name}.ply")
+            write_mesh(rec.mesh, row["mesh"])
+        rows.append(row)
+    report = {"stack": str(stack_path), "ground_truth": str(gt_path),
+              "resolution": max(grid.shape), "voxel_size_m": grid.voxel_size,
+              "grid_shape": list(grid.shape), "surface_samples": n_samples,
+              "taus_m": list(taus), "methods": rows,
+              "settings": {name: rec.settings for name, rec in recs.items()},
+              "exact_hull_rays": "thin" if footprint is None else
+              f"thick (radius {footprint[0] * 1e3:.3g} mm at the spot to "
+              f"{footprint[1] * 1e3:.3g} mm at the detector)",
+              "conventions": CONVENTIONS,
+              "one_spot_per_measurement": bool(np.all(stack.patterns.sum(axis=1) == 1))}
+    if hull is not None:
+        report["exact_hull_iou_to_truth"] = volume_metrics(hull, truth)["iou"]
+    meshes = {name: rec.mesh for name, rec in recs.items()}
+    report["figures"] = [
+        _plot_volumes({n: r.occupied for n, r in recs.items()}, truth, hull, grid, report_dir),
+        _plot_meshes(meshes, gt, report_dir)]
+    write_json(report, os.path.join(report_dir, "report.json"), indent=2)
+    with atomic_path(os.path.join(report_dir, "report.md")) as tmp:
+        with open(tmp, "w") as fh:
+            fh.write(_markdown(report))
+    write_html(os.path.join(report_dir, "report.html"), report, meshes, gt, report["figures"])
+    report["written"] = [os.path.join(report_dir, n) for n in (
+        "report.json", "report.md", "report.html")] + report["figures"]
+    return report
+
+
 def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samples=100_000,
-            taus=None, progress=False, footprint=None, solver="bp", smooth=0.0):
-    """Run every method on a stack, score it and write the report.
+            taus=None, progress=False, footprint="auto", solver="bp", smooth=None,
+            mode="auto", methods=METHODS):
+    """Run every method on a stack through :func:`shadowcarve.pipeline.reconstruct`,
+    score each against the ground truth and write the report.
 
     Parameters
     ----------
@@ -40,97 +155,43 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         Created if missing.
     resolution : int
     volume : ((3,), (3,)), optional
+        Metres.
     n_samples : int
         Surface samples per mesh for the surface metrics.
     taus : sequence of float, optional
         F-score thresholds, metres (default 5, 10, 20 mm).
-    footprint : float, optional
-        Thick rays for carving (see :func:`shadowcarve.carve.carve`); the exact visual
-        hull is then computed with the same rays.
+    footprint, mode : optional
+        Carving's ray footprint and mode (see :func:`shadowcarve.carve.carve_stack`); the
+        exact visual hull is computed with the carving's rays.
     solver : str
         Backprojection solver.
-    smooth : float
-        Gaussian smoothing before marching cubes, voxels (every method).
+    smooth : float, optional
+        Smoothing before marching cubes, voxels (default: each method's own).
+    methods : sequence of (label, method, tof)
+        What to run (default :data:`METHODS`).
 
     Returns
     -------
     report : dict
     """
-    import trimesh
+    load_ground_truth(gt_path)                    # a bad mesh fails before any work
+    options = {"carve": {"footprint": footprint, "mode": mode},
+               "backproject": {"solver": solver}}
+    recs = {}
+    with read_any(stack_path) as stack:
+        for name, kind, tof in tqdm(methods, desc="compare", disable=not progress):
+            extra = {} if smooth is None else {"smooth": smooth}
+            recs[name] = reconstruct(stack, kind, resolution=resolution, volume=volume,
+                                     tof=tof, progress=progress, **extra,
+                                     **options.get(kind, {}))
+        return report_reconstructions(recs, stack, stack_path, gt_path, report_dir,
+                                      n_samples=n_samples, taus=taus, progress=progress)
 
-    from .io import atomic_path, ground_truth_paths, read_any
-    from .mesh import write_mesh
-    from .metrics import DEFAULT_TAUS, grid_occupancy, surface_metrics, volume_metrics
-    # not at the top: report_html imports table_cells and report_notes from this module
-    from .report_html import write_html
 
-    taus = DEFAULT_TAUS if taus is None else tuple(taus)
-    if int(n_samples) != n_samples or n_samples < 100:
-        raise InputError("n_samples", f"expected an integer >= 100, found {n_samples}")
-    if not os.path.isfile(str(gt_path)):
-        raise InputError("gt_path", f"no such file '{gt_path}'")
-    try:
-        gt = trimesh.load(str(gt_path), force="mesh")
-    except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
-        raise InputError("gt_path", f"unreadable mesh '{gt_path}' ({err})") from None
-    if not isinstance(gt, trimesh.Trimesh) or len(gt.faces) == 0:
-        raise InputError("gt_path", f"expected a triangle mesh in '{gt_path}', found none")
-    os.makedirs(report_dir, exist_ok=True)
-    stack = read_any(stack_path)
-    vis_path = ground_truth_paths(stack_path)["visibility"]
-    visibility = np.load(vis_path) if os.path.isfile(vis_path) else None
-    rows, volumes, meshes = [], {}, {}
-    grid = truth = hull = None
-    options = {"carve": {"footprint": footprint}, "backproject": {"solver": solver}}
-    for name, kind, tof in METHODS:
-        rec = reconstruct(stack, kind, resolution=resolution, volume=volume, tof=tof,
-                          smooth=smooth, progress=progress, **options[kind])
-        occupied, mesh = rec.occupied, rec.mesh
-        seconds = sum(v for k, v in rec.timings.items() if k != "mesh")
-        if grid is None:
-            grid = rec.grid
-            truth = grid_occupancy(gt, grid)
-            if visibility is not None:
-                hull = exact_hull(stack.geometry, visibility, grid, footprint)
-        row = {"method": name, "seconds": round(seconds, 3),
-               "occupied_voxels": int(occupied.sum())}
-        row.update({f"volume_{k}": v for k, v in volume_metrics(occupied, truth).items()})
-        if hull is not None:
-            row["iou_to_exact_hull"] = volume_metrics(occupied, hull)["iou"]
-        if mesh is not None:
-            row.update(surface_metrics(mesh, gt, n_samples=n_samples, taus=taus))
-            path = os.path.join(report_dir, f"{name}.ply")
-            write_mesh(mesh, path)
-            row["mesh"] = path
-        rows.append(row)
-        volumes[name] = occupied
-        meshes[name] = mesh
-    report = {"stack": str(stack_path), "ground_truth": str(gt_path),
-              "resolution": resolution, "voxel_size_m": grid.voxel_size,
-              "grid_shape": list(grid.shape), "surface_samples": n_samples,
-              "taus_m": list(taus), "methods": rows,
-              "conventions": "Chamfer-L1 = 0.5 (accuracy + completeness), mean unsquared "
-                             "nearest-neighbour distances between surface samples, metres; "
-                             "F-score = 2PR/(P+R) of samples within tau (fraction); volume "
-                             "metrics on voxel centres; iou_to_exact_hull = IoU to the "
-                             "visual hull of the true visibility on the same grid"}
-    if hull is not None:
-        report["exact_hull_iou_to_truth"] = volume_metrics(hull, truth)["iou"]
-    report["one_spot_per_measurement"] = bool(np.all(stack.patterns.sum(axis=1) == 1))
-    figures = [_plot_volumes(volumes, truth, hull, grid, report_dir),
-               _plot_meshes(meshes, gt, report_dir)]
-    report["figures"] = figures
-    with atomic_path(os.path.join(report_dir, "report.json")) as tmp:
-        with open(tmp, "w") as fh:
-            json.dump(report, fh, indent=2)
-    with atomic_path(os.path.join(report_dir, "report.md")) as tmp:
-        with open(tmp, "w") as fh:
-            fh.write(_markdown(report))
-    write_html(os.path.join(report_dir, "report.html"), report, meshes, gt, figures)
-    stack.close()
-    report["written"] = [os.path.join(report_dir, n) for n in (
-        "report.json", "report.md", "report.html")] + figures
-    return report
+CONVENTIONS = ("Chamfer-L1 = 0.5 (accuracy + completeness), mean unsquared nearest-neighbour "
+               "distances between surface samples, metres; F-score = 2PR/(P+R) of samples "
+               "within tau (fraction); volume metrics on voxel centres; iou_to_exact_hull = "
+               "IoU to the visual hull of the true visibility on the same grid")
 
 
 _COLUMNS = [("method", "method", "{}"), ("seconds", "time s", "{:.2f}"),

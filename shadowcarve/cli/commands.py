@@ -71,7 +71,7 @@ def compare(args):
     report = run_compare(args.stack, args.gt, args.report, resolution=args.resolution,
                          volume=check_volume(args.volume), n_samples=args.samples,
                          taus=args.taus, progress=not args.quiet, footprint=args.footprint,
-                         solver=args.solver, smooth=args.smooth)
+                         solver=args.solver, smooth=args.smooth, mode=args.mode)
     print("\n".join(table_lines(report)))
     for path in report["written"]:
         print(f"wrote {path}")

@@ -29,8 +29,10 @@ def _add_reconstruction_args(p, out=True):
     p.add_argument("--volume", type=float, nargs=6, metavar=VOLUME,
                    help="box to reconstruct, metres (default: the stack's volume_min/max, "
                         "else the space between the walls)")
-    p.add_argument("--smooth", type=float, default=0.0, metavar="VOXELS",
-                   help="Gaussian smoothing of the volume before marching cubes (default 0)")
+    p.add_argument("--smooth", type=float, default=None, metavar="VOXELS",
+                   help="Gaussian smoothing (standard deviation, voxels) of the volume before "
+                        "marching cubes; 0 = none (default: 1 for carving, 0 for "
+                        "backprojection)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -39,6 +41,22 @@ def _add_gating_args(p):
                    help="intensity only: integrate each transient over time (baseline)")
     p.add_argument("--alpha", type=float, default=None,
                    help="radiance scale alpha (photons m^2); default: estimated from data")
+
+
+def _footprint(value):
+    if value.lower() in ("auto", "none", "thin"):
+        return {"thin": None, "none": None}.get(value.lower(), "auto")
+    return float(value)
+
+
+def _add_footprint_arg(p):
+    p.add_argument("--footprint", type=_footprint, nargs="?", const=1.0, default="auto",
+                   metavar="SCALE|auto|none",
+                   help="thick rays: each ray is the cone from its spot to its detector "
+                        "pixel (SCALE x half the detector spacing at the wall; 1 when given "
+                        "without a value), so voxels finer than the rays are not left "
+                        "between them; none: thin rays; default auto: thick where the voxels "
+                        "are finer than the rays' spacing")
 
 
 def _add_carve_args(p):
@@ -55,15 +73,15 @@ def _add_carve_args(p):
                         "decisions")
     p.add_argument("--mode", choices=("auto", "exact", "robust"), default="auto",
                    help="exact visual hull, or robust probabilistic carving; auto = robust "
-                        "for photon counts (integer stacks), exact for float stacks")
+                        "for photon counts (integer-valued data, whatever its dtype), exact "
+                        "for expected (noiseless) counts")
     p.add_argument("--lit-radius", type=float, default=0.5, metavar="VOXELS",
                    help="a lit ray carves a voxel only within this distance of its centre "
                         "(default 0.5: a ray clipping a corner carves nothing)")
-    p.add_argument("--footprint", type=float, nargs="?", const=1.0, default=None,
-                   metavar="SCALE",
-                   help="thick rays: each ray is the cone from its spot to its detector "
-                        "pixel (SCALE x half the detector spacing at the wall; default 1), "
-                        "so voxels finer than the rays are not left between them")
+    _add_footprint_arg(p)
+    p.add_argument("--min-support", type=int, default=3, metavar="RAYS",
+                   help="remove occupied fragments that fewer than RAYS shadowed rays cross "
+                        "alone (they explain no shadow; default 3, 0 keeps everything)")
     for flag, default, text in (
             ("--miss-prob", 0.01, "robust: probability floor that a ray decided lit is "
                                   "shadowed"),
@@ -199,8 +217,9 @@ def build_parser(plugins=None):
                    help="surface samples per mesh (default 100000)")
     p.add_argument("--taus", type=float, nargs="+", default=None, metavar="METRES",
                    help="F-score thresholds in metres (default 0.005 0.01 0.02)")
-    p.add_argument("--footprint", type=float, nargs="?", const=1.0, default=None,
-                   metavar="SCALE", help="thick rays for carving (see carve --help)")
+    _add_footprint_arg(p)
+    p.add_argument("--mode", choices=("auto", "exact", "robust"), default="auto",
+                   help="carving mode (see carve --help)")
     p.add_argument("--solver", choices=("bp", "pgd", "lsq"), default="bp",
                    help="backprojection solver (default bp)")
     p = _command(sub, "bounds", commands.bounds, "linear-systems performance bounds "
