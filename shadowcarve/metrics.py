@@ -7,25 +7,79 @@ and nearest-neighbour distances between the two samples (KD-tree):
 - **completeness**: mean distance from the ground truth's samples to the reconstruction's;
 - **Chamfer-L1** = 0.5 * (accuracy + completeness), unsquared, metres (Occupancy
   Networks; Open3D's ``compute_metrics`` reports the sum instead, PyTorch3D squared sums);
-- **Hausdorff** = the larger of the two maximum distances, metres;
+- **Hausdorff** = the larger of the two maximum distances, metres
+  (:func:`explain_hausdorff` says why it is large: fragments, a region no ray constrains,
+  or the shape);
 - **F-score at tau** (Tanks and Temples): precision = fraction of reconstruction samples
   within tau of the ground truth, recall = fraction of ground-truth samples within tau of
   the reconstruction, ``F = 2PR / (P + R)`` (a fraction, not percent).
 
-Volumetric metrics compare occupancy at voxel centres: the ground truth's by ray parity
-(Open3D ``compute_occupancy``; the mesh should be watertight), the reconstruction's from
-its voxels: IoU, precision and recall of occupied voxels.
+Volumetric metrics compare occupancy at voxel centres: IoU, precision and recall of
+occupied voxels, the reconstruction's from its voxels, the ground truth's from its mesh by
+the **generalized winding number** (Jacobson et al. 2013; libigl's fast winding number,
+Barill et al. 2018), which is right for the meshes users bring, not only watertight ones:
+
+1. the mesh is cleaned: duplicated vertices merged, zero-area triangles and repeated
+   triangles (the same three vertices in the same order) dropped;
+2. each connected component (triangles sharing edges) is made consistently wound and then
+   oriented outward: a closed component to a positive volume, an open one to a positive
+   signed volume seen from its own area centroid. A closed or open component lying wholly
+   inside a closed one keeps its orientation *relative to that container*: opposite to it
+   makes a cavity (a hollow shell), the same makes a solid part; flipping every face of a
+   mesh therefore changes nothing;
+3. a point is inside when the winding number of the oriented mesh exceeds 0.5 and it lies
+   in the mesh's bounding box. Overlapping parts are thus their union (their winding
+   numbers add up to >= 1 inside any of them); a hole in an open surface is closed by the
+   surface where the winding number crosses 0.5, for a planar hole exactly its flat cap
+   (a box without its top face holds the volume of the box; a scan with small holes the
+   volume of the closed scan).
 """
 
+import igl
 import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
 
-from .errors import InputError
+from .errors import InputError, as_points
+from .voxels import Grid
 
-__all__ = ["sample_surface", "surface_distances", "surface_metrics", "mesh_occupancy",
-           "grid_occupancy", "inside_voxels", "volume_metrics", "DEFAULT_TAUS"]
+__all__ = ["sample_surface", "surface_distances", "surface_metrics", "winding_numbers",
+           "mesh_occupancy", "grid_occupancy", "inside_voxels", "volume_metrics",
+           "explain_hausdorff", "DEFAULT_TAUS"]
 
 #: F-score thresholds, metres (5, 10, 20 mm).
 DEFAULT_TAUS = (0.005, 0.01, 0.02)
+
+#: Query points per call of the fast winding number (bounds the memory it takes).
+CHUNK = 1 << 20
+
+
+def _mesh_arrays(mesh):
+    """(V, 3) float64 vertices and (F, 3) int64 faces of a mesh with triangles."""
+    verts = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    faces = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    if len(faces) == 0:
+        raise InputError("mesh: expected triangles, found none")
+    if not np.all(np.isfinite(verts)):
+        raise InputError("mesh: expected finite vertices, found NaN/inf")
+    return verts, faces
+
+
+def _sample_faces(mesh, n, seed):
+    """``n`` area-weighted surface samples (n, 3) and the triangle of each (n,) int."""
+    verts, faces = _mesh_arrays(mesh)
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    total = area.sum()
+    if not total > 0:
+        raise InputError("mesh: expected a surface with area > 0, found a degenerate mesh "
+                         "(all triangles have zero area)")
+    rng = np.random.default_rng(seed)
+    tri = rng.choice(len(faces), size=int(n), p=area / total)
+    u, v = rng.random(int(n)), rng.random(int(n))
+    flip = u + v > 1
+    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
+    return a[tri] + u[:, None] * (b - a)[tri] + v[:, None] * (c - a)[tri], tri
 
 
 def sample_surface(mesh, n, seed=0):
@@ -41,24 +95,7 @@ def sample_surface(mesh, n, seed=0):
     -------
     points : (n, 3) float
     """
-    verts = np.asarray(mesh.vertices, dtype=float)
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    if len(faces) == 0:
-        raise InputError("mesh: expected triangles, found none")
-    if not np.all(np.isfinite(verts)):
-        raise InputError("mesh: expected finite vertices, found NaN/inf")
-    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    total = area.sum()
-    if not total > 0:
-        raise InputError("mesh: expected a surface with area > 0, found a degenerate mesh "
-                         "(all triangles have zero area)")
-    rng = np.random.default_rng(seed)
-    tri = rng.choice(len(faces), size=int(n), p=area / total)
-    u, v = rng.random(int(n)), rng.random(int(n))
-    flip = u + v > 1
-    u[flip], v[flip] = 1 - u[flip], 1 - v[flip]
-    return a[tri] + u[:, None] * (b - a)[tri] + v[:, None] * (c - a)[tri]
+    return _sample_faces(mesh, n, seed)[0]
 
 
 def surface_distances(points_a, points_b):
@@ -73,7 +110,6 @@ def surface_distances(points_a, points_b):
     -------
     distances : (N,) float
     """
-    from scipy.spatial import cKDTree
     d, _ = cKDTree(np.asarray(points_b, float)).query(np.asarray(points_a, float), k=1,
                                                       workers=-1)
     return d
@@ -117,32 +153,209 @@ def surface_metrics(reconstruction, ground_truth, n_samples=100_000, taus=DEFAUL
     return out
 
 
-def mesh_occupancy(mesh, points, nsamples=3):
-    """Which points lie inside a (watertight) mesh, by ray parity (Open3D).
+
+
+def _face_components(mesh):
+    """Connected components of a mesh (triangles sharing an edge): (F,) int labels, count."""
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency,
+                                                      node_count=len(mesh.faces))
+    return labels, int(labels.max()) + 1 if len(labels) else 0
+
+
+def _cleaned(mesh):
+    """A new mesh: vertices merged, zero-area and repeated triangles dropped, wound
+    consistently within each component."""
+    verts, faces = _mesh_arrays(mesh)
+    out = trimesh.Trimesh(verts, faces, process=False)
+    out.merge_vertices()
+    out.update_faces(out.nondegenerate_faces())
+    f = out.faces
+    if len(f) == 0:
+        raise InputError("mesh: expected a surface with area > 0, found a degenerate mesh "
+                         "(all triangles have zero area)")
+    first = np.argmin(f, axis=1)[:, None]           # rotate: same triangle, same order
+    rolled = np.take_along_axis(f, (first + np.arange(3)) % 3, axis=1)
+    _, keep = np.unique(rolled, axis=0, return_index=True)
+    out.update_faces(np.sort(keep))
+    trimesh.repair.fix_winding(out)
+    return out
+
+
+def _component_properties(mesh, labels, k):
+    """Per component: signed volume seen from its area centroid (k,), closed (k,) bool and
+    bounding box (k, 3) x 2."""
+    verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
+    cross = np.cross(b - a, c - a)
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    weight = np.bincount(labels, area, k)
+    centre = np.stack([np.bincount(labels, area * (a + b + c)[:, i] / 3, k)
+                       for i in range(3)], axis=1) / np.maximum(weight, 1e-300)[:, None]
+    o = centre[labels]
+    volume = np.bincount(labels, np.einsum("ij,ij->i", a - o, np.cross(b - o, c - o)) / 6,
+                         k)
+    _, inverse, counts = np.unique(mesh.edges_sorted, axis=0, return_inverse=True,
+                                   return_counts=True)
+    border = mesh.edges_face[counts[inverse.ravel()] != 2]
+    closed = np.ones(k, bool)
+    closed[labels[border]] = False
+    lo, hi = np.full((k, 3), np.inf), np.full((k, 3), -np.inf)
+    np.minimum.at(lo, labels, np.minimum(np.minimum(a, b), c))
+    np.maximum.at(hi, labels, np.maximum(np.maximum(a, b), c))
+    return volume, closed, lo, hi
+
+
+def _containers(mesh, labels, volume, closed, lo, hi, probes=8):
+    """(k,) int: the smallest closed component wholly containing each one (-1: none).
+
+    A component is contained when its bounding box lies in the container's and the
+    container's winding number is +-1 (|w| > 0.5) at ``probes`` of its face centroids.
+    """
+    k = len(volume)
+    order = np.argsort(labels, kind="stable")
+    start = np.searchsorted(labels[order], np.arange(k + 1))
+    centroids = mesh.triangles_center
+    parent = np.full(k, -1)
+    for j in np.flatnonzero(closed):
+        inner = np.all(lo >= lo[j], axis=1) & np.all(hi <= hi[j], axis=1)
+        inner &= np.abs(volume) < abs(volume[j])
+        inner[j] = False
+        cand = np.flatnonzero(inner)
+        if len(cand) == 0:
+            continue
+        picks = [order[start[i] + np.linspace(0, start[i + 1] - start[i] - 1,
+                                              min(probes, start[i + 1] - start[i])).astype(int)]
+                 for i in cand]
+        w = igl.fast_winding_number(np.asarray(mesh.vertices, np.float64),
+                                    np.asarray(mesh.faces[labels == j], np.int64),
+                                    centroids[np.concatenate(picks)])
+        owner = np.repeat(cand, [len(p) for p in picks])
+        outside = np.zeros(k, bool)
+        outside[owner[np.abs(w) <= 0.5]] = True
+        for i in cand[~outside[cand]]:
+            if parent[i] < 0 or abs(volume[j]) < abs(volume[parent[i]]):
+                parent[i] = j
+    return parent
+
+
+def _oriented(mesh):
+    """(V, 3) float64 vertices and (F, 3) int64 faces of the cleaned mesh, each component
+    oriented by the rules of the module docstring."""
+    clean = _cleaned(mesh)
+    labels, k = _face_components(clean)
+    volume, closed, lo, hi = _component_properties(clean, labels, k)
+    parent = _containers(clean, labels, volume, closed, lo, hi)
+    given = np.where(volume < 0, -1, 1)
+    want = np.zeros(k, int)
+    for i in range(k):                   # a container's |volume| exceeds its contents'
+        chain = [i]
+        while want[chain[-1]] == 0 and parent[chain[-1]] >= 0:
+            chain.append(parent[chain[-1]])
+        for j in reversed(chain):
+            if want[j] == 0:
+                p = parent[j]
+                want[j] = 1 if p < 0 else want[p] * given[j] * given[p]
+    faces = np.array(clean.faces, dtype=np.int64)
+    flip = (want != given)[labels]
+    faces[flip] = faces[flip][:, ::-1]
+    return np.ascontiguousarray(clean.vertices, dtype=np.float64), faces
+
+
+def _winding(verts, faces, points, chunk):
+    """Fast winding numbers at (N, 3) float64 points, ``chunk`` points per call."""
+    out = np.empty(len(points))
+    for s in range(0, len(points), chunk):
+        out[s:s + chunk] = igl.fast_winding_number(verts, faces, points[s:s + chunk])
+    return out
+
+
+def _inside(verts, faces, points, chunk):
+    """(N,) bool: winding number > 0.5 within the bounding box of ``verts``."""
+    inside = np.zeros(len(points), bool)
+    box = np.all((points >= verts.min(axis=0)) & (points <= verts.max(axis=0)), axis=1)
+    idx = np.flatnonzero(box)
+    inside[idx] = _winding(verts, faces, np.ascontiguousarray(points[idx]), chunk) > 0.5
+    return inside
+
+
+def _query_points(points):
+    """(N, 3) float64 C-contiguous finite points from any (..., 3) array."""
+    arr = np.asarray(points, dtype=float)
+    if arr.ndim < 1 or arr.shape[-1] != 3:
+        raise InputError("points", f"expected an array of shape (N, 3), found shape "
+                                   f"{arr.shape}")
+    return np.ascontiguousarray(as_points("points", arr.reshape(-1, 3)))
+
+
+def winding_numbers(mesh, points, chunk=CHUNK):
+    """Generalized winding number of the cleaned and oriented mesh at points.
+
+    About 1 inside a closed outward surface, 0 outside, k inside k overlapping parts; for
+    an open surface the fraction of the full solid angle it covers, e.g. 5/6 at the centre
+    of a box without its top face (module docstring).
 
     Parameters
     ----------
     mesh : trimesh.Trimesh
     points : (N, 3) float
-    nsamples : int
-        Odd number of ray directions for a majority vote.
+        Metres.
+    chunk : int
+        Points per call of libigl's fast winding number.
+
+    Returns
+    -------
+    winding : (N,) float
+    """
+    return _winding(*_oriented(mesh), _query_points(points), int(chunk))
+
+
+def mesh_occupancy(mesh, points, chunk=CHUNK):
+    """Which points lie inside a mesh: generalized winding number > 0.5.
+
+    Right for overlapping parts (their union), open surfaces and scans with holes (closed
+    where the winding number crosses 0.5), flipped normals and duplicated vertices or
+    triangles; the rules are in the module docstring.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Metres.
+    points : (N, 3) float
+        Metres.
+    chunk : int
+        Points per call of libigl's fast winding number (memory: about 100 bytes each).
 
     Returns
     -------
     inside : (N,) bool
     """
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-    pts = o3d.core.Tensor(np.asarray(points, dtype=np.float32).reshape(-1, 3))
-    return scene.compute_occupancy(pts, nsamples=nsamples).numpy() > 0.5
+    return _inside(*_oriented(mesh), _query_points(points), int(chunk))
 
 
-def grid_occupancy(mesh, grid):
-    """(nx, ny, nz) bool: voxels whose centre lies inside the mesh."""
-    return mesh_occupancy(mesh, grid.centers().reshape(-1, 3)).reshape(grid.shape)
+def grid_occupancy(mesh, grid, chunk=CHUNK):
+    """(nx, ny, nz) bool: voxels whose centre lies inside the mesh (:func:`mesh_occupancy`).
+
+    Only the centres within the mesh's bounding box are evaluated, about ``chunk`` at a
+    time (slabs of constant x).
+    """
+    verts, faces = _oriented(mesh)
+    h = grid.voxel_size
+    first = np.maximum(np.ceil((verts.min(axis=0) - grid.origin) / h - 0.5), 0).astype(int)
+    last = np.minimum(np.floor((verts.max(axis=0) - grid.origin) / h - 0.5),
+                      np.array(grid.shape) - 1).astype(int)
+    occ = np.zeros(grid.shape, bool)
+    if np.any(last < first):
+        return occ
+    n = last - first + 1
+    step = max(1, int(chunk) // int(n[1] * n[2]))
+    for i in range(first[0], last[0] + 1, step):
+        rows = min(step, last[0] + 1 - i)
+        slab = Grid(origin=grid.origin + np.array([i, first[1], first[2]]) * h,
+                    voxel_size=h, shape=(rows, n[1], n[2]))
+        inside = _inside(verts, faces, slab.centers().reshape(-1, 3), int(chunk))
+        occ[i:i + rows, first[1]:last[1] + 1, first[2]:last[2] + 1] = \
+            inside.reshape(slab.shape)
+    return occ
 
 
 def inside_voxels(mesh, grid):
@@ -151,7 +364,6 @@ def inside_voxels(mesh, grid):
     A lit ray can carve such a voxel only by passing through the object: these are the
     voxels a wrong decision would drill.
     """
-    from .voxels import Grid
     corners = Grid(origin=grid.origin - grid.voxel_size / 2, voxel_size=grid.voxel_size,
                    shape=tuple(np.array(grid.shape) + 1))
     occ = grid_occupancy(mesh, corners)
