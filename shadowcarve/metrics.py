@@ -400,3 +400,144 @@ def volume_metrics(occupied, truth):
     return {"iou": inter / union if union else 1.0,
             "precision": inter / n_occ if n_occ else (1.0 if not n_truth else 0.0),
             "recall": inter / n_truth if n_truth else 1.0}
+
+
+def _checked_mask(unobserved, grid):
+    """``unobserved`` as a bool array of the grid's shape, or None."""
+    if unobserved is None:
+        return None
+    if grid is None:
+        raise InputError("grid", "give the grid of unobserved")
+    unobserved = np.asarray(unobserved, bool)
+    if unobserved.shape != tuple(grid.shape):
+        raise InputError("unobserved", f"expected shape {tuple(grid.shape)} (the grid), "
+                                       f"found {unobserved.shape}")
+    return unobserved
+
+
+def _near_mask(points, mask, grid):
+    """(N,) bool: any of the 8 voxels whose centres enclose each point is in ``mask``."""
+    base = np.floor((points - grid.origin) / grid.voxel_size - 0.5).astype(np.int64)
+    hit = np.zeros(len(points), bool)
+    shape = np.array(grid.shape)
+    for corner in np.ndindex(2, 2, 2):
+        idx = base + np.array(corner)
+        ok = np.all((idx >= 0) & (idx < shape), axis=1)
+        hit[ok] |= mask[tuple(idx[ok].T)]
+    return hit
+
+
+def _fragment_table(reconstruction, tri, d_rec, gt_tree, far, small):
+    """Per connected component of the reconstruction (k,): faces, max distance to the
+    ground truth's samples (metres, over its samples and triangle centres) and whether it
+    is a fragment; and the (F,) component label of each face."""
+    clean = trimesh.Trimesh(*_mesh_arrays(reconstruction), process=False)
+    clean.merge_vertices()                            # keeps the faces and their order
+    labels, k = _face_components(clean)
+    faces = np.bincount(labels, minlength=k)
+    area = np.bincount(labels, clean.area_faces, k)
+    d_face = gt_tree.query(clean.triangles_center, workers=-1)[0]
+    far_max, near_min = np.zeros(k), np.full(k, np.inf)
+    np.maximum.at(far_max, labels, d_face)
+    np.minimum.at(near_min, labels, d_face)
+    np.maximum.at(far_max, labels[tri], d_rec)
+    np.minimum.at(near_min, labels[tri], d_rec)
+    fragment = (area < small * area.max()) & (near_min > far)
+    return faces, far_max, fragment, labels
+
+
+def explain_hausdorff(reconstruction, ground_truth, n_samples=100_000, seed=0,
+                      unobserved=None, grid=None, far=max(DEFAULT_TAUS), small=0.05):
+    """Why a Hausdorff distance is large: fragments, a region no ray constrains, the shape.
+
+    Samples both surfaces as :func:`surface_metrics` does (same ``n_samples`` and
+    ``seed``: the same Hausdorff distance), splits the reconstruction into connected
+    components and calls a component a **fragment** when it is small (less than
+    ``small`` of the area of the largest component) and far (none of it within ``far`` of the
+    ground truth). The Hausdorff distance is then recomputed without the fragments, and
+    the farthest points that remain (within 10 % of that distance) are looked up in
+    ``unobserved`` (a point counts when any of the 8 voxels whose centres enclose it does).
+
+    Parameters
+    ----------
+    reconstruction, ground_truth : trimesh.Trimesh
+        Metres.
+    n_samples, seed : int
+    unobserved : (nx, ny, nz) bool, optional
+        Voxels no ray constrains (e.g. ``Carving.unobserved``); give ``grid`` with it.
+    grid : Grid, optional
+        The grid of ``unobserved``.
+    far : float
+        Metres (default 20 mm, the largest F-score threshold).
+    small : float
+        Fraction of the largest component's surface area.
+
+    Returns
+    -------
+    explanation : dict
+        ``hausdorff_mm``; ``farthest_on`` (``"reconstruction"``: a part far from the
+        truth, ``"ground truth"``: a part of the truth the reconstruction misses);
+        ``components``, ``fragments``, ``fragment_faces``; ``fragment_max_mm`` (the
+        farthest fragment's distance, 0 without fragments);
+        ``hausdorff_without_fragments_mm``; ``farthest_unconstrained`` (fraction of the
+        farthest points without fragments that lie in unobserved voxels; None without
+        ``unobserved``); ``cause``: ``"fragments"`` (removing them more than halves the
+        distance), ``"unconstrained region"`` (most farthest points unobserved) or
+        ``"shape"``; ``components_by_distance``: per component, farthest first, ``faces``,
+        ``max_distance_mm``, ``fragment``; ``summary``: one sentence.
+    """
+    unobserved = _checked_mask(unobserved, grid)
+    rec, tri = _sample_faces(reconstruction, n_samples, seed)
+    gt = sample_surface(ground_truth, n_samples, seed + 1)
+    gt_tree = cKDTree(gt)
+    d_rec = gt_tree.query(rec, workers=-1)[0]
+    d_gt = surface_distances(gt, rec)
+    hausdorff = max(d_rec.max(), d_gt.max())
+    faces, far_max, fragment, labels = _fragment_table(reconstruction, tri, d_rec, gt_tree,
+                                                       far, small)
+    keep = ~fragment[labels[tri]]
+    d_rec0 = d_rec[keep]
+    d_gt0 = surface_distances(gt, rec[keep]) if keep.any() else np.full(len(gt), np.inf)
+    rest = max(d_rec0.max() if len(d_rec0) else 0.0, d_gt0.max())
+    out = {"hausdorff_mm": 1e3 * float(hausdorff),
+           "farthest_on": "reconstruction" if d_rec.max() >= d_gt.max() else "ground truth",
+           "components": len(faces), "fragments": int(fragment.sum()),
+           "fragment_faces": int(faces[fragment].sum()),
+           "fragment_max_mm": 1e3 * float(far_max[fragment].max(initial=0.0)),
+           "hausdorff_without_fragments_mm": 1e3 * float(rest),
+           "farthest_unconstrained": None}
+    if unobserved is not None and np.isfinite(rest):
+        pts = np.concatenate([rec[keep][d_rec0 >= 0.9 * rest], gt[d_gt0 >= 0.9 * rest]])
+        out["farthest_unconstrained"] = float(_near_mask(pts, unobserved, grid).mean())
+    if out["fragments"] and rest < 0.5 * hausdorff:
+        out["cause"] = "fragments"
+    elif (out["farthest_unconstrained"] or 0.0) > 0.5:
+        out["cause"] = "unconstrained region"
+    else:
+        out["cause"] = "shape"
+    order = np.argsort(-far_max)
+    out["components_by_distance"] = [
+        {"faces": int(faces[i]), "max_distance_mm": 1e3 * float(far_max[i]),
+         "fragment": bool(fragment[i])} for i in order]
+    out["summary"] = _hausdorff_sentence(out)
+    return out
+
+
+def _hausdorff_sentence(e):
+    """One sentence from :func:`explain_hausdorff`'s dict."""
+    head = f"Hausdorff {e['hausdorff_mm']:.1f} mm"
+    if e["cause"] == "fragments":
+        return (f"{head} comes from {e['fragments']} small fragment(s) "
+                f"({e['fragment_faces']} faces, up to {e['fragment_max_mm']:.1f} mm from the "
+                f"truth) among {e['components']} components; without them it is "
+                f"{e['hausdorff_without_fragments_mm']:.1f} mm.")
+    where = ("a part of the reconstruction far from the truth"
+             if e["farthest_on"] == "reconstruction"
+             else "a part of the truth the reconstruction misses")
+    if e["cause"] == "unconstrained region":
+        return (f"{head} comes from {where}, in voxels no ray constrains "
+                f"({100 * e['farthest_unconstrained']:.0f} % of the farthest points).")
+    frag = (f"; {e['fragments']} fragment(s) add little "
+            f"({e['hausdorff_without_fragments_mm']:.1f} mm without them)"
+            if e["fragments"] else "")
+    return f"{head} comes from the shape: {where}{frag}."
