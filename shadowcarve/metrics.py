@@ -182,8 +182,8 @@ def _cleaned(mesh):
 
 
 def _component_properties(mesh, labels, k):
-    """Per component: signed volume seen from its area centroid (k,), closed (k,) bool and
-    bounding box (k, 3) x 2."""
+    """Per component: signed volume seen from its area centroid (k,), closed (k,) bool
+    (every edge in two triangles, wound consistently) and bounding box (k, 3) x 2."""
     verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     a, b, c = verts[faces[:, 0]], verts[faces[:, 1]], verts[faces[:, 2]]
     cross = np.cross(b - a, c - a)
@@ -197,6 +197,9 @@ def _component_properties(mesh, labels, k):
     _, inverse, counts = np.unique(mesh.edges_sorted, axis=0, return_inverse=True,
                                    return_counts=True)
     border = mesh.edges_face[counts[inverse.ravel()] != 2]
+    _, inverse, counts = np.unique(mesh.edges, axis=0, return_inverse=True,
+                                   return_counts=True)           # wound consistently?
+    border = np.concatenate([border, mesh.edges_face[counts[inverse.ravel()] != 1]])
     closed = np.ones(k, bool)
     closed[labels[border]] = False
     lo, hi = np.full((k, 3), np.inf), np.full((k, 3), -np.inf)
@@ -240,7 +243,8 @@ def _containers(mesh, labels, volume, closed, lo, hi, probes=8):
 
 def _oriented(mesh):
     """(V, 3) float64 vertices and (F, 3) int64 faces of the cleaned mesh, each component
-    oriented by the rules of the module docstring."""
+    oriented by the rules of the module docstring, and whether every component is closed
+    (then the winding number is an integer off the surface)."""
     clean = _cleaned(mesh)
     labels, k = _face_components(clean)
     volume, closed, lo, hi = _component_properties(clean, labels, k)
@@ -258,7 +262,7 @@ def _oriented(mesh):
     faces = np.array(clean.faces, dtype=np.int64)
     flip = (want != given)[labels]
     faces[flip] = faces[flip][:, ::-1]
-    return np.ascontiguousarray(clean.vertices, dtype=np.float64), faces
+    return np.ascontiguousarray(clean.vertices, dtype=np.float64), faces, bool(closed.all())
 
 
 def _winding(verts, faces, points, chunk):
@@ -306,7 +310,8 @@ def winding_numbers(mesh, points, chunk=CHUNK):
     -------
     winding : (N,) float
     """
-    return _winding(*_oriented(mesh), _query_points(points), int(chunk))
+    verts, faces, _ = _oriented(mesh)
+    return _winding(verts, faces, _query_points(points), int(chunk))
 
 
 def mesh_occupancy(mesh, points, chunk=CHUNK):
@@ -329,16 +334,73 @@ def mesh_occupancy(mesh, points, chunk=CHUNK):
     -------
     inside : (N,) bool
     """
-    return _inside(*_oriented(mesh), _query_points(points), int(chunk))
+    verts, faces, _ = _oriented(mesh)
+    return _inside(verts, faces, _query_points(points), int(chunk))
+
+
+def _slab_inside(verts, faces, axes, chunk):
+    """(n0, n1, n2) bool at the points of the coordinate ``axes`` (3 arrays), about
+    ``chunk`` points at a time (slabs of constant x)."""
+    n = [len(a) for a in axes]
+    out = np.empty(n, bool)
+    step = max(1, chunk // (n[1] * n[2]))
+    for i in range(0, n[0], step):
+        pts = np.stack(np.meshgrid(axes[0][i:i + step], axes[1], axes[2], indexing="ij"),
+                       axis=-1).reshape(-1, 3)
+        out[i:i + step] = _inside(verts, faces, pts, chunk).reshape(-1, n[1], n[2])
+    return out
+
+
+def _touched_blocks(verts, faces, axes, h, block):
+    """(nb0, nb1, nb2) bool: blocks of ``block``^3 points that a triangle's bounding box
+    may meet."""
+    n = np.array([len(a) for a in axes])
+    nb = -(-n // block)
+    tri = verts[faces]
+    start = np.array([a[0] for a in axes])
+    lo = np.floor((tri.min(axis=1) - start) / h - 1e-3).astype(np.int64) // block
+    hi = np.floor((tri.max(axis=1) - start) / h + 1e-3).astype(np.int64) // block
+    lo, hi = np.clip(lo, 0, nb - 1), np.clip(hi, 0, nb - 1)
+    touched = np.zeros(nb, bool)
+    small = np.all(hi - lo <= 1, axis=1)
+    for corner in np.ndindex(2, 2, 2):
+        touched[tuple(np.minimum(lo[small] + corner, hi[small]).T)] = True
+    for a, b in zip(lo[~small], hi[~small]):
+        touched[a[0]:b[0] + 1, a[1]:b[1] + 1, a[2]:b[2] + 1] = True
+    return touched
+
+
+def _blocked_inside(verts, faces, axes, h, chunk, block=4):
+    """:func:`_slab_inside` for a closed mesh: its winding number is constant off the
+    surface, so a block of points that no triangle meets takes the value at one point."""
+    n = np.array([len(a) for a in axes])
+    touched = _touched_blocks(verts, faces, axes, h, block)
+
+    def points(idx):
+        return np.stack([axes[a][idx[:, a]] for a in range(3)], axis=1)
+
+    value = np.zeros(touched.shape, bool)
+    free = np.argwhere(~touched)
+    value[tuple(free.T)] = _winding(verts, faces, points(free * block), chunk) > 0.5
+    out = value[np.ix_(*[np.arange(m) // block for m in n])]
+    offsets = np.argwhere(np.ones((block,) * 3, bool))
+    busy = np.argwhere(touched)
+    per = max(1, chunk // block ** 3)
+    for s in range(0, len(busy), per):
+        idx = (busy[s:s + per, None, :] * block + offsets[None]).reshape(-1, 3)
+        idx = idx[np.all(idx < n, axis=1)]
+        out[tuple(idx.T)] = _winding(verts, faces, points(idx), chunk) > 0.5
+    return out
 
 
 def grid_occupancy(mesh, grid, chunk=CHUNK):
     """(nx, ny, nz) bool: voxels whose centre lies inside the mesh (:func:`mesh_occupancy`).
 
     Only the centres within the mesh's bounding box are evaluated, about ``chunk`` at a
-    time (slabs of constant x).
+    time; for a closed mesh only those in blocks of 4^3 voxels near a triangle, and one
+    per other block.
     """
-    verts, faces = _oriented(mesh)
+    verts, faces, closed = _oriented(mesh)
     h = grid.voxel_size
     first = np.maximum(np.ceil((verts.min(axis=0) - grid.origin) / h - 0.5), 0).astype(int)
     last = np.minimum(np.floor((verts.max(axis=0) - grid.origin) / h - 0.5),
@@ -346,15 +408,10 @@ def grid_occupancy(mesh, grid, chunk=CHUNK):
     occ = np.zeros(grid.shape, bool)
     if np.any(last < first):
         return occ
-    n = last - first + 1
-    step = max(1, int(chunk) // int(n[1] * n[2]))
-    for i in range(first[0], last[0] + 1, step):
-        rows = min(step, last[0] + 1 - i)
-        slab = Grid(origin=grid.origin + np.array([i, first[1], first[2]]) * h,
-                    voxel_size=h, shape=(rows, n[1], n[2]))
-        inside = _inside(verts, faces, slab.centers().reshape(-1, 3), int(chunk))
-        occ[i:i + rows, first[1]:last[1] + 1, first[2]:last[2] + 1] = \
-            inside.reshape(slab.shape)
+    axes = [grid.origin[a] + (np.arange(first[a], last[a] + 1) + 0.5) * h for a in range(3)]
+    inside = (_blocked_inside(verts, faces, axes, h, int(chunk)) if closed
+              else _slab_inside(verts, faces, axes, int(chunk)))
+    occ[tuple(slice(f, l + 1) for f, l in zip(first, last))] = inside
     return occ
 
 

@@ -290,3 +290,15 @@ def test_an_unconstrained_region_explains_the_hausdorff_distance():
         explain_hausdorff(rec, truth, 1000, unobserved=unobserved)
     with pytest.raises(InputError, match="unobserved"):
         explain_hausdorff(rec, truth, 1000, unobserved=unobserved[1:], grid=grid)
+
+
+def test_grid_occupancy_equals_the_occupancy_of_the_voxel_centres():
+    from shadowcarve.metrics import grid_occupancy
+    from shadowcarve.voxels import grid_for_volume
+    grid = grid_for_volume([-0.9, -0.7, -0.8], [0.9, 0.8, 0.7], 47)
+    centres = grid.centers().reshape(-1, 3)
+    hollow = trimesh.util.concatenate([_sphere(0.6, 3), _flipped(_sphere(0.3, 3))])
+    for mesh in (hollow, _open_box(), trimesh.util.concatenate([_box(*b) for b in BOXES])):
+        occ = grid_occupancy(mesh, grid)      # closed meshes: evaluated block by block
+        assert 0 < occ.sum() < grid.n_voxels
+        np.testing.assert_array_equal(occ.ravel(), mesh_occupancy(mesh, centres))
