@@ -153,8 +153,6 @@ def surface_metrics(reconstruction, ground_truth, n_samples=100_000, taus=DEFAUL
     return out
 
 
-
-
 def _face_components(mesh):
     """Connected components of a mesh (triangles sharing an edge): (F,) int labels, count."""
     labels = trimesh.graph.connected_component_labels(mesh.face_adjacency,
@@ -177,6 +175,7 @@ def _cleaned(mesh):
     rolled = np.take_along_axis(f, (first + np.arange(3)) % 3, axis=1)
     _, keep = np.unique(rolled, axis=0, return_index=True)
     out.update_faces(np.sort(keep))
+    out.remove_unreferenced_vertices()
     trimesh.repair.fix_winding(out)
     return out
 
@@ -226,9 +225,9 @@ def _containers(mesh, labels, volume, closed, lo, hi, probes=8):
         cand = np.flatnonzero(inner)
         if len(cand) == 0:
             continue
-        picks = [order[start[i] + np.linspace(0, start[i + 1] - start[i] - 1,
-                                              min(probes, start[i + 1] - start[i])).astype(int)]
-                 for i in cand]
+        size = start[cand + 1] - start[cand]
+        picks = [order[s + np.linspace(0, m - 1, min(probes, m)).astype(int)]
+                 for s, m in zip(start[cand], size)]
         w = igl.fast_winding_number(np.asarray(mesh.vertices, np.float64),
                                     np.asarray(mesh.faces[labels == j], np.int64),
                                     centroids[np.concatenate(picks)])

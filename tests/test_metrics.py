@@ -227,10 +227,12 @@ def _parity(mesh, points):
 def test_a_mannequin_of_overlapping_capsules_is_the_union_of_its_parts():
     # data_synth's mannequin is one watertight surface (marching cubes of the union of
     # capsule distance fields); here its parts are separate, overlapping meshes
-    parts = [_capsule(a, b, r) for a, b, r in [
+    parts = [_capsule(a, b, r) for a, b, r in [             # (end, end, radius), metres
         ((0, 0, 0.05), (0, 0, 0.25), 0.11), ((0, 0, -0.02), (0, 0, 0.02), 0.095),
-        ((-0.06, 0, -0.02), (-0.07, 0, -0.48), 0.05), ((0.06, 0, -0.02), (0.07, 0, -0.48), 0.05),
-        ((-0.14, 0, 0.29), (-0.22, 0, 0.02), 0.035), ((0.14, 0, 0.29), (0.22, 0, 0.02), 0.035),
+        ((-0.06, 0, -0.02), (-0.07, 0, -0.48), 0.05),
+        ((0.06, 0, -0.02), (0.07, 0, -0.48), 0.05),
+        ((-0.14, 0, 0.29), (-0.22, 0, 0.02), 0.035),
+        ((0.14, 0, 0.29), (0.22, 0, 0.02), 0.035),
         ((-0.13, 0, 0.29), (0.13, 0, 0.29), 0.045), ((0, 0, 0.32), (0, 0, 0.36), 0.035)]]
     parts.append(_sphere(0.08, 3).apply_translation([0, 0, 0.44]))
     figure = trimesh.util.concatenate(parts)
