@@ -40,7 +40,7 @@ from .gating import gate_stack, is_photon_counts
 from .voxels import Grid, as_segments, grid_for_volume
 
 __all__ = ["Carving", "count_ray_evidence", "carve", "carve_stack", "default_volume",
-           "ray_spacing", "auto_footprint", "to_open3d", "write_voxel_grid", "write_evidence"]
+           "ray_spacing", "auto_footprint", "auto_mode", "to_open3d", "write_voxel_grid", "write_evidence"]
 
 MODES = ("exact", "robust")
 
@@ -387,6 +387,34 @@ def write_evidence(carving, rays, path):
             np.savez(fh, **data)
 
 
+#: ``mode='auto'`` carves robustly when more than this fraction of the rays is unknown or
+#: lit with less confidence than a sure ray's (see :func:`auto_mode`)
+AUTO_ROBUST_FRACTION = 0.005
+
+
+def auto_mode(rays, photon_counts, miss_prob=0.01):
+    """The carving mode the data call for.
+
+    Expected (noiseless) counts decide every ray right: ``'exact'``. Photon counts may
+    not: ``'robust'`` when more than :data:`AUTO_ROBUST_FRACTION` of the rays are unknown
+    or lit with evidence below ``log(1/miss_prob - 1)`` nats (a lit ray less sure than the
+    robust mode's floor), else ``'exact'``: when every decision is sure, robust carving
+    only keeps voxels a sure lit ray rules out.
+
+    Parameters
+    ----------
+    rays : ShadowRays
+    photon_counts : bool
+        From :func:`shadowcarve.gating.is_photon_counts`.
+    miss_prob : float
+    """
+    if not photon_counts:
+        return "exact"
+    sure = np.log(1.0 / miss_prob - 1.0)
+    weak = (rays.state == 0) | ((rays.state > 0) & (rays.evidence < sure))
+    return "robust" if weak.mean() > AUTO_ROBUST_FRACTION else "exact"
+
+
 def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha=None,
                 gate_sigmas=3.0, min_evidence=3.0, reference=None, progress=False,
                 **carve_options):
@@ -400,9 +428,10 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
     volume : ((3,) float, (3,) float), optional
         ``(volume_min, volume_max)`` in metres; default :func:`default_volume`.
     mode : {'auto', 'exact', 'robust'}
-        ``'auto'``: robust for photon counts (integer-valued transients, whatever their
-        dtype: :func:`shadowcarve.gating.is_photon_counts`), exact for expected
-        (noiseless) counts.
+        ``'auto'``: :func:`auto_mode`, from the data: exact for expected (noiseless) counts
+        and for photon counts whose decisions are all sure, robust for photon counts
+        (integer-valued transients, whatever their dtype:
+        :func:`shadowcarve.gating.is_photon_counts`) with unknown or weak rays.
     tof : bool
         Gate with time of flight (False: intensity only).
     alpha, gate_sigmas, min_evidence, reference, progress
@@ -417,9 +446,7 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
     timings : dict
         Seconds spent in gating and carving.
     """
-    if mode == "auto":
-        mode = "robust" if is_photon_counts(stack) else "exact"
-    if mode not in MODES:
+    if mode not in MODES + ("auto",):
         raise InputError("mode", f"expected 'auto', 'exact' or 'robust', found {mode!r}")
     vmin, vmax = default_volume(stack.geometry) if volume is None else volume
     grid = grid_for_volume(vmin, vmax, resolution)
@@ -427,6 +454,8 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
     rays = gate_stack(stack, alpha=alpha, tof=tof, gate_sigmas=gate_sigmas,
                       min_evidence=min_evidence, reference=reference, progress=progress)
     t_gate = time.perf_counter() - t
+    if mode == "auto":
+        mode = auto_mode(rays, is_photon_counts(stack), carve_options.get("miss_prob", 0.01))
     t = time.perf_counter()
     carving = carve(rays, grid, mode=mode, **carve_options)
     t_carve = time.perf_counter() - t

@@ -503,7 +503,8 @@ def _fragment_table(reconstruction, tri, d_rec, gt_tree, far, small):
 
 
 def explain_hausdorff(reconstruction, ground_truth, n_samples=100_000, seed=0,
-                      unobserved=None, grid=None, far=max(DEFAULT_TAUS), small=0.05):
+                      unobserved=None, grid=None, far=max(DEFAULT_TAUS), small=0.05,
+                      region="voxels no ray constrains"):
     """Why a Hausdorff distance is large: fragments, a region no ray constrains, the shape.
 
     Samples both surfaces as :func:`surface_metrics` does (same ``n_samples`` and
@@ -527,6 +528,9 @@ def explain_hausdorff(reconstruction, ground_truth, n_samples=100_000, seed=0,
         Metres (default 20 mm, the largest F-score threshold).
     small : float
         Fraction of the largest component's surface area.
+    region : str
+        What ``unobserved`` stands for, in the sentence (e.g. "the part of the exact
+        visual hull that is empty in the ground truth: shape no ray rules out").
 
     Returns
     -------
@@ -575,11 +579,11 @@ def explain_hausdorff(reconstruction, ground_truth, n_samples=100_000, seed=0,
     out["components_by_distance"] = [
         {"faces": int(faces[i]), "max_distance_mm": 1e3 * float(far_max[i]),
          "fragment": bool(fragment[i])} for i in order]
-    out["summary"] = _hausdorff_sentence(out)
+    out["summary"] = _hausdorff_sentence(out, region)
     return out
 
 
-def _hausdorff_sentence(e):
+def _hausdorff_sentence(e, region):
     """One sentence from :func:`explain_hausdorff`'s dict."""
     head = f"Hausdorff {e['hausdorff_mm']:.1f} mm"
     if e["cause"] == "fragments":
@@ -591,7 +595,7 @@ def _hausdorff_sentence(e):
              if e["farthest_on"] == "reconstruction"
              else "a part of the truth the reconstruction misses")
     if e["cause"] == "unconstrained region":
-        return (f"{head} comes from {where}, in voxels no ray constrains "
+        return (f"{head} comes from {where}, in {region} "
                 f"({100 * e['farthest_unconstrained']:.0f} % of the farthest points).")
     frag = (f"; {e['fragments']} fragment(s) add little "
             f"({e['hausdorff_without_fragments_mm']:.1f} mm without them)"

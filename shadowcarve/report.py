@@ -21,7 +21,8 @@ from .errors import InputError
 from .figures import mesh_figure, volume_figure
 from .io import atomic_path, ground_truth_paths, read_any, write_json
 from .mesh import write_mesh
-from .metrics import DEFAULT_TAUS, grid_occupancy, surface_metrics, volume_metrics
+from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, surface_metrics,
+                      volume_metrics)
 from .pipeline import exact_hull, reconstruct
 
 __all__ = ["METHODS", "compare", "report_reconstructions", "score", "load_ground_truth",
@@ -59,6 +60,21 @@ def score(rec, gt, truth, hull=None, n_samples=100_000, taus=DEFAULT_TAUS):
     if rec.mesh is not None:
         row.update(surface_metrics(rec.mesh, gt, n_samples=n_samples, taus=taus))
     return row
+
+
+def _explain(rec, gt, truth, hull, n_samples):
+    """One sentence on what makes a mesh's Hausdorff distance (see
+    :func:`shadowcarve.metrics.explain_hausdorff`): with the exact hull, the region the rays
+    cannot rule out is the hull's part that is empty in the truth; else the unobserved
+    voxels."""
+    if hull is not None:
+        region, label = hull & ~truth, ("the part of the exact visual hull that is empty in "
+                                        "the ground truth: shape no ray of this setup rules "
+                                        "out")
+    else:
+        region, label = rec.unobserved, "voxels no ray constrains"
+    return explain_hausdorff(rec.mesh, gt, n_samples=n_samples, unobserved=region,
+                             grid=rec.grid, region=label)["summary"]
 
 
 def _hull_footprint(recs):
@@ -113,6 +129,7 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
         if rec.mesh is not None:
             row["mesh"] = os.path.join(report_dir, f"{name}.ply")
             write_mesh(rec.mesh, row["mesh"])
+            row["hausdorff_explained"] = _explain(rec, gt, truth, hull, n_samples)
         rows.append(row)
     report = {"stack": str(stack_path), "ground_truth": str(gt_path),
               "resolution": max(grid.shape), "voxel_size_m": grid.voxel_size,
@@ -251,6 +268,12 @@ def report_notes(report):
         notes.append(f"The exact visual hull of the true visibility reaches IoU "
                      f"{report['exact_hull_iou_to_truth']:.3f} with the ground truth on "
                      f"this grid: the best any carving of these rays can do.")
+    if "exact_hull_rays" in report:
+        notes.append(f"Ray model of the exact hull: {report['exact_hull_rays']} rays, the "
+                     f"carving's own.")
+    for row in report["methods"]:
+        if row.get("hausdorff_explained"):
+            notes.append(f"{row['method']}: {row['hausdorff_explained']}")
     if report.get("one_spot_per_measurement"):
         notes.append("Every measurement lights one spot (per-spot patterns): each detector's "
                      "transient then holds the arrival of a single segment, so "
