@@ -42,7 +42,9 @@ import numpy as np
 from ._kernels import TAIL, n_chunks, pulses_adjoint, pulses_forward, ray_spread, ray_sums
 from .errors import InputError
 from .gating import dark_levels
+from .carve import default_volume, rays_in_box
 from .geometry import irf_sigma, path_times, radiance_weights
+from .voxels import grid_for_volume, segment_voxel_lists
 
 __all__ = ["ShadowOperator", "shadow_operator", "Backprojection", "backproject_stack",
            "solve_bounded", "auto_threshold"]
@@ -220,7 +222,6 @@ class ShadowOperator:
         """The explicit ``A`` as ``scipy.sparse.csr_matrix`` (small problems only)."""
         from scipy.sparse import coo_matrix
 
-        from .voxels import segment_voxel_lists
         offsets, index, _, _ = segment_voxel_lists(self.starts, self.ends, self.grid)
         per_ray = np.diff(offsets)
         S, T = self.n_detectors, self.n_bins
@@ -296,7 +297,6 @@ def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, t
     -------
     operator : ShadowOperator
     """
-    from .carve import rays_in_box
 
     patterns = _check_setup(geometry, patterns, n_bins, t0, bin_width, irf_fwhm, tof)
     K, L = patterns.shape
@@ -440,8 +440,6 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
     -------
     result : Backprojection
     """
-    from .carve import default_volume
-    from .voxels import grid_for_volume
 
     if solver not in ("bp", "pgd", "lsq"):
         raise InputError("solver", f"expected 'bp', 'pgd' or 'lsq', found {solver!r}")

@@ -37,6 +37,7 @@ from ._kernels import count_thick, count_thin, hits_box, n_chunks
 from .cleanup import fill_cavities
 from .errors import InputError
 from .gating import gate_stack, is_photon_counts
+from .io import atomic_path
 from .voxels import Grid, as_segments, grid_for_volume
 
 __all__ = ["Carving", "count_ray_evidence", "carve", "carve_stack", "default_volume",
@@ -354,8 +355,6 @@ def write_voxel_grid(carving, path):
     """Write the occupied voxels with ``open3d.io.write_voxel_grid`` (PLY), atomically."""
     import open3d as o3d
 
-    from .io import atomic_path
-
     if not str(path).lower().endswith(".ply"):
         raise InputError(f"voxel grid path '{path}': expected a .ply file name")
     vg = to_open3d(carving)
@@ -372,8 +371,6 @@ def write_evidence(carving, rays, path):
     ``ray_state`` (L, S) int8 (+1 lit, -1 shadowed, 0 unknown), ``ray_evidence`` (L, S)
     nats, ``alpha``.
     """
-    from .io import atomic_path
-
     if not str(path).lower().endswith(".npz"):
         raise InputError(f"evidence path '{path}': expected a .npz file name")
     data = dict(lit=carving.lit, shadow=carving.shadow, occupied=carving.occupied,

@@ -11,6 +11,7 @@ import os
 import numpy as np
 
 from .errors import InputError
+from .io import atomic_path
 
 __all__ = ["MESH_EXTENSIONS", "EmptyVolumeError", "volume_mesh", "write_mesh",
            "check_mesh_path"]
@@ -120,8 +121,6 @@ def write_mesh(mesh, path):
     mesh : trimesh.Trimesh
     path : str
     """
-    from .io import atomic_path
-
     ext = check_mesh_path(path)
     with atomic_path(path) as tmp:
         mesh.export(tmp, file_type=ext[1:])

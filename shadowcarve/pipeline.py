@@ -13,7 +13,7 @@ only when asked for, the exact hull only when the true visibility is given.
 
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -23,12 +23,13 @@ from .carve import carve, carve_stack, ray_spacing, write_evidence, write_voxel_
 from .cleanup import fill_cavities, remove_unsupported
 from .errors import InputError
 from .gating import ShadowRays
-from .io import atomic_path
+from .io import atomic_path, read_any
 from .mesh import MESH_EXTENSIONS, EmptyVolumeError, volume_mesh, write_mesh
 from .voxels import Grid
 
 __all__ = ["Method", "MethodOutput", "Reconstruction", "METHODS", "reconstruct",
-           "exact_hull", "write_reconstruction", "check_outputs", "check_volume", "summary"]
+           "exact_hull", "write_reconstruction", "check_outputs", "check_volume", "summary",
+           "reconstruct_file"]
 
 #: shadowed rays a connected component of a carving must explain alone to be kept
 #: (:func:`shadowcarve.cleanup.remove_unsupported`); 0 keeps every component
@@ -86,10 +87,13 @@ class Reconstruction(MethodOutput):
     method : str
     mesh : trimesh.Trimesh or None
         Metres; None when nothing is occupied or the mesh was not asked for.
+    notes : tuple of str
+        Warnings worth a user's attention (sparse rays, alpha from a weak estimate).
     """
 
     method: str = ""
     mesh: object = None
+    notes: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -207,7 +211,8 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
         timings["mesh"] = time.perf_counter() - t
     fields = {name: getattr(out, name) for name in MethodOutput.__dataclass_fields__}
     fields.update(timings=timings, settings=dict(out.settings, smooth=float(smooth)))
-    return Reconstruction(method=method, mesh=surface, **fields)
+    return Reconstruction(method=method, mesh=surface, notes=_notes(out, stack.geometry),
+                          **fields)
 
 
 def exact_hull(geometry, visibility, grid, footprint=None):
@@ -321,40 +326,76 @@ def check_volume(volume):
     return v[:3], v[3:]
 
 
-def summary(rec, geometry):
-    """What a reconstruction found, as text.
+def _notes(out, geometry):
+    """Warnings worth a user's attention: sparse rays, alpha from a weak estimate."""
+    notes, grid = [], out.grid
+    if out.rays is not None and out.rays.alpha_source == "upper envelope":
+        notes.append("fewer than 200 lit rays are alone in their gates, so alpha comes from "
+                     "the brightest transients and is low if none is fully lit; give alpha if "
+                     "it is known")
+    spot, det = ray_spacing(geometry)
+    fan = 0.5 * min(spot, det)   # spacing of the rays of one spot / detector mid-way
+    if out.rays is not None and grid.voxel_size < 0.75 * fan and \
+            out.settings.get("footprint_m", 0) is None:
+        notes.append(f"voxels ({grid.voxel_size * 1e3:.2g} mm) are finer than the rays "
+                     f"(about {fan * 1e3:.2g} mm apart mid-way): expect holes and unobserved "
+                     f"voxels; use footprint (thick rays) or a lower resolution")
+    return tuple(notes)
 
-    Returns
-    -------
-    lines : list of str
-        Rays (for methods that gate), voxels and settings.
-    notes : list of str
-        Warnings worth a user's attention (sparse rays, alpha from a weak estimate).
-    """
-    grid, lines, notes = rec.grid, [], []
+
+def _setting_text(key, value):
+    if key == "footprint_m":
+        return "thin rays" if value is None else (f"thick rays (radius up to "
+                                                  f"{1e3 * max(value):.3g} mm)")
+    return f"{key.replace('_', ' ')} {value}"
+
+
+def summary(rec):
+    """What a reconstruction found, as lines of text: rays (for methods that gate), the
+    method's own numbers, voxels and settings (its warnings are ``rec.notes``)."""
+    grid, lines = rec.grid, []
     if rec.rays is not None:
         c, r = rec.rays.counts, rec.rays
         lines.append(f"rays: {c['lit']} lit, {c['shadowed']} shadowed, {c['unknown']} unknown "
                      f"({'time of flight' if r.tof else 'intensity only'}, alpha = "
                      f"{r.alpha:.6g} from {r.alpha_source})")
-        if r.alpha_source == "upper envelope":
-            notes.append("fewer than 200 lit rays are alone in their gates, so alpha comes "
-                         "from the brightest transients and is low if none is fully lit; "
-                         "give alpha if it is known")
     if rec.method == "backproject":
         res = rec.result
         lines.append(f"backprojection ({res.solver}): alpha = {res.alpha:.6g} "
                      f"({res.alpha_source}), threshold {res.threshold:.3f}")
     shape = "x".join(map(str, grid.shape))
     lines.append(f"voxels ({shape}, {grid.voxel_size * 1e3:.3g} mm, {rec.method}"
-                 + "".join(f", {k} {v}" for k, v in rec.settings.items() if k != "smooth")
+                 + "".join(", " + _setting_text(k, v) for k, v in rec.settings.items())
                  + f"): {int(rec.occupied.sum())} occupied, {int(rec.unobserved.sum())} "
                    f"unobserved")
-    spot, det = ray_spacing(geometry)
-    fan = 0.5 * min(spot, det)   # spacing of the rays of one spot / detector mid-way
-    if rec.method == "carve" and grid.voxel_size < 0.75 * fan and \
-            rec.result.params.get("footprint_m") is None:
-        notes.append(f"voxels ({grid.voxel_size * 1e3:.2g} mm) are finer than the rays "
-                     f"(about {fan * 1e3:.2g} mm apart mid-way): expect holes and unobserved "
-                     f"voxels; use footprint (thick rays) or a lower resolution")
-    return lines, notes
+    return lines
+
+
+def reconstruct_file(path, method="carve", *, reference=None, **kwargs):
+    """:func:`reconstruct` of a file of any format :func:`shadowcarve.io.read_any` reads.
+
+    Parameters
+    ----------
+    path : str
+    method : str
+    reference : str, optional
+        An empty-scene capture's file (carving's ``reference``).
+    **kwargs
+        :func:`reconstruct`'s.
+
+    Returns
+    -------
+    reconstruction : Reconstruction
+        ``timings`` start with ``load`` (seconds to open the files).
+    """
+    t = time.perf_counter()
+    with read_any(path) as stack:
+        ref = read_any(reference) if reference else None
+        load = time.perf_counter() - t
+        try:
+            rec = reconstruct(stack, method, **kwargs,
+                              **({"reference": ref} if reference else {}))
+        finally:
+            if ref is not None:
+                ref.close()
+    return replace(rec, timings={"load": load, **rec.timings})

@@ -9,9 +9,7 @@ carving can reach). It writes ``report.json``, ``report.md``, PNG figures
 (:mod:`shadowcarve.figures`) and ``report.html`` (:mod:`shadowcarve.report_html`).
 """
 
-import json
 import os
-import time
 
 import numpy as np
 
@@ -24,6 +22,7 @@ from .mesh import write_mesh
 from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, surface_metrics,
                       volume_metrics)
 from .pipeline import exact_hull, reconstruct
+from .report_html import write_html
 
 __all__ = ["METHODS", "compare", "report_reconstructions", "score", "load_ground_truth",
            "table_cells", "table_lines", "report_notes"]
@@ -110,8 +109,6 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
     report : dict
         What ``report.json`` holds, plus ``written`` (the files written).
     """
-    # not at the top: report_html imports table_cells and report_notes from this module
-    from .report_html import write_html
     taus = DEFAULT_TAUS if taus is None else tuple(taus)
     if int(n_samples) != n_samples or n_samples < 100:
         raise InputError("n_samples", f"expected an integer >= 100, found {n_samples}")
@@ -151,7 +148,8 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
     with atomic_path(os.path.join(report_dir, "report.md")) as tmp:
         with open(tmp, "w") as fh:
             fh.write(_markdown(report))
-    write_html(os.path.join(report_dir, "report.html"), report, meshes, gt, report["figures"])
+    write_html(os.path.join(report_dir, "report.html"), report, meshes, gt, report["figures"],
+               table_cells(report), report_notes(report))
     report["written"] = [os.path.join(report_dir, n) for n in (
         "report.json", "report.md", "report.html")] + report["figures"]
     return report

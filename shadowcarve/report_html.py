@@ -16,7 +16,6 @@ import numpy as np
 from .errors import InputError
 from .io import atomic_path
 from .figures import PALETTE, decimate
-from .report import report_notes, table_cells
 
 __all__ = ["write_html", "mesh_traces"]
 
@@ -141,7 +140,7 @@ def _figure_html(path):
             f"<figcaption class=note>{name}</figcaption></figure>")
 
 
-def write_html(path, report, meshes, ground_truth, figures):
+def write_html(path, report, meshes, ground_truth, figures, table, notes):
     """Write the compare report as one self-contained HTML file (opens offline).
 
     Parameters
@@ -156,6 +155,10 @@ def write_html(path, report, meshes, ground_truth, figures):
         Metres.
     figures : list of str
         PNG files to embed.
+    table : (list of str, list of list of str)
+        Header and rows of the scores (:func:`shadowcarve.report.table_cells`).
+    notes : list of str
+        Paragraphs under the table (:func:`shadowcarve.report.report_notes`).
 
     Returns
     -------
@@ -166,7 +169,7 @@ def write_html(path, report, meshes, ground_truth, figures):
     esc = html.escape
     title = f"shadowcarve compare: {os.path.basename(report['stack'])}"
     missing = [n for n, m in meshes.items() if m is None or len(m.faces) == 0]
-    header, rows = table_cells(report)
+    header, rows = table
     body = [f"<h1>{esc(title)}</h1>",
             f"<p>Stack <code>{esc(report['stack'])}</code>, ground truth "
             f"<code>{esc(report['ground_truth'])}</code>, grid {report['grid_shape']} of "
@@ -181,7 +184,7 @@ def write_html(path, report, meshes, ground_truth, figures):
         body.append(f"<p class=note>No surface (nothing to mesh): {esc(', '.join(missing))}"
                     f".</p>")
     body += ["<h2>Scores</h2>", _table_html(header, rows)]
-    body += [f"<p class=note>{esc(note)}</p>" for note in report_notes(report)]
+    body += [f"<p class=note>{esc(note)}</p>" for note in notes]
     body += ["<h2>Run times</h2>", _times_html(report), "<h2>Figures</h2>"]
     body += [_figure_html(fig) for fig in figures]
     page = ("<!DOCTYPE html>\n<html lang=en>\n<head>\n<meta charset=utf-8>\n"

@@ -10,7 +10,7 @@ import pytest
 import trimesh
 
 from shadowcarve.errors import InputError
-from shadowcarve.report import compare
+from shadowcarve.report import compare, report_notes, table_cells
 from shadowcarve.report_html import mesh_traces, write_html
 
 
@@ -83,12 +83,12 @@ def test_write_html_notes_missing_meshes(tmp_path, sphere_mesh):
                           {"method": "backproject-tof", "seconds": 1.5, "volume_iou": 0.0}]}
     path = tmp_path / "r.html"
     write_html(str(path), report, {"carve-tof": sphere_mesh, "backproject-tof": None},
-               sphere_mesh, [])
+               sphere_mesh, [], table_cells(report), report_notes(report))
     text = path.read_text()
     assert "No surface (nothing to mesh): backproject-tof" in text
     assert "2.00" in text                                   # the total run time
     with pytest.raises(InputError, match="path"):
-        write_html(str(tmp_path / "r.txt"), report, {}, sphere_mesh, [])
+        write_html(str(tmp_path / "r.txt"), report, {}, sphere_mesh, [], ([], []), [])
 
 
 def _net_urls(net_log):

@@ -59,6 +59,8 @@ class Experiment:
         options and swept values to the setup (e.g. K up to the number of spots).
     metric_label : str
         The metric's name and unit, for plots.
+    summary : str
+        What it sweeps, in a line (the command's help).
     """
 
     name: str
@@ -74,6 +76,7 @@ class Experiment:
     refuses: tuple = ()
     prepare: Callable = None
     metric_label: str = ""
+    summary: str = ""
 
 
 _SNRS = (0.0, 10.0, 20.0, 30.0, 40.0)
@@ -86,28 +89,36 @@ EXPERIMENTS = {e.name: e for e in (
                ("grid", "n_rows", "side", "distance", "wall") + _WALL,
                quick_sweep={"n_detectors": (4, 16)},
                quick_options={"grid": 4, "n_rows": 8000}, refuses=("snrs_db",),
-               metric_label="mutual coherence"),
+               metric_label="mutual coherence",
+               summary="coherence and singular values vs sensor and detectors (Fig. 2)"),
     Experiment("localization", localization_task, ("sensor", "snr_db"), "error_m",
                {"sensor": tuple(SENSORS), "n_detectors": (16,), "snr_db": _SNRS},
                ("realizations", "n_rows", "wall", "distance") + _WALL,
                quick_sweep={"snr_db": (0.0, 20.0)}, quick_options=_QUICK_LOCALIZATION,
-               metric_label="localisation error (m)"),
+               metric_label="localisation error (m)",
+               summary="point localisation error vs SNR per sensor, 16 detectors, 21^3 "
+                       "candidates, 200 noise realisations (Fig. 3a)"),
     Experiment("detectors", localization_task, ("n_detectors", "snr_db"), "error_m",
                {"sensor": ("spad",), "n_detectors": (4, 8, 16, 32, 64, 128),
                 "snr_db": _SNRS}, ("realizations", "n_rows", "wall", "distance") + _WALL,
                quick_sweep={"n_detectors": (4, 16), "snr_db": (0.0, 20.0)},
-               quick_options=_QUICK_LOCALIZATION, metric_label="localisation error (m)"),
+               quick_options=_QUICK_LOCALIZATION, metric_label="localisation error (m)",
+               summary="the same vs detector count, SPAD (Fig. 3b)"),
     Experiment("photometric", photometric_task, ("sensor", "n_detectors"), "mse_truncated",
                {"sensor": ("spad", "iccd"), "n_detectors": (16, 32, 64, 128, 256)},
                ("grid", "snr", "n_rows", "side", "distance", "wall") + _WALL,
                quick_sweep={"n_detectors": (8, 32)}, quick_options={"grid": 6},
-               metric_label="albedo MSE per voxel"),
+               metric_label="albedo MSE per voxel",
+               summary="albedo MSE of the pseudo-inverse vs detector count, SPAD vs ICCD, "
+                       "12^3 voxels (Fig. 4)"),
     Experiment("two-bounce", two_bounce_task, ("sensor", "n_measurements"), "mse_truncated",
                {"sensor": (*SENSORS, "intensity"), "n_measurements": ()},
                ("grid", "snr", "n_rows", "side", "spots", "detectors", "geometry"),
                quick_options={"grid": 5, "spots": (4, 3), "detectors": (12, 8)},
                deterministic=True, extra_sensors=("intensity",),
-               prepare=prepare_two_bounce, metric_label="occupancy MSE per voxel"),
+               prepare=prepare_two_bounce, metric_label="occupancy MSE per voxel",
+               summary="rank, coherence and occupancy MSE of the shadow operator vs sensor "
+                       "and number of multiplexed measurements K"),
 )}
 
 
@@ -116,6 +127,14 @@ def _get(name):
         raise InputError("experiment", f"expected one of {', '.join(EXPERIMENTS)}, found "
                                        f"'{name}'")
     return EXPERIMENTS[name]
+
+
+def _sensor_value(sensor):
+    """A sensor name, or its jitter in seconds when given as a number or numeric text."""
+    try:
+        return float(sensor)
+    except (TypeError, ValueError):
+        return sensor
 
 
 def experiment(name, quick=False, sensors=None, detector_counts=None, snrs_db=None,
@@ -152,6 +171,7 @@ def experiment(name, quick=False, sensors=None, detector_counts=None, snrs_db=No
     if unknown:
         raise InputError(unknown[0], f"not an option of the {name} experiment (options: "
                                      f"{', '.join(ex.options)})")
+    sensors = None if sensors is None else [_sensor_value(s) for s in sensors]
     overrides = dict(sensors=sensors, detector_counts=detector_counts, snrs_db=snrs_db,
                      measurements=measurements)
     for arg in ex.refuses:

@@ -1,11 +1,7 @@
-"""Command-line interface: ``shadowcarve COMMAND ...``; it parses and calls the library.
-
-Exit status 0 on success, 2 on bad input (one line on stderr, no traceback). Library
-errors name parameters (:class:`~shadowcarve.errors.InputError`); :func:`flag_of` maps them
-to flags, here and nowhere else. Commands of other packages (``synth`` and ``demo`` from
-``data_synth``) are plug-ins: entry points in the group ``shadowcarve.commands``, loaded
-only when they are asked for, so importing the CLI imports no plug-in.
-"""
+"""``shadowcarve COMMAND ...``: parse and call the library; exit 0, or 2 on bad input (one
+line on stderr). Library errors name parameters; :func:`flag_of` maps them to flags, here
+only. ``synth`` and ``demo`` are ``data_synth``'s plug-ins (entry-point group
+``shadowcarve.commands``), loaded only when asked for."""
 
 import sys
 from importlib.metadata import entry_points
@@ -21,8 +17,7 @@ ALIASES = {"mesh_path": "--out", "voxels_path": "--voxels", "evidence_path": "--
            "n_samples": "--samples", "to_fmt": "--to", "from_fmt": "--from",
            "volume_min": "--volume", "volume_max": "--volume", "tof": "--no-tof",
            "n_rows": "--rows", "detector_counts": "--detectors", "snrs_db": "--snr-db",
-           "wall_points": "--wall-points", "fmt": "--from", "stack_path": "STACK",
-           "path": "FILE"}
+           "fmt": "--from", "stack_path": "STACK", "path": "MESH_OR_STACK"}
 
 
 def plugins():

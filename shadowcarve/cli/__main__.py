@@ -1,4 +1,3 @@
-"""``python -m shadowcarve.cli``."""
 import sys
 
 from . import main

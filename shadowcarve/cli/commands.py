@@ -5,8 +5,8 @@ import time
 
 from ..errors import InputError
 from ..io import convert as convert_file
-from ..io import describe, detect_format, import_options, read_any, write_json
-from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct, summary,
+from ..io import describe, detect_format, import_options, write_json
+from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct_file, summary,
                         write_reconstruction)
 
 __all__ = ["carve", "backproject", "compare", "bounds", "info", "convert", "view"]
@@ -14,31 +14,14 @@ __all__ = ["carve", "backproject", "compare", "bounds", "info", "convert", "view
 IMPORT_KEYS = ("irf_fwhm", "laser_origin", "camera_origin", "align")
 
 
-def _print_notes(notes):
-    for note in notes:
-        print(f"note: {note}", file=sys.stderr)
-
-
 def _reconstruct_command(args, method, outputs, options):
     """Shared by carve and backproject: check every output first, reconstruct, write."""
     check_outputs({"stack": args.stack, "reference": options.get("reference")}, outputs)
-    volume = check_volume(args.volume)
-    t = time.perf_counter()
-    stack = read_any(args.stack)
-    if options.get("reference"):
-        options["reference"] = read_any(options["reference"])
-    load = time.perf_counter() - t
-    try:
-        rec = reconstruct(stack, method, resolution=args.resolution, volume=volume,
-                          tof=not args.no_tof, smooth=args.smooth, progress=not args.quiet,
-                          **options)
-    finally:
-        stack.close()
-        if options.get("reference") is not None:
-            options["reference"].close()
-    lines, notes = summary(rec, stack.geometry)
-    print("\n".join(lines))
-    _print_notes(notes)
+    rec = reconstruct_file(args.stack, method, resolution=args.resolution,
+                           volume=check_volume(args.volume), tof=not args.no_tof,
+                           smooth=args.smooth, progress=not args.quiet, **options)
+    print("\n".join(summary(rec)))
+    print("".join(f"note: {note}\n" for note in rec.notes), end="", file=sys.stderr)
     if rec.mesh is None:
         print(f"shadowcarve {args.command}: nothing is occupied, so there is no mesh to "
               f"write (nothing was written; see --min-evidence, --alpha, --threshold)",
@@ -46,8 +29,8 @@ def _reconstruct_command(args, method, outputs, options):
         return 1
     for path, what in write_reconstruction(rec, **outputs):
         print(f"wrote {path} ({what})")
-    print("time: " + ", ".join([f"load {load:.2f} s"] + [
-        f"{k.replace('_', ' ')} {v:.2f} s" for k, v in rec.timings.items()]))
+    print("time: " + ", ".join(f"{k.replace('_', ' ')} {v:.2f} s"
+                               for k, v in rec.timings.items()))
     return 0
 
 
@@ -78,21 +61,13 @@ def compare(args):
     return 0
 
 
-def _sensor(value):
-    try:
-        return float(value)
-    except ValueError:
-        return value
-
-
 def bounds(args):
     from .. import bounds as sweep
     check_outputs({}, {"json": (args.json, (".json",)), "png": (args.png, (".png",))})
     t = time.perf_counter()
     result = sweep.run(
         args.experiment, scheduler=args.scheduler, quick=args.quick, seed=args.seed,
-        repeats=args.repeats, progress=not args.quiet,
-        sensors=[_sensor(v) for v in args.sensors] if args.sensors else None,
+        repeats=args.repeats, progress=not args.quiet, sensors=args.sensors,
         detector_counts=args.detectors, snrs_db=args.snr_db, measurements=args.measurements,
         grid=args.grid, n_rows=args.rows, snr=args.snr, placement=args.placement,
         source=args.source, geometry=args.geometry, wall_points=args.wall_points)
@@ -107,9 +82,9 @@ def bounds(args):
 
 
 def info(args):
-    fmt = detect_format(args.stack)
-    opts = import_options(fmt, info=True, **{k: getattr(args, k) for k in IMPORT_KEYS})
-    print("\n".join(describe(args.stack, **opts)))
+    opts = {k: getattr(args, k) for k in IMPORT_KEYS}
+    print("\n".join(describe(args.stack, **import_options(detect_format(args.stack),
+                                                          info=True, **opts))))
     return 0
 
 
@@ -126,12 +101,7 @@ def convert(args):
             raise
         raise InputError("to_fmt", f"{err.detail.split('; say which')[0]}; say which with "
                                    f"--to stack or --to tal") from None
-    names = {"stack-npz": "shadowcarve stack", "stack-h5": "shadowcarve stack",
-             "stack": "shadowcarve stack", "tal": "tal capture", "mat": "MATLAB .mat"}
-    print(f"read {args.input} ({names[info['from']]}): K = {info['K']} measurements, "
-          f"L = {info['L']} spots, S = {info['S']} detectors, T = {info['T']} bins, "
-          f"{info['dtype']}")
-    print(f"wrote {args.output} ({names[info['to']]}) in {time.perf_counter() - t:.1f} s")
+    print(f"{info['summary']} in {time.perf_counter() - t:.1f} s")
     return 0
 
 

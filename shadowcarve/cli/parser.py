@@ -3,6 +3,7 @@
 import argparse
 
 from .. import __version__
+from ..bounds import EXPERIMENTS
 from . import commands
 
 __all__ = ["build_parser", "add_import_args"]
@@ -17,6 +18,7 @@ def _command(sub, name, func, help, description):
 
 
 def _add_reconstruction_args(p, out=True):
+    """STACK, outputs, grid, smoothing, and (with ``out``) the gating options."""
     p.add_argument("stack", metavar="STACK", help="transient stack (.npz, .h5), tal capture "
                                                   "or .mat")
     if out:
@@ -24,6 +26,10 @@ def _add_reconstruction_args(p, out=True):
                        help="output mesh (.ply .obj .stl .glb .off)")
         p.add_argument("--voxels", metavar="OUT.ply",
                        help="also write the occupied voxels as an Open3D VoxelGrid (PLY)")
+        p.add_argument("--no-tof", action="store_true",
+                       help="intensity only: integrate each transient over time (baseline)")
+        p.add_argument("--alpha", type=float, default=None,
+                       help="radiance scale alpha (photons m^2); default: estimated from data")
     p.add_argument("--resolution", type=int, default=128, metavar="N",
                    help="voxels along the longest side of the volume (default 128)")
     p.add_argument("--volume", type=float, nargs=6, metavar=VOLUME,
@@ -34,13 +40,6 @@ def _add_reconstruction_args(p, out=True):
                         "marching cubes; 0 = none (default: 1 for carving, 0 for "
                         "backprojection)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-
-
-def _add_gating_args(p):
-    p.add_argument("--no-tof", action="store_true",
-                   help="intensity only: integrate each transient over time (baseline)")
-    p.add_argument("--alpha", type=float, default=None,
-                   help="radiance scale alpha (photons m^2); default: estimated from data")
 
 
 def _footprint(value):
@@ -123,57 +122,44 @@ def add_import_args(p, info=False):
                         "a bin)" + ("; info shows such files with nearest" if info else ""))
 
 
-EXPERIMENTS = {
-    "spectrum": "coherence and singular values vs sensor and detectors (Fig. 2)",
-    "localization": "point localisation error vs SNR per sensor, 16 detectors, 21^3 "
-                    "candidates, 200 noise realisations (Fig. 3a)",
-    "detectors": "the same vs detector count, SPAD (Fig. 3b)",
-    "photometric": "albedo MSE of the pseudo-inverse vs detector count, SPAD vs ICCD, 12^3 "
-                   "voxels (Fig. 4)",
-    "two-bounce": "rank, coherence and occupancy MSE of the shadow operator vs sensor and "
-                  "number of multiplexed measurements K"}
+_BOUNDS = (  # flag, argparse keywords, help
+    ("--scheduler", dict(default="local"), "local (a Dask LocalCluster, default), threads, "
+     "processes, sync, or the address of an existing Dask scheduler"),
+    ("--repeats", dict(type=int, default=3), "random detector placements per configuration "
+     "(default 3; two-bounce is deterministic and runs once)"),
+    ("--seed", dict(type=int, default=0), "sweep seed"),
+    ("--sensors", dict(nargs="+", metavar="NAME|SECONDS"), "sensors to sweep: streak (2 ps), "
+     "spad (50 ps), iccd (200 ps), pmd (1000 ps), a jitter in seconds (e.g. 30e-12), or, "
+     "for two-bounce, intensity"),
+    ("--detectors", dict(type=int, nargs="+", metavar="N"), "numbers of virtual detectors "
+     "to sweep (relay wall)"),
+    ("--snr-db", dict(type=float, nargs="+", metavar="DB"), "SNRs to sweep (localization, "
+     "detectors)"),
+    ("--snr", dict(type=float, metavar="RATIO"), "linear SNR for photometric and two-bounce "
+     "(default 10)"),
+    ("--measurements", dict(type=int, nargs="+", metavar="K"), "numbers of multiplexed "
+     "measurements to sweep (two-bounce; spots grouped strided, default 60 30 15 8 4 2 1)"),
+    ("--placement", dict(choices=("random", "grid")), "virtual detector placement on the "
+     "relay wall (default random)"),
+    ("--wall-points", dict(metavar="FILE"), "a relay wall of any shape: (N, 3) points in "
+     "metres (.npy, or text rows 'x y z'); detectors are drawn from them"),
+    ("--source", dict(type=float, nargs=3, metavar=("X", "Y", "Z")), "virtual source on the "
+     "relay wall, metres (default 0 0 0)"),
+    ("--grid", dict(type=int, metavar="N"), "voxels per side of the cube"),
+    ("--rows", dict(type=int, metavar="M"), "rows equalised to by repetition (default 80000)"),
+    ("--geometry", dict(metavar="STACK"), "two-bounce: take spots, detectors, origins and "
+     "volume from a stack file (your own setup)"),
+    ("--quick", dict(action="store_true"), "a small sweep (seconds)"),
+    ("--quiet", dict(action="store_true"), "no progress bar"))
 
 
 def _add_bounds_args(p):
     p.add_argument("--experiment", required=True, choices=tuple(EXPERIMENTS),
-                   help="; ".join(f"{k}: {v}" for k, v in EXPERIMENTS.items()))
+                   help="; ".join(f"{k}: {e.summary}" for k, e in EXPERIMENTS.items()))
     p.add_argument("--json", required=True, metavar="OUT.json", help="results")
     p.add_argument("--png", metavar="OUT.png", help="also plot the results")
-    p.add_argument("--scheduler", default="local",
-                   help="local (a Dask LocalCluster, default), threads, processes, sync, or "
-                        "the address of an existing Dask scheduler")
-    p.add_argument("--repeats", type=int, default=3,
-                   help="random detector placements per configuration (default 3; "
-                        "two-bounce is deterministic and runs once)")
-    p.add_argument("--seed", type=int, default=0, help="sweep seed")
-    p.add_argument("--sensors", nargs="+", metavar="NAME|SECONDS",
-                   help="sensors to sweep: streak (2 ps), spad (50 ps), iccd (200 ps), pmd "
-                        "(1000 ps), a jitter in seconds (e.g. 30e-12), or, for two-bounce, "
-                        "intensity")
-    p.add_argument("--detectors", type=int, nargs="+", metavar="N",
-                   help="numbers of virtual detectors to sweep (relay wall)")
-    p.add_argument("--snr-db", type=float, nargs="+", metavar="DB",
-                   help="SNRs to sweep (localization, detectors)")
-    p.add_argument("--snr", type=float, metavar="RATIO",
-                   help="linear SNR for photometric and two-bounce (default 10)")
-    p.add_argument("--measurements", type=int, nargs="+", metavar="K",
-                   help="numbers of multiplexed measurements to sweep (two-bounce; spots "
-                        "grouped strided, default 60 30 15 8 4 2 1)")
-    p.add_argument("--placement", choices=("random", "grid"),
-                   help="virtual detector placement on the relay wall (default random)")
-    p.add_argument("--wall-points", metavar="FILE",
-                   help="a relay wall of any shape: (N, 3) points in metres (.npy, or text "
-                        "rows 'x y z'); detectors are drawn from them")
-    p.add_argument("--source", type=float, nargs=3, metavar=("X", "Y", "Z"),
-                   help="virtual source on the relay wall, metres (default 0 0 0)")
-    p.add_argument("--grid", type=int, metavar="N", help="voxels per side of the cube")
-    p.add_argument("--rows", type=int, metavar="M",
-                   help="rows equalised to by repetition (default 80000)")
-    p.add_argument("--geometry", metavar="STACK",
-                   help="two-bounce: take spots, detectors, origins and volume from a "
-                        "stack file (your own setup)")
-    p.add_argument("--quick", action="store_true", help="a small sweep (seconds)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    for flag, keywords, text in _BOUNDS:
+        p.add_argument(flag, help=text, **keywords)
 
 
 def build_parser(plugins=None):
@@ -187,13 +173,18 @@ def build_parser(plugins=None):
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for register in (plugins or {}).values():
         register(sub)
+    _reconstruction_commands(sub)
+    _file_commands(sub)
+    return parser
+
+
+def _reconstruction_commands(sub):
     p = _command(sub, "carve", commands.carve, "carve a voxel grid and mesh from a stack "
                  "(main job)", "Gate every segment l -> s of a transient stack into a lit / "
                  "shadowed / unknown shadow ray (time of flight, Poisson likelihood ratios), "
                  "carve the visual hull of the rays on a voxel grid and extract a watertight "
                  "mesh (marching cubes, metres).")
     _add_reconstruction_args(p)
-    _add_gating_args(p)
     _add_carve_args(p)
     p = _command(sub, "backproject", commands.backproject, "linear backprojection "
                  "f = A^T I_s and a mesh", "Backproject the shadow transient "
@@ -201,7 +192,6 @@ def build_parser(plugins=None):
                  "the light through each voxel (f in [0, 1]: the fraction that is missing), "
                  "threshold and mesh it.")
     _add_reconstruction_args(p)
-    _add_gating_args(p)
     _add_backproject_args(p)
     p = _command(sub, "compare", commands.compare, "carving vs backprojection, scored "
                  "against a mesh", "Run carving and backprojection, each with time of flight "
@@ -222,6 +212,9 @@ def build_parser(plugins=None):
                    help="carving mode (see carve --help)")
     p.add_argument("--solver", choices=("bp", "pgd", "lsq"), default="bp",
                    help="backprojection solver (default bp)")
+
+
+def _file_commands(sub):
     p = _command(sub, "bounds", commands.bounds, "linear-systems performance bounds "
                  "(second paper)", "Sweep the transport matrix of a setup and report what it "
                  "can recover, with the papers' claims checked against the numbers "
@@ -261,4 +254,3 @@ def build_parser(plugins=None):
                    help="a mesh (.ply .obj .stl .glb .gltf .off) or a stack, tal capture or "
                         ".mat file")
     p.add_argument("--png", required=True, metavar="OUT.png", help="output PNG")
-    return parser

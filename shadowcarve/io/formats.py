@@ -176,7 +176,7 @@ def convert(src, dst, from_fmt=None, to_fmt=None, compression=None, dtype=None,
     Returns
     -------
     info : dict
-        ``from``, ``to`` and the stack's sizes.
+        ``from``, ``to``, the stack's sizes and a one-line ``summary``.
     """
     src, dst = str(src), str(dst)
     if os.path.abspath(src) == os.path.abspath(dst):
@@ -190,9 +190,14 @@ def convert(src, dst, from_fmt=None, to_fmt=None, compression=None, dtype=None,
             write_tal(stack, dst, dtype=dtype, compression=compression, progress=progress)
         else:
             write_stack(stack, dst, compression=compression, progress=progress)
-        return {"from": kind, "to": to_fmt, "K": stack.n_measurements, "L": stack.n_spots,
-                "S": stack.n_detectors, "T": stack.n_bins,
-                "dtype": str(stack.transients.dtype)}
+        info = {"from": kind, "to": to_fmt, "K": stack.n_measurements, "L": stack.n_spots,
+                "S": stack.n_detectors, "T": stack.n_bins, "dtype": str(stack.transients.dtype)}
+    names = {"stack-npz": "shadowcarve stack", "stack-h5": "shadowcarve stack",
+             "stack": "shadowcarve stack", "tal": "tal capture", "mat": "MATLAB .mat"}
+    info["summary"] = (f"read {src} ({names[kind]}): K = {info['K']} measurements, L = "
+                       f"{info['L']} spots, S = {info['S']} detectors, T = {info['T']} bins, "
+                       f"{info['dtype']}; wrote {dst} ({names[to_fmt]})")
+    return info
 
 
 _LABELS = {"stack-npz": "shadowcarve stack (.npz)", "stack-h5": "shadowcarve stack (HDF5)",
