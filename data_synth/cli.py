@@ -11,7 +11,9 @@ import numpy as np
 
 from shadowcarve.errors import InputError
 from shadowcarve.io import read_any
-from shadowcarve.pipeline import reconstruct, write_reconstruction
+from shadowcarve.figures import mesh_figure
+from shadowcarve.pipeline import reconstruct, summary, write_reconstruction
+from shadowcarve.report import load_ground_truth, report_reconstructions, table_lines
 
 from .render import synthesize
 from .scenes import SCENES, load_scene, place_in_volume
@@ -129,25 +131,33 @@ def _cmd_demo(args):
     t = time.perf_counter()
     info = synth_from_options(os.path.join(args.out, "scene.npz"), progress=not args.quiet)
     print(f"synthesised the default scene in {time.perf_counter() - t:.1f} s")
+    paths = info["paths"]
     outputs = {"mesh_path": os.path.join(args.out, "carved.ply"),
                "voxels_path": os.path.join(args.out, "carved_voxels.ply"),
                "evidence_path": os.path.join(args.out, "carved_evidence.npz")}
     t = time.perf_counter()
-    with read_any(info["paths"]["stack"]) as stack:
-        rec = reconstruct(stack, "carve", progress=not args.quiet)
-    if rec.mesh is None:
-        raise InputError("the demo's carving is empty")
-    write_reconstruction(rec, **outputs)
-    print(f"carved it at {'x'.join(map(str, rec.grid.shape))} in "
-          f"{time.perf_counter() - t:.1f} s ({rec.settings})")
+    with read_any(paths["stack"]) as stack:
+        rec = reconstruct(stack, "carve", progress=not args.quiet)    # the defaults
+        if rec.mesh is None:
+            raise InputError("the demo's carving is empty")
+        print(f"carved it in {time.perf_counter() - t:.1f} s: " + "; ".join(summary(rec)))
+        write_reconstruction(rec, **outputs)
+        figure = mesh_figure({"ground truth": load_ground_truth(paths["mesh"]),
+                              "carved": rec.mesh}, os.path.join(args.out, "carved.png"))
+        report = report_reconstructions({"carve": rec}, stack, paths["stack"], paths["mesh"],
+                                        os.path.join(args.out, "report"),
+                                        progress=not args.quiet)
+    print("\n".join(table_lines(report)))
     print("demo outputs:")
-    for label, path in (("transient stack", info["paths"]["stack"]),
-                        ("ground-truth mesh", info["paths"]["mesh"]),
-                        ("true visibility", info["paths"]["visibility"]),
+    for label, path in (("transient stack", paths["stack"]),
+                        ("ground-truth mesh", paths["mesh"]),
+                        ("true visibility", paths["visibility"]),
                         ("carved mesh", outputs["mesh_path"]),
                         ("carved voxel grid", outputs["voxels_path"]),
-                        ("carving evidence", outputs["evidence_path"])):
-        print(f"  {label:<18} {path}")
+                        ("carving evidence", outputs["evidence_path"]),
+                        ("picture", figure),
+                        ("report (open in a browser)", report["written"][2])):
+        print(f"  {label:<26} {path}")
     return 0
 
 
@@ -170,8 +180,9 @@ def register_demo(subparsers):
         "demo", help="run the main job on the built-in default scene",
         description="Synthesise the default scene (a standing figure between two walls, the "
                     "papers' 10 x 6 spots and 80 x 55 detectors, 1000 photons per segment), "
-                    "reconstruct it with the default carve command and print what was "
-                    "written.")
+                    "reconstruct it with the default carve command, score it against the "
+                    "ground truth and write a picture (carved.png) and an HTML report "
+                    "(report/report.html).")
     p.add_argument("--out", default=os.path.join("out", "demo"), metavar="DIR",
                    help="output folder (default out/demo)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -22,6 +22,18 @@ __all__ = ["two_bounce_task", "MEASUREMENTS", "measurement_counts", "subsample_g
 #: spots, and the number of spots itself: one spot per measurement).
 MEASUREMENTS = (60, 30, 15, 8, 4, 2, 1)
 
+def _operator(g, patterns, grid, jitter):
+    """The shadow operator with bins of half the jitter (None: intensity only)."""
+    if jitter is None:
+        return shadow_operator(g, patterns, grid, 1, 0.0, 1.0, 1e-9, tof=False)
+    times = path_times(g)
+    bw = jitter / 2
+    t0 = np.floor((times.min() - 6 * jitter) / bw) * bw
+    n_bins = int(np.ceil((times.max() + 6 * jitter - t0) / bw))
+    return shadow_operator(g, patterns, grid, n_bins, t0, bw, jitter * np.sqrt(8 * np.log(2)),
+                           tof=True)
+
+
 def two_bounce_task(sensor, n_measurements, seed, grid=8, snr=10.0, n_rows=80_000,
                     side=0.4, spots=(10, 6), detectors=(20, 14), geometry=None, center=None):
     """What the two-wall shadow setup can recover: the shadow operator's bounds.
@@ -74,16 +86,7 @@ def two_bounce_task(sensor, n_measurements, seed, grid=8, snr=10.0, n_rows=80_00
     h = float(side) / int(grid)
     grid_ = Grid(origin=np.asarray(center, float) - side / 2, voxel_size=h,
                  shape=(int(grid),) * 3)
-    patterns = strided_patterns(g.n_spots, n_measurements)
-    if tof:
-        times = path_times(g)
-        bw = jitter / 2
-        t0 = np.floor((times.min() - 6 * jitter) / bw) * bw
-        n_bins = int(np.ceil((times.max() + 6 * jitter - t0) / bw))
-        op = shadow_operator(g, patterns, grid_, n_bins, t0, bw,
-                             jitter * np.sqrt(8 * np.log(2)), tof=True)
-    else:
-        op = shadow_operator(g, patterns, grid_, 1, 0.0, 1.0, 1e-9, tof=False)
+    op = _operator(g, strided_patterns(g.n_spots, n_measurements), grid_, jitter)
     A = op.to_sparse()
     A = A[np.flatnonzero(A.getnnz(axis=1))]             # rows that some voxel reaches
     rows = A.shape[0]

@@ -1,0 +1,97 @@
+"""The pipeline: one function from a stack to a mesh, and its defaults."""
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from data_synth import TwoWallSetup, place_in_volume, synthesize
+from data_synth.scenes import make_scene
+from shadowcarve.carve import carve_stack
+from shadowcarve.errors import InputError
+from shadowcarve.gating import is_photon_counts
+from shadowcarve.io import read_stack
+from shadowcarve.mesh import volume_mesh
+from shadowcarve.metrics import grid_occupancy
+from shadowcarve.pipeline import check_outputs, reconstruct, reconstruct_file
+
+
+@pytest.fixture(scope="module")
+def pair_stack(tmp_path_factory):
+    """Two separate objects (a box and a sphere), 6 x 4 spots, 40 x 28 detectors."""
+    g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(40, 28)).geometry()
+    mesh = place_in_volume(make_scene("pair"), g.volume_min, g.volume_max)
+    path = tmp_path_factory.mktemp("pair") / "pair.npz"
+    synthesize(mesh, g, str(path), photons=1000.0, dark=0.002, progress=False)
+    return path, mesh
+
+
+def test_reconstruct_is_the_stages_it_names(noiseless_stack_path):
+    """Without the defaults' extras, reconstruct = carve_stack + marching cubes of the
+    cavity-filled carving."""
+    stack = read_stack(noiseless_stack_path)
+    rec = reconstruct(stack, "carve", resolution=24, footprint=None, min_support=0,
+                      smooth=0.0)
+    _, carving, _ = carve_stack(stack, resolution=24, footprint=None)
+    np.testing.assert_array_equal(rec.occupied, carving.occupied)
+    mesh = volume_mesh(carving.solid(), carving.grid.origin, carving.grid.voxel_size)
+    np.testing.assert_allclose(rec.mesh.vertices, mesh.vertices)
+    assert rec.settings["mode"] == "exact"        # noiseless float64: expected counts
+    assert set(rec.timings) == {"gating", "carving", "mesh"}
+
+
+def test_default_pipeline_gives_one_component_per_object(pair_stack):
+    path, mesh = pair_stack
+    rec = reconstruct_file(str(path), resolution=64)
+    truth = grid_occupancy(mesh, rec.grid)
+    objects = ndimage.label(truth, structure=np.ones((3, 3, 3)))[1]
+    assert objects == 2
+    assert len(rec.mesh.split(only_watertight=False)) == objects
+    assert rec.settings["removed_fragments"] > 0          # there were fragments to remove
+    # without the fragment removal and the smoothing the mesh falls apart
+    raw = reconstruct_file(str(path), resolution=64, min_support=0, smooth=0.0)
+    assert len(raw.mesh.split(only_watertight=False)) > objects
+
+
+def test_auto_mode_is_decided_from_the_data(small_geometry, sphere_mesh, tmp_path):
+    """Poisson counts stored as float32 are counts; noiseless float stacks are not; weak
+    decisions make carving robust, sure ones exact."""
+    low = tmp_path / "low.npz"
+    synthesize(sphere_mesh, small_geometry, str(low), photons=3.0, dark=0.01,
+               dtype=np.float32, progress=False)
+    high = tmp_path / "high.npz"
+    synthesize(sphere_mesh, small_geometry, str(high), photons=2000.0, dark=0.001,
+               dtype=np.float32, progress=False)
+    clean = tmp_path / "clean.npz"
+    synthesize(sphere_mesh, small_geometry, str(clean), photons=3.0, noiseless=True,
+               progress=False)
+    for path, counts, mode in ((low, True, "robust"), (high, True, "exact"),
+                               (clean, False, "exact")):
+        stack = read_stack(path)
+        assert stack.transients.dtype == np.float32
+        assert is_photon_counts(stack) is counts
+        assert reconstruct(stack, resolution=16, mesh=False).settings["mode"] == mode
+
+
+def test_outputs_are_checked_before_any_work(tmp_path):
+    stack = tmp_path / "in.npz"
+    stack.write_bytes(b"x")
+    with pytest.raises(InputError, match="evidence_path.*also given as stack"):
+        check_outputs({"stack": str(stack)}, {"mesh_path": str(tmp_path / "m.ply"),
+                                              "evidence_path": str(stack)})
+    with pytest.raises(InputError, match="voxels_path.*also given as mesh_path"):
+        check_outputs({}, {"mesh_path": str(tmp_path / "x.ply"),
+                           "voxels_path": str(tmp_path / "x.ply")})
+    with pytest.raises(InputError, match="mesh_path.*extension '.xyz'"):
+        check_outputs({}, {"mesh_path": str(tmp_path / "m.xyz")})
+    with pytest.raises(InputError, match="field_path.*does not exist"):
+        check_outputs({}, {"field_path": str(tmp_path / "no" / "f.npy")})
+
+
+def test_reconstruct_names_bad_options(noiseless_stack_path):
+    stack = read_stack(noiseless_stack_path)
+    with pytest.raises(InputError, match="^method: expected one of carve, backproject"):
+        reconstruct(stack, "nope")
+    with pytest.raises(InputError, match="^solver: not an option of the carve method"):
+        reconstruct(stack, "carve", solver="bp")
+    with pytest.raises(InputError, match="^smooth"):
+        reconstruct(stack, "carve", smooth=float("nan"))
