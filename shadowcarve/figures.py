@@ -12,7 +12,7 @@ import numpy as np
 
 from .errors import InputError
 from .io import atomic_path, read_any
-from .mesh import MESH_EXTENSIONS
+from .mesh import MESH_EXTENSIONS, read_mesh
 
 __all__ = ["PALETTE", "VIEWS", "decimate", "face_shading", "mesh_figure", "volume_figure",
            "stack_figure", "view"]
@@ -397,20 +397,12 @@ def view(path, png):
     -------
     png : str
     """
-    import trimesh
-
     if not str(png).lower().endswith(".png"):
         raise InputError("png", f"expected a file name ending in .png, found '{png}'")
     if not os.path.isfile(str(path)):
         raise InputError("path", f"no such file '{path}'")
     if os.path.splitext(str(path))[1].lower() in _MESH_FILES:
-        try:
-            mesh = trimesh.load(str(path), force="mesh")
-        except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
-            raise InputError("path", f"unreadable mesh '{path}' ({err})") from None
-        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise InputError("path", f"expected a triangle mesh in '{path}', found none")
-        return mesh_figure({os.path.basename(str(path)): mesh}, png,
+        return mesh_figure({os.path.basename(str(path)): read_mesh(path)}, png,
                            colours=PALETTE[1:])
     with read_any(str(path)) as stack:
         return stack_figure(stack, png)

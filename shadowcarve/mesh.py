@@ -13,7 +13,7 @@ import numpy as np
 from .errors import InputError
 from .io import atomic_path
 
-__all__ = ["MESH_EXTENSIONS", "EmptyVolumeError", "volume_mesh", "write_mesh",
+__all__ = ["MESH_EXTENSIONS", "EmptyVolumeError", "volume_mesh", "write_mesh", "read_mesh",
            "check_mesh_path"]
 
 #: Mesh file types written by :func:`write_mesh` (by extension).
@@ -111,6 +111,23 @@ def _drop_coincident_faces(faces):
     dup[first[same]] = True
     dup[second[same]] = True
     return faces[~dup]
+
+
+def read_mesh(path, param="path"):
+    """A triangle mesh from any file trimesh reads (metres), checked.
+
+    ``param`` names the parameter the file was given for, in errors.
+    """
+    import trimesh
+    if not os.path.isfile(str(path)):
+        raise InputError(param, f"no such file '{path}'")
+    try:
+        mesh = trimesh.load(str(path), force="mesh")
+    except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
+        raise InputError(param, f"unreadable mesh '{path}' ({err})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise InputError(param, f"expected a triangle mesh in '{path}', found none")
+    return mesh
 
 
 def write_mesh(mesh, path):

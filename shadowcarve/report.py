@@ -18,7 +18,7 @@ from tqdm import tqdm
 from .errors import InputError
 from .figures import mesh_figure, volume_figure
 from .io import atomic_path, ground_truth_paths, read_any, write_json
-from .mesh import write_mesh
+from .mesh import read_mesh, write_mesh
 from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, surface_metrics,
                       volume_metrics)
 from .pipeline import exact_hull, reconstruct
@@ -35,16 +35,7 @@ METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
 
 def load_ground_truth(gt_path):
     """The ground-truth mesh (any format trimesh reads, metres), checked."""
-    import trimesh
-    if not os.path.isfile(str(gt_path)):
-        raise InputError("gt_path", f"no such file '{gt_path}'")
-    try:
-        gt = trimesh.load(str(gt_path), force="mesh")
-    except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
-        raise InputError("gt_path", f"unreadable mesh '{gt_path}' ({err})") from None
-    if not isinstance(gt, trimesh.Trimesh) or len(gt.faces) == 0:
-        raise InputError("gt_path", f"expected a triangle mesh in '{gt_path}', found none")
-    return gt
+    return read_mesh(gt_path, "gt_path")
 
 
 def score(rec, gt, truth, hull=None, n_samples=100_000, taus=DEFAULT_TAUS):
