@@ -3,7 +3,8 @@
 Sections (all by default; pick with --only):
   speed      gating + carving + marching cubes of a paper-scale per-spot stack
              (60 spots x 4400 detectors x ~900 bins of 8 ps) at 128^3 and 256^3, warm,
-             with file loading reported separately; peak memory of the `carve` command.
+             with file loading reported separately; thick-ray (footprint) carving time
+             over thin-ray carving time; peak memory of the `carve` command.
   multiplex  IoU to the per-spot carving for K = 60, 30, 15, 8, 4, 2, 1 measurements,
              time of flight against intensity only.
   noise      robust carving under Poisson noise: recall of the voxels inside the object
@@ -54,8 +55,7 @@ def speed(folder, quick):
     rows = []
     configs = [(res, mode, None) for res in ((128,) if quick else (128, 256))
                for mode in ("exact", "robust")]
-    if not quick:
-        configs += [(128, "robust", 1.0), (256, "robust", 1.0)]
+    configs += [(128, "robust", 1.0)] + ([] if quick else [(256, "robust", 1.0)])
     for res, mode, footprint in configs:
         best = None
         for _ in range(2 if quick else 3):       # the first run also loads the JIT cache
@@ -79,6 +79,9 @@ def speed(folder, quick):
         rows.append(best)
     table(rows, ["resolution", "mode", "footprint", "load_s", "gating_s", "carving_s",
                  "mesh_s", "total_s", "target_s"])
+    thick = _thick_over_thin(rows)
+    print()
+    table(thick, ["resolution", "thin_carving_s", "thick_carving_s", "ratio", "target_ratio"])
     cli = []
     for res in (128,) if quick else (128, 256):
         wall, peak, _ = run_cli_measured(["carve", path, "--out",
@@ -88,7 +91,23 @@ def speed(folder, quick):
                     "peak_rss_mib": round(peak), "stack_mib": round(size)})
     print()
     table(cli, ["resolution", "cli_wall_s", "peak_rss_mib", "stack_mib"])
-    return {"stage_times": rows, "cli": cli}
+    return {"stage_times": rows, "cli": cli, "thick_over_thin": thick}
+
+
+def _thick_over_thin(rows):
+    """Footprint (thick-ray) carving time over thin-ray carving time, robust mode, per
+    resolution (issue #12: at most 2)."""
+    out = []
+    for thick in rows:
+        if thick["footprint"] == "-":
+            continue
+        thin = next(r for r in rows if r["footprint"] == "-" and r["mode"] == thick["mode"]
+                    and r["resolution"] == thick["resolution"])
+        out.append({"resolution": thick["resolution"], "thin_carving_s": thin["carving_s"],
+                    "thick_carving_s": thick["carving_s"],
+                    "ratio": round(thick["carving_s"] / thin["carving_s"], 2),
+                    "target_ratio": 2.0})
+    return out
 
 
 def multiplex(folder, quick):

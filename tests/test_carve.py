@@ -35,6 +35,26 @@ def brute_force_hull(starts, ends, lit, grid, lit_radius=0.5):
     return (shadowed & ~carved).reshape(grid.shape), (carved | shadowed).reshape(grid.shape)
 
 
+def brute_force_thick(starts, ends, weight, grid, lit_radius, r0, r1):
+    """Thick rays by the documented rule, every voxel centre against every segment:
+    (n_voxels,) lit weights and shadowed-ray counts."""
+    c = grid.centers().reshape(-1, 3)
+    h = grid.voxel_size
+    ref_lit = np.zeros(len(c))
+    ref_shadow = np.zeros(len(c))
+    for a, b, w in zip(starts, ends, weight):
+        d = b - a
+        t = np.clip((c - a) @ d / (d @ d), 0, 1)
+        dist = np.linalg.norm(a + t[:, None] * d - c, axis=1)
+        rad = r0 + (r1 - r0) * t
+        if w > 0:
+            ref_lit += w * (dist <= np.maximum(rad, lit_radius * h))
+        else:
+            cube, _ = brute_force_hull(a[None], b[None], [False], grid)
+            ref_shadow += (dist <= rad) | cube.ravel()
+    return ref_lit, ref_shadow
+
+
 def test_exact_carving_is_the_brute_force_visual_hull(small_geometry, sphere_visibility):
     g = small_geometry
     grid = grid_for_volume(g.volume_min, g.volume_max, 14)
@@ -204,20 +224,7 @@ def test_thick_rays_match_brute_force():
     weight = (rng.random(n) < 0.5).astype(np.float32)
     r0, r1 = 0.01, 0.04
     lit, shadow = count_ray_evidence(starts, ends, weight, grid, 0.5, footprint=(r0, r1))
-    c = grid.centers().reshape(-1, 3)
-    h = grid.voxel_size
-    ref_lit = np.zeros(len(c))
-    ref_shadow = np.zeros(len(c))
-    for a, b, w in zip(starts, ends, weight):
-        d = b - a
-        t = np.clip((c - a) @ d / (d @ d), 0, 1)
-        dist = np.linalg.norm(a + t[:, None] * d - c, axis=1)
-        rad = r0 + (r1 - r0) * t
-        if w > 0:
-            ref_lit += w * (dist <= np.maximum(rad, 0.5 * h))
-        else:
-            cube, _ = brute_force_hull(a[None], b[None], [False], grid)
-            ref_shadow += (dist <= rad) | cube.ravel()
+    ref_lit, ref_shadow = brute_force_thick(starts, ends, weight, grid, 0.5, r0, r1)
     np.testing.assert_array_equal(lit.ravel(), ref_lit)
     np.testing.assert_array_equal(shadow.ravel(), ref_shadow)
     # radius zero: the same as the thin traversal
@@ -245,3 +252,24 @@ def test_rays_in_box_and_count_ray_evidence_check_shapes():
         with pytest.raises(InputError) as err:
             count_ray_evidence(*args, grid)
         assert err.value.param == param
+
+
+def test_thick_rays_match_brute_force_wide_cones_and_ends_inside():
+    """Every voxel centre against every segment: wide cones (up to 4 voxels), segments
+    that start or end inside the grid, axis-parallel rays, other lit radii."""
+    grid = grid_for_volume([-0.3, -0.2, -0.25], [0.3, 0.2, 0.25], 14)
+    h = grid.voxel_size
+    rng = np.random.default_rng(12)
+    n = 80
+    starts = rng.uniform(-0.5, 0.5, (n, 3))
+    ends = rng.uniform(-0.5, 0.5, (n, 3))
+    ends[:20] = starts[:20] + rng.uniform(-0.15, 0.15, (20, 3))     # short, some inside
+    ends[20:25, 1:] = starts[20:25, 1:]                               # parallel to x
+    weight = (rng.random(n) < 0.6).astype(np.float32)
+    for r0, r1, lit_radius in ((0.0, 4 * h, 0.5), (3 * h, 0.5 * h, 0.87), (h, h, 1.5)):
+        lit, shadow = count_ray_evidence(starts, ends, weight, grid, lit_radius,
+                                         footprint=(r0, r1))
+        ref_lit, ref_shadow = brute_force_thick(starts, ends, weight, grid, lit_radius, r0,
+                                                r1)
+        np.testing.assert_array_equal(lit.ravel(), ref_lit)
+        np.testing.assert_array_equal(shadow.ravel(), ref_shadow)
