@@ -234,7 +234,7 @@ def skip_missing_operator(folder, multiplexed, resolution, repeats, seed):
     args = (g, stack.patterns, grid, stack.n_bins, stack.t0, stack.bin_width,
             stack.irf_fwhm)
     op_on = shadow_operator(*args)
-    with mock.patch("shadowcarve.carve.rays_in_box",
+    with mock.patch("shadowcarve.backproject.rays_in_box",
                     lambda starts, ends, lo, hi: np.ones(len(starts), bool)):
         op_off = shadow_operator(*args)
     y = np.stack([stack.measurement(k).astype(np.float64)
