@@ -6,8 +6,9 @@ Column ``x`` of ``A`` is the space-time impulse response of voxel ``x``: for eve
 measurement k, detector s and spot l on in k whose segment l -> s crosses the voxel (the
 carving rule for shadowed rays: the segment meets the half-open cube over a positive
 length, :mod:`shadowcarve.voxels`), the light the voxel would block: ``w(l, s)`` times
-the Gaussian IRF integrated over each bin at the arrival time ``tau(l, s)`` (truncated at
-+-6 sigma). So ``A = P R``: ``R`` sums a volume along every ray (DDA), ``P`` spreads each
+the instrument response integrated over each bin at the arrival time ``tau(l, s)`` (the
+Gaussian IRF truncated at +-6 sigma, or the stack's measured response,
+:mod:`shadowcarve.response`). So ``A = P R``: ``R`` sums a volume along every ray (DDA), ``P`` spreads each
 ray's value into its transient with its pulse. Both directions are matrix-free numba
 kernels, parallel over rays (``R^T`` accumulates into per-thread volumes), adjoint to
 round-off. Intensity only: one "bin" per transient, and ``P`` multiplies by ``w``.
@@ -39,10 +40,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._kernels import TAIL, n_chunks, pulses_adjoint, pulses_forward, ray_spread, ray_sums
+from ._kernels import (TAIL, irf_window, n_chunks, pulses_adjoint, pulses_forward, ray_spread,
+                       ray_sums, window_mass)
 from .errors import InputError
 from .gating import dark_levels
 from .geometry import irf_sigma, path_times, radiance_weights
+from .pileup import correct_pileup
+from .response import kernel_table
 
 __all__ = ["ShadowOperator", "shadow_operator", "Backprojection", "backproject_stack",
            "solve_bounded", "auto_threshold"]
@@ -73,11 +77,14 @@ class ShadowOperator:
     n_measurements, n_detectors, n_bins : int
         K, S and T (T = 1 for intensity only).
     t0, bin_width, sigma : float
-        Seconds.
+        Seconds (``sigma``: of the Gaussian IRF of ``irf_fwhm``).
     tof : bool
     outside : (offsets (K, S + 1) int, taus (R', ) float, weights (R',) float), optional
         The rays of the spots that are on but that miss the grid: they add light to the
         unoccluded transient (:meth:`unoccluded`) though no voxel can block it.
+    irf : (M,) float, optional
+        The pulse shape as the kernels take it (:func:`shadowcarve.response.kernel_table`);
+        None: the Gaussian of ``sigma``.
     """
 
     grid: object
@@ -97,6 +104,12 @@ class ShadowOperator:
     sigma: float
     tof: bool = True
     outside: tuple = None
+    irf: np.ndarray = None
+
+    @property
+    def pulse_table(self):
+        """The kernel table of the pulses: ``irf``, or ``[sigma]`` (Gaussian)."""
+        return np.array([self.sigma]) if self.irf is None else self.irf
 
     @property
     def shape(self):
@@ -148,8 +161,8 @@ class ShadowOperator:
         amps = np.ascontiguousarray(values * self.weights[sl])
         if self.tof:
             offs = np.ascontiguousarray(self.offsets[k] - self.offsets[k, 0])
-            pulses_forward(offs, np.ascontiguousarray(self.taus[sl]), amps, self.sigma,
-                            self.t0, self.bin_width, out)
+            pulses_forward(offs, np.ascontiguousarray(self.taus[sl]), amps,
+                           self.pulse_table, self.t0, self.bin_width, out)
         else:
             np.add.at(out[:, 0], self.ray_s[sl], amps)
         return out
@@ -168,8 +181,8 @@ class ShadowOperator:
             extra = np.zeros_like(out)
             pulses_forward(np.ascontiguousarray(offsets[k] - lo),
                             np.ascontiguousarray(taus[lo:hi]),
-                            np.ascontiguousarray(weights[lo:hi]), self.sigma, self.t0,
-                            self.bin_width, extra)
+                            np.ascontiguousarray(weights[lo:hi]), self.pulse_table,
+                            self.t0, self.bin_width, extra)
             return out + extra
         np.add.at(out[:, 0], np.repeat(np.arange(self.n_detectors), np.diff(offsets[k])),
                   weights[lo:hi])
@@ -187,8 +200,8 @@ class ShadowOperator:
         out = np.empty(sl.stop - sl.start)
         pulses_adjoint(np.ascontiguousarray(self.ray_s[sl]),
                         np.ascontiguousarray(self.taus[sl]),
-                        np.ascontiguousarray(self.weights[sl]), y, self.sigma, self.t0,
-                        self.bin_width, out)
+                        np.ascontiguousarray(self.weights[sl]), y, self.pulse_table,
+                        self.t0, self.bin_width, out)
         return out
 
     # A and A^T ------------------------------------------------------------------------
@@ -216,6 +229,14 @@ class ShadowOperator:
                               matvec=lambda x: self.forward(x).ravel(),
                               rmatvec=lambda y: self.adjoint(np.reshape(y, (K, S, T))))
 
+    def _pulse_of(self, r):
+        """(masses, bins) of ray r's pulse for a measured response."""
+        table = self.pulse_table
+        a, b = irf_window(self.taus[r], table, TAIL, self.t0, self.bin_width, self.n_bins)
+        bins = np.arange(a, max(a, b))
+        return np.array([window_mass(self.taus[r], table, self.t0, self.bin_width, i, i + 1)
+                         for i in bins]), bins
+
     def to_sparse(self, max_entries=50_000_000):
         """The explicit ``A`` as ``scipy.sparse.csr_matrix`` (small problems only)."""
         from scipy.sparse import coo_matrix
@@ -229,7 +250,9 @@ class ShadowOperator:
         for r in range(len(self.taus)):
             if per_ray[r] == 0:
                 continue
-            if self.tof:
+            if self.tof and self.irf is not None:
+                pulse, bins = self._pulse_of(r)
+            elif self.tof:
                 a = max(int(np.floor((self.taus[r] - TAIL * self.sigma - self.t0)
                                      / self.bin_width)), 0)
                 b = min(int(np.floor((self.taus[r] + TAIL * self.sigma - self.t0)
@@ -277,7 +300,8 @@ def _check_setup(geometry, patterns, n_bins, t0, bin_width, irf_fwhm, tof):
     return pat
 
 
-def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, tof=True):
+def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, tof=True,
+                    response=None):
     """Build the :class:`ShadowOperator` of a setup.
 
     Parameters
@@ -291,6 +315,9 @@ def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, t
         Seconds.
     tof : bool
         False: intensity only (one bin per transient).
+    response : Response, optional
+        A measured instrument response (its bin width may differ from ``bin_width``);
+        None: the Gaussian of ``irf_fwhm``.
 
     Returns
     -------
@@ -338,7 +365,8 @@ def shadow_operator(geometry, patterns, grid, n_bins, t0, bin_width, irf_fwhm, t
         weights=np.ascontiguousarray(weights[ray_l, ray_s]), offsets=offsets,
         n_measurements=K, n_detectors=S, n_bins=int(n_bins) if tof else 1,
         t0=float(t0) if tof else 0.0, bin_width=float(bin_width) if tof else 1.0,
-        sigma=irf_sigma(irf_fwhm), tof=bool(tof), outside=outside)
+        sigma=irf_sigma(irf_fwhm), tof=bool(tof), outside=outside,
+        irf=None if response is None else kernel_table(irf_fwhm, response))
 
 
 # ---------------------------------------------------------------------------------------
@@ -414,7 +442,8 @@ def _data_terms(op, stack, dark, progress):
 
 
 def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
-                      threshold=None, solver="bp", iterations=20, progress=False):
+                      threshold=None, solver="bp", iterations=20, progress=False,
+                      response=None):
     """Backproject a stack's shadow transient and threshold it.
 
     Parameters
@@ -435,6 +464,10 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
     iterations : int
         Iterations of the iterative solvers.
     progress : bool
+    response : Response, optional
+        Overrides the stack's measured response (default: the stack's, else the Gaussian
+        of ``irf_fwhm``). Counts are corrected for pile-up first when the stack records
+        ``laser_cycles``.
 
     Returns
     -------
@@ -447,9 +480,11 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
         raise InputError("solver", f"expected 'bp', 'pgd' or 'lsq', found {solver!r}")
     vmin, vmax = default_volume(stack.geometry) if volume is None else volume
     grid = grid_for_volume(vmin, vmax, resolution)
+    stack = correct_pileup(stack)
+    response = response if response is not None else stack.response
     op = shadow_operator(stack.geometry, stack.patterns, grid, stack.n_bins, stack.t0,
-                         stack.bin_width, stack.irf_fwhm, tof=tof)
-    dark = dark_levels(stack)
+                         stack.bin_width, stack.irf_fwhm, tof=tof, response=response)
+    dark = dark_levels(stack, response=response)
     m0, m1 = _data_terms(op, stack, dark, progress)
     b0 = op.ray_backproject(m0)
     b1 = op.ray_backproject(m1)

@@ -66,11 +66,15 @@ from tqdm import tqdm
 from ._kernels import gate_evidence, gate_stats
 from .errors import InputError
 from .geometry import irf_sigma, path_times, radiance_weights
+from .pileup import correct_pileup
+from .response import response_extent, stack_response
 
-__all__ = ["ShadowRays", "gate_stack", "dark_levels", "irf_sigma"]
+__all__ = ["ShadowRays", "gate_stack", "dark_levels", "ambient_levels", "irf_sigma"]
 
 _DARK_PSEUDO_BINS = 50.0
 _MIN_ISOLATED = 200
+#: Intensity only: every pulse is a narrow Gaussian in the middle of one unit "bin".
+_ONE_BIN = np.array([1e-3])
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,17 +146,19 @@ class ShadowRays:
                 "unknown": int(np.sum(self.state == 0))}
 
 
-def _reference_gain(reference, k, taus, weights, sigma, gate_sigmas):
+def _reference_gain(reference, k, taus, weights, irf, gate_sigmas):
     """(S,) reference counts over modelled counts of transient k (0 where it has none)."""
-    st = _transient_stats(reference, k, taus, weights, sigma, gate_sigmas)
+    st = _transient_stats(reference, k, taus, weights, irf, gate_sigmas)
     with np.errstate(divide="ignore", invalid="ignore"):
         gain = (st["gate_sum"] - st["dark"] * st["gate_n"]) / st["expect"]
     return np.where(np.isfinite(gain) & (gain > 0), gain, 0.0)
 
 
-def _read_range(taus, sigma, gate_sigmas, t0, bw, n_bins):
-    lo = int(np.floor((taus.min() - gate_sigmas * sigma - t0) / bw))
-    hi = int(np.floor((taus.max() + gate_sigmas * sigma - t0) / bw)) + 1
+def _read_range(taus, irf, gate_sigmas, t0, bw, n_bins):
+    """Bins ``lo:hi`` that hold every gate of arrivals ``taus`` (``irf``: kernel table)."""
+    a, b = response_extent(irf, gate_sigmas)
+    lo = int(np.floor((taus.min() + a - t0) / bw))
+    hi = int(np.floor((taus.max() + b - t0) / bw)) + 1
     return max(lo, 0), min(max(hi, 0), n_bins)
 
 
@@ -170,21 +176,21 @@ def _alpha_initial(ratios, signal, counts):
     return float(np.median(r[r >= np.quantile(r, 0.98)]))
 
 
-def _transient_stats(stack, k, taus, weights, sigma, gate_sigmas):
+def _transient_stats(stack, k, taus, weights, irf, gate_sigmas):
     """Gate statistics of measurement k (see :func:`gate_stats`) and its dark level.
 
     Only the bins inside the union of the measurement's gates are read.
     """
     S, T = stack.n_detectors, stack.n_bins
     m = len(taus)
-    lo, hi = _read_range(taus, sigma, gate_sigmas, stack.t0, stack.bin_width, T)
+    lo, hi = _read_range(taus, irf, gate_sigmas, stack.t0, stack.bin_width, T)
     block = np.asarray(stack.transients[k, :, lo:hi]) if hi > lo else \
         np.zeros((S, 1), np.uint8)
     st = {"range": (lo, hi), "out_sum": np.zeros(S), "out_n": np.zeros(S, np.int64),
           "gate_sum": np.zeros(S), "gate_n": np.zeros(S, np.int64), "expect": np.zeros(S),
           "isolated": np.zeros((m, S), np.bool_), "ray_sum": np.zeros((m, S)),
           "ray_n": np.zeros((m, S), np.int64), "ray_mass": np.zeros((m, S))}
-    gate_stats(block, np.ascontiguousarray(taus), np.ascontiguousarray(weights), sigma,
+    gate_stats(block, np.ascontiguousarray(taus), np.ascontiguousarray(weights), irf,
                   gate_sigmas, stack.t0 + lo * stack.bin_width, stack.bin_width,
                   st["out_sum"], st["out_n"], st["gate_sum"], st["gate_n"], st["expect"],
                   st["isolated"], st["ray_sum"], st["ray_n"], st["ray_mass"])
@@ -195,14 +201,56 @@ def _transient_stats(stack, k, taus, weights, sigma, gate_sigmas):
     return st
 
 
-def dark_levels(stack, gate_sigmas=3.0):
-    """(K, S) dark / ambient counts per bin of every transient (see the module notes)."""
+def dark_levels(stack, gate_sigmas=3.0, response=None):
+    """(K, S) dark / ambient counts per bin of every transient (see the module notes);
+    ``response`` as in :func:`gate_stack`."""
     times = path_times(stack.geometry)
     weights = radiance_weights(stack.geometry)
-    sigma = irf_sigma(stack.irf_fwhm)
+    irf = stack_response(stack, response)
     return np.stack([_transient_stats(stack, k, times[stack.spots_on(k)],
-                                      weights[stack.spots_on(k)], sigma, gate_sigmas)["dark"]
+                                      weights[stack.spots_on(k)], irf, gate_sigmas)["dark"]
                      for k in range(stack.n_measurements)])
+
+
+def ambient_levels(stack, gate_sigmas=3.0, response=None):
+    """(K, S) ambient (background) counts per bin of every measurement and detector.
+
+    Each is the mean of the detector's bins outside every gate of the measurement, over
+    the whole transient (not only the bins gating reads), without shrinkage towards other
+    detectors: ambient light differs per detector. A detector with no such bin gets its
+    mean over the measurements that have some, else the measurement's mean.
+
+    Parameters
+    ----------
+    stack : TransientStack
+        Corrected for pile-up first when it records ``laser_cycles``.
+    gate_sigmas : float
+    response : Response, optional
+        As in :func:`gate_stack`.
+    """
+    stack = correct_pileup(stack)
+    times, weights = path_times(stack.geometry), radiance_weights(stack.geometry)
+    irf = stack_response(stack, response)
+    K, S = stack.n_measurements, stack.n_detectors
+    sums, n = np.zeros((K, S)), np.zeros((K, S))
+    for k in range(K):
+        on = stack.spots_on(k)
+        block = np.asarray(stack.transients[k])
+        st = {name: np.zeros(S) for name in ("out_sum", "gate_sum", "expect")}
+        out_n, gate_n = np.zeros(S, np.int64), np.zeros(S, np.int64)
+        m = len(on)
+        gate_stats(block, np.ascontiguousarray(times[on]), np.ascontiguousarray(weights[on]),
+                   irf, gate_sigmas, stack.t0, stack.bin_width, st["out_sum"], out_n,
+                   st["gate_sum"], gate_n, st["expect"], np.zeros((m, S), np.bool_),
+                   np.zeros((m, S)), np.zeros((m, S), np.int64), np.zeros((m, S)))
+        sums[k], n[k] = st["out_sum"], out_n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        level = sums / n
+        per_det = sums.sum(axis=0) / n.sum(axis=0)
+        per_meas = sums.sum(axis=1) / n.sum(axis=1)
+    per_det = np.where(np.isfinite(per_det), per_det, np.nan_to_num(np.nanmean(per_meas)))
+    level = np.where(n > 0, level, per_det[None, :])
+    return np.nan_to_num(level)
 
 
 def _check_reference(stack, reference):
@@ -225,7 +273,7 @@ def _check_reference(stack, reference):
 
 
 def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
-               reference=None, progress=False):
+               reference=None, progress=False, response=None, ambient=None):
     """Decide, for every segment l -> s, whether it is lit, shadowed or unknown.
 
     Parameters
@@ -248,6 +296,13 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
         (about 1), estimated the same way.
     progress : bool
         Show a progress bar over measurements.
+    response : Response, optional
+        The instrument response (overrides the stack's measured response; without either,
+        the Gaussian of ``irf_fwhm``): the pulses, gates and read bins follow it.
+    ambient : {None, 'detector'} or (K, S) float, optional
+        The dark / ambient level per bin: None estimates it as in the module notes,
+        ``'detector'`` with :func:`ambient_levels` (per detector and measurement, from
+        every bin outside the gates), an array gives it.
 
     Returns
     -------
@@ -262,11 +317,14 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
     geometry = stack.geometry
     if reference is not None:
         _check_reference(stack, reference)
+        reference = correct_pileup(reference)
+    stack = correct_pileup(stack)
     times = path_times(geometry)
     weights = radiance_weights(geometry)
     _check_arrivals(stack, times)
-    model = (times, weights, irf_sigma(stack.irf_fwhm), gate_sigmas)
-    cal = _calibrate(stack, model, reference, tof, progress)
+    model = (times, weights, stack_response(stack, response), gate_sigmas)
+    cal = _calibrate(stack, model, reference, tof, progress,
+                     _ambient(stack, ambient, gate_sigmas, response))
     alpha_source = "given"
     if alpha is None:
         alpha, alpha_source = _estimate_alpha(cal)
@@ -295,13 +353,31 @@ def _check_arrivals(stack, times):
                          f"bin_width (seconds)")
 
 
-def _calibrate(stack, model, reference, tof, progress):
+def _ambient(stack, ambient, gate_sigmas, response):
+    """None, or the (K, S) dark levels that ``ambient`` of :func:`gate_stack` asks for."""
+    if ambient is None:
+        return None
+    if isinstance(ambient, str):
+        if ambient != "detector":
+            raise InputError("ambient", f"expected None, 'detector' or a (K, S) array, "
+                                        f"found {ambient!r}")
+        return ambient_levels(stack, gate_sigmas, response)
+    level = np.asarray(ambient, float)
+    want = (stack.n_measurements, stack.n_detectors)
+    if level.shape != want or not np.all(np.isfinite(level)) or np.any(level < 0):
+        raise InputError("ambient", f"expected finite counts >= 0 of shape {want}, found "
+                                    f"shape {level.shape}")
+    return level
+
+
+def _calibrate(stack, model, reference, tof, progress, ambient=None):
     """Pass 1: per transient, the read range, the dark level, the reference gains and
     the statistics that estimate alpha.
 
-    ``model`` is ``(times (L, S), weights (L, S), sigma, gate_sigmas)``.
+    ``model`` is ``(times (L, S), weights (L, S), irf (kernel table), gate_sigmas)``;
+    ``ambient`` (K, S), when given, replaces the estimated dark levels.
     """
-    times, weights, sigma, gate_sigmas = model
+    times, weights, irf, gate_sigmas = model
     K, S, T = stack.n_measurements, stack.n_detectors, stack.n_bins
     cal = {"ranges": [], "dark": np.zeros((K, S)), "gains": np.ones((K, S)), "ratios": [],
            "iso_sig": [], "iso_mass": [], "signal": 0.0, "counts": 0.0}
@@ -309,11 +385,11 @@ def _calibrate(stack, model, reference, tof, progress):
     for k in tqdm(range(K), desc="gating: dark/alpha", disable=not progress, unit="meas"):
         on = stack.spots_on(k)
         if reference is not None:
-            gains[k] = _reference_gain(reference, k, times[on], weights[on], sigma,
+            gains[k] = _reference_gain(reference, k, times[on], weights[on], irf,
                                        gate_sigmas)
-        st = _transient_stats(stack, k, times[on], weights[on] * gains[k], sigma,
+        st = _transient_stats(stack, k, times[on], weights[on] * gains[k], irf,
                               gate_sigmas)
-        dark[k] = st["dark"]
+        dark[k] = st["dark"] if ambient is None else ambient[k]
         excess = st["gate_sum"] - dark[k] * st["gate_n"]
         cal["signal"] += excess.sum()
         cal["counts"] += st["gate_sum"].sum()
@@ -352,7 +428,7 @@ def _decide(stack, model, cal, alpha, tof, progress):
     isolated : (L, S) bool
         Alone in its gate in every measurement.
     """
-    times, weights, sigma, gate_sigmas = model
+    times, weights, irf, gate_sigmas = model
     K, L, S = stack.n_measurements, stack.n_spots, stack.n_detectors
     bw, t0 = stack.bin_width, stack.t0
     dark, gains = cal["dark"], cal["gains"]
@@ -371,12 +447,12 @@ def _decide(stack, model, cal, alpha, tof, progress):
         block = np.asarray(stack.transients[k, :, lo:hi])
         amps = np.ascontiguousarray(alpha * weights[on] * gains[k])
         if tof:
-            gate_evidence(block, np.ascontiguousarray(times[on]), amps, dark[k], sigma,
+            gate_evidence(block, np.ascontiguousarray(times[on]), amps, dark[k], irf,
                           gate_sigmas, t0 + lo * bw, bw, llr, vis, isolated)
         else:
             total = block.sum(axis=1, dtype=np.float64)[:, None]
-            gate_evidence(total, np.full((m, S), 0.5), amps, dark[k] * (hi - lo), 1e-3,
-                          gate_sigmas, 0.0, 1.0, llr, vis, isolated)
+            gate_evidence(total, np.full((m, S), 0.5), amps, dark[k] * (hi - lo),
+                          _ONE_BIN, gate_sigmas, 0.0, 1.0, llr, vis, isolated)
         ev[on] += llr
         vis_sum[on] += np.nan_to_num(vis)
         seen[on] += 1

@@ -6,7 +6,8 @@ nothing here checks its inputs.
 - :mod:`.traversal`: slab clipping, the exact 3D DDA (``ray_voxels``), centre distances,
   CSR voxel lists, ``R`` and ``R^T`` of the shadow operator, chunk / scratch helpers;
 - :mod:`.carving`: per-voxel lit and shadowed evidence, thin and thick rays;
-- :mod:`.pulses`: the Gaussian IRF (``phi``, ``irf_window``, ``window_mass``, ``TAIL``)
+- :mod:`.pulses`: the instrument response, Gaussian or measured (``phi``, ``irf_cdf``,
+  ``irf_quantile``, ``irf_extent``, ``irf_window``, ``window_mass``, ``TAIL``)
   and ``P`` / ``P^T`` of the shadow operator;
 - :mod:`.gating`: gate statistics and the per-ray evidence (Poisson likelihoods, cluster
   enumeration and bounded fits).
@@ -15,14 +16,16 @@ nothing here checks its inputs.
 from .carving import count_thick, count_thin
 from .gating import (D_FLOOR, MAX_ENUMERATE, coord_newton, enumerate_cluster, fit_visibilities,
                      gate_evidence, gate_stats, poisson_nll, poisson_term)
-from .pulses import TAIL, irf_window, phi, pulses_adjoint, pulses_forward, window_mass
+from .pulses import (TAIL, irf_cdf, irf_extent, irf_quantile, irf_window, phi, pulses_adjoint,
+                     pulses_forward, window_mass)
 from .traversal import (RAYS_PER_CHUNK, axis_setup, center_distance2, chunk_range, clip_box,
                         clip_to_box, dda_scratch, first_two_labels, hits_box, n_chunks,
                         ray_spread, ray_sums, ray_voxels, segment_lists, slab)
 
 __all__ = ["count_thick", "count_thin", "D_FLOOR", "MAX_ENUMERATE", "coord_newton",
            "enumerate_cluster", "fit_visibilities", "gate_evidence", "gate_stats",
-           "poisson_nll", "poisson_term", "TAIL", "irf_window", "phi", "pulses_adjoint",
+           "poisson_nll", "poisson_term", "TAIL", "irf_cdf", "irf_extent", "irf_quantile",
+           "irf_window", "phi", "pulses_adjoint",
            "pulses_forward", "window_mass", "RAYS_PER_CHUNK", "axis_setup",
            "center_distance2", "chunk_range", "clip_box", "clip_to_box", "dda_scratch",
            "first_two_labels",

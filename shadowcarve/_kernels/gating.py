@@ -17,7 +17,7 @@ MAX_ENUMERATE = 12
 D_FLOOR = 1e-9
 
 @numba.njit(parallel=True, cache=True)
-def gate_stats(counts, taus, weights, sigma, g, t0, bw, out_sum, out_n, gate_sum, gate_n,
+def gate_stats(counts, taus, weights, irf, g, t0, bw, out_sum, out_n, gate_sum, gate_n,
                   expect, iso, ray_sum, ray_n, ray_mass):
     """Per detector: counts outside / inside the union of its gates, expected mass; per
     ray: whether its gate overlaps no other gate, and its gated counts and mass."""
@@ -29,14 +29,14 @@ def gate_stats(counts, taus, weights, sigma, g, t0, bw, out_sum, out_n, gate_sum
         gb = np.empty(m, np.int64)
         e = 0.0
         for j in range(m):
-            a, b = irf_window(taus[j, s], sigma, g, t0, bw, nb)
+            a, b = irf_window(taus[j, s], irf, g, t0, bw, nb)
             ga[j] = a
             gb[j] = max(a, b)
             for i in range(a, b):
                 mark[i] = True
             mass = 0.0
             if b > a:
-                mass = window_mass(taus[j, s], sigma, t0, bw, a, b)
+                mass = window_mass(taus[j, s], irf, t0, bw, a, b)
             ray_mass[j, s] = weights[j, s] * mass
             e += weights[j, s] * mass
         order = np.argsort(ga)
@@ -187,7 +187,7 @@ def enumerate_cluster(members, H, la, lb, n, d, llr_out, vis_out):
 
 
 @numba.njit(parallel=True, cache=True)
-def gate_evidence(counts, taus, amps, dark, sigma, g, t0, bw, llr, vis, isolated):
+def gate_evidence(counts, taus, amps, dark, irf, g, t0, bw, llr, vis, isolated):
     """Evidence and visibility of every ray of one measurement (see module docstring)."""
     S, nb = counts.shape
     m = taus.shape[0]
@@ -197,7 +197,7 @@ def gate_evidence(counts, taus, amps, dark, sigma, g, t0, bw, llr, vis, isolated
         ga = np.empty(m, np.int64)
         gb = np.empty(m, np.int64)
         for j in range(m):
-            a, b = irf_window(taus[j, s], sigma, g, t0, bw, nb)
+            a, b = irf_window(taus[j, s], irf, g, t0, bw, nb)
             ga[j] = a
             gb[j] = max(a, b)
         q = 0
@@ -221,7 +221,7 @@ def gate_evidence(counts, taus, amps, dark, sigma, g, t0, bw, llr, vis, isolated
                 num = 0.0
                 den = 0.0
                 for i in range(a, b):
-                    h = window_mass(tau, sigma, t0, bw, i, i + 1)
+                    h = window_mass(tau, irf, t0, bw, i, i + 1)
                     lam1 = d + A * h
                     nn = float(counts[s, i])
                     ev += -(lam1 - d)
@@ -249,7 +249,7 @@ def gate_evidence(counts, taus, amps, dark, sigma, g, t0, bw, llr, vis, isolated
                 lb[j] = gb[j] - lo
                 for i in range(ga[j], gb[j]):
                     tau = taus[j, s]
-                    H[j, i - lo] = amps[j, s] * window_mass(tau, sigma, t0, bw, i, i + 1)
+                    H[j, i - lo] = amps[j, s] * window_mass(tau, irf, t0, bw, i, i + 1)
             n = np.empty(width)
             for i in range(width):
                 n[i] = float(counts[s, lo + i])

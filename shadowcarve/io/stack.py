@@ -15,10 +15,11 @@ import numpy as np
 
 from ..errors import InputError, as_array, as_positive_scalar
 from ..geometry import Geometry, path_times
+from ..response import Response
 
 __all__ = ["FORMAT", "TransientStack", "check_patterns", "check_transients", "header_fields",
            "stack_from_fields", "check_stack_file", "pattern_kind", "PATTERN_KINDS",
-           "STACK_FIELDS"]
+           "STACK_FIELDS", "SENSOR_FIELDS", "sensor_fields"]
 
 #: Value of the ``format`` field of every stack file.
 FORMAT = "shadowcarve.stack/1"
@@ -27,9 +28,12 @@ _GEOMETRY_FIELDS = ("laser_origin", "camera_origin", "laser_points", "detector_p
                     "detector_grid", "volume_min", "volume_max", "laser_normals",
                     "detector_normals", "radiance_model")
 _SCALAR_FIELDS = ("bin_width", "t0", "irf_fwhm")
+#: Optional sensor fields: a measured response (``irf_response`` (N,) at the stack's bin
+#: width, ``irf_t_first`` seconds) and ``laser_cycles`` per histogram (pile-up).
+SENSOR_FIELDS = ("irf_response", "irf_t_first", "laser_cycles")
 #: The fields of a stack file that are not extra fields.
-STACK_FIELDS = frozenset(_GEOMETRY_FIELDS + _SCALAR_FIELDS + ("format", "patterns",
-                                                              "transients"))
+STACK_FIELDS = frozenset(_GEOMETRY_FIELDS + _SCALAR_FIELDS + SENSOR_FIELDS +
+                         ("format", "patterns", "transients"))
 #: What :func:`pattern_kind` returns.
 PATTERN_KINDS = ("identity", "permutation", "multiplexed", "grouped")
 
@@ -111,6 +115,13 @@ class TransientStack:
         Called (no arguments) by :meth:`close`: closes the open file behind lazily read
         ``transients`` (an HDF5 dataset or a tal ``H``). None for arrays in memory and
         memory maps.
+    response : Response, optional
+        A measured instrument response at ``bin_width`` (fields ``irf_response``,
+        ``irf_t_first``); None: the Gaussian of ``irf_fwhm``. It replaces the Gaussian in
+        gating and the shadow operator.
+    laser_cycles : int, optional
+        Laser cycles per histogram (field ``laser_cycles``): the counts are first-photon
+        counts, corrected for pile-up before gating (:mod:`shadowcarve.pileup`).
     """
 
     geometry: Geometry
@@ -122,6 +133,8 @@ class TransientStack:
     extra: dict = field(default_factory=dict)
     source: str = None
     closer: object = field(default=None, repr=False)
+    response: Response = None
+    laser_cycles: int = None
 
     def __post_init__(self):
         if not isinstance(self.geometry, Geometry):
@@ -136,6 +149,13 @@ class TransientStack:
                                                                        "shape"):
             put("transients", np.asarray(self.transients))
         check_transients(self.transients, self.patterns.shape[0], self.geometry.n_detectors)
+        if self.response is not None:
+            if not isinstance(self.response, Response):
+                raise InputError("response", "expected a shadowcarve.response.Response")
+            if not np.isclose(self.response.bin_width, self.bin_width, rtol=1e-9, atol=0):
+                put("response", self.response.resampled(self.bin_width))
+        if self.laser_cycles is not None:
+            put("laser_cycles", _check_cycles(self.laser_cycles))
 
     # sizes -------------------------------------------------------------------------------
     @property
@@ -195,20 +215,55 @@ class TransientStack:
         """A copy with other transients (and optionally other fields)."""
         kw = dict(geometry=self.geometry, patterns=self.patterns, transients=transients,
                   bin_width=self.bin_width, t0=self.t0, irf_fwhm=self.irf_fwhm,
-                  extra=dict(self.extra))
+                  extra=dict(self.extra), response=self.response,
+                  laser_cycles=self.laser_cycles)
         kw.update(changes)
         return TransientStack(**kw)
+
+
+def _check_cycles(value):
+    """``laser_cycles`` as an int >= 1; InputError otherwise."""
+    arr = np.asarray(value)
+    if arr.shape != () or arr.dtype.kind not in "iuf" or not np.isfinite(arr) or \
+            arr < 1 or float(arr) != int(arr):
+        raise InputError("laser_cycles", f"expected an integer >= 1, found {value!r}")
+    return int(arr)
 
 
 # ---------------------------------------------------------------------------------------
 # fields <-> objects
 
+def sensor_fields(response=None, laser_cycles=None):
+    """The optional sensor fields of a stack file (see :data:`SENSOR_FIELDS`) as arrays."""
+    out = {}
+    if response is not None:
+        out["irf_response"] = np.asarray(response.samples, np.float64)
+        out["irf_t_first"] = np.float64(response.t_first)
+    if laser_cycles is not None:
+        out["laser_cycles"] = np.int64(_check_cycles(laser_cycles))
+    return out
+
+
+def _sensor_of_fields(fields, bin_width):
+    """(response or None, laser_cycles or None) from a file's fields."""
+    response = None
+    if "irf_response" in fields:
+        if "irf_t_first" not in fields:
+            raise InputError("field 'irf_t_first': missing (the delay, seconds, of the "
+                             "first sample of irf_response from the arrival)")
+        response = Response(np.asarray(fields["irf_response"], float), bin_width,
+                            fields["irf_t_first"])
+    cycles = fields.get("laser_cycles")
+    return response, None if cycles is None else _check_cycles(cycles)
+
 def header_fields(stack_or_parts):
     """The small fields of a stack (everything but transients) as a dict of arrays.
 
-    ``stack_or_parts`` is ``(geometry, patterns, bin_width, t0, irf_fwhm, extra)``.
+    ``stack_or_parts`` is ``(geometry, patterns, bin_width, t0, irf_fwhm, extra)``, or
+    with the sensor fields of :func:`sensor_fields` as a seventh item.
     """
-    geom, patterns, bw, t0, irf, extra = stack_or_parts
+    geom, patterns, bw, t0, irf, extra = stack_or_parts[:6]
+    sensor = stack_or_parts[6] if len(stack_or_parts) > 6 else {}
     out = {"format": np.array(FORMAT)}
     for name in _GEOMETRY_FIELDS:
         value = getattr(geom, name)
@@ -223,6 +278,7 @@ def header_fields(stack_or_parts):
     out["bin_width"] = np.float64(bw)
     out["t0"] = np.float64(t0)
     out["irf_fwhm"] = np.float64(irf)
+    out.update(sensor)
     for name, value in extra.items():
         if name in STACK_FIELDS:
             continue
@@ -263,10 +319,12 @@ def stack_from_fields(fields, transients, source=None, closer=None):
         geo["radiance_model"] = str(np.asarray(geo["radiance_model"]).reshape(()))
     geometry = Geometry(**geo)
     extra = {k: v for k, v in fields.items() if k not in STACK_FIELDS}
+    response, cycles = _sensor_of_fields(fields, fields["bin_width"])
     return TransientStack(geometry=geometry, patterns=fields["patterns"],
                           transients=transients, bin_width=fields["bin_width"],
                           t0=fields["t0"], irf_fwhm=fields["irf_fwhm"], extra=extra,
-                          source=source, closer=closer)
+                          source=source, closer=closer, response=response,
+                          laser_cycles=cycles)
 
 
 def pattern_kind(patterns):

@@ -13,7 +13,7 @@ from ..errors import InputError, as_positive_scalar
 from .files import new_temp_path, publish
 from .hdf5 import H5Sink, read_h5
 from .npz import NpzSink, read_npz
-from .stack import check_patterns, header_fields
+from .stack import check_patterns, header_fields, sensor_fields
 
 __all__ = ["StackWriter", "read_stack", "write_stack", "stack_format_of",
            "ground_truth_paths", "NPZ_EXTENSIONS", "H5_EXTENSIONS"]
@@ -87,6 +87,11 @@ class StackWriter:
     compression : {None, 'gzip', 'lzf'}
         HDF5 only: compression of the transients dataset (``.npz`` is always stored
         uncompressed so that it can be memory-mapped).
+    response : shadowcarve.response.Response, optional
+        A measured instrument response (stored as ``irf_response``, ``irf_t_first``;
+        resampled to ``bin_width``).
+    laser_cycles : int, optional
+        Laser cycles per histogram (stored as ``laser_cycles``).
 
     Examples
     --------
@@ -97,7 +102,7 @@ class StackWriter:
     """
 
     def __init__(self, path, geometry, patterns, n_bins, bin_width, t0, irf_fwhm, dtype,
-                 extra=None, compression=None):
+                 extra=None, compression=None, response=None, laser_cycles=None):
         self.path = str(path)
         self.kind = stack_format_of(path)
         self.dtype = np.dtype(dtype)
@@ -105,9 +110,13 @@ class StackWriter:
             raise InputError(f"field 'transients': expected an integer or float dtype, "
                              f"found {self.dtype}")
         patterns = check_patterns(patterns, geometry.n_spots)
-        self.fields = header_fields((geometry, patterns, as_positive_scalar(
-            "bin_width", bin_width), float(t0), as_positive_scalar("irf_fwhm", irf_fwhm),
-            extra or {}))
+        bin_width = as_positive_scalar("bin_width", bin_width)
+        if response is not None and not np.isclose(response.bin_width, bin_width,
+                                                   rtol=1e-9, atol=0):
+            response = response.resampled(bin_width)
+        self.fields = header_fields((geometry, patterns, bin_width, float(t0),
+                                     as_positive_scalar("irf_fwhm", irf_fwhm), extra or {},
+                                     sensor_fields(response, laser_cycles)))
         if int(n_bins) < 1:
             raise InputError(f"field 'transients': expected T >= 1 bins, found {n_bins}")
         self.shape = (patterns.shape[0], geometry.n_detectors, int(n_bins))
@@ -174,7 +183,8 @@ def write_stack(stack, path, compression=None, progress=False):
     from tqdm import tqdm  # lazy: only for the progress bar
     with StackWriter(path, stack.geometry, stack.patterns, stack.n_bins, stack.bin_width,
                      stack.t0, stack.irf_fwhm, stack.transients.dtype, extra=stack.extra,
-                     compression=compression) as w:
+                     compression=compression, response=stack.response,
+                     laser_cycles=stack.laser_cycles) as w:
         for k in tqdm(range(stack.n_measurements), desc="stack", unit="meas",
                       disable=not progress):
             w.write(stack.measurement(k))

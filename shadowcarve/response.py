@@ -1,0 +1,229 @@
+"""The instrument response: Gaussian (``irf_fwhm``) or measured, and the pulse of an arrival.
+
+A :class:`Response` is the timing response of the sensor to a photon arriving at delay 0:
+``samples[j]`` is the probability that it is recorded at a delay in
+``[t_first + j bin_width, t_first + (j + 1) bin_width)`` (seconds; ``t_first`` < 0 where the
+response starts before the true arrival). Between sample edges the cumulative response is
+linear (the response is flat within a sample), so the mass of a pulse at ``tau`` in a bin of
+any width and offset is a difference of the cumulative response at the bin's edges.
+
+Models that take a response (gating, the shadow operator, the synthesizer) pass it to the
+numba kernels as one float64 array, :func:`kernel_table`: ``[sigma]`` for the Gaussian of
+``irf_fwhm`` (today's exact model, normal CDF differences) or ``[t_first, bin_width,
+C_0 = 0, C_1, ..., C_N = 1]`` (the cumulative samples) for a measured response.
+"""
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtr
+
+from ._kernels import irf_extent
+from .errors import InputError, as_array, as_positive_scalar
+from .geometry import IRF_TAIL, irf_sigma
+
+__all__ = ["Response", "kernel_table", "response_extent", "stack_response"]
+
+#: Relative tolerance on the unit sum of stored samples.
+_SUM_TOL = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class Response:
+    """A sampled instrument response (see the module notes).
+
+    Attributes
+    ----------
+    samples : (N,) float
+        Probability per sample, >= 0, unit sum.
+    bin_width : float
+        Width of a sample, seconds.
+    t_first : float
+        Delay of the start of sample 0 from the true arrival, seconds.
+    """
+
+    samples: np.ndarray
+    bin_width: float
+    t_first: float
+
+    def __post_init__(self):
+        s = as_array("irf_response", self.samples, shape=(None,))
+        if s.size < 1:
+            raise InputError("irf_response", "expected at least one sample, found none")
+        if np.any(s < 0):
+            raise InputError("irf_response", f"expected samples >= 0, found minimum "
+                                             f"{s.min()}")
+        total = float(s.sum())
+        if not total > 0:
+            raise InputError("irf_response", "expected a positive sum, found 0")
+        s = s / total
+        s.flags.writeable = False
+        put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (own fields)
+        put("samples", s)
+        put("bin_width", as_positive_scalar("bin_width", self.bin_width))
+        put("t_first", float(as_array("irf_t_first", self.t_first, shape=())))
+
+    # constructors ------------------------------------------------------------------------
+    @classmethod
+    def gaussian(cls, fwhm, bin_width, tail=IRF_TAIL):
+        """The Gaussian of FWHM ``fwhm`` sampled at ``bin_width`` over +- ``tail`` sigma
+        (seconds), centred on the arrival (the library's model when no response is given).
+        """
+        sigma = irf_sigma(as_positive_scalar("irf_fwhm", fwhm))
+        bw = as_positive_scalar("bin_width", bin_width)
+        n = int(math.ceil(tail * sigma / bw))
+        edges = (np.arange(-n, n + 1)) * bw
+        return cls(np.diff(ndtr(edges / sigma)), bw, -n * bw)
+
+    @classmethod
+    def spad(cls, fwhm, bin_width, tail_weight, tail_tau, tail_tausigma=12.0):
+        """A SPAD-like response: the Gaussian of ``fwhm`` convolved with ``(1 - W) delta +
+        W exp(-t / tau) / tau`` (``W = tail_weight`` in [0, 1), ``tau = tail_tau`` seconds,
+        the diffusion tail), sampled at ``bin_width`` up to ``tail_tausigma`` tau.
+        """
+        w = float(tail_weight)
+        if not 0 <= w < 1:
+            raise InputError("tail_weight", f"expected a fraction in [0, 1), found {w}")
+        tau = as_positive_scalar("tail_tau", tail_tau)
+        g = cls.gaussian(fwhm, bin_width)
+        bw = g.bin_width
+        n_tail = int(math.ceil(tail_tausigma * tau / bw))
+        # exponential mass per sample, exact over each sample [j bw, (j+1) bw)
+        e = np.diff(-np.exp(-np.arange(n_tail + 1) * bw / tau))
+        kernel = w * e
+        kernel[0] += 1.0 - w
+        return cls(np.convolve(g.samples, kernel), bw, g.t_first)
+
+    @classmethod
+    def from_capture(cls, counts, t0, bin_width, arrival, dark=None, floor=1e-4):
+        """A response measured from a calibration capture: one pulse arriving at ``arrival``.
+
+        Parameters
+        ----------
+        counts : (T,) float
+            The histogram of the calibration pulse (one detector, or several summed after
+            aligning them), bins ``[t0 + i bin_width, ...)``.
+        t0, bin_width, arrival : float
+            Seconds; ``arrival`` is the true arrival time of the pulse.
+        dark : float, optional
+            Background counts per bin (default: the median of the histogram's first and
+            last tenth).
+        floor : float
+            Samples are kept from the first to the last bin above ``floor`` times the peak.
+
+        Returns
+        -------
+        response : Response
+        """
+        h = as_array("counts", counts, shape=(None,))
+        bw = as_positive_scalar("bin_width", bin_width)
+        if h.size < 3:
+            raise InputError("counts", f"expected a histogram of >= 3 bins, found {h.size}")
+        if dark is None:
+            edge = max(1, h.size // 10)
+            dark = float(np.median(np.concatenate([h[:edge], h[-edge:]])))
+        sig = np.clip(h - float(dark), 0.0, None)
+        if not sig.max() > 0:
+            raise InputError("counts", "no pulse above the dark level")
+        keep = np.flatnonzero(sig >= floor * sig.max())
+        a, b = keep[0], keep[-1] + 1
+        return cls(sig[a:b], bw, float(t0) + a * bw - float(arrival))
+
+    # the response as a function -------------------------------------------------------
+    @property
+    def cumulative(self):
+        """(N + 1,) float: the cumulative response at the sample edges, 0 ... 1."""
+        c = np.concatenate([[0.0], np.cumsum(self.samples)])
+        c[-1] = 1.0
+        return c
+
+    @property
+    def support(self):
+        """(start, end) delays (seconds) outside which the response is 0."""
+        return self.t_first, self.t_first + self.bin_width * self.samples.size
+
+    def cdf(self, delay):
+        """Cumulative response at ``delay`` (seconds, any shape): linear between edges."""
+        edges = self.t_first + self.bin_width * np.arange(self.samples.size + 1)
+        return np.interp(np.asarray(delay, float), edges, self.cumulative)
+
+    def quantile(self, p):
+        """The delay (seconds) at which the cumulative response reaches ``p`` in [0, 1]."""
+        c = self.cumulative
+        edges = self.t_first + self.bin_width * np.arange(c.size)
+        p = np.clip(np.asarray(p, float), 0.0, 1.0)
+        j = np.clip(np.searchsorted(c, p, side="right") - 1, 0, c.size - 2)
+        step = c[j + 1] - c[j]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(step > 0, (p - c[j]) / step, 0.0)
+        return edges[j] + frac * self.bin_width
+
+    def extent(self, gate_sigmas):
+        """(lo, hi) delays (seconds) of a gate of ``gate_sigmas``: the central interval
+        holding the mass of a Gaussian's +- ``gate_sigmas`` sigma (99.7 % for 3)."""
+        return response_extent(kernel_table(None, self), gate_sigmas)
+
+    def bin_masses(self, arrival, t0, bin_width, n_bins):
+        """The pulse of an arrival integrated over the bins of a histogram.
+
+        Parameters
+        ----------
+        arrival : float
+            True arrival time, seconds.
+        t0, bin_width : float
+            Start of bin 0 and bin width of the histogram, seconds.
+        n_bins : int
+
+        Returns
+        -------
+        first : int
+            Index of the first bin of ``masses`` (>= 0).
+        masses : (M,) float
+            Mass of the response in bins ``first, first + 1, ...``, clipped to bins
+            ``0:n_bins`` (empty when the pulse misses the histogram).
+        """
+        lo, hi = self.support
+        a = max(int(math.floor((arrival + lo - t0) / bin_width)), 0)
+        b = min(int(math.floor((arrival + hi - t0) / bin_width)) + 1, int(n_bins))
+        if b <= a:
+            return a, np.zeros(0)
+        edges = t0 + np.arange(a, b + 1) * bin_width - arrival
+        return a, np.diff(self.cdf(edges))
+
+    def resampled(self, bin_width):
+        """The same response sampled at another ``bin_width`` (seconds), same start."""
+        bw = as_positive_scalar("bin_width", bin_width)
+        lo, hi = self.support
+        n = max(int(math.ceil((hi - lo) / bw - 1e-9)), 1)
+        return Response(np.diff(self.cdf(lo + bw * np.arange(n + 1))), bw, lo)
+
+
+def kernel_table(irf_fwhm=None, response=None):
+    """The response as the kernels take it (see the module notes): float64 array.
+
+    ``response`` (a :class:`Response`) wins; without it, ``[sigma]`` of the Gaussian of
+    ``irf_fwhm`` seconds.
+    """
+    if response is None:
+        return np.array([irf_sigma(as_positive_scalar("irf_fwhm", irf_fwhm))])
+    return np.ascontiguousarray(np.concatenate([[response.t_first, response.bin_width],
+                                                response.cumulative]), dtype=np.float64)
+
+
+def response_extent(table, gate_sigmas):
+    """(lo, hi) delays (seconds) that a gate of ``gate_sigmas`` covers for a kernel table:
+    ``+- gate_sigmas sigma`` for the Gaussian, the same central mass for a measured one."""
+    lo, hi = irf_extent(np.asarray(table, np.float64), float(gate_sigmas))
+    return float(lo), float(hi)
+
+
+def stack_response(stack, response=None):
+    """The kernel table of a stack: ``response`` if given, else the stack's measured
+    response (``stack.response``), else its Gaussian ``irf_fwhm``. The measured response
+    is resampled to the stack's bin width when it has another one."""
+    response = response if response is not None else getattr(stack, "response", None)
+    if response is not None and not np.isclose(response.bin_width, stack.bin_width,
+                                               rtol=1e-9, atol=0):
+        response = response.resampled(stack.bin_width)
+    return kernel_table(stack.irf_fwhm, response)
