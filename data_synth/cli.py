@@ -10,7 +10,8 @@ import time
 import numpy as np
 
 from shadowcarve.errors import InputError
-from shadowcarve.io import read_any
+from shadowcarve.io import read_any, read_irf
+from shadowcarve.response import Response
 from shadowcarve.pipeline import reconstruct, write_reconstruction
 
 from .render import synthesize
@@ -23,7 +24,8 @@ __all__ = ["register_synth", "register_demo", "synth_from_options"]
 DEFAULTS = dict(scene="mannequin", multiplex=None, multiplex_order="strided", photons=1000.0,
                 dark=0.002, noiseless=False, seed=0, bin_width=8e-12, irf_fwhm=128e-12,
                 laser_grid=(10, 6), detector_grid=(80, 55), wall_gap=1.2, fill=0.6,
-                no_fit=False, lambertian=False)
+                no_fit=False, lambertian=False, irf=None, irf_tail=None, hide_irf=False,
+                laser_cycles=None)
 
 
 def _add_synth_args(p):
@@ -64,6 +66,19 @@ def _add_synth_args(p):
                    help="keep a mesh file's own scale and position (metres)")
     p.add_argument("--lambertian", action="store_true",
                    help="include Lambertian cosine factors at both walls")
+    p.add_argument("--irf", metavar="FILE.npz", default=d["irf"],
+                   help="render with a measured instrument response (fields response, "
+                        "bin_width, t_first; docs/format.md) instead of the Gaussian")
+    p.add_argument("--irf-tail", type=float, nargs=2, metavar=("W", "TAU"),
+                   default=d["irf_tail"],
+                   help="render with a SPAD-like response: the Gaussian of --irf-fwhm "
+                        "convolved with a fraction W in an exponential tail of TAU seconds")
+    p.add_argument("--hide-irf", action="store_true",
+                   help="do not store the rendering response in the stack (it then says "
+                        "only irf_fwhm, like an uncalibrated sensor)")
+    p.add_argument("--laser-cycles", type=int, metavar="N", default=d["laser_cycles"],
+                   help="first-photon histograms of N laser cycles each (pile-up; stored "
+                        "in the stack) instead of Poisson counts")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -79,6 +94,21 @@ def _check(options):
         raise InputError("dark", f"expected counts per bin >= 0, found {options['dark']}")
     if not 0 < options["fill"] <= 1:
         raise InputError("fill", f"expected a fraction in (0, 1], found {options['fill']}")
+    if options["irf"] is not None and options["irf_tail"] is not None:
+        raise InputError("irf_tail", "give irf or irf_tail, not both")
+    if options["laser_cycles"] is not None and options["laser_cycles"] < 1:
+        raise InputError("laser_cycles", f"expected an integer >= 1, found "
+                                         f"{options['laser_cycles']}")
+
+
+def _response(options):
+    """The rendering response of synth's options, or None (the Gaussian)."""
+    if options["irf"] is not None:
+        return read_irf(options["irf"])
+    if options["irf_tail"] is not None:
+        weight, tau = options["irf_tail"]
+        return Response.spad(options["irf_fwhm"], options["bin_width"], weight, tau)
+    return None
 
 
 def synth_from_options(out, progress=True, **options):
@@ -108,7 +138,9 @@ def synth_from_options(out, progress=True, **options):
         raise InputError("multiplex", str(err).split(": ", 1)[-1]) from None
     return synthesize(mesh, geometry, out, patterns=patterns, photons=o["photons"],
                       dark=o["dark"], noiseless=o["noiseless"], seed=o["seed"],
-                      bin_width=o["bin_width"], irf_fwhm=o["irf_fwhm"], progress=progress)
+                      bin_width=o["bin_width"], irf_fwhm=o["irf_fwhm"], progress=progress,
+                      response=_response(o), record_response=not o["hide_irf"],
+                      laser_cycles=o["laser_cycles"])
 
 
 def _cmd_synth(args):

@@ -4,8 +4,11 @@ For every spot l on in a measurement and every detector point s, the segment l -
 tested against the mesh by exact ray casting (Open3D ``RaycastingScene``). An unblocked
 segment adds a pulse of ``alpha * w(l, s)`` photons (``w = 1/|l-s|^2``, times the
 Lambertian cosines when the geometry says so) arriving at
-``(|l-g| + |s-l| + |s-h|) / c``, spread by a Gaussian instrument response integrated over
-each bin. Dark / ambient counts are a constant rate per bin; noise is Poisson.
+``(|l-g| + |s-l| + |s-h|) / c``, spread by the instrument response integrated over each
+bin: the Gaussian of ``irf_fwhm``, or a measured / SPAD-like
+:class:`shadowcarve.response.Response`. Dark / ambient counts are a constant rate per bin
+(or one per detector); noise is Poisson, or first-photon counts with pile-up when the
+number of laser cycles per histogram is given.
 """
 
 import numpy as np
@@ -13,6 +16,7 @@ from scipy.special import ndtr
 
 from shadowcarve.geometry import IRF_TAIL, irf_sigma, path_times, radiance_weights
 from shadowcarve.io import StackWriter, atomic_path, ground_truth_paths
+from shadowcarve.pileup import pileup_histogram
 
 __all__ = ["segment_visibility", "time_window", "fwhm_to_sigma", "expected_transient",
            "alpha_for_photons", "synthesize", "ground_truth_paths"]
@@ -57,7 +61,7 @@ def segment_visibility(mesh, laser_points, detector_points, block_rays=2_000_000
     return visible
 
 
-def time_window(times, bin_width, irf_fwhm, margin_bins=2):
+def time_window(times, bin_width, irf_fwhm, margin_bins=2, response=None):
     """Start time and bin count that hold every pulse with its IRF tails.
 
     Parameters
@@ -66,6 +70,9 @@ def time_window(times, bin_width, irf_fwhm, margin_bins=2):
         Arrival times, seconds.
     bin_width, irf_fwhm : float
         Seconds.
+    margin_bins : int
+    response : Response, optional
+        A measured response: the window also holds its support.
 
     Returns
     -------
@@ -75,16 +82,23 @@ def time_window(times, bin_width, irf_fwhm, margin_bins=2):
     """
     times = np.asarray(times, dtype=float)
     pad = IRF_TAIL * irf_sigma(irf_fwhm) + margin_bins * bin_width
-    t0 = np.floor((times.min() - pad) / bin_width) * bin_width
-    n_bins = int(np.ceil((times.max() + pad - t0) / bin_width))
+    before, after = pad, pad
+    if response is not None:
+        lo, hi = response.support
+        before = max(pad, -lo + margin_bins * bin_width)
+        after = max(pad, hi + margin_bins * bin_width)
+    t0 = np.floor((times.min() - before) / bin_width) * bin_width
+    n_bins = int(np.ceil((times.max() + after - t0) / bin_width))
     return float(t0), n_bins
 
 
-def expected_transient(times, amplitudes, t0, bin_width, n_bins, irf_fwhm, out=None):
+def expected_transient(times, amplitudes, t0, bin_width, n_bins, irf_fwhm, out=None,
+                       response=None):
     """Expected counts of pulses at ``times`` with ``amplitudes`` photons, one row each.
 
     The Gaussian IRF is integrated exactly over each bin (differences of the normal CDF),
-    not sampled at bin centres.
+    not sampled at bin centres; a measured ``response`` likewise (differences of its
+    cumulative response, :meth:`~shadowcarve.response.Response.cdf`).
 
     Parameters
     ----------
@@ -99,6 +113,8 @@ def expected_transient(times, amplitudes, t0, bin_width, n_bins, irf_fwhm, out=N
         Seconds.
     out : (S, n_bins) float64, optional
         Accumulated into (pulses are added in the order m = 0, 1, ...).
+    response : Response, optional
+        Replaces the Gaussian of ``irf_fwhm``.
 
     Returns
     -------
@@ -110,17 +126,19 @@ def expected_transient(times, amplitudes, t0, bin_width, n_bins, irf_fwhm, out=N
     if out is None:
         out = np.zeros((S, n_bins))
     sigma = irf_sigma(irf_fwhm)
-    width = min(int(np.ceil(2 * IRF_TAIL * sigma / bin_width)) + 2, n_bins)
+    lo, hi = (-IRF_TAIL * sigma, IRF_TAIL * sigma) if response is None else response.support
+    width = min(int(np.ceil((hi - lo) / bin_width)) + 2, n_bins)
+    cdf_of = (lambda d: ndtr(d / sigma)) if response is None else response.cdf
     steps = np.arange(width + 1)
     for tau, amp in zip(times, amplitudes):
         rows = np.flatnonzero(amp > 0)
         if rows.size == 0:
             continue
         tau, amp = tau[rows], amp[rows]
-        start = np.floor((tau - IRF_TAIL * sigma - t0) / bin_width).astype(np.int64)
+        start = np.floor((tau + lo - t0) / bin_width).astype(np.int64)
         start = np.clip(start, 0, n_bins - width)
         edges = t0 + (start[:, None] + steps[None, :]) * bin_width
-        cdf = ndtr((edges - tau[:, None]) / sigma)
+        cdf = cdf_of(edges - tau[:, None])
         out[rows[:, None], start[:, None] + steps[None, :-1]] += amp[:, None] * np.diff(cdf)
     return out
 
@@ -140,7 +158,8 @@ def _count_dtype(max_rate):
 
 def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0,
                noiseless=False, seed=0, bin_width=8e-12, irf_fwhm=128e-12, dtype=None,
-               progress=True, write_ground_truth=True):
+               progress=True, write_ground_truth=True, response=None, record_response=True,
+               laser_cycles=None):
     """Render and write the transient stack of ``mesh`` seen by ``geometry``.
 
     Parameters
@@ -154,8 +173,9 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
         Spots on per measurement (default: one spot per measurement).
     photons : float
         Expected photons of the mean unoccluded segment (sets ``alpha``).
-    dark : float
-        Expected dark / ambient counts per bin, detector and measurement.
+    dark : float or (S,) float
+        Expected dark / ambient counts per bin, detector and measurement (one per
+        detector: ambient light that differs per detector).
     noiseless : bool
         Write the expected counts (float) instead of a Poisson draw.
     seed : int
@@ -170,6 +190,15 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
     write_ground_truth : bool
         Also write the mesh (``.gt.ply``) and the visibility ``(L, S)`` bool
         (``.visibility.npy``) beside the stack.
+    response : shadowcarve.response.Response, optional
+        Render with this instrument response instead of the Gaussian of ``irf_fwhm``
+        (resampled to ``bin_width``).
+    record_response : bool
+        Store ``response`` in the stack (False: the stack says only ``irf_fwhm``, like a
+        capture whose sensor was never calibrated).
+    laser_cycles : int, optional
+        Record first-photon histograms of this many laser cycles each (pile-up; stored as
+        the stack's ``laser_cycles``) instead of Poisson counts.
 
     Returns
     -------
@@ -183,30 +212,40 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
     patterns = np.eye(L, dtype=np.uint8) if patterns is None else np.asarray(patterns)
     if photons <= 0 or not np.isfinite(photons):
         raise ValueError(f"photons: expected a finite number > 0, found {photons}")
-    if dark < 0 or not np.isfinite(dark):
-        raise ValueError(f"dark: expected a finite number >= 0, found {dark}")
+    dark_arr = np.asarray(dark, float)
+    if np.any(dark_arr < 0) or not np.all(np.isfinite(dark_arr)) or \
+            dark_arr.shape not in ((), (geometry.n_detectors,)):
+        raise ValueError(f"dark: expected finite numbers >= 0, one or one per detector, "
+                         f"found {dark}")
+    if response is not None and not np.isclose(response.bin_width, bin_width, rtol=1e-9):
+        response = response.resampled(bin_width)
     visible = segment_visibility(mesh, geometry.laser_points, geometry.detector_points)
     times = path_times(geometry)
-    t0, n_bins = time_window(times, bin_width, irf_fwhm)
+    t0, n_bins = time_window(times, bin_width, irf_fwhm, response=response)
     alpha = alpha_for_photons(geometry, photons)
     amps = alpha * radiance_weights(geometry) * visible
     if dtype is None:
         peak = float(np.diff(ndtr(np.array([-0.5, 0.5]) * bin_width /
                                   irf_sigma(irf_fwhm)))[0])
         per_meas = max(float(amps[np.flatnonzero(p)].sum(axis=0).max()) for p in patterns)
-        dtype = np.float32 if noiseless else _count_dtype(per_meas * peak + dark)
+        dtype = np.float32 if noiseless else _count_dtype(per_meas * peak + dark_arr.max())
     rng = np.random.default_rng(seed)
     paths = {"stack": str(out_path)}
-    extra = {"synth_photons": float(photons), "synth_dark": float(dark),
+    extra = {"synth_photons": float(photons), "synth_dark": float(dark_arr.mean()),
              "synth_alpha": alpha, "synth_seed": int(seed)}
+    if dark_arr.ndim:
+        extra["synth_dark_per_detector"] = dark_arr
     with StackWriter(out_path, geometry, patterns, n_bins, bin_width, t0, irf_fwhm, dtype,
-                     extra=extra) as writer:
+                     extra=extra, response=response if record_response else None,
+                     laser_cycles=laser_cycles) as writer:
         for k in tqdm(range(len(patterns)), desc="synth", unit="meas", disable=not progress):
             on = np.flatnonzero(patterns[k])
-            rate = expected_transient(times[on], amps[on], t0, bin_width, n_bins, irf_fwhm)
-            if dark:
-                rate += dark
-            writer.write(rate if noiseless else rng.poisson(rate))
+            rate = expected_transient(times[on], amps[on], t0, bin_width, n_bins, irf_fwhm,
+                                      response=response)
+            if np.any(dark_arr):
+                rate += dark_arr[:, None] if dark_arr.ndim else dark_arr
+            writer.write(rate if noiseless else rng.poisson(rate) if laser_cycles is None
+                         else pileup_histogram(rate, laser_cycles, rng))
     if write_ground_truth:
         gt = ground_truth_paths(out_path)
         with atomic_path(gt["mesh"]) as tmp:

@@ -63,7 +63,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from ._kernels import gate_evidence, gate_stats
+from ._kernels import TAIL, gate_evidence, gate_stats
 from .errors import InputError
 from .geometry import irf_sigma, path_times, radiance_weights
 from .pileup import correct_pileup
@@ -73,6 +73,9 @@ __all__ = ["ShadowRays", "gate_stack", "dark_levels", "ambient_levels", "irf_sig
 
 _DARK_PSEUDO_BINS = 50.0
 _MIN_ISOLATED = 200
+#: With a measured response and no isolated rays: passes of the refinement of alpha on
+#: the decided rays.
+_DECIDED_PASSES = 3
 #: Intensity only: every pulse is a narrow Gaussian in the middle of one unit "bin".
 _ONE_BIN = np.array([1e-3])
 
@@ -212,13 +215,15 @@ def dark_levels(stack, gate_sigmas=3.0, response=None):
                      for k in range(stack.n_measurements)])
 
 
-def ambient_levels(stack, gate_sigmas=3.0, response=None):
+def ambient_levels(stack, gate_sigmas=TAIL, response=None):
     """(K, S) ambient (background) counts per bin of every measurement and detector.
 
-    Each is the mean of the detector's bins outside every gate of the measurement, over
-    the whole transient (not only the bins gating reads), without shrinkage towards other
-    detectors: ambient light differs per detector. A detector with no such bin gets its
-    mean over the measurements that have some, else the measurement's mean.
+    Each is the mean of the detector's bins outside every pulse of the measurement
+    (``gate_sigmas`` wide: by default the operator's +- 6 sigma, or all but 2e-9 of a
+    measured response, so that no tail leaks in), over the whole transient (not only the
+    bins gating reads) and without shrinkage towards other detectors: ambient light
+    differs per detector. A detector with no such bin gets its mean over the measurements
+    that have some, else the mean of all.
 
     Parameters
     ----------
@@ -329,18 +334,50 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
     if alpha is None:
         alpha, alpha_source = _estimate_alpha(cal)
     ev, vis_sum, seen, iso = _decide(stack, model, cal, alpha, tof, progress)
-
-    L, S = stack.n_spots, stack.n_detectors
-    state = np.zeros((L, S), np.int8)
-    state[ev > min_evidence] = 1
-    state[ev < -min_evidence] = -1
-    state[seen == 0] = 0
+    state = _states(ev, seen, min_evidence)
+    measured = model[2].size > 1
+    for _ in range(_DECIDED_PASSES if measured and alpha_source == "upper envelope"
+                   else 0):
+        refined = _alpha_of_decisions(stack, cal, state)
+        if refined is None:
+            break
+        done = abs(refined - alpha) < 2e-3 * alpha
+        alpha, alpha_source = refined, "decided rays"
+        if done:
+            break
+        ev, vis_sum, seen, iso = _decide(stack, model, cal, alpha, tof, progress)
+        state = _states(ev, seen, min_evidence)
     with np.errstate(invalid="ignore", divide="ignore"):
         visibility = np.where(seen > 0, vis_sum / np.maximum(seen, 1), np.nan)
     return ShadowRays(laser_points=geometry.laser_points,
                       detector_points=geometry.detector_points, state=state, evidence=ev,
                       visibility=visibility, alpha=float(alpha), dark=cal["dark"],
                       isolated=iso & (seen > 0), tof=bool(tof), alpha_source=alpha_source)
+
+
+def _states(ev, seen, min_evidence):
+    """(L, S) int8: +1 lit, -1 shadowed, 0 unknown or never measured."""
+    state = np.zeros(ev.shape, np.int8)
+    state[ev > min_evidence] = 1
+    state[ev < -min_evidence] = -1
+    state[seen == 0] = 0
+    return state
+
+
+def _alpha_of_decisions(stack, cal, state):
+    """alpha as the ratio of sums, over the transients whose rays are all decided, of the
+    gated counts - dark and of the expected counts per unit alpha of the rays decided lit;
+    None with fewer than 200 such transients."""
+    excess, mass = [], []
+    for k in range(stack.n_measurements):
+        st = state[stack.spots_on(k)]
+        ok = np.all(st != 0, axis=0) & (cal["expect"][k] > 0)
+        excess.append(cal["excess"][k][ok])
+        mass.append(np.sum(cal["ray_mass"][k] * (st > 0), axis=0)[ok])
+    excess, mass = np.concatenate(excess), np.concatenate(mass)
+    if excess.size < _MIN_ISOLATED or not (excess.sum() > 0 and mass.sum() > 0):
+        return None
+    return float(excess.sum() / mass.sum())
 
 
 def _check_arrivals(stack, times):
@@ -361,7 +398,7 @@ def _ambient(stack, ambient, gate_sigmas, response):
         if ambient != "detector":
             raise InputError("ambient", f"expected None, 'detector' or a (K, S) array, "
                                         f"found {ambient!r}")
-        return ambient_levels(stack, gate_sigmas, response)
+        return ambient_levels(stack, response=response)
     level = np.asarray(ambient, float)
     want = (stack.n_measurements, stack.n_detectors)
     if level.shape != want or not np.all(np.isfinite(level)) or np.any(level < 0):
@@ -380,6 +417,7 @@ def _calibrate(stack, model, reference, tof, progress, ambient=None):
     times, weights, irf, gate_sigmas = model
     K, S, T = stack.n_measurements, stack.n_detectors, stack.n_bins
     cal = {"ranges": [], "dark": np.zeros((K, S)), "gains": np.ones((K, S)), "ratios": [],
+           "excess": [], "expect": [], "ray_mass": [],
            "iso_sig": [], "iso_mass": [], "signal": 0.0, "counts": 0.0}
     gains, dark = cal["gains"], cal["dark"]    # per transient: reference / modelled counts
     for k in tqdm(range(K), desc="gating: dark/alpha", disable=not progress, unit="meas"):
@@ -395,6 +433,9 @@ def _calibrate(stack, model, reference, tof, progress, ambient=None):
         cal["counts"] += st["gate_sum"].sum()
         with np.errstate(divide="ignore", invalid="ignore"):
             cal["ratios"].append(excess / st["expect"])
+        cal["excess"].append(excess)
+        cal["expect"].append(st["expect"])
+        cal["ray_mass"].append(st["ray_mass"])
         cal["iso_sig"].append((st["ray_sum"] - dark[k] * st["ray_n"])[st["isolated"]])
         cal["iso_mass"].append(st["ray_mass"][st["isolated"]])
         cal["ranges"].append(st["range"] if tof else (0, T))  # intensity only: all bins

@@ -26,7 +26,8 @@ METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
 
 
 def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samples=100_000,
-            taus=None, progress=False, footprint=None, solver="bp", smooth=0.0):
+            taus=None, progress=False, footprint=None, solver="bp", smooth=0.0,
+            response=None):
     """Run every method on a stack, score it and write the report.
 
     Parameters
@@ -49,6 +50,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         Backprojection solver.
     smooth : float
         Gaussian smoothing before marching cubes, voxels (every method).
+    response : Response, optional
+        Instrument response that overrides the stack's (every method).
 
     Returns
     -------
@@ -73,6 +76,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         raise InputError("gt_path", f"expected a triangle mesh in '{gt_path}', found none")
     os.makedirs(report_dir, exist_ok=True)
     stack = read_any(stack_path)
+    stack = stack if response is None else stack.with_response(response)
     vis_path = ground_truth_paths(stack_path)["visibility"]
     visibility = np.load(vis_path) if os.path.isfile(vis_path) else None
     rows, volumes, meshes = [], {}, {}

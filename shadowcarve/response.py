@@ -19,7 +19,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtr
 
-from ._kernels import irf_extent
 from .errors import InputError, as_array, as_positive_scalar
 from .geometry import IRF_TAIL, irf_sigma
 
@@ -213,9 +212,28 @@ def kernel_table(irf_fwhm=None, response=None):
 
 def response_extent(table, gate_sigmas):
     """(lo, hi) delays (seconds) that a gate of ``gate_sigmas`` covers for a kernel table:
-    ``+- gate_sigmas sigma`` for the Gaussian, the same central mass for a measured one."""
-    lo, hi = irf_extent(np.asarray(table, np.float64), float(gate_sigmas))
-    return float(lo), float(hi)
+    ``+- gate_sigmas sigma`` for the Gaussian, the same central mass for a measured one
+    (the arithmetic of the kernels' ``irf_extent``, so that both agree to the bit)."""
+    table = np.asarray(table, np.float64)
+    g = float(gate_sigmas)
+    if table.size == 1:
+        return -g * float(table[0]), g * float(table[0])
+    q = 0.5 * math.erfc(g * 0.7071067811865476)      # Phi(-g)
+    return _table_quantile(table, q), _table_quantile(table, 1.0 - q)
+
+
+def _table_quantile(table, p):
+    """Delay at which a measured kernel table's cumulative response reaches ``p``."""
+    c = table[2:]
+    n = c.size - 1
+    if p <= 0.0:
+        return float(table[0])
+    if p >= 1.0:
+        return float(table[0] + n * table[1])
+    lo = min(int(np.searchsorted(c, p, side="right")) - 1, n - 1)
+    step = c[lo + 1] - c[lo]
+    frac = (p - c[lo]) / step if step > 0.0 else 0.0
+    return float(table[0] + (lo + frac) * table[1])
 
 
 def stack_response(stack, response=None):

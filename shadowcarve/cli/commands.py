@@ -5,7 +5,7 @@ import time
 
 from ..errors import InputError
 from ..io import convert as convert_file
-from ..io import describe, detect_format, import_options, read_any, write_json
+from ..io import describe, detect_format, import_options, read_any, read_irf, write_json
 from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct, summary,
                         write_reconstruction)
 
@@ -23,8 +23,11 @@ def _reconstruct_command(args, method, outputs, options):
     """Shared by carve and backproject: check every output first, reconstruct, write."""
     check_outputs({"stack": args.stack, "reference": options.get("reference")}, outputs)
     volume = check_volume(args.volume)
+    response = read_irf(args.irf) if args.irf else None
     t = time.perf_counter()
     stack = read_any(args.stack)
+    if response is not None:
+        stack = stack.with_response(response)
     if options.get("reference"):
         options["reference"] = read_any(options["reference"])
     load = time.perf_counter() - t
@@ -71,7 +74,8 @@ def compare(args):
     report = run_compare(args.stack, args.gt, args.report, resolution=args.resolution,
                          volume=check_volume(args.volume), n_samples=args.samples,
                          taus=args.taus, progress=not args.quiet, footprint=args.footprint,
-                         solver=args.solver, smooth=args.smooth)
+                         solver=args.solver, smooth=args.smooth,
+                         response=read_irf(args.irf) if args.irf else None)
     print("\n".join(table_lines(report)))
     for path in report["written"]:
         print(f"wrote {path}")

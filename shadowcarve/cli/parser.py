@@ -31,6 +31,9 @@ def _add_reconstruction_args(p, out=True):
                         "else the space between the walls)")
     p.add_argument("--smooth", type=float, default=0.0, metavar="VOXELS",
                    help="Gaussian smoothing of the volume before marching cubes (default 0)")
+    p.add_argument("--irf", metavar="FILE.npz",
+                   help="measured instrument response (fields response, bin_width, t_first; "
+                        "docs/format.md); overrides the stack's and the Gaussian of irf_fwhm")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

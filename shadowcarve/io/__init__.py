@@ -8,6 +8,7 @@
 - :mod:`.mat`: the first paper's MATLAB ``.mat`` files, read;
 - :mod:`.formats`: any of them: :func:`detect_format`, :func:`read_any`, :func:`convert`,
   :func:`describe`; and :func:`read_points`;
+- :mod:`.irf`: instrument-response files (:func:`read_irf`, :func:`write_irf`);
 - :mod:`.files`: atomic output (:func:`atomic_path`).
 
 Nothing here imports numba or Open3D; h5py, SciPy and PyYAML are imported when a file
@@ -17,6 +18,7 @@ needs them. Units: metres and seconds.
 from .files import atomic_path, write_json
 from .formats import (FORMATS, convert, describe, detect_format, import_options, read_any,
                       read_points)
+from .irf import read_irf, write_irf
 from .mat import mat_header, read_mat
 from .stack import FORMAT, TransientStack, pattern_kind
 from .stackfile import StackWriter, ground_truth_paths, read_stack, stack_format_of, write_stack
@@ -26,4 +28,4 @@ __all__ = ["TransientStack", "FORMAT", "read_stack", "write_stack", "StackWriter
            "ground_truth_paths", "stack_format_of", "FORMATS", "detect_format", "read_any",
            "convert", "read_tal", "write_tal", "tal_header", "read_mat", "mat_header",
            "atomic_path", "describe", "read_points", "pattern_kind", "import_options",
-           "write_json"]
+           "write_json", "read_irf", "write_irf"]

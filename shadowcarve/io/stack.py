@@ -9,7 +9,7 @@ Times are total path times from the laser, ``(|l-g| + |s-l| + |s-h|) / c``, in s
 bin ``i`` covers ``[t0 + i*bin_width, t0 + (i+1)*bin_width)``.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -219,6 +219,11 @@ class TransientStack:
                   laser_cycles=self.laser_cycles)
         kw.update(changes)
         return TransientStack(**kw)
+
+    def with_response(self, response):
+        """A copy (same file behind it) with another instrument response: a
+        :class:`~shadowcarve.response.Response`, or None for the Gaussian of ``irf_fwhm``."""
+        return replace(self, response=response)
 
 
 def _check_cycles(value):
