@@ -148,12 +148,40 @@ def alpha_for_photons(geometry, photons):
     return float(photons) / float(np.mean(radiance_weights(geometry)))
 
 
+def _peak_rate(amps, patterns, bin_width, irf_fwhm):
+    """Largest expected counts of one bin (all pulses of a transient at once, Gaussian)."""
+    peak = float(np.diff(ndtr(np.array([-0.5, 0.5]) * bin_width / irf_sigma(irf_fwhm)))[0])
+    return max(float(amps[np.flatnonzero(p)].sum(axis=0).max()) for p in patterns) * peak
+
+
 def _count_dtype(max_rate):
     bound = max_rate + 12.0 * np.sqrt(max_rate) + 20.0
     for dt in (np.uint16, np.uint32):
         if bound < np.iinfo(dt).max:
             return np.dtype(dt)
     return np.dtype(np.uint64)
+
+
+def _checked_levels(photons, dark, n_detectors):
+    """``dark`` as an array (scalar or (S,)) once it and ``photons`` are checked."""
+    if photons <= 0 or not np.isfinite(photons):
+        raise ValueError(f"photons: expected a finite number > 0, found {photons}")
+    dark_arr = np.asarray(dark, float)
+    if np.any(dark_arr < 0) or not np.all(np.isfinite(dark_arr)) or \
+            dark_arr.shape not in ((), (n_detectors,)):
+        raise ValueError(f"dark: expected finite numbers >= 0, one or one per detector, "
+                         f"found {dark}")
+    return dark_arr
+
+
+def _write_ground_truth(mesh, visible, out_path):
+    """Write the mesh and the visibility beside the stack; their paths."""
+    gt = ground_truth_paths(out_path)
+    with atomic_path(gt["mesh"]) as tmp:
+        mesh.export(tmp, file_type="ply")
+    with atomic_path(gt["visibility"]) as tmp:
+        np.save(tmp, visible)
+    return gt
 
 
 def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0,
@@ -191,14 +219,11 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
         Also write the mesh (``.gt.ply``) and the visibility ``(L, S)`` bool
         (``.visibility.npy``) beside the stack.
     response : shadowcarve.response.Response, optional
-        Render with this instrument response instead of the Gaussian of ``irf_fwhm``
-        (resampled to ``bin_width``).
+        Render with this instrument response instead of the Gaussian of ``irf_fwhm``.
     record_response : bool
-        Store ``response`` in the stack (False: the stack says only ``irf_fwhm``, like a
-        capture whose sensor was never calibrated).
+        Store ``response`` in the stack (False: it says only ``irf_fwhm``, uncalibrated).
     laser_cycles : int, optional
-        Record first-photon histograms of this many laser cycles each (pile-up; stored as
-        the stack's ``laser_cycles``) instead of Poisson counts.
+        First-photon histograms of this many laser cycles (pile-up) instead of Poisson.
 
     Returns
     -------
@@ -208,15 +233,8 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
     """
     from tqdm import tqdm
 
-    L = geometry.n_spots
-    patterns = np.eye(L, dtype=np.uint8) if patterns is None else np.asarray(patterns)
-    if photons <= 0 or not np.isfinite(photons):
-        raise ValueError(f"photons: expected a finite number > 0, found {photons}")
-    dark_arr = np.asarray(dark, float)
-    if np.any(dark_arr < 0) or not np.all(np.isfinite(dark_arr)) or \
-            dark_arr.shape not in ((), (geometry.n_detectors,)):
-        raise ValueError(f"dark: expected finite numbers >= 0, one or one per detector, "
-                         f"found {dark}")
+    patterns = np.eye(geometry.n_spots, np.uint8) if patterns is None else np.asarray(patterns)
+    dark_arr = _checked_levels(photons, dark, geometry.n_detectors)
     if response is not None and not np.isclose(response.bin_width, bin_width, rtol=1e-9):
         response = response.resampled(bin_width)
     visible = segment_visibility(mesh, geometry.laser_points, geometry.detector_points)
@@ -225,16 +243,15 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
     alpha = alpha_for_photons(geometry, photons)
     amps = alpha * radiance_weights(geometry) * visible
     if dtype is None:
-        peak = float(np.diff(ndtr(np.array([-0.5, 0.5]) * bin_width /
-                                  irf_sigma(irf_fwhm)))[0])
-        per_meas = max(float(amps[np.flatnonzero(p)].sum(axis=0).max()) for p in patterns)
-        dtype = np.float32 if noiseless else _count_dtype(per_meas * peak + dark_arr.max())
-    rng = np.random.default_rng(seed)
-    paths = {"stack": str(out_path)}
+        dtype = np.float32 if noiseless else _count_dtype(
+            _peak_rate(amps, patterns, bin_width, irf_fwhm) + dark_arr.max())
+    rng, paths = np.random.default_rng(seed), {"stack": str(out_path)}
     extra = {"synth_photons": float(photons), "synth_dark": float(dark_arr.mean()),
              "synth_alpha": alpha, "synth_seed": int(seed)}
     if dark_arr.ndim:
         extra["synth_dark_per_detector"] = dark_arr
+    draw = (lambda r: r) if noiseless else rng.poisson if laser_cycles is None else \
+        (lambda r: pileup_histogram(r, laser_cycles, rng))
     with StackWriter(out_path, geometry, patterns, n_bins, bin_width, t0, irf_fwhm, dtype,
                      extra=extra, response=response if record_response else None,
                      laser_cycles=laser_cycles) as writer:
@@ -242,16 +259,8 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
             on = np.flatnonzero(patterns[k])
             rate = expected_transient(times[on], amps[on], t0, bin_width, n_bins, irf_fwhm,
                                       response=response)
-            if np.any(dark_arr):
-                rate += dark_arr[:, None] if dark_arr.ndim else dark_arr
-            writer.write(rate if noiseless else rng.poisson(rate) if laser_cycles is None
-                         else pileup_histogram(rate, laser_cycles, rng))
-    if write_ground_truth:
-        gt = ground_truth_paths(out_path)
-        with atomic_path(gt["mesh"]) as tmp:
-            mesh.export(tmp, file_type="ply")
-        with atomic_path(gt["visibility"]) as tmp:
-            np.save(tmp, visible)
-        paths.update(gt)
+            writer.write(draw(rate + (dark_arr[:, None] if dark_arr.ndim else dark_arr)
+                              if np.any(dark_arr) else rate))
+    paths.update(_write_ground_truth(mesh, visible, out_path) if write_ground_truth else {})
     return {"paths": paths, "alpha": alpha, "t0": t0, "n_bins": n_bins,
             "dtype": str(np.dtype(dtype)), "lit_fraction": float(visible.mean())}

@@ -339,12 +339,9 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
     for _ in range(_DECIDED_PASSES if measured and alpha_source == "upper envelope"
                    else 0):
         refined = _alpha_of_decisions(stack, cal, state)
-        if refined is None:
+        if refined is None or abs(refined - alpha) < 2e-3 * alpha:
             break
-        done = abs(refined - alpha) < 2e-3 * alpha
         alpha, alpha_source = refined, "decided rays"
-        if done:
-            break
         ev, vis_sum, seen, iso = _decide(stack, model, cal, alpha, tof, progress)
         state = _states(ev, seen, min_evidence)
     with np.errstate(invalid="ignore", divide="ignore"):

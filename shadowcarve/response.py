@@ -24,10 +24,6 @@ from .geometry import IRF_TAIL, irf_sigma
 
 __all__ = ["Response", "kernel_table", "response_extent", "stack_response"]
 
-#: Relative tolerance on the unit sum of stored samples.
-_SUM_TOL = 1e-6
-
-
 @dataclass(frozen=True, eq=False)
 class Response:
     """A sampled instrument response (see the module notes).
@@ -56,7 +52,7 @@ class Response:
         total = float(s.sum())
         if not total > 0:
             raise InputError("irf_response", "expected a positive sum, found 0")
-        s = s / total
+        s = s / total if abs(total - 1.0) > 1e-12 else s.copy()   # stored samples stay
         s.flags.writeable = False
         put = lambda k, v: object.__setattr__(self, k, v)  # noqa: E731  (own fields)
         put("samples", s)

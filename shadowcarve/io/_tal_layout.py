@@ -8,7 +8,7 @@ import json
 import numpy as np
 
 from ..errors import InputError
-from .stack import FORMAT
+from .stack import FORMAT, sensor_fields
 
 __all__ = ["encode_extras", "decode_extras", "scene_section", "section_of", "narrow",
            "layout_of", "tal_volume"]
@@ -43,13 +43,17 @@ def decode_extras(encoded):
     return out
 
 
-def scene_section(g, bin_width, t0, irf_fwhm, counts_dtype, extra):
+def scene_section(g, bin_width, t0, irf_fwhm, counts_dtype, extra, sensor=None):
     """``scene_info['shadowcarve']``: the fields of a stack (geometry ``g``, seconds,
-    counts dtype, extra fields) that tal cannot hold exactly."""
+    counts dtype, extra fields, and the optional sensor fields of
+    :func:`~shadowcarve.io.stack.sensor_fields`, under ``sensor``) that tal cannot hold
+    exactly."""
     sec = {"format": FORMAT, "bin_width": float(bin_width), "t0": float(t0),
            "irf_fwhm": float(irf_fwhm), "radiance_model": g.radiance_model,
            "detector_grid": None if g.detector_grid is None else list(g.detector_grid),
            "counts_dtype": np.dtype(counts_dtype).str, "extra": encode_extras(extra)}
+    if sensor:
+        sec["sensor"] = encode_extras(sensor)
     if g.has_volume:
         sec["volume_min"] = [float(v) for v in g.volume_min]
         sec["volume_max"] = [float(v) for v in g.volume_max]
@@ -59,7 +63,8 @@ def scene_section(g, bin_width, t0, irf_fwhm, counts_dtype, extra):
 def section_of(stack):
     """:func:`scene_section` of a stack."""
     return scene_section(stack.geometry, stack.bin_width, stack.t0, stack.irf_fwhm,
-                         stack.transients.dtype, stack.extra)
+                         stack.transients.dtype, stack.extra,
+                         sensor_fields(stack.response, stack.laser_cycles))
 
 
 def narrow(arr, dtype):

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import SPEED_OF_LIGHT, Geometry
-from .stack import TransientStack
+from .stack import SENSOR_FIELDS, TransientStack, sensor_from_fields
 
 __all__ = ["read_mat", "mat_header", "mat_version", "MAT_FIELDS"]
 
@@ -46,7 +46,7 @@ def _load_mat(path):
                              f"({err})") from None
         out = {}
         with f:
-            for name in MAT_FIELDS:
+            for name in MAT_FIELDS + SENSOR_FIELDS:
                 if name in f and isinstance(f[name], h5py.Dataset):
                     out[name] = np.asarray(f[name][()]).T
         return out, "7.3"
@@ -167,7 +167,9 @@ def read_mat(path, irf_fwhm=None, laser_origin=None, camera_origin=None):
     path : str
         MATLAB v5 (``scipy.io.savemat``) or v7.3 (HDF5) file.
     irf_fwhm : float, optional
-        Seconds; the file has none. Default one bin (``t_res / c``).
+        Seconds; the file has none. Default one bin (``t_res / c``). A measured response
+        is read from the optional variables ``irf_response`` (at the file's bin width)
+        and ``irf_t_first`` (seconds), and ``laser_cycles`` likewise.
     laser_origin, camera_origin : (3,) float, optional
         Metres; default ``(0, 0, 0)``, where the authors' code puts both.
 
@@ -193,8 +195,24 @@ def read_mat(path, irf_fwhm=None, laser_origin=None, camera_origin=None):
     extra = {"mat_t_min": np.float64(t_min), "mat_t_res": np.float64(t_res),
              "mat_img_wall_center": centre, "mat_img_wall_size": size,
              "mat_version": np.array(version)}
+    response, cycles = _mat_sensor(data, bin_width, path)
     return TransientStack(geometry=geometry, patterns=np.ones((1, len(spots)), np.uint8),
                           transients=trans.reshape(1, n_u * n_v, trans.shape[2]),
                           bin_width=bin_width, t0=t0,
                           irf_fwhm=bin_width if irf_fwhm is None else irf_fwhm,
-                          extra=extra, source=path)
+                          extra=extra, source=path, response=response, laser_cycles=cycles)
+
+
+def _mat_sensor(data, bin_width, path):
+    """(response, laser_cycles) from the optional variables ``irf_response`` (sampled at
+    the file's bins), ``irf_t_first`` (seconds) and ``laser_cycles``; None where absent."""
+    fields = {}
+    for name in SENSOR_FIELDS:
+        if name in data:
+            v = np.asarray(data[name])
+            scalar = name != "irf_response" and v.size == 1
+            fields[name] = v.reshape(()) if scalar else v.reshape(-1)
+    try:
+        return sensor_from_fields(fields, bin_width)
+    except InputError as err:
+        raise InputError(f"mat file '{path}': {err}") from None

@@ -19,7 +19,7 @@ from ..response import Response
 
 __all__ = ["FORMAT", "TransientStack", "check_patterns", "check_transients", "header_fields",
            "stack_from_fields", "check_stack_file", "pattern_kind", "PATTERN_KINDS",
-           "STACK_FIELDS", "SENSOR_FIELDS", "sensor_fields"]
+           "STACK_FIELDS", "SENSOR_FIELDS", "sensor_fields", "sensor_from_fields"]
 
 #: Value of the ``format`` field of every stack file.
 FORMAT = "shadowcarve.stack/1"
@@ -249,8 +249,9 @@ def sensor_fields(response=None, laser_cycles=None):
     return out
 
 
-def _sensor_of_fields(fields, bin_width):
-    """(response or None, laser_cycles or None) from a file's fields."""
+def sensor_from_fields(fields, bin_width):
+    """(response or None, laser_cycles or None) from a file's fields (a dict with the
+    :data:`SENSOR_FIELDS` it has; ``bin_width`` seconds is the response's)."""
     response = None
     if "irf_response" in fields:
         if "irf_t_first" not in fields:
@@ -324,7 +325,7 @@ def stack_from_fields(fields, transients, source=None, closer=None):
         geo["radiance_model"] = str(np.asarray(geo["radiance_model"]).reshape(()))
     geometry = Geometry(**geo)
     extra = {k: v for k, v in fields.items() if k not in STACK_FIELDS}
-    response, cycles = _sensor_of_fields(fields, fields["bin_width"])
+    response, cycles = sensor_from_fields(fields, fields["bin_width"])
     return TransientStack(geometry=geometry, patterns=fields["patterns"],
                           transients=transients, bin_width=fields["bin_width"],
                           t0=fields["t0"], irf_fwhm=fields["irf_fwhm"], extra=extra,

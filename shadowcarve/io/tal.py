@@ -24,7 +24,7 @@ from ._tal_layout import (decode_extras, layout_of, narrow, scene_section, secti
                           tal_volume)
 from ._tal_transients import TalTransients, outside_windows_zero, write_h
 from .files import atomic_path
-from .stack import FORMAT, TransientStack, pattern_kind
+from .stack import FORMAT, TransientStack, pattern_kind, sensor_from_fields
 
 __all__ = ["read_tal", "write_tal", "tal_header", "H_FORMATS", "GRID_FORMATS", "TAL_KEYS",
            "ALIGN_TOLERANCE", "TAL_EXTENSIONS"]
@@ -307,8 +307,11 @@ def _stack_from_tal(f, path, irf_fwhm, laser_origin, camera_origin, align):
     counts_dtype = _counts_dtype(raw, section)
     transients = TalTransients(raw["H"], raw["H_format"], K, len(sensors), n_bins=n_bins,
                                offsets=offsets, dtype=counts_dtype)
+    sensor = {}
     if section is not None:
         extra.update(decode_extras(section.get("extra")))
+        sensor = decode_extras(section.get("sensor"))
+    response, cycles = sensor_from_fields(sensor, bin_width)
     if offsets is not None:
         extra["tal_bin_shift"] = (offsets + n_min).astype(np.int32)
         extra["tal_align_error"] = np.float64(align_error)
@@ -317,11 +320,13 @@ def _stack_from_tal(f, path, irf_fwhm, laser_origin, camera_origin, align):
     # what writing this stack back must match to reuse scene_info unchanged (an IRF
     # given here, not by the file, is then recorded)
     layout["signature"] = dict(scene_section(geometry, bin_width, t0, irf_fwhm,
-                                             counts_dtype, extra), irf_fwhm=float(file_irf))
+                                             counts_dtype, extra, sensor),
+                               irf_fwhm=float(file_irf))
     extra["tal_layout"] = np.array(json.dumps(layout))
     return TransientStack(geometry=geometry, patterns=patterns, transients=transients,
                           bin_width=bin_width, t0=t0, irf_fwhm=irf_fwhm, extra=extra,
-                          source=path, closer=f.close)
+                          source=path, closer=f.close, response=response,
+                          laser_cycles=cycles)
 
 
 # ---------------------------------------------------------------------------------------
