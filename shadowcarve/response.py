@@ -84,8 +84,9 @@ class Response:
         g = cls.gaussian(fwhm, bin_width)
         bw = g.bin_width
         n_tail = int(math.ceil(tail_tausigma * tau / bw))
-        # exponential mass per sample, exact over each sample [j bw, (j+1) bw)
-        e = np.diff(-np.exp(-np.arange(n_tail + 1) * bw / tau))
+        # the tail's mass around each whole-sample shift j bw: over [(j - 1/2) bw,
+        # (j + 1/2) bw) (from 0 for j = 0), so that its mean stays tau
+        e = np.diff(-np.exp(-np.clip(np.arange(n_tail + 1) - 0.5, 0, None) * bw / tau))
         kernel = w * e
         kernel[0] += 1.0 - w
         return cls(np.convolve(g.samples, kernel), bw, g.t_first)
@@ -129,7 +130,7 @@ class Response:
     @property
     def cumulative(self):
         """(N + 1,) float: the cumulative response at the sample edges, 0 ... 1."""
-        c = np.concatenate([[0.0], np.cumsum(self.samples)])
+        c = np.minimum(np.concatenate([[0.0], np.cumsum(self.samples)]), 1.0)
         c[-1] = 1.0
         return c
 
@@ -191,7 +192,8 @@ class Response:
         bw = as_positive_scalar("bin_width", bin_width)
         lo, hi = self.support
         n = max(int(math.ceil((hi - lo) / bw - 1e-9)), 1)
-        return Response(np.diff(self.cdf(lo + bw * np.arange(n + 1))), bw, lo)
+        return Response(np.clip(np.diff(self.cdf(lo + bw * np.arange(n + 1))), 0.0, None),
+                        bw, lo)
 
 
 def kernel_table(irf_fwhm=None, response=None):
