@@ -162,3 +162,28 @@ def test_reconstruction_commands_read_tal_directly(tmp_path, noiseless_stack_pat
     assert set(a.files) == set(b.files)
     for key in a.files:
         np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_synth_with_a_tail_and_carve_with_irf(tmp_path, capsys):
+    from shadowcarve.io import write_irf
+    from shadowcarve.response import Response
+    out = tmp_path / "t.npz"
+    base = ["--scene", "sphere", "--laser-grid", "3", "2", "--detector-grid", "8", "6",
+            "--photons", "300", "--quiet"]
+    assert main(["synth", "--out", str(out), "--irf-tail", "0.3", "2e-10"] + base) == 0
+    s = read_stack(out)
+    assert s.response is not None and s.response.t_first < 0 and s.irf_fwhm == 128e-12
+    assert main(["synth", "--out", str(tmp_path / "h.npz"), "--irf-tail", "0.3", "2e-10",
+                 "--hide-irf", "--laser-cycles", "100000"] + base) == 0
+    hidden = read_stack(tmp_path / "h.npz")
+    assert hidden.response is None and hidden.laser_cycles == 100000
+    write_irf(Response.spad(128e-12, 8e-12, 0.3, 2e-10), tmp_path / "irf.npz")
+    for cmd, extra in (("carve", []), ("backproject", [])):
+        rc = main([cmd, str(tmp_path / "h.npz"), "--irf", str(tmp_path / "irf.npz"), "--out",
+                   str(tmp_path / f"{cmd}.ply"), "--resolution", "16", "--quiet"] + extra)
+        assert rc in (0, 1)
+    capsys.readouterr()
+    assert main(["carve", str(out), "--irf", str(tmp_path / "none.npz"), "--out",
+                 str(tmp_path / "x.ply"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--irf" in err and "no such file" in err
