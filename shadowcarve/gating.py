@@ -6,20 +6,28 @@ In measurement k, detector s receives one pulse per spot l that is on, at the ar
 time ``tau(l, s)`` (see :func:`shadowcarve.geometry.path_times`), with expected photons
 ``alpha * w(l, s) * v(l, s)``: ``w`` is the radiance weight (``1/|l-s|^2``, times the
 Lambertian cosines if the stack says so), ``v`` in [0, 1] the visibility of the segment
-(1 lit, 0 shadowed). The pulse shape is the Gaussian IRF (FWHM ``irf_fwhm``) integrated
-over each bin; dark / ambient counts add a constant ``d`` per bin. Counts are Poisson.
+(1 lit, 0 shadowed). The pulse shape is the instrument response integrated over each
+bin: the Gaussian IRF (FWHM ``irf_fwhm``), or a measured response
+(:class:`~shadowcarve.response.Response`: the stack's ``irf_response``, or ``response``
+given here, which wins); dark / ambient counts add a constant ``d`` per bin. Counts are
+Poisson; a stack that records ``laser_cycles`` holds first-photon counts and is corrected
+for pile-up first (:func:`shadowcarve.pileup.correct_pileup`, Coates).
 
 Gates
 -----
 A ray's gate is the bins that overlap ``tau +- gate_sigmas * sigma`` (sigma = FWHM / 2.355;
-default 3 sigma, 99.7 % of the pulse). Only bins inside the union of all gates of a
-measurement are read (plus nothing else).
+default 3 sigma, 99.7 % of the pulse); with a measured response, the central interval that
+holds the same mass (a diffusion tail makes it longer after ``tau``, so that the tail of
+one spot's pulse is modelled where it lands in a later ray's gate). Only bins inside the
+union of all gates of a measurement are read (plus nothing else).
 
 Dark counts
 -----------
 ``d`` is estimated per measurement and detector from the read bins that lie outside that
 transient's own gates, shrunk towards the measurement's mean (50 pseudo-bins), so that a
-detector with few such bins still gets a stable value.
+detector with few such bins still gets a stable value. Where ambient light differs per
+detector, ``ambient='detector'`` uses :func:`ambient_levels` instead: per measurement and
+detector, every bin of the transient outside all its pulses, with no shrinkage.
 
 Decisions
 ---------
@@ -44,7 +52,10 @@ Unless given, ``alpha`` is estimated from the data: first from the per-transient
 the lit fraction of the transient and so at most ``alpha``: the median of the top 2 %
 (most segments are lit). Then, when at least 200 rays are alone in their gate and decided
 lit (always for one spot per measurement), it is refined as the ratio of sums over those
-rays, which is unbiased, and the rays are decided again. Time information is used for
+rays, which is unbiased, and the rays are decided again. With a measured response, whose
+longer gates seldom leave a ray alone, it is otherwise refined (up to 3 times) as the
+ratio of sums over the transients whose rays are all decided: gated counts minus dark over
+the expected counts of the rays decided lit. Time information is used for
 this estimate also in intensity-only mode: alpha is a property of the setup, so the
 baseline gets the same calibration. Heavily multiplexed stacks of a large object have no
 isolated rays and may have no fully lit transient: alpha is then underestimated by the
@@ -103,7 +114,8 @@ class ShadowRays:
     tof : bool
         Whether time of flight was used.
     alpha_source : str
-        ``'given'``, ``'isolated lit rays'`` (refined from rays alone in their gates) or
+        ``'given'``, ``'isolated lit rays'`` (refined from rays alone in their gates),
+        ``'decided rays'`` (measured response: refined on the decided transients) or
         ``'upper envelope'`` (no such rays: the median of the top 2 % of per-transient
         ratios, low by the shadowed fraction when no transient is fully lit).
     """
