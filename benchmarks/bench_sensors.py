@@ -5,7 +5,8 @@ The issue's sensor (#16): the 128 ps Gaussian convolved with a 30 % exponential 
 200 ps, the stack saying only irf_fwhm = 128 ps; 10 x 6 spots, 40 x 28 detectors, 300
 photons per mean segment, dark 0.002 per bin, the mannequin scene; one spot per
 measurement (K = 60) and K = 4 (15 spots per measurement). For each response model:
-shadowed rays called lit, lit rays called shadowed, unknown rays, alpha against the
+shadowed rays called lit (wrong_lit_%: of the truly shadowed rays), lit rays called
+shadowed, unknown rays, alpha against the
 synthesizer's, and the carving's recall / precision / IoU of the ground-truth voxels at
 64^3. The Gaussian rows are a Gaussian stack gated with its Gaussian (the reference).
 
@@ -57,12 +58,13 @@ def _row(label, K, stack, response, vis, mesh, truth_grid, resolution):
     return C.rounded({
         "K": K, "response": label,
         "wrong_lit": int(np.sum((state > 0) & ~vis)),
-        "wrong_lit_%": 100.0 * np.sum((state > 0) & ~vis) / np.sum(~vis),
+        "wrong_lit_%": float(100.0 * np.sum((state > 0) & ~vis) / np.sum(~vis)),
         "wrong_shadowed": int(np.sum((state < 0) & vis)),
         "unknown": int(np.sum(state == 0)),
         "alpha_err_%": 100.0 * (rec.rays.alpha / float(stack.extra["synth_alpha"]) - 1),
         "alpha_source": rec.rays.alpha_source,
-        "recall": m["recall"], "precision": m["precision"], "iou": m["iou"],
+        "recall": float(m["recall"]), "precision": float(m["precision"]),
+        "iou": float(m["iou"]),
         "seconds": seconds}, 4)
 
 

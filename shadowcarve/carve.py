@@ -370,7 +370,7 @@ def write_evidence(carving, rays, path):
 
 def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha=None,
                 gate_sigmas=3.0, min_evidence=3.0, reference=None, progress=False,
-                **carve_options):
+                ambient=None, **carve_options):
     """Gate a stack into shadow rays and carve them: the main job, as one call.
 
     Parameters
@@ -385,8 +385,9 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
         (expected-count) transients.
     tof : bool
         Gate with time of flight (False: intensity only).
-    alpha, gate_sigmas, min_evidence, reference, progress
-        See :func:`shadowcarve.gating.gate_stack`.
+    alpha, gate_sigmas, min_evidence, reference, progress, ambient
+        See :func:`shadowcarve.gating.gate_stack` (the stack's measured response, if any,
+        is used: :meth:`~shadowcarve.io.TransientStack.with_response` sets another).
     **carve_options
         Passed to :func:`carve`.
 
@@ -410,7 +411,8 @@ def carve_stack(stack, resolution=128, volume=None, mode="auto", tof=True, alpha
     grid = grid_for_volume(vmin, vmax, resolution)
     t = time.perf_counter()
     rays = gate_stack(stack, alpha=alpha, tof=tof, gate_sigmas=gate_sigmas,
-                      min_evidence=min_evidence, reference=reference, progress=progress)
+                      min_evidence=min_evidence, reference=reference, progress=progress,
+                      ambient=ambient)
     t_gate = time.perf_counter() - t
     t = time.perf_counter()
     carving = carve(rays, grid, mode=mode, **carve_options)

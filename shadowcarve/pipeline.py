@@ -128,7 +128,7 @@ METHODS = {
     "carve": Method("carve", _run_carve,
                     ("mode", "alpha", "gate_sigmas", "min_evidence", "reference",
                      "lit_radius", "miss_prob", "false_alarm", "prior", "threshold",
-                     "footprint"),
+                     "footprint", "ambient"),
                     "ToF-gated shadow rays carve the visual hull (exact or robust)"),
     "backproject": Method("backproject", _run_backproject,
                           ("alpha", "threshold", "solver", "iterations"),

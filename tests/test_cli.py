@@ -175,10 +175,12 @@ def test_synth_with_a_tail_and_carve_with_irf(tmp_path, capsys):
     assert s.response is not None and s.response.t_first < 0 and s.irf_fwhm == 128e-12
     assert main(["synth", "--out", str(tmp_path / "h.npz"), "--irf-tail", "0.3", "2e-10",
                  "--hide-irf", "--laser-cycles", "100000"] + base) == 0
+    assert main(["info", str(out)]) == 0
+    assert "response     measured" in capsys.readouterr().out
     hidden = read_stack(tmp_path / "h.npz")
     assert hidden.response is None and hidden.laser_cycles == 100000
     write_irf(Response.spad(128e-12, 8e-12, 0.3, 2e-10), tmp_path / "irf.npz")
-    for cmd, extra in (("carve", []), ("backproject", [])):
+    for cmd, extra in (("carve", ["--ambient", "detector"]), ("backproject", [])):
         rc = main([cmd, str(tmp_path / "h.npz"), "--irf", str(tmp_path / "irf.npz"), "--out",
                    str(tmp_path / f"{cmd}.ply"), "--resolution", "16", "--quiet"] + extra)
         assert rc in (0, 1)

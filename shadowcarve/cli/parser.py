@@ -53,6 +53,11 @@ def _add_carve_args(p):
     p.add_argument("--min-evidence", type=float, default=3.0, metavar="NATS",
                    help="log-likelihood ratio a ray needs to be called lit or shadowed; "
                         "weaker rays are unknown and never carve (default 3)")
+    p.add_argument("--ambient", choices=("detector",), default=None,
+                   help="dark / ambient level per bin estimated per detector and measurement "
+                        "from every bin outside the pulses (ambient light that differs per "
+                        "detector; default: from the read bins, shrunk to the measurement's "
+                        "mean)")
     p.add_argument("--evidence", metavar="OUT.npz",
                    help="also write per-voxel lit/shadow/unobserved arrays and per-ray "
                         "decisions")

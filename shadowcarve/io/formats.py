@@ -233,12 +233,27 @@ def _stack_lines(stack):
     if g.has_volume:
         lines.append(f"  volume       {np.round(g.volume_min, 4).tolist()} - "
                      f"{np.round(g.volume_max, 4).tolist()} m")
+    lines += _sensor_lines(stack)
     lines.append(f"  radiance     {g.radiance_model}")
     if stack.extra:
         lines.append(f"  extra fields {', '.join(sorted(stack.extra))}")
     if "tal_align_error" in stack.extra:
         lines.append(f"  tal times    legs |l-g|, |s-h| added in whole bins (timing error "
                      f"<= {float(stack.extra['tal_align_error']) * 1e12:.3g} ps)")
+    return lines
+
+
+def _sensor_lines(stack):
+    """The optional sensor fields of a stack, described."""
+    lines = []
+    if stack.response is not None:
+        lo, hi = stack.response.extent(3.0)
+        lines.append(f"  response     measured, {stack.response.samples.size} samples from "
+                     f"{stack.response.t_first * 1e12:+.1f} ps (3-sigma gate "
+                     f"{lo * 1e12:+.0f} to {hi * 1e12:+.0f} ps)")
+    if stack.laser_cycles is not None:
+        lines.append(f"  pile-up      {stack.laser_cycles} laser cycles per histogram "
+                     f"(Coates-corrected before gating)")
     return lines
 
 
