@@ -162,8 +162,9 @@ def _count_dtype(max_rate):
     return np.dtype(np.uint64)
 
 
-def _checked_levels(photons, dark, n_detectors):
-    """``dark`` as an array (scalar or (S,)) once it and ``photons`` are checked."""
+def _checked_inputs(photons, dark, n_detectors, response, bin_width):
+    """``dark`` as an array (scalar or (S,)) once it and ``photons`` are checked, and the
+    response at ``bin_width`` (or None)."""
     if photons <= 0 or not np.isfinite(photons):
         raise ValueError(f"photons: expected a finite number > 0, found {photons}")
     dark_arr = np.asarray(dark, float)
@@ -171,7 +172,9 @@ def _checked_levels(photons, dark, n_detectors):
             dark_arr.shape not in ((), (n_detectors,)):
         raise ValueError(f"dark: expected finite numbers >= 0, one or one per detector, "
                          f"found {dark}")
-    return dark_arr
+    if response is not None and not np.isclose(response.bin_width, bin_width, rtol=1e-9):
+        response = response.resampled(bin_width)
+    return dark_arr, response
 
 
 def _write_ground_truth(mesh, visible, out_path):
@@ -233,10 +236,10 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
     """
     from tqdm import tqdm
 
-    patterns = np.eye(geometry.n_spots, np.uint8) if patterns is None else np.asarray(patterns)
-    dark_arr = _checked_levels(photons, dark, geometry.n_detectors)
-    if response is not None and not np.isclose(response.bin_width, bin_width, rtol=1e-9):
-        response = response.resampled(bin_width)
+    patterns = np.eye(geometry.n_spots, dtype=np.uint8) if patterns is None else \
+        np.asarray(patterns)
+    dark_arr, response = _checked_inputs(photons, dark, geometry.n_detectors, response,
+                                         bin_width)
     visible = segment_visibility(mesh, geometry.laser_points, geometry.detector_points)
     times = path_times(geometry)
     t0, n_bins = time_window(times, bin_width, irf_fwhm, response=response)
