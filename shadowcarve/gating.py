@@ -218,7 +218,8 @@ def _transient_stats(stack, k, taus, weights, irf, gate_sigmas):
 
 def dark_levels(stack, gate_sigmas=3.0, response=None):
     """(K, S) dark / ambient counts per bin of every transient (see the module notes);
-    ``response`` as in :func:`gate_stack`."""
+    ``response`` as in :func:`gate_stack`; pile-up is corrected first (``laser_cycles``)."""
+    stack = correct_pileup(stack)
     times = path_times(stack.geometry)
     weights = radiance_weights(stack.geometry)
     irf = stack_response(stack, response)

@@ -211,8 +211,9 @@ def kernel_table(irf_fwhm=None, response=None):
 def response_extent(table, gate_sigmas):
     """(lo, hi) delays (seconds) that a gate of ``gate_sigmas`` covers for a kernel table:
     ``+- gate_sigmas sigma`` for the Gaussian, the same central mass for a measured one
-    (the arithmetic of the kernels' ``irf_extent``, so that both agree to the bit)."""
-    table = np.asarray(table, np.float64)
+    (the arithmetic of the kernels' ``irf_extent``, so that both agree to the bit). A
+    plain number is taken as the Gaussian's sigma."""
+    table = np.atleast_1d(np.asarray(table, np.float64))
     g = float(gate_sigmas)
     if table.size == 1:
         return -g * float(table[0]), g * float(table[0])
