@@ -6,6 +6,8 @@ The pipeline, one module or subpackage per stage (``docs/architecture.md``):
   paper's ``.mat`` files, format detection and conversion, atomic writes;
 - :mod:`~shadowcarve.geometry`: the setup (frozen :class:`Geometry`), times of flight,
   radiance weights;
+- :mod:`~shadowcarve.response`, :mod:`~shadowcarve.pileup`: the sensor: the instrument
+  response (Gaussian or measured) and the Coates pile-up correction;
 - :mod:`~shadowcarve.gating`: transients -> lit / shadowed / unknown shadow rays;
 - :mod:`~shadowcarve.voxels`: the voxel grid and the segment-voxel rule (exact DDA);
 - reconstruction methods: :mod:`~shadowcarve.carve` (the visual hull of the rays, exact or
@@ -36,7 +38,7 @@ _EXPORTS = {
     "FORMAT": "io", "StackWriter": "io", "TransientStack": "io",
     "ground_truth_paths": "io", "read_stack": "io", "write_stack": "io", "read_any": "io",
     "detect_format": "io", "convert": "io",
-    "gate_stack": "gating", "ShadowRays": "gating",
+    "gate_stack": "gating", "ShadowRays": "gating", "Response": "response",
     "Grid": "voxels", "grid_for_volume": "voxels",
     "carve_stack": "carve",
     "backproject_stack": "backproject", "shadow_operator": "backproject",
