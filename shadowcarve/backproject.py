@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ._kernels import (TAIL, irf_window, n_chunks, pulses_adjoint, pulses_forward, ray_spread,
-                       ray_sums, window_mass)
+                       ray_sums)
 from .errors import InputError
 from .gating import dark_levels
 from .geometry import irf_sigma, path_times, radiance_weights
@@ -234,8 +234,9 @@ class ShadowOperator:
         table = self.pulse_table
         a, b = irf_window(self.taus[r], table, TAIL, self.t0, self.bin_width, self.n_bins)
         bins = np.arange(a, max(a, b))
-        return np.array([window_mass(self.taus[r], table, self.t0, self.bin_width, i, i + 1)
-                         for i in bins]), bins
+        delays = self.t0 + np.arange(a, max(a, b) + 1) * self.bin_width - self.taus[r]
+        knots = table[0] + table[1] * np.arange(table.size - 2)     # the cumulative's
+        return np.diff(np.interp(delays, knots, table[2:])), bins
 
     def to_sparse(self, max_entries=50_000_000):
         """The explicit ``A`` as ``scipy.sparse.csr_matrix`` (small problems only)."""

@@ -204,6 +204,8 @@ def test_shadow_operator_with_a_response_is_adjoint(small_geometry):
     x = rng.random(grid.n_voxels)
     y = rng.random((op.n_measurements, op.n_detectors, T))
     assert np.vdot(op.forward(x), y) == pytest.approx(np.vdot(x, op.adjoint(y)), rel=1e-9)
+    np.testing.assert_allclose(op.to_sparse() @ x, op.forward(x).ravel(), rtol=1e-9,
+                               atol=1e-12)
     # the pulses are the response's: each unoccluded transient holds the rays' weights
     assert op.unoccluded(0).sum() == pytest.approx(
         radiance_weights(small_geometry)[0].sum(), rel=1e-6)
