@@ -149,7 +149,7 @@ METHODS = {
     "carve": Method("carve", _run_carve,
                     ("mode", "alpha", "gate_sigmas", "min_evidence", "reference",
                      "lit_radius", "miss_prob", "false_alarm", "prior", "threshold",
-                     "footprint", "min_support"),
+                     "footprint", "min_support", "ambient"),
                     "ToF-gated shadow rays carve the visual hull (exact or robust)"),
     "backproject": Method("backproject", _run_backproject,
                           ("alpha", "threshold", "solver", "iterations"),
@@ -371,7 +371,7 @@ def summary(rec):
     return lines
 
 
-def reconstruct_file(path, method="carve", *, reference=None, **kwargs):
+def reconstruct_file(path, method="carve", *, reference=None, response=None, **kwargs):
     """:func:`reconstruct` of a file of any format :func:`shadowcarve.io.read_any` reads.
 
     Parameters
@@ -380,6 +380,9 @@ def reconstruct_file(path, method="carve", *, reference=None, **kwargs):
     method : str
     reference : str, optional
         An empty-scene capture's file (carving's ``reference``).
+    response : Response, optional
+        A measured instrument response that replaces the stack's
+        (:meth:`TransientStack.with_response`).
     **kwargs
         :func:`reconstruct`'s.
 
@@ -389,7 +392,8 @@ def reconstruct_file(path, method="carve", *, reference=None, **kwargs):
         ``timings`` start with ``load`` (seconds to open the files).
     """
     t = time.perf_counter()
-    with read_any(path) as stack:
+    with read_any(path) as raw:
+        stack = raw if response is None else raw.with_response(response)
         ref = read_any(reference) if reference else None
         load = time.perf_counter() - t
         try:

@@ -148,7 +148,7 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
 
 def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samples=100_000,
             taus=None, progress=False, footprint="auto", solver="bp", smooth=None,
-            mode="auto", methods=METHODS):
+            mode="auto", methods=METHODS, response=None):
     """Run every method on a stack through :func:`shadowcarve.pipeline.reconstruct`,
     score each against the ground truth and write the report.
 
@@ -175,6 +175,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         Smoothing before marching cubes, voxels (default: each method's own).
     methods : sequence of (label, method, tof)
         What to run (default :data:`METHODS`).
+    response : Response, optional
+        Instrument response that overrides the stack's (every method).
 
     Returns
     -------
@@ -184,7 +186,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     options = {"carve": {"footprint": footprint, "mode": mode},
                "backproject": {"solver": solver}}
     recs = {}
-    with read_any(stack_path) as stack:
+    with read_any(stack_path) as raw:
+        stack = raw if response is None else raw.with_response(response)
         for name, kind, tof in tqdm(methods, desc="compare", disable=not progress):
             extra = {} if smooth is None else {"smooth": smooth}
             recs[name] = reconstruct(stack, kind, resolution=resolution, volume=volume,

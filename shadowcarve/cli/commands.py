@@ -5,7 +5,7 @@ import time
 
 from ..errors import InputError
 from ..io import convert as convert_file
-from ..io import describe, detect_format, import_options, write_json
+from ..io import describe, detect_format, import_options, read_irf, write_json
 from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct_file, summary,
                         write_reconstruction)
 
@@ -19,7 +19,8 @@ def _reconstruct_command(args, method, outputs, options):
     check_outputs({"stack": args.stack, "reference": options.get("reference")}, outputs)
     rec = reconstruct_file(args.stack, method, resolution=args.resolution,
                            volume=check_volume(args.volume), tof=not args.no_tof,
-                           smooth=args.smooth, progress=not args.quiet, **options)
+                           smooth=args.smooth, progress=not args.quiet,
+                           response=read_irf(args.irf) if args.irf else None, **options)
     print("\n".join(summary(rec)))
     print("".join(f"note: {note}\n" for note in rec.notes), end="", file=sys.stderr)
     if rec.mesh is None:
@@ -54,7 +55,8 @@ def compare(args):
     report = run_compare(args.stack, args.gt, args.report, resolution=args.resolution,
                          volume=check_volume(args.volume), n_samples=args.samples,
                          taus=args.taus, progress=not args.quiet, footprint=args.footprint,
-                         solver=args.solver, smooth=args.smooth, mode=args.mode)
+                         solver=args.solver, smooth=args.smooth, mode=args.mode,
+                         response=read_irf(args.irf) if args.irf else None)
     print("\n".join(table_lines(report)))
     for path in report["written"]:
         print(f"wrote {path}")

@@ -39,6 +39,9 @@ def _add_reconstruction_args(p, out=True):
                    help="Gaussian smoothing (standard deviation, voxels) of the volume before "
                         "marching cubes; 0 = none (default: 1 for carving, 0 for "
                         "backprojection)")
+    p.add_argument("--irf", metavar="FILE.npz",
+                   help="measured instrument response (fields response, bin_width, t_first; "
+                        "docs/format.md); overrides the stack's and the Gaussian of irf_fwhm")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -48,59 +51,51 @@ def _footprint(value):
     return float(value)
 
 
-def _add_footprint_arg(p):
-    p.add_argument("--footprint", type=_footprint, nargs="?", const=1.0, default="auto",
-                   metavar="SCALE|auto|none",
-                   help="thick rays: each ray is the cone from its spot to its detector "
-                        "pixel (SCALE x half the detector spacing at the wall; 1 when given "
-                        "without a value), so voxels finer than the rays are not left "
-                        "between them; none: thin rays; default auto: thick where the voxels "
-                        "are finer than the rays' spacing")
+_FOOTPRINT = ("--footprint", dict(type=_footprint, nargs="?", const=1.0, default="auto",
+                                 metavar="SCALE|auto|none"),
+              "thick rays: each ray is the cone from its spot to its detector pixel (SCALE x "
+              "half the detector spacing at the wall; 1 without a value); none: thin rays; "
+              "auto (default): thick where the voxels are finer than the rays' spacing")
 
 
-def _add_carve_args(p):
-    p.add_argument("--reference", metavar="EMPTY_STACK",
-                   help="a capture of the empty scene (same geometry, patterns, bins): "
-                        "expected unoccluded counts are taken from it")
-    p.add_argument("--gate-sigmas", type=float, default=3.0,
-                   help="gate half-width in IRF standard deviations (default 3)")
-    p.add_argument("--min-evidence", type=float, default=3.0, metavar="NATS",
-                   help="log-likelihood ratio a ray needs to be called lit or shadowed; "
-                        "weaker rays are unknown and never carve (default 3)")
-    p.add_argument("--evidence", metavar="OUT.npz",
-                   help="also write per-voxel lit/shadow/unobserved arrays and per-ray "
-                        "decisions")
-    p.add_argument("--mode", choices=("auto", "exact", "robust"), default="auto",
-                   help="exact visual hull, or robust probabilistic carving; auto = robust "
-                        "for photon counts (integer-valued data, whatever its dtype), exact "
-                        "for expected (noiseless) counts")
-    p.add_argument("--lit-radius", type=float, default=0.5, metavar="VOXELS",
-                   help="a lit ray carves a voxel only within this distance of its centre "
-                        "(default 0.5: a ray clipping a corner carves nothing)")
-    _add_footprint_arg(p)
-    p.add_argument("--min-support", type=int, default=3, metavar="RAYS",
-                   help="remove occupied fragments that fewer than RAYS shadowed rays cross "
-                        "alone (they explain no shadow; default 3, 0 keeps everything)")
-    for flag, default, text in (
-            ("--miss-prob", 0.01, "robust: probability floor that a ray decided lit is "
-                                  "shadowed"),
-            ("--false-alarm", 0.85, "robust: probability that a ray through an empty voxel "
-                                    "is shadowed"),
-            ("--prior", 0.5, "robust: prior occupancy"),
-            ("--threshold", 0.5, "robust: posterior occupancy above which a voxel is kept")):
-        p.add_argument(flag, type=float, default=default, help=text)
+_CARVE = (  # flag, argparse keywords, help
+    ("--reference", dict(metavar="EMPTY_STACK"), "a capture of the empty scene (same geometry, "
+     "patterns, bins): expected unoccluded counts are taken from it"),
+    ("--gate-sigmas", dict(type=float, default=3.0), "gate half-width in IRF standard "
+     "deviations (default 3)"),
+    ("--min-evidence", dict(type=float, default=3.0, metavar="NATS"), "log-likelihood ratio a "
+     "ray needs to be called lit or shadowed; weaker rays are unknown (default 3)"),
+    ("--ambient", dict(choices=("detector",)), "dark / ambient level estimated per detector and "
+     "measurement from every bin outside the pulses (default: per measurement)"),
+    ("--evidence", dict(metavar="OUT.npz"), "also write per-voxel lit/shadow/unobserved arrays "
+     "and per-ray decisions"),
+    ("--mode", dict(choices=("auto", "exact", "robust"), default="auto"), "exact visual hull, "
+     "or robust probabilistic carving; auto (default): robust for photon counts with unsure "
+     "decisions, else exact"),
+    ("--lit-radius", dict(type=float, default=0.5, metavar="VOXELS"), "a lit ray carves a voxel "
+     "only within this distance of its centre (default 0.5)"),
+    ("--min-support", dict(type=int, default=3, metavar="RAYS"), "remove occupied fragments "
+     "that fewer than RAYS shadowed rays cross alone (default 3, 0 keeps everything)"),
+    ("--miss-prob", dict(type=float, default=0.01), "robust: probability floor that a ray "
+     "decided lit is shadowed"),
+    ("--false-alarm", dict(type=float, default=0.85), "robust: probability that a ray through "
+     "an empty voxel is shadowed"),
+    ("--prior", dict(type=float, default=0.5), "robust: prior occupancy"),
+    ("--threshold", dict(type=float, default=0.5), "robust: posterior occupancy above which a "
+     "voxel is kept"))
+
+_BACKPROJECT = (
+    ("--volume-out", dict(metavar="F.npy"), "also write the volume f (nx, ny, nz) as .npy"),
+    ("--threshold", dict(type=float), "occupancy threshold on f (default: 0.9 x the 99.9th "
+     "percentile)"),
+    ("--solver", dict(choices=("bp", "pgd", "lsq"), default="bp"), "bp: normalised "
+     "backprojection; pgd / lsq: least squares with bounds [0, 1], started from it"),
+    ("--iterations", dict(type=int, default=20), "iterations of pgd / lsq (default 20)"))
 
 
-def _add_backproject_args(p):
-    p.add_argument("--volume-out", metavar="F.npy",
-                   help="also write the volume f (nx, ny, nz) float as .npy")
-    p.add_argument("--threshold", type=float, default=None,
-                   help="occupancy threshold on f (default: 0.9 x the 99.9th percentile)")
-    p.add_argument("--solver", choices=("bp", "pgd", "lsq"), default="bp",
-                   help="bp: normalised backprojection; pgd / lsq: least squares on the "
-                        "operator with bounds [0, 1], started from it")
-    p.add_argument("--iterations", type=int, default=20,
-                   help="iterations of pgd / lsq (default 20)")
+def _add_table(p, table):
+    for flag, keywords, text in table:
+        p.add_argument(flag, help=text, **keywords)
 
 
 def add_import_args(p, info=False):
@@ -158,8 +153,7 @@ def _add_bounds_args(p):
                    help="; ".join(f"{k}: {e.summary}" for k, e in EXPERIMENTS.items()))
     p.add_argument("--json", required=True, metavar="OUT.json", help="results")
     p.add_argument("--png", metavar="OUT.png", help="also plot the results")
-    for flag, keywords, text in _BOUNDS:
-        p.add_argument(flag, help=text, **keywords)
+    _add_table(p, _BOUNDS)
 
 
 def build_parser(plugins=None):
@@ -185,14 +179,14 @@ def _reconstruction_commands(sub):
                  "carve the visual hull of the rays on a voxel grid and extract a watertight "
                  "mesh (marching cubes, metres).")
     _add_reconstruction_args(p)
-    _add_carve_args(p)
+    _add_table(p, (_FOOTPRINT,) + _CARVE)
     p = _command(sub, "backproject", commands.backproject, "linear backprojection "
                  "f = A^T I_s and a mesh", "Backproject the shadow transient "
                  "I_s = alpha I0_hat - I with the matrix-free shadow operator, normalise it by "
                  "the light through each voxel (f in [0, 1]: the fraction that is missing), "
                  "threshold and mesh it.")
     _add_reconstruction_args(p)
-    _add_backproject_args(p)
+    _add_table(p, _BACKPROJECT)
     p = _command(sub, "compare", commands.compare, "carving vs backprojection, scored "
                  "against a mesh", "Run carving and backprojection, each with time of flight "
                  "and intensity only, mesh each and score every mesh against the ground truth "
@@ -207,7 +201,7 @@ def _reconstruction_commands(sub):
                    help="surface samples per mesh (default 100000)")
     p.add_argument("--taus", type=float, nargs="+", default=None, metavar="METRES",
                    help="F-score thresholds in metres (default 0.005 0.01 0.02)")
-    _add_footprint_arg(p)
+    _add_table(p, (_FOOTPRINT,))
     p.add_argument("--mode", choices=("auto", "exact", "robust"), default="auto",
                    help="carving mode (see carve --help)")
     p.add_argument("--solver", choices=("bp", "pgd", "lsq"), default="bp",
