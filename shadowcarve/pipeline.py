@@ -265,7 +265,8 @@ def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=No
         if rec.rays is None:
             raise InputError("evidence_path", f"the {rec.method} method keeps no ray "
                                               f"evidence")
-        write_evidence(rec.result, rec.rays, evidence_path)
+        # the carving's evidence with the occupancy that was kept (fragments removed)
+        write_evidence(replace(rec.result, occupied=rec.occupied), rec.rays, evidence_path)
         written.append((evidence_path, "evidence"))
     if field_path:
         with atomic_path(field_path) as tmp:

@@ -202,14 +202,17 @@ def test_paper_scale_poisson_noise_robust_mode(paper_scene):
     geometry, mesh, _, noisy, visibility = paper_scene
     stack = read_stack(noisy)
     assert stack.transients.dtype.kind == "u"
-    rays, result, _ = carve_stack(stack, resolution=128)
-    assert result.mode == "robust"                           # photon counts: robust mode
+    # robust mode on photon counts, thin rays (the automatic mode picks exact here: at 1000
+    # photons every decision is sure; tests/test_pipeline.py checks that choice)
+    rays, result, _ = carve_stack(stack, resolution=128, mode="robust", footprint=None)
+    assert result.mode == "robust"
     inside = inside_voxels(mesh, result.grid)  # the voxels a wrong ray would drill
     assert inside.sum() > 10000
     not_carved = result.occupied | result.unobserved
     recall = (not_carved & inside).sum() / inside.sum()      # no holes drilled
     assert recall >= 0.99
-    noiseless = carve(rays_from_visibility(geometry, visibility), result.grid, mode="exact")
+    noiseless = carve(rays_from_visibility(geometry, visibility), result.grid, mode="exact",
+                      footprint=None)
     iou = (noiseless.occupied & result.occupied).sum() / \
         (noiseless.occupied | result.occupied).sum()
     assert iou >= 0.9

@@ -75,7 +75,8 @@ def test_carve_writes_mesh_voxels_and_evidence(tmp_path, small_stack, capsys):
                "--evidence", str(ev), "--resolution", "24", "--quiet"])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "robust" in text and "unobserved" in text and str(mesh) in text
+    # 500 photons: every decision is sure, so the automatic mode carves exactly
+    assert "mode exact" in text and "unobserved" in text and str(mesh) in text
     m = trimesh.load(mesh, force="mesh")
     assert m.is_watertight
     sphere_centre = np.zeros(3)
