@@ -45,7 +45,7 @@ from .gating import dark_levels
 from .geometry import irf_sigma, path_times, radiance_weights
 
 __all__ = ["ShadowOperator", "shadow_operator", "Backprojection", "backproject_stack",
-           "solve_bounded", "auto_threshold"]
+           "solve_bounded", "auto_threshold", "shadow_significant"]
 
 # ---------------------------------------------------------------------------------------
 # the operator
@@ -389,11 +389,20 @@ def auto_threshold(values, fraction=0.9, quantile=99.9):
     return fraction * top if top > 0 else 0.5
 
 
+def _peak_mass(op):
+    """The largest fraction of a pulse in one bin (1 for intensity only)."""
+    return min(1.0, op.bin_width / (op.sigma * np.sqrt(2 * np.pi))) if op.tof else 1.0
+
+
 def _data_terms(op, stack, dark, progress):
-    """Per ray: matched filters of I0_hat and of (I - dark)."""
+    """Per ray: matched filters of I0_hat and of (I - dark), and the dark part of the
+    Poisson variance of the latter (``w * max bin mass * matched filter of the dark``;
+    the signal's part is added once alpha is known)."""
     from tqdm import tqdm
     m0 = np.empty(len(op.taus))
     m1 = np.empty(len(op.taus))
+    var = np.empty(len(op.taus))
+    peak = _peak_mass(op)
     for k in tqdm(range(op.n_measurements), desc="backprojection", disable=not progress,
                   unit="meas"):
         sl = op._rays_of(k)
@@ -410,7 +419,30 @@ def _data_terms(op, stack, dark, progress):
             m1[sl] = op.matched_filter(k, total)
             ones = op.matched_filter(k, np.full((op.n_detectors, 1), float(stack.n_bins)))
         m1[sl] -= dark[k][op.ray_s[sl]] * ones
-    return m0, m1
+        var[sl] = op.weights[sl] * peak * (dark[k][op.ray_s[sl]] * ones)
+    return m0, m1, var
+
+
+def shadow_significant(deficit, expected, variance, z=5.0, fraction=0.1):
+    """Whether any ray is missing light beyond noise: a deficit of more than ``z``
+    Poisson standard deviations and more than ``fraction`` of its expected light.
+
+    Parameters
+    ----------
+    deficit, expected, variance : (R,) float
+        Per ray: expected minus measured (matched filters), expected, variance (0 for
+        expected counts without noise: then only ``fraction`` decides).
+
+    Returns
+    -------
+    significant : bool
+        False for a stack of an empty scene (noiseless or noisy): nothing is occupied.
+    """
+    deficit = np.asarray(deficit, float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zs = deficit / np.sqrt(np.asarray(variance, float))
+        frac = deficit / np.asarray(expected, float)
+    return bool(np.any((zs > z) & (frac > fraction)))
 
 
 def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
@@ -445,12 +477,19 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
 
     if solver not in ("bp", "pgd", "lsq"):
         raise InputError("solver", f"expected 'bp', 'pgd' or 'lsq', found {solver!r}")
+    if alpha is not None and not (np.isfinite(alpha) and alpha > 0):
+        raise InputError("alpha", f"expected a number > 0, found {alpha}")
+    if threshold is not None and not 0 < threshold < 1:
+        raise InputError("threshold", f"expected a fraction of f in (0, 1), found "
+                                      f"{threshold}")
+    if int(iterations) != iterations or iterations < 1:
+        raise InputError("iterations", f"expected an integer >= 1, found {iterations}")
     vmin, vmax = default_volume(stack.geometry) if volume is None else volume
     grid = grid_for_volume(vmin, vmax, resolution)
     op = shadow_operator(stack.geometry, stack.patterns, grid, stack.n_bins, stack.t0,
                          stack.bin_width, stack.irf_fwhm, tof=tof)
     dark = dark_levels(stack)
-    m0, m1 = _data_terms(op, stack, dark, progress)
+    m0, m1, var = _data_terms(op, stack, dark, progress)
     b0 = op.ray_backproject(m0)
     b1 = op.ray_backproject(m1)
     observed = b0 > 1e-12 * max(b0.max(), 1e-300)
@@ -471,9 +510,15 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
                               iterations=iterations, progress=progress)
     thr = auto_threshold(value[observed]) if threshold is None else float(threshold)
     shape = grid.shape
+    occupied = (value >= thr) & observed
+    poisson = np.dtype(stack.transients.dtype).kind in "iu"    # counts, else expected
+    peak = _peak_mass(op)
+    var = var + op.weights * peak * alpha * m0 if poisson else np.zeros_like(var)
+    if not shadow_significant(alpha * m0 - m1, alpha * m0, var):
+        occupied[:] = False      # no ray is darker than its noise: an empty scene
     return Backprojection(grid=grid, value=value.reshape(shape), b0=b0.reshape(shape),
                           b1=b1.reshape(shape), alpha=alpha, threshold=thr,
-                          occupied=(value >= thr).reshape(shape) & observed.reshape(shape),
+                          occupied=occupied.reshape(shape),
                           unobserved=~observed.reshape(shape), solver=solver,
                           alpha_source=source)
 

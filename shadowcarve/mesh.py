@@ -67,12 +67,19 @@ def volume_mesh(volume, origin, voxel_size, level=0.5, smooth=0.0):
     vol = np.asarray(volume, dtype=np.float32)
     if vol.ndim != 3:
         raise InputError("volume", f"expected a 3D array, found shape {vol.shape}")
+    if not (np.isfinite(smooth) and 0 <= smooth <= max(vol.shape)):
+        raise InputError("smooth", f"expected voxels in [0, {max(vol.shape)}] (the grid's "
+                                   f"longest side), found {smooth}")
+    if not np.isfinite(level):
+        raise InputError("level", f"expected a finite iso-level, found {level}")
     if smooth > 0:
         from scipy.ndimage import gaussian_filter
         vol = gaussian_filter(vol, smooth, mode="constant")
     if not vol.max() > level:
         raise EmptyVolumeError("volume: no voxel above the iso-level, nothing to mesh")
     vol = np.pad(vol, 1, mode="constant", constant_values=min(0.0, float(vol.min())))
+    if not vol.min() < level:
+        raise EmptyVolumeError("volume: every voxel is above the iso-level, no surface")
     verts, faces, _, _ = marching_cubes(vol, level=level)
     verts = np.asarray(origin, float) + (verts - 1.0 + 0.5) * float(voxel_size)
     faces = _drop_coincident_faces(faces.astype(np.int64))

@@ -18,16 +18,20 @@ from typing import Callable
 
 import numpy as np
 
+from ._kernels import n_chunks
 from .backproject import backproject_stack
-from .carve import carve, carve_stack, ray_spacing, write_evidence, write_voxel_grid
+from .carve import (carve, carve_stack, default_volume, ray_spacing, write_evidence,
+                    write_voxel_grid)
 from .errors import InputError
 from .gating import ShadowRays
 from .io import atomic_path
+from .memory import check_allocation
 from .mesh import MESH_EXTENSIONS, EmptyVolumeError, volume_mesh, write_mesh
-from .voxels import Grid
+from .voxels import Grid, grid_for_volume
 
 __all__ = ["Method", "MethodOutput", "Reconstruction", "METHODS", "reconstruct",
-           "exact_hull", "write_reconstruction", "check_outputs", "check_volume", "summary"]
+           "exact_hull", "write_reconstruction", "check_outputs", "check_volume", "summary",
+           "check_memory"]
 
 #: file name endings of the outputs :func:`write_reconstruction` writes, by parameter
 OUTPUT_TYPES = {"mesh_path": MESH_EXTENSIONS, "voxels_path": (".ply",),
@@ -96,12 +100,17 @@ class Method:
     options : tuple of str
         The keyword options ``run`` accepts beyond the common ones.
     summary : str
+    bytes_per_voxel : int
+        About how much memory the method needs per voxel of the grid, beyond the
+        per-thread accumulation volumes (8 bytes per voxel and thread); checked before
+        any work starts (:func:`shadowcarve.memory.check_allocation`).
     """
 
     name: str
     run: Callable
     options: tuple
     summary: str
+    bytes_per_voxel: int = 96
 
 
 def _run_carve(stack, *, resolution, volume, tof, progress, **options):
@@ -174,6 +183,10 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
                                      f"{', '.join(spec.options)})")
     if not (np.isfinite(smooth) and smooth >= 0):
         raise InputError("smooth", f"expected voxels >= 0, found {smooth}")
+    grid = check_memory(stack, spec, resolution, volume)
+    if smooth > max(grid.shape):
+        raise InputError("smooth", f"expected voxels <= {max(grid.shape)} (the grid's "
+                                   f"longest side), found {smooth}")
     out = spec.run(stack, resolution=resolution, volume=volume, tof=tof, progress=progress,
                    **options)
     timings = dict(out.timings)
@@ -189,6 +202,30 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
     fields = {name: getattr(out, name) for name in MethodOutput.__dataclass_fields__}
     fields.update(timings=timings, settings=dict(out.settings, smooth=float(smooth)))
     return Reconstruction(method=method, mesh=surface, **fields)
+
+
+def check_memory(stack, method, resolution, volume=None):
+    """Refuse (InputError on ``resolution``) a grid whose volumes will not fit in memory.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    method : Method
+    resolution : int
+    volume : ((3,) float, (3,) float), optional
+        Metres; default :func:`shadowcarve.carve.default_volume`.
+
+    Returns
+    -------
+    grid : Grid
+        The grid the method will build.
+    """
+    vmin, vmax = default_volume(stack.geometry) if volume is None else volume
+    grid = grid_for_volume(vmin, vmax, resolution)
+    per_voxel = method.bytes_per_voxel + 8 * n_chunks(1 << 62)
+    check_allocation("resolution", grid.n_voxels * per_voxel,
+                     f"{method.name} on the {' x '.join(map(str, grid.shape))} voxel grid")
+    return grid
 
 
 def exact_hull(geometry, visibility, grid, footprint=None):
