@@ -5,15 +5,18 @@ They live here so that the reconstruction library never imports the synthesizer.
 """
 
 import os
+import shutil
 import time
 
 import numpy as np
 
 from shadowcarve.errors import InputError
-from shadowcarve.io import read_any
-from shadowcarve.pipeline import reconstruct, write_reconstruction
+from shadowcarve.geometry import MAX_BINS, path_times, radiance_weights
+from shadowcarve.io import ground_truth_paths, read_any
+from shadowcarve.memory import check_allocation, format_bytes
+from shadowcarve.pipeline import check_outputs, reconstruct, write_reconstruction
 
-from .render import synthesize
+from .render import alpha_for_photons, synthesize, time_window
 from .scenes import SCENES, load_scene, place_in_volume
 from .setups import TwoWallSetup, grouped_patterns
 
@@ -79,6 +82,37 @@ def _check(options):
         raise InputError("dark", f"expected counts per bin >= 0, found {options['dark']}")
     if not 0 < options["fill"] <= 1:
         raise InputError("fill", f"expected a fraction in (0, 1], found {options['fill']}")
+    L = options["laser_grid"][0] * options["laser_grid"][1]
+    S = options["detector_grid"][0] * options["detector_grid"][1]
+    # per segment: visibility, times, weights, amplitudes; per point: xyz and normals
+    check_allocation("laser_grid", L * S * 33 + (L + S) * 48,
+                     f"{L} spots x {S} detectors")
+
+
+#: the largest expected count per bin that NumPy's Poisson sampler (and uint64) takes
+MAX_RATE = 1e18
+
+
+def _check_window(o, geometry, patterns, out):
+    """Refuse a time window or a photon count that cannot be rendered, before rendering."""
+    t0, n_bins = time_window(path_times(geometry), o["bin_width"], o["irf_fwhm"])
+    param = "irf_fwhm" if o["irf_fwhm"] > 0.25 * n_bins * o["bin_width"] else "bin_width"
+    if not n_bins <= MAX_BINS:
+        raise InputError(param, f"the time window needs {n_bins:.3g} bins, at most "
+                                f"{MAX_BINS}")
+    S = geometry.n_detectors
+    check_allocation(param, 3 * 8 * S * n_bins, f"a measurement of {S} detectors x "
+                                                 f"{n_bins} bins")
+    size = len(patterns) * S * n_bins * (4 if o["noiseless"] else 2)
+    free = shutil.disk_usage(os.path.dirname(os.path.abspath(str(out)))).free
+    if size > free:
+        raise InputError(param, f"the stack of {len(patterns)} x {S} x {n_bins} counts needs "
+                                f"{format_bytes(size)} on disk, {format_bytes(free)} free")
+    amps = alpha_for_photons(geometry, o["photons"]) * radiance_weights(geometry)
+    top = max(float(amps[np.flatnonzero(p)].sum(axis=0).max()) for p in patterns)
+    if not top + o["dark"] <= MAX_RATE:
+        raise InputError("photons", f"expected counts up to {MAX_RATE:g} per bin, found up "
+                                    f"to {top + o['dark']:.3g} (lower photons)")
 
 
 def synth_from_options(out, progress=True, **options):
@@ -91,6 +125,11 @@ def synth_from_options(out, progress=True, **options):
     """
     o = dict(DEFAULTS, **options)
     _check(o)
+    scene = o["scene"] if o["scene"] not in SCENES else None
+    gt = ground_truth_paths(out)
+    check_outputs({"scene": scene}, {"out": (out, (".npz", ".h5", ".hdf5")),
+                                     "ground-truth mesh": (gt["mesh"], None),
+                                     "true visibility": (gt["visibility"], None)})
     setup = TwoWallSetup.scaled(o["wall_gap"], laser_grid=tuple(o["laser_grid"]),
                                 detector_grid=tuple(o["detector_grid"]),
                                 bin_width=o["bin_width"], irf_fwhm=o["irf_fwhm"])
@@ -106,6 +145,7 @@ def synth_from_options(out, progress=True, **options):
         patterns = grouped_patterns(geometry.n_spots, K, o["multiplex_order"])
     except ValueError as err:
         raise InputError("multiplex", str(err).split(": ", 1)[-1]) from None
+    _check_window(o, geometry, patterns, out)
     return synthesize(mesh, geometry, out, patterns=patterns, photons=o["photons"],
                       dark=o["dark"], noiseless=o["noiseless"], seed=o["seed"],
                       bin_width=o["bin_width"], irf_fwhm=o["irf_fwhm"], progress=progress)

@@ -42,7 +42,7 @@ import numpy as np
 from ._kernels import TAIL, n_chunks, pulses_adjoint, pulses_forward, ray_spread, ray_sums
 from .errors import InputError
 from .gating import dark_levels
-from .geometry import irf_sigma, path_times, radiance_weights
+from .geometry import check_timing, irf_sigma, path_times, radiance_weights
 
 __all__ = ["ShadowOperator", "shadow_operator", "Backprojection", "backproject_stack",
            "solve_bounded", "auto_threshold", "shadow_significant"]
@@ -270,10 +270,7 @@ def _check_setup(geometry, patterns, n_bins, t0, bin_width, irf_fwhm, tof):
     if tof:
         if int(n_bins) != n_bins or n_bins < 1:
             raise InputError("n_bins", f"expected an integer >= 1, found {n_bins}")
-        if not np.isfinite(bin_width) or bin_width <= 0:
-            raise InputError("bin_width", f"expected seconds > 0, found {bin_width}")
-        if not np.isfinite(t0):
-            raise InputError("t0", f"expected a finite time in seconds, found {t0}")
+        check_timing(bin_width, t0, irf_fwhm, n_bins)
     return pat
 
 

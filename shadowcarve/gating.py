@@ -65,7 +65,7 @@ from tqdm import tqdm
 
 from ._kernels import gate_evidence, gate_stats
 from .errors import InputError
-from .geometry import irf_sigma, path_times, radiance_weights
+from .geometry import MAX_BINS, irf_sigma, path_times, radiance_weights
 
 __all__ = ["ShadowRays", "gate_stack", "dark_levels", "irf_sigma"]
 
@@ -253,8 +253,11 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=3.0,
     -------
     rays : ShadowRays
     """
-    if not gate_sigmas > 0:
-        raise InputError("gate_sigmas", f"expected > 0, found {gate_sigmas}")
+    if not (np.isfinite(gate_sigmas) and gate_sigmas > 0) or \
+            gate_sigmas * irf_sigma(stack.irf_fwhm) / stack.bin_width > MAX_BINS:
+        raise InputError("gate_sigmas", f"expected a finite number > 0 (IRF standard "
+                                        f"deviations; a gate of at most {MAX_BINS} bins), "
+                                        f"found {gate_sigmas}")
     if not min_evidence >= 0:
         raise InputError("min_evidence", f"expected >= 0 nats, found {min_evidence}")
     if alpha is not None and not (np.isfinite(alpha) and alpha > 0):

@@ -16,7 +16,12 @@ import numpy as np
 from .errors import InputError, as_array, as_points
 
 __all__ = ["SPEED_OF_LIGHT", "IRF_TAIL", "Geometry", "path_times", "segment_lengths",
-           "radiance_weights", "irf_sigma", "RADIANCE_MODELS", "wall_grid", "two_wall_geometry"]
+           "radiance_weights", "irf_sigma", "RADIANCE_MODELS", "wall_grid", "two_wall_geometry",
+           "check_timing", "MAX_BINS"]
+
+#: The most time bins a window, an IRF or a start time may span (bin indices stay exact
+#: integers and per-bin arrays stay allocatable).
+MAX_BINS = 2 ** 31
 
 #: Speed of light in vacuum, m/s.
 SPEED_OF_LIGHT = 299_792_458.0
@@ -286,6 +291,22 @@ def two_wall_geometry(laser_grid=(10, 6), detector_grid=(80, 55), wall_gap=1.2,
                     laser_normals=np.tile([-1.0, 0.0, 0.0], (len(lp), 1)),
                     detector_normals=np.tile([1.0, 0.0, 0.0], (len(dp), 1)),
                     radiance_model="lambertian" if lambertian else "inverse_square")
+
+
+def check_timing(bin_width, t0, irf_fwhm, n_bins=1):
+    """InputError unless the times are finite, ``bin_width`` and ``irf_fwhm`` > 0, and the
+    IRF, the start time and the window each span at most :data:`MAX_BINS` bins (seconds).
+    """
+    for name, value in (("bin_width", bin_width), ("irf_fwhm", irf_fwhm)):
+        if not (np.isfinite(value) and value > 0):
+            raise InputError(name, f"expected seconds > 0, found {value}")
+    if not np.isfinite(t0):
+        raise InputError("t0", f"expected a finite time in seconds, found {t0}")
+    spans = {"irf_fwhm": irf_fwhm / bin_width, "t0": abs(t0) / bin_width, "n_bins": n_bins}
+    for name, bins in spans.items():
+        if not bins <= MAX_BINS:
+            raise InputError(name, f"expected at most {MAX_BINS} bins of {bin_width:g} s, "
+                                   f"found {bins:.3g}")
 
 
 def irf_sigma(irf_fwhm):

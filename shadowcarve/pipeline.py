@@ -333,7 +333,10 @@ def check_volume(volume):
     if volume is None:
         return None
     v = np.asarray(volume, float).reshape(-1)
-    if v.size != 6 or not np.all(np.isfinite(v)) or np.any(v[3:] <= v[:3]):
+    with np.errstate(over="ignore", invalid="ignore"):
+        span = v[3:] - v[:3] if v.size == 6 else v
+    if v.size != 6 or not np.all(np.isfinite(v)) or np.any(v[3:] <= v[:3]) or \
+            not np.all(np.isfinite(span)):
         raise InputError("volume", f"expected xmin ymin zmin xmax ymax zmax (metres) with "
                                    f"max > min on every axis, found {v.tolist()}")
     return v[:3], v[3:]

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..io import read_any, read_points
+from ..memory import check_allocation
 from ..sweep import run_sweep
 from .claims import CLAIMS, assess
 from .relay import SENSORS, localization_task, photometric_task, sensor_jitter, spectrum_task
@@ -229,6 +230,18 @@ def _check_run(ex, repeats, grid, n_rows, snr, relay_options, geometry):
         raise InputError("geometry", "the two-bounce experiment only")
 
 
+def _check_sizes(configs):
+    """Refuse a sweep whose largest matrix cannot fit in memory, before it starts: at
+    least 8 time bins per detector over the grid's voxels (8 bytes each), and the voxel
+    centres."""
+    for c in configs:
+        n = int(c.get("grid") or 1) ** 3
+        q = int(c.get("n_detectors") or 1)
+        param = "detector_counts" if q * 8 > 3 * 4 else "grid"
+        check_allocation(param, n * 3 * 8 * 4 + q * n * 8 * 8,
+                         f"the transport matrix of {q} detectors x {n} voxels (at least)")
+
+
 def _record(options, geometry):
     """The options as the result records them (JSON types; a geometry by its file)."""
     setup = {k: (v.tolist() if isinstance(v, np.ndarray) else v)
@@ -308,6 +321,7 @@ def run(name, scheduler="local", quick=False, seed=0, repeats=3, progress=True,
     function, configs, keys, metric = experiment(
         name, quick=quick, sensors=sensors, detector_counts=detector_counts,
         snrs_db=snrs_db, measurements=measurements, **opts)
+    _check_sizes(configs)
     reps = 1 if ex.deterministic else int(repeats)
     tasks = [dict(c) for c in configs for _ in range(reps)]
     runs = run_sweep(function, tasks, scheduler=scheduler, seed=seed, progress=progress)

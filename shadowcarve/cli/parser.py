@@ -1,6 +1,7 @@
 """The argument parser: every command's options, and nothing else."""
 
 import argparse
+import re
 
 from .. import __version__
 from . import commands
@@ -8,6 +9,16 @@ from . import commands
 __all__ = ["build_parser", "add_import_args"]
 
 VOLUME = ("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX")
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser that takes every negative number (``-1e300``, ``-.5``, ``-inf``)
+    as a value, not only ``-1`` and ``-1.5`` (no option of ours looks like a number)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(
+            r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
 
 
 def _command(sub, name, func, help, description):
@@ -161,12 +172,12 @@ def _add_bounds_args(p):
 def build_parser(plugins=None):
     """The ``shadowcarve`` parser; ``plugins`` maps command names to loaded plug-ins
     (callables that add their sub-parser: ``plugin(subparsers)``)."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="shadowcarve",
         description="Two-bounce (shadow-based) non-line-of-sight imaging from SPAD "
                     "transient stacks. Units: metres and seconds.")
     parser.add_argument("--version", action="version", version=f"shadowcarve {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for register in (plugins or {}).values():
         register(sub)
     p = _command(sub, "carve", commands.carve, "carve a voxel grid and mesh from a stack "

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError, as_array, as_positive_scalar
-from ..geometry import Geometry, path_times
+from ..geometry import Geometry, check_timing, path_times
 
 __all__ = ["FORMAT", "TransientStack", "check_patterns", "check_transients", "header_fields",
            "stack_from_fields", "check_stack_file", "pattern_kind", "PATTERN_KINDS",
@@ -136,6 +136,10 @@ class TransientStack:
                                                                        "shape"):
             put("transients", np.asarray(self.transients))
         check_transients(self.transients, self.patterns.shape[0], self.geometry.n_detectors)
+        try:
+            check_timing(self.bin_width, self.t0, self.irf_fwhm, self.transients.shape[2])
+        except InputError as err:
+            raise InputError(f"field '{err.param}': {err.detail}") from None
 
     # sizes -------------------------------------------------------------------------------
     @property
