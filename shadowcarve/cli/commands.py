@@ -24,9 +24,9 @@ def _reconstruct_command(args, method, outputs, options):
     check_outputs({"stack": args.stack, "reference": options.get("reference")}, outputs)
     volume = check_volume(args.volume)
     t = time.perf_counter()
-    stack = read_any(args.stack)
+    stack = read_any(args.stack, verify=not args.no_verify)
     if options.get("reference"):
-        options["reference"] = read_any(options["reference"])
+        options["reference"] = read_any(options["reference"], verify=not args.no_verify)
     load = time.perf_counter() - t
     try:
         rec = reconstruct(stack, method, resolution=args.resolution, volume=volume,
@@ -109,7 +109,7 @@ def bounds(args):
 def info(args):
     fmt = detect_format(args.stack)
     opts = import_options(fmt, info=True, **{k: getattr(args, k) for k in IMPORT_KEYS})
-    print("\n".join(describe(args.stack, **opts)))
+    print("\n".join(describe(args.stack, verify=not args.no_verify, **opts)))
     return 0
 
 

@@ -50,6 +50,14 @@ def _add_gating_args(p):
                    help="intensity only: integrate each transient over time (baseline)")
     p.add_argument("--alpha", type=float, default=None,
                    help="radiance scale alpha (photons m^2); default: estimated from data")
+    _add_no_verify(p)
+
+
+def _add_no_verify(p):
+    p.add_argument("--no-verify", action="store_true",
+                   help=".npz stack: skip the CRC-32 check of the memory-mapped counts "
+                        "(one pass over the file, about 1 s per 500 MB; damaged counts then "
+                        "go unnoticed)")
 
 
 def _add_carve_args(p):
@@ -225,6 +233,7 @@ def build_parser(plugins=None):
                  "to (see convert).")
     p.add_argument("stack", metavar="FILE")
     add_import_args(p, info=True)
+    _add_no_verify(p)
     p = _command(sub, "convert", commands.convert, "convert between stacks, tal captures "
                  "and .mat", "Read IN (a shadowcarve stack .npz/.h5, a tal HDF5_TAL capture, "
                  "or the first paper's MATLAB .mat), validate it and write OUT as a stack "

@@ -8,6 +8,7 @@ when a file is read or written.
 import numpy as np
 
 from ..errors import InputError
+from ._hdf5_checks import check_storage, read_small
 
 __all__ = ["H_FORMATS", "GRID_FORMATS", "VOLUME_FORMATS", "ENUMS", "TAL_KEYS", "GEOM_KEYS",
            "load_scene_info", "read_tal_raw", "grid_points", "check_tal_shapes",
@@ -94,15 +95,66 @@ def _decode_python_tag(suffix, data):
     return f"<unsupported YAML python/{suffix}>"
 
 
+#: limits of tal's scene_info YAML: characters, and nodes once aliases are expanded
+SCENE_INFO_MAX_CHARS = 1 << 24
+SCENE_INFO_MAX_NODES = 1_000_000
+
+
+def _expanded_nodes(root, limit):
+    """Nodes of a composed YAML graph with every alias expanded (memoised; stops past
+    ``limit``)."""
+    import yaml  # lazy: only tal files need it
+    memo, stack, order = {}, [root], []
+    while stack:                               # iterative: no recursion on deep nesting
+        node = stack.pop()
+        if id(node) in memo:
+            continue
+        memo[id(node)] = None
+        order.append(node)
+        if isinstance(node, yaml.SequenceNode):
+            stack.extend(node.value)
+        elif isinstance(node, yaml.MappingNode):
+            stack.extend(v for pair in node.value for v in pair)
+    for node in reversed(order):               # children before parents
+        if isinstance(node, yaml.SequenceNode):
+            kids = node.value
+        elif isinstance(node, yaml.MappingNode):
+            kids = [v for pair in node.value for v in pair]
+        else:
+            kids = []
+        memo[id(node)] = min(limit + 1, 1 + sum(memo[id(k)] or 0 for k in kids))
+    return memo[id(root)]
+
+
 def load_scene_info(text):
-    """scene_info YAML -> dict (empty if none or unreadable); never runs code."""
+    """scene_info YAML -> dict (empty if none or unreadable); never runs code.
+
+    InputError for text over :data:`SCENE_INFO_MAX_CHARS` characters or nesting over
+    :data:`SCENE_INFO_MAX_NODES` nodes once aliases are expanded (an alias bomb).
+    """
     import yaml  # lazy: only tal files need it
     if text is None:
         return {}
+    if len(text) > SCENE_INFO_MAX_CHARS:
+        raise InputError(f"field 'scene_info': {len(text)} characters, more than the "
+                         f"{SCENE_INFO_MAX_CHARS} read")
+    loader = _yaml_loader()(text)
     try:
-        out = yaml.load(text, Loader=_yaml_loader())  # noqa: S506 - safe loader subclass
-    except yaml.YAMLError:
+        node = loader.get_single_node()
+        if node is None:
+            return {}
+        n = _expanded_nodes(node, SCENE_INFO_MAX_NODES)
+        if n > SCENE_INFO_MAX_NODES:
+            raise InputError(f"field 'scene_info': YAML of more than "
+                             f"{SCENE_INFO_MAX_NODES} nodes once its aliases are expanded "
+                             f"(an alias bomb?); not read")
+        out = loader.construct_document(node)  # noqa: S506 - safe loader subclass
+    except InputError:
+        raise
+    except (yaml.YAMLError, RecursionError, ValueError, TypeError):
         return {}
+    finally:
+        loader.dispose()
     return out if isinstance(out, dict) else {}
 
 
@@ -126,7 +178,7 @@ def read_tal_raw(f, path):
         if not isinstance(ds, h5py.Dataset):
             raise InputError(f"tal file '{path}': field '{key}' is a group, expected a "
                              f"dataset")
-        value = ds[()]
+        value = read_small(ds, key, path)
         if isinstance(value, h5py.Empty) or ds.shape is None:
             raw[key] = None
             continue
@@ -152,6 +204,7 @@ def read_tal_raw(f, path):
     if "H" not in f or not isinstance(f["H"], h5py.Dataset):
         raise InputError(f"tal file '{path}': field 'H' missing")
     raw["H"] = f["H"]
+    check_storage(raw["H"], "H", path)
     return raw
 
 

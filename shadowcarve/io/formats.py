@@ -11,6 +11,7 @@ import zipfile
 import numpy as np
 
 from ..errors import InputError
+from ._hdf5_checks import open_h5, read_small
 from .mat import mat_header, mat_version, read_mat
 from .stack import FORMAT, pattern_kind
 from .stackfile import H5_EXTENSIONS, read_stack, stack_format_of, write_stack
@@ -58,15 +59,14 @@ def detect_format(path):
         return "mat"
     if ext in H5_EXTENSIONS:
         import h5py  # lazy: only HDF5 files need it
-        try:
-            f = h5py.File(path, "r")
-        except OSError as err:
-            raise InputError(f"input file '{path}': not a readable HDF5 file "
-                             f"({err})") from None
-        with f:
-            fmt = f.attrs.get("format")
+        with open_h5(path, "input file") as f:
+            try:
+                fmt = f.attrs.get("format")
+            except (OSError, ValueError, TypeError) as err:
+                raise InputError(f"input file '{path}': attribute 'format' unreadable "
+                                 f"({err})") from None
             if fmt is None and "format" in f and isinstance(f["format"], h5py.Dataset):
-                fmt = f["format"][()]
+                fmt = read_small(f["format"], "format", path)
             if isinstance(fmt, bytes):
                 fmt = fmt.decode()
             if fmt is not None:
@@ -88,7 +88,7 @@ def detect_format(path):
                      f"or .hdf5 (stack or tal capture) or .mat")
 
 
-def read_any(path, fmt=None, **options):
+def read_any(path, fmt=None, verify=True, **options):
     """Read a stack, a tal capture or a ``.mat`` file as a :class:`TransientStack`.
 
     Parameters
@@ -96,6 +96,9 @@ def read_any(path, fmt=None, **options):
     path : str
     fmt : {None, 'stack', 'tal', 'mat'}
         Format to read; None detects it (:func:`detect_format`).
+    verify : bool
+        ``.npz`` stacks: check the CRC-32 of the memory-mapped counts
+        (:func:`~shadowcarve.io.read_stack`).
     **options
         Passed to :func:`read_tal` or :func:`read_mat` (``irf_fwhm``, ``laser_origin``,
         ``camera_origin``, ``align``); a stack takes none of them.
@@ -111,7 +114,7 @@ def read_any(path, fmt=None, **options):
         if given:
             raise InputError(f"options {given}: a shadowcarve stack holds these itself; "
                              f"they apply to tal and .mat inputs only")
-        return read_stack(path)
+        return read_stack(path, verify=verify)
     if kind == "tal":
         return read_tal(path, **options)
     if kind == "mat":
@@ -283,12 +286,14 @@ def import_options(fmt, irf_fwhm=None, laser_origin=None, camera_origin=None, al
     return opts
 
 
-def describe(path, **import_options):
+def describe(path, verify=True, **import_options):
     """The lines ``shadowcarve info`` prints about a file of any format.
 
     Parameters
     ----------
     path : str
+    verify : bool
+        Check a ``.npz`` stack's CRC-32 (:func:`read_any`).
     **import_options
         :func:`read_any` options for a tal or ``.mat`` file (``irf_fwhm``,
         ``laser_origin``, ``camera_origin``, ``align``).
@@ -306,7 +311,7 @@ def describe(path, **import_options):
         lines += tal_header(path)
     elif fmt == "mat":
         lines += mat_header(path)
-    with read_any(path, fmt, **import_options) as stack:
+    with read_any(path, fmt, verify=verify, **import_options) as stack:
         lines += _stack_lines(stack)
     return lines
 

@@ -7,6 +7,7 @@ needed to import shadowcarve).
 import numpy as np
 
 from ..errors import InputError
+from ._hdf5_checks import check_storage, open_h5, read_small
 from .stack import FORMAT, check_stack_file, stack_from_fields
 
 __all__ = ["H5Sink", "read_h5"]
@@ -53,21 +54,22 @@ def _decoded(value):
 
 def _stack_of_open_file(f, path):
     import h5py  # lazy: only HDF5 files need it
-    fields = {name: _decoded(ds[()]) for name, ds in f.items()
+    fields = {name: _decoded(read_small(ds, name, path)) for name, ds in f.items()
               if name != "transients" and isinstance(ds, h5py.Dataset)}
     if "format" not in fields and "format" in f.attrs:
         fields["format"] = f.attrs["format"]
     check_stack_file(fields, "transients" in f, path)
-    return stack_from_fields(fields, f["transients"], source=path, closer=f.close)
+    transients = f["transients"]
+    if not isinstance(transients, h5py.Dataset):
+        raise InputError(f"stack file '{path}': field 'transients' is a group, expected a "
+                         f"dataset")
+    check_storage(transients, "transients", path)
+    return stack_from_fields(fields, transients, source=path, closer=f.close)
 
 
 def read_h5(path):
     """Read an HDF5 stack; the file stays open until the stack is closed."""
-    import h5py  # lazy: only HDF5 files need it
-    try:
-        f = h5py.File(path, "r")
-    except OSError as err:
-        raise InputError(f"stack file '{path}': not a readable HDF5 file ({err})") from None
+    f = open_h5(path, "stack file")
     try:
         return _stack_of_open_file(f, path)
     except BaseException:

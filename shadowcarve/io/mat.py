@@ -7,11 +7,14 @@ transients on a detector grid described by ``img_wall_center`` / ``img_wall_size
 """
 
 import os
+import struct
+import zlib
 
 import numpy as np
 
 from ..errors import InputError
 from ..geometry import SPEED_OF_LIGHT, Geometry
+from ._hdf5_checks import open_h5, read_small
 from .stack import TransientStack
 
 __all__ = ["read_mat", "mat_header", "mat_version", "MAT_FIELDS"]
@@ -39,19 +42,19 @@ def _load_mat(path):
         return scipy.io.loadmat(path), "5"
     except NotImplementedError:            # v7.3: HDF5 with MATLAB's column-major arrays
         import h5py  # lazy: only v7.3 files need it
-        try:
-            f = h5py.File(path, "r")
-        except OSError as err:
-            raise InputError(f"mat file '{path}': not readable as MATLAB v7.3 "
-                             f"({err})") from None
         out = {}
-        with f:
+        with open_h5(path, "mat file") as f:
             for name in MAT_FIELDS:
                 if name in f and isinstance(f[name], h5py.Dataset):
-                    out[name] = np.asarray(f[name][()]).T
+                    out[name] = np.asarray(read_small(f[name], name, path)).T
         return out, "7.3"
-    except (ValueError, TypeError, OSError, EOFError) as err:
-        raise InputError(f"mat file '{path}': not a readable MATLAB file ({err})") from None
+    except (ValueError, TypeError, OSError, EOFError, IndexError, KeyError, OverflowError,
+            struct.error, zlib.error, UnicodeDecodeError) as err:
+        raise InputError(f"mat file '{path}': not a readable MATLAB file "
+                         f"({type(err).__name__}: {err})") from None
+    except MemoryError:
+        raise InputError(f"mat file '{path}': declares arrays larger than the memory "
+                         f"available; not a usable MATLAB file") from None
 
 
 def mat_header(path):

@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import InputError, as_array, as_positive_scalar
 from ..geometry import Geometry, check_timing, path_times
+from ..memory import check_allocation
 
 __all__ = ["FORMAT", "TransientStack", "check_patterns", "check_transients", "header_fields",
            "stack_from_fields", "check_stack_file", "pattern_kind", "PATTERN_KINDS",
@@ -72,6 +73,8 @@ def check_transients(transients, n_meas, n_det, scan=True):
     if dtype.kind not in "iuf":
         raise InputError(f"field 'transients': expected integer or float counts, "
                          f"found dtype {dtype}")
+    check_allocation("field 'transients'", 2 * 8 * n_det * shape[2],
+                     f"one measurement of {n_det} x {shape[2]} counts")
     if scan and dtype.kind in "if":
         for k in range(n_meas):
             block = np.asarray(transients[k])

@@ -180,7 +180,7 @@ def write_stack(stack, path, compression=None, progress=False):
             w.write(stack.measurement(k))
 
 
-def read_stack(path, mmap=True):
+def read_stack(path, mmap=True, verify=True):
     """Read and validate a stack file.
 
     Integer counts stay in their stored dtype; ``.npz`` transients are memory-mapped
@@ -193,6 +193,10 @@ def read_stack(path, mmap=True):
         ``.npz``, ``.h5`` or ``.hdf5``.
     mmap : bool
         Memory-map ``.npz`` transients (default) instead of loading them.
+    verify : bool
+        Check the CRC-32 of memory-mapped ``.npz`` transients in one streaming pass
+        (about 0.1 s per 100 MB from the page cache); False skips it (damaged counts then
+        go unnoticed). Members read whole are always checked.
 
     Returns
     -------
@@ -202,4 +206,4 @@ def read_stack(path, mmap=True):
     kind = stack_format_of(path)
     if not os.path.isfile(path):
         raise InputError(f"stack file '{path}': no such file")
-    return read_npz(path, mmap) if kind == "npz" else read_h5(path)
+    return read_npz(path, mmap, verify) if kind == "npz" else read_h5(path)

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry import SPEED_OF_LIGHT, Geometry
+from ._hdf5_checks import open_h5
 from ._tal_fields import (GEOM_KEYS, GRID_FORMATS, H_FORMATS, TAL_KEYS, check_tal_shapes,
                           grid_points, load_scene_info, read_tal_raw, write_tal_fields)
 from ._tal_layout import (decode_extras, layout_of, narrow, scene_section, section_of,
@@ -39,8 +40,7 @@ ALIGN_TOLERANCE = 1e-6
 
 def tal_header(path):
     """Lines describing a tal file's own fields (for ``shadowcarve info``)."""
-    import h5py  # lazy: only HDF5 files need it
-    with h5py.File(str(path), "r") as f:
+    with open_h5(str(path), "tal file") as f:
         raw = read_tal_raw(f, str(path))
         lines = [f"  tal H        {raw['H_format']} {tuple(raw['H'].shape)} {raw['H'].dtype}"]
     for key in ("sensor_grid_xyz", "laser_grid_xyz"):
@@ -95,10 +95,7 @@ def read_tal(path, irf_fwhm=None, laser_origin=None, camera_origin=None, align="
         raise InputError("align", f"expected one of {_ALIGN}, found {align!r}")
     if not os.path.isfile(path):
         raise InputError(f"tal file '{path}': no such file")
-    try:
-        f = h5py.File(path, "r")
-    except OSError as err:
-        raise InputError(f"tal file '{path}': not a readable HDF5 file ({err})") from None
+    f = open_h5(path, "tal file")
     try:
         return _stack_from_tal(f, path, irf_fwhm, laser_origin, camera_origin, align)
     except BaseException:
