@@ -291,6 +291,16 @@ def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=No
     return written
 
 
+def _file_key(path):
+    """What identifies a file: device and inode when it exists (hard links, symbolic
+    links), else its real path."""
+    try:
+        st = os.stat(path)
+        return (st.st_dev, st.st_ino)
+    except OSError:
+        return os.path.realpath(path)
+
+
 def check_outputs(inputs, outputs):
     """Check every output path before any work starts.
 
@@ -308,7 +318,7 @@ def check_outputs(inputs, outputs):
         An output with the wrong ending, in a folder that does not exist, equal to an
         input (it would be overwritten) or to another output.
     """
-    seen = {os.path.realpath(p): name for name, p in inputs.items() if p}
+    seen = {_file_key(p): name for name, p in inputs.items() if p}
     for name, value in outputs.items():
         path, endings = value if isinstance(value, tuple) else (value, OUTPUT_TYPES.get(name))
         if not path:
@@ -320,7 +330,7 @@ def check_outputs(inputs, outputs):
         folder = os.path.dirname(os.path.abspath(path))
         if not os.path.isdir(folder):
             raise InputError(name, f"folder {folder} does not exist")
-        real = os.path.realpath(path)
+        real = _file_key(path)
         if real in seen:
             raise InputError(name, f"'{path}' is also given as {seen[real]}; refusing to "
                                    f"overwrite it")

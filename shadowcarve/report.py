@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from .errors import InputError
-from .pipeline import exact_hull, reconstruct
+from .pipeline import check_outputs, exact_hull, reconstruct
 
 __all__ = ["METHODS", "compare"]
 
@@ -23,6 +23,30 @@ __all__ = ["METHODS", "compare"]
 METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
            ("backproject-tof", "backproject", True),
            ("backproject-intensity", "backproject", False))
+
+
+def _check_report_paths(stack_path, gt_path, vis_path, report_dir):
+    """No file the report writes may be an input (the stack, the ground truth, the
+    visibility beside the stack): refused before any work. A folder that does not exist
+    yet holds no input."""
+    report_dir = str(report_dir)
+    if os.path.exists(report_dir) and not os.path.isdir(report_dir):
+        raise InputError("report_dir", f"'{report_dir}' is a file, expected a folder")
+    if not os.path.isdir(report_dir):
+        return
+    names = [f"{name}.ply" for name, _, _ in METHODS] + ["volumes.png", "meshes.png",
+                                                          "report.json", "report.md"]
+    check_outputs({"stack_path": stack_path, "gt_path": gt_path,
+                   "true visibility": vis_path if os.path.isfile(vis_path) else None},
+                  {f"report file {n}": (os.path.join(report_dir, n), None) for n in names})
+
+
+def _load_visibility(path):
+    """The true visibility beside a stack, (L, S) bool."""
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise InputError(f"visibility file '{path}': unreadable ({err})") from None
 
 
 def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samples=100_000,
@@ -71,10 +95,11 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         raise InputError("gt_path", f"unreadable mesh '{gt_path}' ({err})") from None
     if not isinstance(gt, trimesh.Trimesh) or len(gt.faces) == 0:
         raise InputError("gt_path", f"expected a triangle mesh in '{gt_path}', found none")
+    vis_path = ground_truth_paths(stack_path)["visibility"]
+    _check_report_paths(stack_path, gt_path, vis_path, report_dir)
     os.makedirs(report_dir, exist_ok=True)
     stack = read_any(stack_path)
-    vis_path = ground_truth_paths(stack_path)["visibility"]
-    visibility = np.load(vis_path) if os.path.isfile(vis_path) else None
+    visibility = _load_visibility(vis_path) if os.path.isfile(vis_path) else None
     rows, volumes, meshes = [], {}, {}
     grid = truth = hull = None
     options = {"carve": {"footprint": footprint}, "backproject": {"solver": solver}}

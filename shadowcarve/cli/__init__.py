@@ -7,10 +7,15 @@ to flags, here and nowhere else. Commands of other packages (``synth`` and ``dem
 only when they are asked for, so importing the CLI imports no plug-in.
 """
 
+import contextlib
+import os
+import signal
 import sys
+import threading
 from importlib.metadata import entry_points
 
 from ..errors import InputError
+from ..io.files import remove_live_temps
 from .parser import build_parser
 
 __all__ = ["main", "flag_of", "plugins"]
@@ -63,6 +68,35 @@ def main(argv=None):
         parser.print_help()
         return 2
     prefix = f"shadowcarve {args.command}"
+    with _terminate_cleanly(prefix):
+        return _run(args, prefix)
+
+
+def _on_sigterm(signum, frame):
+    """SIGTERM: remove our temporaries now, then unwind as for an interrupt."""
+    remove_live_temps()
+    raise SystemExit(128 + signum)
+
+
+@contextlib.contextmanager
+def _terminate_cleanly(prefix):
+    """Handle SIGTERM while a command runs (main thread only), restoring the old handler."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        yield
+    except SystemExit as err:
+        if err.code == 128 + signal.SIGTERM:
+            print(f"{prefix}: terminated (temporary files removed)", file=sys.stderr)
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _run(args, prefix):
+    """Call the command; InputError and OSError become one line and status 2."""
     try:
         return args.func(args)
     except InputError as err:
@@ -71,7 +105,6 @@ def main(argv=None):
               file=sys.stderr)
         return 2
     except BrokenPipeError:                     # `shadowcarve info X | head`
-        import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except OSError as err:

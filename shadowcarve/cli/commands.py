@@ -1,11 +1,13 @@
 """One small function per command: read the parsed arguments, call the library, print."""
 
+import os
 import sys
 import time
 
 from ..errors import InputError
 from ..io import convert as convert_file
 from ..io import describe, detect_format, import_options, read_any, write_json
+from ..io.files import stale_temps
 from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct, summary,
                         write_reconstruction)
 
@@ -110,6 +112,9 @@ def info(args):
     fmt = detect_format(args.stack)
     opts = import_options(fmt, info=True, **{k: getattr(args, k) for k in IMPORT_KEYS})
     print("\n".join(describe(args.stack, verify=not args.no_verify, **opts)))
+    _print_notes(f"{path} is a temporary file left by an interrupted write (over an hour "
+                 f"old); it can be removed"
+                 for path in stale_temps(os.path.dirname(os.path.abspath(args.stack))))
     return 0
 
 

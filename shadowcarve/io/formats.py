@@ -182,7 +182,8 @@ def convert(src, dst, from_fmt=None, to_fmt=None, compression=None, dtype=None,
         ``from``, ``to`` and the stack's sizes.
     """
     src, dst = str(src), str(dst)
-    if os.path.abspath(src) == os.path.abspath(dst):
+    if os.path.realpath(src) == os.path.realpath(dst) or (
+            os.path.exists(dst) and os.path.exists(src) and os.path.samefile(src, dst)):
         raise InputError(f"output '{dst}': the same file as the input")
     kind = detect_format(src) if from_fmt is None else from_fmt
     if from_fmt == "stack":

@@ -10,7 +10,7 @@ import os
 import numpy as np
 
 from ..errors import InputError, as_positive_scalar
-from .files import new_temp_path, publish
+from .files import discard, new_temp_path, publish
 from .hdf5 import H5Sink, read_h5
 from .npz import NpzSink, read_npz
 from .stack import check_patterns, header_fields
@@ -120,7 +120,7 @@ class StackWriter:
                           H5Sink(self._tmp, self.fields, self.dtype, self.shape,
                                  compression=self.compression))
         except BaseException:
-            os.unlink(self._tmp)
+            discard(self._tmp)
             raise
 
     def write(self, counts):
@@ -146,8 +146,7 @@ class StackWriter:
             self._sink.close()
         except Exception:  # noqa: BLE001 - the file is being thrown away
             pass
-        if os.path.exists(self._tmp):
-            os.unlink(self._tmp)
+        discard(self._tmp)
 
     def __enter__(self):
         return self
