@@ -64,6 +64,11 @@ def as_array(name, value, shape=None, dtype=float, finite=True):
     """
     if value is None:
         raise InputError(f"field '{name}': missing (expected an array of shape {shape})")
+    kind = getattr(np.asarray(value) if not hasattr(value, "dtype") else value, "dtype",
+                   np.dtype(float)).kind
+    if dtype is not None and np.dtype(dtype).kind in "fiu" and kind not in "biuf":
+        raise InputError(f"field '{name}': expected real numbers of shape {shape}, found "
+                         f"dtype {np.asarray(value).dtype}")
     try:
         arr = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError):

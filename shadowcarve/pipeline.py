@@ -191,7 +191,7 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
                    **options)
     timings = dict(out.timings)
     surface = None
-    if mesh:
+    if mesh and out.occupied.any():      # nothing occupied (an empty scene): no mesh
         t = time.perf_counter()
         try:
             surface = volume_mesh(out.field, out.grid.origin, out.grid.voxel_size,
@@ -251,7 +251,8 @@ def exact_hull(geometry, visibility, grid, footprint=None):
 
 def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=None,
                          field_path=None):
-    """Write a reconstruction's outputs, each atomically.
+    """Write a reconstruction's outputs, each atomically; when one fails, those this
+    call wrote are removed (all or nothing).
 
     Parameters
     ----------
@@ -271,6 +272,18 @@ def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=No
         (path, what) for each file written.
     """
     written = []
+    try:
+        _write_outputs(rec, written, mesh_path, voxels_path, evidence_path, field_path)
+    except BaseException:
+        for path, _ in written:           # all or nothing: drop what this call wrote
+            if os.path.exists(path):
+                os.unlink(path)
+        raise
+    return written
+
+
+def _write_outputs(rec, written, mesh_path, voxels_path, evidence_path, field_path):
+    """:func:`write_reconstruction`'s writes, appending (path, what) to ``written``."""
     if voxels_path:
         write_voxel_grid(rec, voxels_path)
         written.append((voxels_path, "voxel grid"))
@@ -288,7 +301,6 @@ def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=No
         write_mesh(rec.mesh, mesh_path)
         written.append((mesh_path, f"mesh, {len(rec.mesh.vertices)} vertices, "
                                    f"{len(rec.mesh.faces)} faces"))
-    return written
 
 
 def _file_key(path):

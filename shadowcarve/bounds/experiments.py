@@ -237,7 +237,7 @@ def _check_sizes(configs):
     for c in configs:
         n = int(c.get("grid") or 1) ** 3
         q = int(c.get("n_detectors") or 1)
-        param = "detector_counts" if q * 8 > 3 * 4 else "grid"
+        param = "detector_counts" if q > n else "grid"
         check_allocation(param, n * 3 * 8 * 4 + q * n * 8 * 8,
                          f"the transport matrix of {q} detectors x {n} voxels (at least)")
 
