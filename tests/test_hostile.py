@@ -460,3 +460,231 @@ def test_info_into_a_closed_pipe_exits_0_quietly(files):
                               cwd=ROOT)
         assert proc.returncode == 0, proc.stderr
         assert proc.stderr == "", proc.stderr
+
+
+# ---------------------------------------------------------------------------------------
+# the property: a mutated file gives exit 2 with one line, or the original's result
+
+from conftest import assert_same_stack  # noqa: E402
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+#: examples run per format (reported by the last test of this module)
+CASES = {}
+PROPERTY = settings(max_examples=120, deadline=None, derandomize=True, database=None,
+                    suppress_health_check=[HealthCheck.function_scoped_fixture,
+                                           HealthCheck.too_slow])
+#: fields a file cannot do without, per format
+REQUIRED = {
+    "npz": ("format", "laser_origin", "camera_origin", "laser_points", "detector_points",
+            "patterns", "bin_width", "t0", "irf_fwhm", "transients"),
+    "tal": ("H", "H_format", "sensor_grid_xyz", "laser_grid_xyz", "delta_t", "t_start",
+            "t_accounts_first_and_last_bounces"),
+    "mat": ("trans", "H", "W", "t_min", "t_res", "img_wall_center", "img_wall_size",
+            "l_coords")}
+REQUIRED["h5"] = REQUIRED["npz"]
+
+
+class Hang(Exception):
+    pass
+
+
+def _alarm(signum, frame):
+    raise Hang("no answer in 30 s")
+
+
+def outcome(path):
+    """``(status, stdout lines but the first, stderr)`` of ``shadowcarve info path``, in
+    this process, with a 30 s alarm against hangs."""
+    old = signal.signal(signal.SIGALRM, _alarm)
+    signal.alarm(30)
+    try:
+        status, out, err = run_cli(["info", path])
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+    return status, out.splitlines()[1:], err
+
+
+@pytest.fixture(scope="module")
+def originals(files):
+    """Per format: the original's bytes, its ``info`` lines and its stack."""
+    out = Originals()
+    for fmt in ("npz", "h5", "tal", "mat"):
+        status, lines, err = outcome(files[fmt])
+        assert status == 0, err
+        out[fmt] = (open(files[fmt], "rb").read(), lines, read_any(files[fmt]))
+    return out
+
+
+def judge(fmt, path, originals):
+    """Exit 2 with one line, or exit 0 with the original's description and stack."""
+    CASES[fmt] = CASES.get(fmt, 0) + 1
+    status, lines, err = outcome(path)
+    if status == 2:
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+        return
+    assert status == 0, err
+    _, want, stack = originals[fmt]
+    assert lines == want, "a silently different description"
+    with read_any(path) as got:
+        assert_same_stack(got, stack)
+
+
+def bad_values(arr):
+    """Values no field of this shape and meaning may take."""
+    arr = np.asarray(arr)
+    out = [np.array("not a number"), np.resize(arr, arr.size + 1).reshape(-1)]
+    if arr.dtype.kind in "biuf":
+        out += [arr + 1j, np.full(arr.shape, np.nan)]
+    return out
+
+
+class Originals(dict):
+    """The originals, with a short repr (hypothesis prints the test's arguments)."""
+
+    def __repr__(self):
+        return "<originals>"
+
+
+class Blob(bytes):
+    def __repr__(self):
+        return f"<{len(self)} bytes>"
+
+
+@st.composite
+def npz_mutations(draw, data):
+    """(kind, bytes of the mutated .npz)."""
+    kind = draw(st.sampled_from(["flip", "flip", "header", "truncate", "sizes", "drop",
+                                 "retype"]))
+    buf = bytearray(data)
+    with zipfile.ZipFile(io.BytesIO(data)) as z:
+        infos = z.infolist()
+        if kind == "flip":
+            for _ in range(draw(st.integers(1, 3))):
+                buf[draw(st.integers(0, len(buf) - 1))] ^= draw(st.integers(1, 255))
+        elif kind == "header":       # the .npy headers: shapes, dtypes, lengths
+            info = draw(st.sampled_from(infos))
+            start = info.header_offset + 30 + len(info.filename)
+            pos = draw(st.integers(start, min(start + 140, len(buf) - 1)))
+            buf[pos] = draw(st.sampled_from(b"0123456789(), '<>ifu:TrueFals"))
+        elif kind == "truncate":
+            del buf[draw(st.integers(0, len(buf) - 1)):]
+        elif kind == "sizes":        # the central directory's sizes of one member
+            entries = [i for i in range(len(buf)) if buf[i:i + 4] == b"PK\x01\x02"]
+            at = draw(st.sampled_from(entries)) + draw(st.sampled_from([20, 24]))
+            buf[at:at + 4] = struct.pack("<I", draw(st.integers(0, 2**32 - 1)))
+        else:
+            name = draw(st.sampled_from(REQUIRED["npz"])) + ".npy"
+            out = io.BytesIO()
+            with zipfile.ZipFile(out, "w") as w:
+                for info in infos:
+                    if info.filename != name:
+                        w.writestr(info, z.read(info))
+                    elif kind == "retype":
+                        value = draw(st.sampled_from(bad_values(np.load(
+                            io.BytesIO(z.read(info)))) if name != "transients.npy" else
+                            [np.array("text"), np.ones((2, 2, 2), complex)]))
+                        w.writestr(info, npy_bytes(value, allow_pickle=False))
+            buf = bytearray(out.getvalue())
+    return kind, Blob(buf)
+
+
+@PROPERTY
+@given(data=st.data())
+def test_property_mutated_npz_stacks(files, originals, tmp_path, data):
+    kind, blob = data.draw(npz_mutations(originals["npz"][0]))
+    path = tmp_path / "m.npz"
+    path.write_bytes(blob)
+    judge("npz", path, originals)
+
+
+def _h5_edit(draw, fmt, src):
+    """An edit of an HDF5 stack or tal file (function of the open copy), or a cut."""
+    kind = draw(st.sampled_from(["drop", "retype", "retype", "declared", "truncate"]
+                                + (["scene_info"] if fmt == "tal" else ["attr"])))
+    big = "H" if fmt == "tal" else "transients"
+    name = draw(st.sampled_from(REQUIRED[fmt]))
+    if kind == "truncate":
+        return kind, None, draw(st.integers(0, os.path.getsize(src) - 1))
+
+    def edit(f):
+        if kind == "drop" and name in f:
+            del f[name]
+        elif kind == "retype" and name in f:
+            old = f[name][()]
+            value = draw(st.sampled_from(bad_values(old) if not isinstance(old, bytes)
+                                         else [np.float64(3.0), np.ones(3)]))
+            del f[name]
+            f[name] = value.astype("S") if value.dtype.kind == "U" else value
+        elif kind == "declared":
+            shape = list(f[big].shape)
+            shape[draw(st.integers(0, len(shape) - 1))] *= draw(st.integers(2, 10**6))
+            del f[big]
+            f.create_dataset(big, shape=shape, dtype="u2",
+                             chunks=tuple(min(s, 64) for s in shape))
+        elif kind == "attr":
+            f.attrs["format"] = draw(st.sampled_from(["shadowcarve.stack/2", "", "x" * 99]))
+        elif kind == "scene_info":
+            fan, depth = draw(st.integers(8, 12)), draw(st.integers(7, 9))
+            text = "a: &a [" + ",".join(['"x"'] * fan) + "]\n" + "".join(
+                f"b{i}: &b{i} [" + ",".join([f"*{'a' if i == 0 else f'b{i - 1}'}"] * fan)
+                + "]\n" for i in range(depth))
+            del f["scene_info"]
+            f["scene_info"] = text
+    return kind, edit, None
+
+
+def _h5_case(fmt, files, originals, tmp_path, data):
+    kind, edit, cut = _h5_edit(data.draw, fmt, files[fmt])
+    path = str(tmp_path / f"m_{fmt}.h5")
+    if cut is not None:
+        shutil.copy(files[fmt], path)
+        with open(path, "r+b") as fh:
+            fh.truncate(cut)
+    else:
+        copy_h5(files[fmt], path, edit=edit)
+    judge(fmt, path, originals)
+
+
+@PROPERTY
+@given(data=st.data())
+def test_property_mutated_hdf5_stacks(files, originals, tmp_path, data):
+    _h5_case("h5", files, originals, tmp_path, data)
+
+
+@PROPERTY
+@given(data=st.data())
+def test_property_mutated_tal_captures(files, originals, tmp_path, data):
+    _h5_case("tal", files, originals, tmp_path, data)
+
+
+@PROPERTY
+@given(data=st.data())
+def test_property_mutated_mat_files(files, originals, tmp_path, data):
+    kind = data.draw(st.sampled_from(["truncate", "drop", "retype"]))
+    path = tmp_path / "m.mat"
+    if kind == "truncate":
+        blob = originals["mat"][0]
+        path.write_bytes(blob[:data.draw(st.integers(0, len(blob) - 1))])
+    else:
+        fields = {k: v for k, v in scipy.io.loadmat(files["mat"]).items()
+                  if not k.startswith("__")}
+        name = data.draw(st.sampled_from(REQUIRED["mat"]))
+        if kind == "drop":
+            del fields[name]
+        else:
+            bad = bad_values(fields[name])
+            if name == "img_wall_size":           # one or two sizes are both valid
+                del bad[1]
+            fields[name] = data.draw(st.sampled_from(bad))
+        scipy.io.savemat(path, fields)
+    judge("mat", path, originals)
+
+
+def test_property_cases_ran(capsys):
+    """Report how many mutated files the property tests judged, per format."""
+    with capsys.disabled():
+        print(f"\nproperty cases run: {CASES} (total {sum(CASES.values())})")
+    if CASES:
+        assert sum(CASES.values()) >= 4 * 100

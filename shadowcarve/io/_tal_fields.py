@@ -204,6 +204,9 @@ def read_tal_raw(f, path):
     if "H" not in f or not isinstance(f["H"], h5py.Dataset):
         raise InputError(f"tal file '{path}': field 'H' missing")
     raw["H"] = f["H"]
+    if raw["H"].dtype.kind not in "iuf":
+        raise InputError(f"tal file '{path}': field 'H': expected integer or float counts, "
+                         f"found dtype {raw['H'].dtype}")
     check_storage(raw["H"], "H", path)
     return raw
 
@@ -218,9 +221,9 @@ def _enum_name(key, ds, value, path):
         name = name.decode() if isinstance(name, bytes) else str(name)
         name = name.split(".")[-1]
     else:
-        if arr.size != 1:
+        if arr.size != 1 or arr.dtype.kind not in "biu":
             raise InputError(f"tal file '{path}': field '{key}': expected one enum value, "
-                             f"found shape {arr.shape}")
+                             f"found {arr.dtype} of shape {arr.shape}")
         number = int(arr.reshape(-1)[0])
         by_value = {v: k for k, v in (mapping or names).items()}
         name = by_value.get(number)

@@ -19,6 +19,8 @@ class TalTransients:
         self.T_in = int(H.shape[0])
         self.shape = (K, S, self.T_in if n_bins is None else int(n_bins))
         self.dtype = np.dtype(H.dtype if dtype is None else dtype)
+        #: the dtype in the file (the counts are checked as read when it differs)
+        self.stored_dtype = np.dtype(H.dtype)
         self._grid = tuple(H.shape[1:3]) if h_format == "T_Lx_Ly_Sx_Sy" else None
 
     def _raw(self, k, tsel):
@@ -47,7 +49,8 @@ class TalTransients:
             out[rows, off[:, None] + np.arange(self.T_in)[None, :]] = raw
             out = out[:, tsel]
         if out.dtype != self.dtype:
-            cast = out.astype(self.dtype)
+            with np.errstate(invalid="ignore"):       # NaN/inf: refused just below
+                cast = out.astype(self.dtype)
             if not np.array_equal(cast, out):
                 raise InputError(f"field 'transients': the counts of measurement {k} are "
                                  f"not exactly representable as {self.dtype} (recorded in "

@@ -88,6 +88,15 @@ def _mat_scalar(data, name, path, integer=False):
 
 
 
+def _mat_real(data, name, path):
+    """A field as float64; InputError unless it holds real numbers."""
+    v = np.asarray(data[name])
+    if v.dtype.kind not in "biuf":
+        raise InputError(f"mat file '{path}': field '{name}': expected real numbers, found "
+                         f"dtype {v.dtype}")
+    return v.astype(float)
+
+
 def _mat_sizes(data, path):
     """The checked grid sizes, times and counts: ``(W, H, t_min, t_res, trans)``."""
     n_v = _mat_scalar(data, "H", path, integer=True)      # detectors along z
@@ -111,15 +120,15 @@ def _mat_sizes(data, path):
 
 def _mat_wall(data, path):
     """``(centre, size, spots)``: the detector wall's centre and size, the spots (m)."""
-    centre = np.asarray(data["img_wall_center"], dtype=float).reshape(-1)
+    centre = _mat_real(data, "img_wall_center", path).reshape(-1)
     if centre.shape != (3,):
         raise InputError(f"mat file '{path}': field 'img_wall_center': expected 3 "
                          f"numbers, found shape {np.shape(data['img_wall_center'])}")
-    size = np.asarray(data["img_wall_size"], dtype=float).reshape(-1)
+    size = _mat_real(data, "img_wall_size", path).reshape(-1)
     if size.size not in (1, 2) or not np.all(size > 0):
         raise InputError(f"mat file '{path}': field 'img_wall_size': expected one size "
                          f"> 0 (metres; or two, along y and z), found {size.tolist()}")
-    spots = np.asarray(data["l_coords"], dtype=float)
+    spots = _mat_real(data, "l_coords", path)
     if spots.ndim != 2 or spots.shape[1] != 3:
         raise InputError(f"mat file '{path}': field 'l_coords': expected (L, 3), found "
                          f"{spots.shape}")

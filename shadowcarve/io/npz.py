@@ -6,6 +6,7 @@ The schema is in ``docs/format.md``.
 import math
 import os
 import struct
+import tokenize
 import zipfile
 import zlib
 
@@ -59,7 +60,8 @@ CRC_BLOCK = 1 << 24
 #: what reading a damaged zip member can raise, besides InputError
 _ZIP_ERRORS = (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, EOFError, ValueError,
                struct.error, zlib.error, NotImplementedError, RuntimeError, OverflowError,
-               UnicodeDecodeError, SyntaxError, KeyError, IndexError, TypeError)
+               UnicodeDecodeError, SyntaxError, KeyError, IndexError, TypeError,
+               tokenize.TokenError)
 
 
 def _npy_header(fh, name):
@@ -73,7 +75,7 @@ def _npy_header(fh, name):
         shape, fortran, dtype = read(fh, max_header_size=1 << 16)
     except InputError:
         raise
-    except _ZIP_ERRORS as err:
+    except Exception as err:  # noqa: BLE001 - numpy parses the header text: any failure
         raise InputError(f"field '{name}': not a readable .npy member "
                          f"({type(err).__name__}: {err})") from None
     return shape, fortran, dtype, fh.tell()

@@ -75,7 +75,8 @@ def check_transients(transients, n_meas, n_det, scan=True):
                          f"found dtype {dtype}")
     check_allocation("field 'transients'", 2 * 8 * n_det * shape[2],
                      f"one measurement of {n_det} x {shape[2]} counts")
-    if scan and dtype.kind in "if":
+    stored = np.dtype(getattr(transients, "stored_dtype", dtype))   # tal: H's own dtype
+    if scan and (dtype.kind in "if" or stored.kind in "if"):
         for k in range(n_meas):
             block = np.asarray(transients[k])
             if dtype.kind == "f" and not np.all(np.isfinite(block)):
@@ -258,7 +259,8 @@ def stack_from_fields(fields, transients, source=None, closer=None):
         raise InputError("field 'format': missing (expected 'shadowcarve.stack/1'); "
                          "this is not a shadowcarve stack (a tal or .mat capture? "
                          "'shadowcarve convert' turns it into one)")
-    fmt = str(np.asarray(fmt).reshape(()))
+    fmt = np.asarray(fmt)
+    fmt = str(fmt.reshape(())) if fmt.size == 1 else f"an array of shape {fmt.shape}"
     if fmt != FORMAT:
         raise InputError(f"field 'format': expected {FORMAT!r}, found {fmt!r}")
     for name in ("laser_origin", "camera_origin", "laser_points", "detector_points",
@@ -267,7 +269,11 @@ def stack_from_fields(fields, transients, source=None, closer=None):
             raise InputError(f"field '{name}': missing from the stack file")
     geo = {name: fields[name] for name in _GEOMETRY_FIELDS if name in fields}
     if "radiance_model" in geo:
-        geo["radiance_model"] = str(np.asarray(geo["radiance_model"]).reshape(()))
+        model = np.asarray(geo["radiance_model"])
+        if model.size != 1 or model.dtype.kind not in "US":
+            raise InputError(f"field 'radiance_model': expected a name, found "
+                             f"{model.dtype} of shape {model.shape}")
+        geo["radiance_model"] = str(model.reshape(()))
     geometry = Geometry(**geo)
     extra = {k: v for k, v in fields.items() if k not in STACK_FIELDS}
     return TransientStack(geometry=geometry, patterns=fields["patterns"],
