@@ -15,6 +15,9 @@ import time
 import numpy as np
 
 from .errors import InputError
+from .io import atomic_path, ground_truth_paths, read_any
+from .mesh import write_mesh
+from .metrics import DEFAULT_TAUS, grid_occupancy, surface_metrics, volume_metrics
 from .pipeline import check_outputs, exact_hull, reconstruct
 
 __all__ = ["METHODS", "compare"]
@@ -23,6 +26,37 @@ __all__ = ["METHODS", "compare"]
 METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
            ("backproject-tof", "backproject", True),
            ("backproject-intensity", "backproject", False))
+
+
+#: what the report's numbers mean (kept in report.json)
+CONVENTIONS = ("Chamfer-L1 = 0.5 (accuracy + completeness), mean unsquared nearest-neighbour "
+               "distances between surface samples, metres; F-score = 2PR/(P+R) of samples "
+               "within tau (fraction); volume metrics on voxel centres; iou_to_exact_hull = "
+               "IoU to the visual hull of the true visibility on the same grid")
+
+
+def _write_report(report, report_dir):
+    """report.json and report.md into ``report_dir``, each atomically."""
+    with atomic_path(os.path.join(report_dir, "report.json")) as tmp:
+        with open(tmp, "w") as fh:
+            json.dump(report, fh, indent=2)
+    with atomic_path(os.path.join(report_dir, "report.md")) as tmp:
+        with open(tmp, "w") as fh:
+            fh.write(_markdown(report))
+
+
+def _load_ground_truth(gt_path):
+    """The ground-truth triangle mesh (metres)."""
+    import trimesh  # lazy: trimesh is heavy
+    if not os.path.isfile(str(gt_path)):
+        raise InputError("gt_path", f"no such file '{gt_path}'")
+    try:
+        gt = trimesh.load(str(gt_path), force="mesh")
+    except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
+        raise InputError("gt_path", f"unreadable mesh '{gt_path}' ({err})") from None
+    if not isinstance(gt, trimesh.Trimesh) or len(gt.faces) == 0:
+        raise InputError("gt_path", f"expected a triangle mesh in '{gt_path}', found none")
+    return gt
 
 
 def _check_report_paths(stack_path, gt_path, vis_path, report_dir):
@@ -78,23 +112,10 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     -------
     report : dict
     """
-    import trimesh
-
-    from .io import atomic_path, ground_truth_paths, read_any
-    from .mesh import write_mesh
-    from .metrics import DEFAULT_TAUS, grid_occupancy, surface_metrics, volume_metrics
-
     taus = DEFAULT_TAUS if taus is None else tuple(taus)
     if int(n_samples) != n_samples or n_samples < 100:
         raise InputError("n_samples", f"expected an integer >= 100, found {n_samples}")
-    if not os.path.isfile(str(gt_path)):
-        raise InputError("gt_path", f"no such file '{gt_path}'")
-    try:
-        gt = trimesh.load(str(gt_path), force="mesh")
-    except Exception as err:  # noqa: BLE001 - trimesh raises many kinds
-        raise InputError("gt_path", f"unreadable mesh '{gt_path}' ({err})") from None
-    if not isinstance(gt, trimesh.Trimesh) or len(gt.faces) == 0:
-        raise InputError("gt_path", f"expected a triangle mesh in '{gt_path}', found none")
+    gt = _load_ground_truth(gt_path)
     vis_path = ground_truth_paths(stack_path)["visibility"]
     _check_report_paths(stack_path, gt_path, vis_path, report_dir)
     os.makedirs(report_dir, exist_ok=True)
@@ -129,23 +150,13 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     report = {"stack": str(stack_path), "ground_truth": str(gt_path),
               "resolution": resolution, "voxel_size_m": grid.voxel_size,
               "grid_shape": list(grid.shape), "surface_samples": n_samples,
-              "taus_m": list(taus), "methods": rows,
-              "conventions": "Chamfer-L1 = 0.5 (accuracy + completeness), mean unsquared "
-                             "nearest-neighbour distances between surface samples, metres; "
-                             "F-score = 2PR/(P+R) of samples within tau (fraction); volume "
-                             "metrics on voxel centres; iou_to_exact_hull = IoU to the "
-                             "visual hull of the true visibility on the same grid"}
+              "taus_m": list(taus), "methods": rows, "conventions": CONVENTIONS}
     if hull is not None:
         report["exact_hull_iou_to_truth"] = volume_metrics(hull, truth)["iou"]
     figures = [_plot_volumes(volumes, truth, hull, grid, report_dir),
                _plot_meshes(meshes, gt, report_dir)]
     report["figures"] = figures
-    with atomic_path(os.path.join(report_dir, "report.json")) as tmp:
-        with open(tmp, "w") as fh:
-            json.dump(report, fh, indent=2)
-    with atomic_path(os.path.join(report_dir, "report.md")) as tmp:
-        with open(tmp, "w") as fh:
-            fh.write(_markdown(report))
+    _write_report(report, report_dir)
     stack.close()
     report["written"] = [os.path.join(report_dir, n) for n in ("report.json", "report.md")] \
         + figures
@@ -210,7 +221,6 @@ def _plot_volumes(volumes, truth, hull, grid, folder):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .io import atomic_path
 
     names = list(volumes) + (["exact visual hull"] if hull is not None else [])
     vols = list(volumes.values()) + ([hull] if hull is not None else [])
@@ -245,7 +255,6 @@ def _plot_meshes(meshes, gt, folder, max_faces=15000):
     import matplotlib.pyplot as plt
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    from .io import atomic_path
 
     items = [("ground truth", gt)] + list(meshes.items())
     fig = plt.figure(figsize=(3.2 * len(items), 3.6))
