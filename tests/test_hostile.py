@@ -187,6 +187,12 @@ def test_outputs_equal_to_inputs_or_each_other_are_refused(files, tmp_path):
     assert_refused(["synth", "--out", tmp_path / "obj.npz", "--scene", scene, "--quiet"],
                    "scene")
     assert digest(scene) == digest(files["gt"])
+    # bounds: the results over the relay wall they were computed from
+    wall = tmp_path / "wall.json"
+    wall.write_text("0 0 0\n1 0 0\n")
+    assert_refused(["bounds", "--experiment", "spectrum", "--json", wall, "--wall-points",
+                    wall, "--quick", "--scheduler", "sync", "--quiet"], "wall_points")
+    assert wall.read_text() == "0 0 0\n1 0 0\n"
 
 
 # ---------------------------------------------------------------------------------------

@@ -89,7 +89,8 @@ def _sensor(value):
 
 def bounds(args):
     from .. import bounds as sweep
-    check_outputs({}, {"json": (args.json, (".json",)), "png": (args.png, (".png",))})
+    check_outputs({"geometry": args.geometry, "wall_points": args.wall_points},
+                  {"json": (args.json, (".json",)), "png": (args.png, (".png",))})
     t = time.perf_counter()
     result = sweep.run(
         args.experiment, scheduler=args.scheduler, quick=args.quick, seed=args.seed,
