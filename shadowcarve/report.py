@@ -10,7 +10,6 @@ carving can reach). It writes ``report.json``, ``report.md`` and PNG figures.
 
 import json
 import os
-import time
 
 import numpy as np
 

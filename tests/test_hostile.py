@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 import scipy.io
 
-from shadowcarve import Geometry
 from shadowcarve.cli import main
 from shadowcarve.errors import InputError
 from shadowcarve.io import read_any, write_stack, write_tal
