@@ -18,18 +18,21 @@ from typing import Callable
 
 import numpy as np
 
+from ._kernels import n_chunks
 from .backproject import backproject_stack
-from .carve import carve, carve_stack, ray_spacing, write_evidence, write_voxel_grid
+from .carve import (carve, carve_stack, default_volume, ray_spacing, write_evidence,
+                    write_voxel_grid)
 from .cleanup import fill_cavities, remove_unsupported
 from .errors import InputError
 from .gating import ShadowRays
 from .io import atomic_path, read_any
+from .memory import check_allocation
 from .mesh import MESH_EXTENSIONS, EmptyVolumeError, volume_mesh, write_mesh
-from .voxels import Grid
+from .voxels import Grid, grid_for_volume
 
 __all__ = ["Method", "MethodOutput", "Reconstruction", "METHODS", "reconstruct",
            "exact_hull", "write_reconstruction", "check_outputs", "check_volume", "summary",
-           "reconstruct_file"]
+           "reconstruct_file", "check_memory"]
 
 #: shadowed rays a connected component of a carving must explain alone to be kept
 #: (:func:`shadowcarve.cleanup.remove_unsupported`); 0 keeps every component
@@ -108,12 +111,17 @@ class Method:
     options : tuple of str
         The keyword options ``run`` accepts beyond the common ones.
     summary : str
+    bytes_per_voxel : int
+        About how much memory the method needs per voxel of the grid, beyond the
+        per-thread accumulation volumes (8 bytes per voxel and thread); checked before
+        any work starts (:func:`shadowcarve.memory.check_allocation`).
     """
 
     name: str
     run: Callable
     options: tuple
     summary: str
+    bytes_per_voxel: int = 96
 
 
 def _run_carve(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
@@ -195,13 +203,17 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
         raise InputError(unknown[0], f"not an option of the {method} method (it takes "
                                      f"{', '.join(spec.options)})")
     smooth = DEFAULT_SMOOTH.get(method, 0.0) if smooth is None else smooth
-    if not (np.isfinite(smooth) and 0 <= smooth <= 16):
-        raise InputError("smooth", f"expected 0 to 16 voxels, found {smooth}")
+    if not (np.isfinite(smooth) and smooth >= 0):
+        raise InputError("smooth", f"expected voxels >= 0, found {smooth}")
+    grid = check_memory(stack, spec, resolution, volume)
+    if smooth > max(grid.shape):
+        raise InputError("smooth", f"expected voxels <= {max(grid.shape)} (the grid's "
+                                   f"longest side), found {smooth}")
     out = spec.run(stack, resolution=resolution, volume=volume, tof=tof, progress=progress,
                    **options)
     timings = dict(out.timings)
     surface = None
-    if mesh:
+    if mesh and out.occupied.any():      # nothing occupied (an empty scene): no mesh
         t = time.perf_counter()
         try:
             surface = volume_mesh(out.field, out.grid.origin, out.grid.voxel_size,
@@ -213,6 +225,30 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
     fields.update(timings=timings, settings=dict(out.settings, smooth=float(smooth)))
     return Reconstruction(method=method, mesh=surface, notes=_notes(out, stack.geometry),
                           **fields)
+
+
+def check_memory(stack, method, resolution, volume=None):
+    """Refuse (InputError on ``resolution``) a grid whose volumes will not fit in memory.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    method : Method
+    resolution : int
+    volume : ((3,) float, (3,) float), optional
+        Metres; default :func:`shadowcarve.carve.default_volume`.
+
+    Returns
+    -------
+    grid : Grid
+        The grid the method will build.
+    """
+    vmin, vmax = default_volume(stack.geometry) if volume is None else volume
+    grid = grid_for_volume(vmin, vmax, resolution)
+    per_voxel = method.bytes_per_voxel + 8 * n_chunks(1 << 62)
+    check_allocation("resolution", grid.n_voxels * per_voxel,
+                     f"{method.name} on the {' x '.join(map(str, grid.shape))} voxel grid")
+    return grid
 
 
 def exact_hull(geometry, visibility, grid, footprint=None):
@@ -238,7 +274,8 @@ def exact_hull(geometry, visibility, grid, footprint=None):
 
 def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=None,
                          field_path=None):
-    """Write a reconstruction's outputs, each atomically.
+    """Write a reconstruction's outputs, each atomically; when one fails, those this
+    call wrote are removed (all or nothing).
 
     Parameters
     ----------
@@ -258,6 +295,18 @@ def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=No
         (path, what) for each file written.
     """
     written = []
+    try:
+        _write_outputs(rec, written, mesh_path, voxels_path, evidence_path, field_path)
+    except BaseException:
+        for path, _ in written:           # all or nothing: drop what this call wrote
+            if os.path.exists(path):
+                os.unlink(path)
+        raise
+    return written
+
+
+def _write_outputs(rec, written, mesh_path, voxels_path, evidence_path, field_path):
+    """:func:`write_reconstruction`'s writes, appending (path, what) to ``written``."""
     if voxels_path:
         write_voxel_grid(rec, voxels_path)
         written.append((voxels_path, "voxel grid"))
@@ -276,7 +325,16 @@ def write_reconstruction(rec, mesh_path=None, voxels_path=None, evidence_path=No
         write_mesh(rec.mesh, mesh_path)
         written.append((mesh_path, f"mesh, {len(rec.mesh.vertices)} vertices, "
                                    f"{len(rec.mesh.faces)} faces"))
-    return written
+
+
+def _file_key(path):
+    """What identifies a file: device and inode when it exists (hard links, symbolic
+    links), else its real path."""
+    try:
+        st = os.stat(path)
+        return (st.st_dev, st.st_ino)
+    except OSError:
+        return os.path.realpath(path)
 
 
 def check_outputs(inputs, outputs):
@@ -296,7 +354,7 @@ def check_outputs(inputs, outputs):
         An output with the wrong ending, in a folder that does not exist, equal to an
         input (it would be overwritten) or to another output.
     """
-    seen = {os.path.realpath(p): name for name, p in inputs.items() if p}
+    seen = {_file_key(p): name for name, p in inputs.items() if p}
     for name, value in outputs.items():
         path, endings = value if isinstance(value, tuple) else (value, OUTPUT_TYPES.get(name))
         if not path:
@@ -308,7 +366,7 @@ def check_outputs(inputs, outputs):
         folder = os.path.dirname(os.path.abspath(path))
         if not os.path.isdir(folder):
             raise InputError(name, f"folder {folder} does not exist")
-        real = os.path.realpath(path)
+        real = _file_key(path)
         if real in seen:
             raise InputError(name, f"'{path}' is also given as {seen[real]}; refusing to "
                                    f"overwrite it")
@@ -321,7 +379,10 @@ def check_volume(volume):
     if volume is None:
         return None
     v = np.asarray(volume, float).reshape(-1)
-    if v.size != 6 or not np.all(np.isfinite(v)) or np.any(v[3:] <= v[:3]):
+    with np.errstate(over="ignore", invalid="ignore"):
+        span = v[3:] - v[:3] if v.size == 6 else v
+    if v.size != 6 or not np.all(np.isfinite(v)) or np.any(v[3:] <= v[:3]) or \
+            not np.all(np.isfinite(span)):
         raise InputError("volume", f"expected xmin ymin zmin xmax ymax zmax (metres) with "
                                    f"max > min on every axis, found {v.tolist()}")
     return v[:3], v[3:]
@@ -372,7 +433,8 @@ def summary(rec):
     return lines
 
 
-def reconstruct_file(path, method="carve", *, reference=None, response=None, **kwargs):
+def reconstruct_file(path, method="carve", *, reference=None, response=None, verify=True,
+                     **kwargs):
     """:func:`reconstruct` of a file of any format :func:`shadowcarve.io.read_any` reads.
 
     Parameters
@@ -384,6 +446,8 @@ def reconstruct_file(path, method="carve", *, reference=None, response=None, **k
     response : Response, optional
         A measured instrument response that replaces the stack's
         (:meth:`TransientStack.with_response`).
+    verify : bool
+        Check the stored counts' CRC (see :func:`shadowcarve.io.read_any`).
     **kwargs
         :func:`reconstruct`'s.
 
@@ -393,9 +457,9 @@ def reconstruct_file(path, method="carve", *, reference=None, response=None, **k
         ``timings`` start with ``load`` (seconds to open the files).
     """
     t = time.perf_counter()
-    with read_any(path) as raw:
+    with read_any(path, verify=verify) as raw:
         stack = raw if response is None else raw.with_response(response)
-        ref = read_any(reference) if reference else None
+        ref = read_any(reference, verify=verify) if reference else None
         load = time.perf_counter() - t
         try:
             rec = reconstruct(stack, method, **kwargs,

@@ -21,7 +21,7 @@ from .io import atomic_path, ground_truth_paths, read_any, write_json
 from .mesh import read_mesh, write_mesh
 from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, surface_metrics,
                       volume_metrics)
-from .pipeline import exact_hull, reconstruct
+from .pipeline import check_outputs, exact_hull, reconstruct
 from .report_html import write_html
 
 __all__ = ["METHODS", "compare", "report_reconstructions", "score", "load_ground_truth",
@@ -104,12 +104,13 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
     if int(n_samples) != n_samples or n_samples < 100:
         raise InputError("n_samples", f"expected an integer >= 100, found {n_samples}")
     gt = load_ground_truth(gt_path)
+    _check_report_paths(stack_path, gt_path, report_dir, recs)
     os.makedirs(report_dir, exist_ok=True)
     grid = next(iter(recs.values())).grid
     truth = grid_occupancy(gt, grid)
     vis_path = ground_truth_paths(stack_path)["visibility"]
     footprint = _hull_footprint(recs)
-    hull = exact_hull(stack.geometry, np.load(vis_path), grid, footprint) \
+    hull = exact_hull(stack.geometry, _load_visibility(vis_path), grid, footprint) \
         if os.path.isfile(vis_path) else None
     rows = []
     for name, rec in tqdm(recs.items(), desc="scoring", disable=not progress, leave=False):
@@ -144,6 +145,31 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
     report["written"] = [os.path.join(report_dir, n) for n in (
         "report.json", "report.md", "report.html")] + report["figures"]
     return report
+
+
+def _check_report_paths(stack_path, gt_path, report_dir, labels):
+    """No file the report writes may be an input (the stack, the ground truth, the
+    visibility beside the stack): refused before any work. A folder that does not exist
+    yet holds no input."""
+    report_dir = str(report_dir)
+    if os.path.exists(report_dir) and not os.path.isdir(report_dir):
+        raise InputError("report_dir", f"'{report_dir}' is a file, expected a folder")
+    if not os.path.isdir(report_dir):
+        return
+    vis_path = ground_truth_paths(stack_path)["visibility"]
+    names = [f"{name}.ply" for name in labels] + ["volumes.png", "meshes.png",
+                                                   "report.json", "report.md", "report.html"]
+    check_outputs({"stack_path": stack_path, "gt_path": gt_path,
+                   "true visibility": vis_path if os.path.isfile(vis_path) else None},
+                  {f"report file {n}": (os.path.join(report_dir, n), None) for n in names})
+
+
+def _load_visibility(path):
+    """The true visibility beside a stack, (L, S) bool."""
+    try:
+        return np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as err:
+        raise InputError("visibility", f"'{path}': unreadable ({err})") from None
 
 
 def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samples=100_000,
@@ -183,6 +209,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     report : dict
     """
     load_ground_truth(gt_path)                    # a bad mesh fails before any work
+    _check_report_paths(stack_path, gt_path, report_dir, [name for name, _, _ in methods])
     options = {"carve": {"footprint": footprint, "mode": mode},
                "backproject": {"solver": solver}}
     recs = {}

@@ -3,10 +3,12 @@ line on stderr). Library errors name parameters; :func:`flag_of` maps them to fl
 only. ``synth`` and ``demo`` are ``data_synth``'s plug-ins (entry-point group
 ``shadowcarve.commands``), loaded only when asked for."""
 
+import os
 import sys
 from importlib.metadata import entry_points
 
 from ..errors import InputError
+from ..io.files import temps_removed_on_sigterm
 from .parser import build_parser
 
 __all__ = ["main", "flag_of", "plugins"]
@@ -59,6 +61,17 @@ def main(argv=None):
         return 2
     prefix = f"shadowcarve {args.command}"
     try:
+        with temps_removed_on_sigterm():
+            return _run(args, prefix)
+    except SystemExit as err:
+        if err.code == 128 + 15:
+            print(f"{prefix}: terminated (temporary files removed)", file=sys.stderr)
+        raise
+
+
+def _run(args, prefix):
+    """Call the command; InputError and OSError become one line and status 2."""
+    try:
         return args.func(args)
     except InputError as err:
         flag = flag_of(err.param, args.subparser) if err.param else None
@@ -66,7 +79,6 @@ def main(argv=None):
               file=sys.stderr)
         return 2
     except BrokenPipeError:                     # `shadowcarve info X | head`
-        import os
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except OSError as err:

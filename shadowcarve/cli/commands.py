@@ -1,11 +1,13 @@
 """One small function per command: read the parsed arguments, call the library, print."""
 
+import os
 import sys
 import time
 
 from ..errors import InputError
 from ..io import convert as convert_file
 from ..io import describe, detect_format, import_options, read_irf, write_json
+from ..io.files import stale_temps
 from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct_file, summary,
                         write_reconstruction)
 
@@ -20,7 +22,8 @@ def _reconstruct_command(args, method, outputs, options):
     rec = reconstruct_file(args.stack, method, resolution=args.resolution,
                            volume=check_volume(args.volume), tof=not args.no_tof,
                            smooth=args.smooth, progress=not args.quiet,
-                           response=read_irf(args.irf) if args.irf else None, **options)
+                           response=read_irf(args.irf) if args.irf else None,
+                           verify=not args.no_verify, **options)
     print("\n".join(summary(rec)))
     print("".join(f"note: {note}\n" for note in rec.notes), end="", file=sys.stderr)
     if rec.mesh is None:
@@ -65,7 +68,8 @@ def compare(args):
 
 def bounds(args):
     from .. import bounds as sweep
-    check_outputs({}, {"json": (args.json, (".json",)), "png": (args.png, (".png",))})
+    check_outputs({"geometry": args.geometry, "wall_points": args.wall_points},
+                  {"json": (args.json, (".json",)), "png": (args.png, (".png",))})
     t = time.perf_counter()
     result = sweep.run(
         args.experiment, scheduler=args.scheduler, quick=args.quick, seed=args.seed,
@@ -85,8 +89,11 @@ def bounds(args):
 
 def info(args):
     opts = {k: getattr(args, k) for k in IMPORT_KEYS}
-    print("\n".join(describe(args.stack, **import_options(detect_format(args.stack),
-                                                          info=True, **opts))))
+    print("\n".join(describe(args.stack, verify=not args.no_verify, **import_options(
+        detect_format(args.stack), info=True, **opts))))
+    for path in stale_temps(os.path.dirname(os.path.abspath(args.stack))):
+        print(f"note: {path} is a temporary file left by an interrupted write (over an hour "
+              f"old); it can be removed", file=sys.stderr)
     return 0
 
 

@@ -1,6 +1,7 @@
 """The argument parser: every command's options, and nothing else."""
 
 import argparse
+import re
 
 from .. import __version__
 from ..bounds import EXPERIMENTS
@@ -11,38 +12,47 @@ __all__ = ["build_parser", "add_import_args"]
 VOLUME = ("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX")
 
 
+class Parser(argparse.ArgumentParser):
+    """Takes every negative number (``-1e300``, ``-.5``, ``-inf``) as a value."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(
+            r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
+
 def _command(sub, name, func, help, description):
     p = sub.add_parser(name, help=help, description=description)
     p.set_defaults(func=func, subparser=p)
     return p
 
 
+_OUTPUTS = (
+    ("--out", dict(required=True, metavar="MESH"), "output mesh (.ply .obj .stl .glb .off)"),
+    ("--voxels", dict(metavar="OUT.ply"), "also write the occupied voxels as an Open3D "
+     "VoxelGrid (PLY)"),
+    ("--no-tof", dict(action="store_true"), "intensity only: integrate each transient over "
+     "time (baseline)"),
+    ("--alpha", dict(type=float), "radiance scale alpha (photons m^2); default: estimated"))
+
+_GRID = (
+    ("--resolution", dict(type=int, default=128, metavar="N"), "voxels along the longest "
+     "side of the volume (default 128)"),
+    ("--volume", dict(type=float, nargs=6, metavar=VOLUME), "box to reconstruct, metres "
+     "(default: the stack's volume_min/max, else the space between the walls)"),
+    ("--smooth", dict(type=float, metavar="VOXELS"), "Gaussian smoothing (sigma, voxels) "
+     "before marching cubes; 0: none (default 1 for carving, 0 for backprojection)"),
+    ("--irf", dict(metavar="FILE.npz"), "measured instrument response (fields response, "
+     "bin_width, t_first; docs/format.md); overrides the stack's"),
+    ("--no-verify", dict(action="store_true"), ".npz stack: skip the CRC-32 check of the "
+     "counts (one pass, about 1 s per 500 MB)"),
+    ("--quiet", dict(action="store_true"), "no progress bars"))
+
+
 def _add_reconstruction_args(p, out=True):
-    """STACK, outputs, grid, smoothing, and (with ``out``) the gating options."""
-    p.add_argument("stack", metavar="STACK", help="transient stack (.npz, .h5), tal capture "
-                                                  "or .mat")
-    if out:
-        p.add_argument("--out", required=True, metavar="MESH",
-                       help="output mesh (.ply .obj .stl .glb .off)")
-        p.add_argument("--voxels", metavar="OUT.ply",
-                       help="also write the occupied voxels as an Open3D VoxelGrid (PLY)")
-        p.add_argument("--no-tof", action="store_true",
-                       help="intensity only: integrate each transient over time (baseline)")
-        p.add_argument("--alpha", type=float, default=None,
-                       help="radiance scale alpha (photons m^2); default: estimated from data")
-    p.add_argument("--resolution", type=int, default=128, metavar="N",
-                   help="voxels along the longest side of the volume (default 128)")
-    p.add_argument("--volume", type=float, nargs=6, metavar=VOLUME,
-                   help="box to reconstruct, metres (default: the stack's volume_min/max, "
-                        "else the space between the walls)")
-    p.add_argument("--smooth", type=float, default=None, metavar="VOXELS",
-                   help="Gaussian smoothing (standard deviation, voxels) of the volume before "
-                        "marching cubes; 0 = none (default: 1 for carving, 0 for "
-                        "backprojection)")
-    p.add_argument("--irf", metavar="FILE.npz",
-                   help="measured instrument response (fields response, bin_width, t_first; "
-                        "docs/format.md); overrides the stack's and the Gaussian of irf_fwhm")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    """STACK, the outputs and gating options (with ``out``), grid and smoothing."""
+    p.add_argument("stack", metavar="STACK", help="stack (.npz, .h5), tal capture or .mat")
+    _add_table(p, (_OUTPUTS if out else ()) + _GRID)
 
 
 def _footprint(value):
@@ -100,21 +110,16 @@ def _add_table(p, table):
 
 def add_import_args(p, info=False):
     """Options for inputs that do not hold everything a stack needs (tal, .mat)."""
-    p.add_argument("--irf-fwhm", type=float, default=None, metavar="SECONDS",
-                   help="tal/.mat input: IRF FWHM in seconds (neither format has one; "
-                        "default: the value a shadowcarve-written tal file keeps, else one "
-                        "time bin)")
-    for flag, what in (("--laser-origin", "laser (galvo) position g in metres, replacing "
-                                          "tal's laser_xyz"),
-                       ("--camera-origin", "SPAD (galvo) position h in metres, replacing "
-                                           "tal's sensor_xyz")):
-        p.add_argument(flag, type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                       help=f"tal/.mat input: {what} (.mat default: 0 0 0)")
-    p.add_argument("--align", choices=("exact", "nearest"), default=None,
-                   help="tal input whose times leave out |l-g| and |s-h| "
-                        "(t_accounts_first_and_last_bounces false): exact (default) needs "
-                        "each added leg to be whole bins; nearest rounds it (error <= half "
-                        "a bin)" + ("; info shows such files with nearest" if info else ""))
+    _add_table(p, (
+        ("--irf-fwhm", dict(type=float, metavar="SECONDS"), "tal/.mat input: IRF FWHM in "
+         "seconds (default: what a shadowcarve-written tal keeps, else one time bin)"),
+        ("--laser-origin", dict(type=float, nargs=3, metavar=("X", "Y", "Z")), "tal/.mat "
+         "input: laser position g, metres, replacing tal's laser_xyz (.mat: 0 0 0)"),
+        ("--camera-origin", dict(type=float, nargs=3, metavar=("X", "Y", "Z")), "tal/.mat "
+         "input: SPAD position h, metres, replacing tal's sensor_xyz (.mat: 0 0 0)"),
+        ("--align", dict(choices=("exact", "nearest")), "tal input without the legs |l-g|, "
+         "|s-h|: exact (default) needs whole bins, nearest rounds (<= half a bin)"
+         + ("; info uses nearest" if info else ""))))
 
 
 _BOUNDS = (  # flag, argparse keywords, help
@@ -159,12 +164,12 @@ def _add_bounds_args(p):
 def build_parser(plugins=None):
     """The ``shadowcarve`` parser; ``plugins`` maps command names to loaded plug-ins
     (callables that add their sub-parser: ``plugin(subparsers)``)."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="shadowcarve",
         description="Two-bounce (shadow-based) non-line-of-sight imaging from SPAD "
                     "transient stacks. Units: metres and seconds.")
     parser.add_argument("--version", action="version", version=f"shadowcarve {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for register in (plugins or {}).values():
         register(sub)
     _reconstruction_commands(sub)
@@ -174,76 +179,59 @@ def build_parser(plugins=None):
 
 def _reconstruction_commands(sub):
     p = _command(sub, "carve", commands.carve, "carve a voxel grid and mesh from a stack "
-                 "(main job)", "Gate every segment l -> s of a transient stack into a lit / "
-                 "shadowed / unknown shadow ray (time of flight, Poisson likelihood ratios), "
-                 "carve the visual hull of the rays on a voxel grid and extract a watertight "
-                 "mesh (marching cubes, metres).")
+                 "(main job)", "Gate each segment l -> s into a lit / shadowed / unknown ray (time of "
+                 "flight), carve the rays' visual hull and write a watertight mesh (metres).")
     _add_reconstruction_args(p)
     _add_table(p, (_FOOTPRINT,) + _CARVE)
     p = _command(sub, "backproject", commands.backproject, "linear backprojection "
-                 "f = A^T I_s and a mesh", "Backproject the shadow transient "
-                 "I_s = alpha I0_hat - I with the matrix-free shadow operator, normalise it by "
-                 "the light through each voxel (f in [0, 1]: the fraction that is missing), "
-                 "threshold and mesh it.")
+                 "f = A^T I_s and a mesh", "Backproject the shadow transient I_s = alpha I0_hat - I, "
+                 "normalised per voxel (f in [0, 1]), threshold and mesh it.")
     _add_reconstruction_args(p)
     _add_table(p, _BACKPROJECT)
     p = _command(sub, "compare", commands.compare, "carving vs backprojection, scored "
-                 "against a mesh", "Run carving and backprojection, each with time of flight "
-                 "and intensity only, mesh each and score every mesh against the ground truth "
-                 "(Chamfer-L1, Hausdorff, F-score, volumetric IoU, IoU to the exact visual "
-                 "hull when the true visibility is beside the stack); write report.json, "
-                 "report.md, PNG figures and report.html (one self-contained page with an "
-                 "interactive 3D view).")
+                 "against a mesh", "Run every method (time of flight and intensity only), score each "
+                 "mesh against the ground truth and write report.json, report.md, figures and "
+                 "report.html (a self-contained page with an interactive 3D view).")
     _add_reconstruction_args(p, out=False)
-    p.add_argument("--gt", required=True, metavar="GT_MESH", help="ground-truth mesh")
-    p.add_argument("--report", required=True, metavar="DIR", help="output folder")
-    p.add_argument("--samples", type=int, default=100_000,
-                   help="surface samples per mesh (default 100000)")
-    p.add_argument("--taus", type=float, nargs="+", default=None, metavar="METRES",
-                   help="F-score thresholds in metres (default 0.005 0.01 0.02)")
-    _add_table(p, (_FOOTPRINT,))
-    p.add_argument("--mode", choices=("auto", "exact", "robust"), default="auto",
-                   help="carving mode (see carve --help)")
-    p.add_argument("--solver", choices=("bp", "pgd", "lsq"), default="bp",
-                   help="backprojection solver (default bp)")
+    _add_table(p, (
+        ("--gt", dict(required=True, metavar="GT_MESH"), "ground-truth mesh"),
+        ("--report", dict(required=True, metavar="DIR"), "output folder"),
+        ("--samples", dict(type=int, default=100_000), "surface samples per mesh (100000)"),
+        ("--taus", dict(type=float, nargs="+", metavar="METRES"), "F-score thresholds, "
+         "metres (default 0.005 0.01 0.02)"), _FOOTPRINT,
+        ("--mode", dict(choices=("auto", "exact", "robust"), default="auto"), "carving mode"),
+        ("--solver", dict(choices=("bp", "pgd", "lsq"), default="bp"), "backprojection")))
 
 
 def _file_commands(sub):
     p = _command(sub, "bounds", commands.bounds, "linear-systems performance bounds "
-                 "(second paper)", "Sweep the transport matrix of a setup and report what it "
-                 "can recover, with the papers' claims checked against the numbers "
-                 "(docs/bounds.md describes each experiment's setup).")
+                 "(second paper)", "What a setup can recover, with the papers' claims checked "
+                 "(docs/bounds.md).")
     _add_bounds_args(p)
     p = _command(sub, "info", commands.info, "print a stack's geometry, sizes and time "
-                 "range", "Read and validate a file and describe it: a shadowcarve stack "
-                 "(.npz, .h5), a tal (y-tal HDF5_TAL) capture (.h5, .hdf5) or the first "
-                 "paper's MATLAB .mat; tal and .mat files are shown as the stack they convert "
-                 "to (see convert).")
+                 "range", "Validate and describe a stack (.npz, .h5), a tal capture or a .mat "
+                 "file (shown as the stack it converts to).")
     p.add_argument("stack", metavar="FILE")
     add_import_args(p, info=True)
+    _add_table(p, _GRID[4:5])
     p = _command(sub, "convert", commands.convert, "convert between stacks, tal captures "
-                 "and .mat", "Read IN (a shadowcarve stack .npz/.h5, a tal HDF5_TAL capture, "
-                 "or the first paper's MATLAB .mat), validate it and write OUT as a stack "
-                 "(.npz, .h5) or a tal capture (.h5, .hdf5). Formats come from the file names "
-                 "and contents, or --from / --to. Field mapping: docs/interop.md.")
+                 "and .mat", "Read IN (stack, tal or .mat), validate it and write OUT as a "
+                 "stack or a tal capture (field mapping: docs/interop.md).")
     p.add_argument("input", metavar="IN")
     p.add_argument("output", metavar="OUT")
-    p.add_argument("--from", dest="from_fmt", choices=("stack", "tal", "mat"),
-                   help="format of IN (default: detected)")
-    p.add_argument("--to", dest="to_fmt", choices=("stack", "tal"),
-                   help="format of OUT (default: .npz -> stack; .h5/.hdf5 -> stack from "
-                        "tal or .mat; needed for HDF5 output from a stack)")
     add_import_args(p)
-    p.add_argument("--dtype", default=None,
-                   help="tal output: stored dtype of H (default: that of the counts; "
-                        "y-tal's reconstructions expect float32)")
+    _add_table(p, (
+        ("--from", dict(dest="from_fmt", choices=("stack", "tal", "mat")), "format of IN "
+         "(default: detected)"),
+        ("--to", dict(dest="to_fmt", choices=("stack", "tal")), "format of OUT (default: .npz "
+         "-> stack, .h5 -> stack from tal/.mat; needed for HDF5 from a stack)"),
+        ("--dtype", dict(), "tal output: stored dtype of H (default: the counts'; y-tal's "
+         "reconstructions expect float32)")))
     p.add_argument("--compression", choices=("gzip", "lzf"), default=None,
                    help="HDF5 output: compress the counts")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p = _command(sub, "view", commands.view, "a PNG of a mesh or a stack, for a quick look",
-                 "Draw a mesh (shaded, from the imaging wall and from the side) or a stack "
-                 "(the setup in 3D, the total counts per detector, one transient) into a PNG; "
-                 "metres and ns.")
+                 "A mesh from two sides, or a stack's setup, counts and one transient.")
     p.add_argument("path", metavar="MESH_OR_STACK",
                    help="a mesh (.ply .obj .stl .glb .gltf .off) or a stack, tal capture or "
                         ".mat file")

@@ -7,11 +7,14 @@ transients on a detector grid described by ``img_wall_center`` / ``img_wall_size
 """
 
 import os
+import struct
+import zlib
 
 import numpy as np
 
 from ..errors import InputError
 from ..geometry import SPEED_OF_LIGHT, Geometry
+from ._hdf5_checks import open_h5, read_small
 from .stack import SENSOR_FIELDS, TransientStack, sensor_from_fields
 
 __all__ = ["read_mat", "mat_header", "mat_version", "MAT_FIELDS"]
@@ -39,19 +42,19 @@ def _load_mat(path):
         return scipy.io.loadmat(path), "5"
     except NotImplementedError:            # v7.3: HDF5 with MATLAB's column-major arrays
         import h5py  # lazy: only v7.3 files need it
-        try:
-            f = h5py.File(path, "r")
-        except OSError as err:
-            raise InputError(f"mat file '{path}': not readable as MATLAB v7.3 "
-                             f"({err})") from None
         out = {}
-        with f:
+        with open_h5(path, "mat file") as f:
             for name in MAT_FIELDS + SENSOR_FIELDS:
                 if name in f and isinstance(f[name], h5py.Dataset):
-                    out[name] = np.asarray(f[name][()]).T
+                    out[name] = np.asarray(read_small(f[name], name, path)).T
         return out, "7.3"
-    except (ValueError, TypeError, OSError, EOFError) as err:
-        raise InputError(f"mat file '{path}': not a readable MATLAB file ({err})") from None
+    except (ValueError, TypeError, OSError, EOFError, IndexError, KeyError, OverflowError,
+            struct.error, zlib.error, UnicodeDecodeError) as err:
+        raise InputError(f"mat file '{path}': not a readable MATLAB file "
+                         f"({type(err).__name__}: {err})") from None
+    except MemoryError:
+        raise InputError(f"mat file '{path}': declares arrays larger than the memory "
+                         f"available; not a usable MATLAB file") from None
 
 
 def mat_header(path):
@@ -85,6 +88,15 @@ def _mat_scalar(data, name, path, integer=False):
 
 
 
+def _mat_real(data, name, path):
+    """A field as float64; InputError unless it holds real numbers."""
+    v = np.asarray(data[name])
+    if v.dtype.kind not in "biuf":
+        raise InputError(f"mat file '{path}': field '{name}': expected real numbers, found "
+                         f"dtype {v.dtype}")
+    return v.astype(float)
+
+
 def _mat_sizes(data, path):
     """The checked grid sizes, times and counts: ``(W, H, t_min, t_res, trans)``."""
     n_v = _mat_scalar(data, "H", path, integer=True)      # detectors along z
@@ -108,15 +120,15 @@ def _mat_sizes(data, path):
 
 def _mat_wall(data, path):
     """``(centre, size, spots)``: the detector wall's centre and size, the spots (m)."""
-    centre = np.asarray(data["img_wall_center"], dtype=float).reshape(-1)
+    centre = _mat_real(data, "img_wall_center", path).reshape(-1)
     if centre.shape != (3,):
         raise InputError(f"mat file '{path}': field 'img_wall_center': expected 3 "
                          f"numbers, found shape {np.shape(data['img_wall_center'])}")
-    size = np.asarray(data["img_wall_size"], dtype=float).reshape(-1)
+    size = _mat_real(data, "img_wall_size", path).reshape(-1)
     if size.size not in (1, 2) or not np.all(size > 0):
         raise InputError(f"mat file '{path}': field 'img_wall_size': expected one size "
                          f"> 0 (metres; or two, along y and z), found {size.tolist()}")
-    spots = np.asarray(data["l_coords"], dtype=float)
+    spots = _mat_real(data, "l_coords", path)
     if spots.ndim != 2 or spots.shape[1] != 3:
         raise InputError(f"mat file '{path}': field 'l_coords': expected (L, 3), found "
                          f"{spots.shape}")

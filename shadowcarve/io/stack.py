@@ -14,7 +14,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from ..errors import InputError, as_array, as_positive_scalar
-from ..geometry import Geometry, path_times
+from ..geometry import Geometry, check_timing, path_times
+from ..memory import check_allocation
 from ..response import Response
 
 __all__ = ["FORMAT", "TransientStack", "check_patterns", "check_transients", "header_fields",
@@ -76,7 +77,10 @@ def check_transients(transients, n_meas, n_det, scan=True):
     if dtype.kind not in "iuf":
         raise InputError(f"field 'transients': expected integer or float counts, "
                          f"found dtype {dtype}")
-    if scan and dtype.kind in "if":
+    check_allocation("field 'transients'", 2 * 8 * n_det * shape[2],
+                     f"one measurement of {n_det} x {shape[2]} counts")
+    stored = np.dtype(getattr(transients, "stored_dtype", dtype))   # tal: H's own dtype
+    if scan and (dtype.kind in "if" or stored.kind in "if"):
         for k in range(n_meas):
             block = np.asarray(transients[k])
             if dtype.kind == "f" and not np.all(np.isfinite(block)):
@@ -156,6 +160,10 @@ class TransientStack:
                 put("response", self.response.resampled(self.bin_width))
         if self.laser_cycles is not None:
             put("laser_cycles", _check_cycles(self.laser_cycles))
+        try:
+            check_timing(self.bin_width, self.t0, self.irf_fwhm, self.transients.shape[2])
+        except InputError as err:
+            raise InputError(f"field '{err.param}': {err.detail}") from None
 
     # sizes -------------------------------------------------------------------------------
     @property
@@ -313,7 +321,8 @@ def stack_from_fields(fields, transients, source=None, closer=None):
         raise InputError("field 'format': missing (expected 'shadowcarve.stack/1'); "
                          "this is not a shadowcarve stack (a tal or .mat capture? "
                          "'shadowcarve convert' turns it into one)")
-    fmt = str(np.asarray(fmt).reshape(()))
+    fmt = np.asarray(fmt)
+    fmt = str(fmt.reshape(())) if fmt.size == 1 else f"an array of shape {fmt.shape}"
     if fmt != FORMAT:
         raise InputError(f"field 'format': expected {FORMAT!r}, found {fmt!r}")
     for name in ("laser_origin", "camera_origin", "laser_points", "detector_points",
@@ -322,7 +331,11 @@ def stack_from_fields(fields, transients, source=None, closer=None):
             raise InputError(f"field '{name}': missing from the stack file")
     geo = {name: fields[name] for name in _GEOMETRY_FIELDS if name in fields}
     if "radiance_model" in geo:
-        geo["radiance_model"] = str(np.asarray(geo["radiance_model"]).reshape(()))
+        model = np.asarray(geo["radiance_model"])
+        if model.size != 1 or model.dtype.kind not in "US":
+            raise InputError(f"field 'radiance_model': expected a name, found "
+                             f"{model.dtype} of shape {model.shape}")
+        geo["radiance_model"] = str(model.reshape(()))
     geometry = Geometry(**geo)
     extra = {k: v for k, v in fields.items() if k not in STACK_FIELDS}
     response, cycles = sensor_from_fields(fields, fields["bin_width"])

@@ -10,7 +10,7 @@ import os
 import numpy as np
 
 from ..errors import InputError, as_positive_scalar
-from .files import new_temp_path, publish
+from .files import discard, new_temp_path, publish
 from .hdf5 import H5Sink, read_h5
 from .npz import NpzSink, read_npz
 from .stack import check_patterns, header_fields, sensor_fields
@@ -129,7 +129,7 @@ class StackWriter:
                           H5Sink(self._tmp, self.fields, self.dtype, self.shape,
                                  compression=self.compression))
         except BaseException:
-            os.unlink(self._tmp)
+            discard(self._tmp)
             raise
 
     def write(self, counts):
@@ -155,8 +155,7 @@ class StackWriter:
             self._sink.close()
         except Exception:  # noqa: BLE001 - the file is being thrown away
             pass
-        if os.path.exists(self._tmp):
-            os.unlink(self._tmp)
+        discard(self._tmp)
 
     def __enter__(self):
         return self
@@ -190,7 +189,7 @@ def write_stack(stack, path, compression=None, progress=False):
             w.write(stack.measurement(k))
 
 
-def read_stack(path, mmap=True):
+def read_stack(path, mmap=True, verify=True):
     """Read and validate a stack file.
 
     Integer counts stay in their stored dtype; ``.npz`` transients are memory-mapped
@@ -203,6 +202,10 @@ def read_stack(path, mmap=True):
         ``.npz``, ``.h5`` or ``.hdf5``.
     mmap : bool
         Memory-map ``.npz`` transients (default) instead of loading them.
+    verify : bool
+        Check the CRC-32 of memory-mapped ``.npz`` transients in one streaming pass
+        (about 0.1 s per 100 MB from the page cache); False skips it (damaged counts then
+        go unnoticed). Members read whole are always checked.
 
     Returns
     -------
@@ -212,4 +215,4 @@ def read_stack(path, mmap=True):
     kind = stack_format_of(path)
     if not os.path.isfile(path):
         raise InputError(f"stack file '{path}': no such file")
-    return read_npz(path, mmap) if kind == "npz" else read_h5(path)
+    return read_npz(path, mmap, verify) if kind == "npz" else read_h5(path)
