@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from shadowcarve.errors import InputError
-from shadowcarve.io import read_any
+from shadowcarve.io import COMPRESSIONS, DEFAULT_COMPRESSION, read_any, stack_format_of
 from shadowcarve.pipeline import reconstruct, write_reconstruction
 
 from .render import synthesize
@@ -23,7 +23,7 @@ __all__ = ["register_synth", "register_demo", "synth_from_options"]
 DEFAULTS = dict(scene="mannequin", multiplex=None, multiplex_order="strided", photons=1000.0,
                 dark=0.002, noiseless=False, seed=0, bin_width=8e-12, irf_fwhm=128e-12,
                 laser_grid=(10, 6), detector_grid=(80, 55), wall_gap=1.2, fill=0.6,
-                no_fit=False, lambertian=False)
+                no_fit=False, lambertian=False, compression=None)
 
 
 def _add_synth_args(p):
@@ -64,7 +64,19 @@ def _add_synth_args(p):
                    help="keep a mesh file's own scale and position (metres)")
     p.add_argument("--lambertian", action="store_true",
                    help="include Lambertian cosine factors at both walls")
+    p.add_argument("--compression", choices=COMPRESSIONS, default=d["compression"],
+                   help=f".h5 output: codec of the counts (default {DEFAULT_COMPRESSION}: "
+                        f"about 40x smaller, gated about as fast as uncompressed; "
+                        f"docs/format.md). A .npz stack is always uncompressed")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _compression(out, compression):
+    """The codec of a stack written to ``out``: ``compression``, or by default
+    DEFAULT_COMPRESSION for HDF5 and none for ``.npz`` (memory-mapped)."""
+    if compression is not None:
+        return compression
+    return DEFAULT_COMPRESSION if stack_format_of(out) == "h5" else "none"
 
 
 def _check(options):
@@ -108,7 +120,8 @@ def synth_from_options(out, progress=True, **options):
         raise InputError("multiplex", str(err).split(": ", 1)[-1]) from None
     return synthesize(mesh, geometry, out, patterns=patterns, photons=o["photons"],
                       dark=o["dark"], noiseless=o["noiseless"], seed=o["seed"],
-                      bin_width=o["bin_width"], irf_fwhm=o["irf_fwhm"], progress=progress)
+                      bin_width=o["bin_width"], irf_fwhm=o["irf_fwhm"], progress=progress,
+                      compression=_compression(out, o["compression"]))
 
 
 def _cmd_synth(args):
@@ -127,7 +140,7 @@ def _cmd_synth(args):
 def _cmd_demo(args):
     os.makedirs(args.out, exist_ok=True)
     t = time.perf_counter()
-    info = synth_from_options(os.path.join(args.out, "scene.npz"), progress=not args.quiet)
+    info = synth_from_options(os.path.join(args.out, "scene.h5"), progress=not args.quiet)
     print(f"synthesised the default scene in {time.perf_counter() - t:.1f} s")
     outputs = {"mesh_path": os.path.join(args.out, "carved.ply"),
                "voxels_path": os.path.join(args.out, "carved_voxels.ply"),
@@ -159,7 +172,9 @@ def register_synth(subparsers):
                     "(exact ray casting, Gaussian IRF integrated over bins, Poisson noise) "
                     "and write the stack, the ground-truth mesh (.gt.ply) and the true "
                     "visibility (.visibility.npy) beside it.")
-    p.add_argument("--out", required=True, metavar="STACK", help="output .npz or .h5")
+    p.add_argument("--out", required=True, metavar="STACK",
+                   help=f"output .h5 (compressed, {DEFAULT_COMPRESSION} by default) or .npz "
+                        f"(uncompressed, memory-mapped)")
     _add_synth_args(p)
     p.set_defaults(func=_cmd_synth, subparser=p)
 

@@ -140,7 +140,7 @@ def _count_dtype(max_rate):
 
 def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0,
                noiseless=False, seed=0, bin_width=8e-12, irf_fwhm=128e-12, dtype=None,
-               progress=True, write_ground_truth=True):
+               progress=True, write_ground_truth=True, compression=None):
     """Render and write the transient stack of ``mesh`` seen by ``geometry``.
 
     Parameters
@@ -170,6 +170,9 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
     write_ground_truth : bool
         Also write the mesh (``.gt.ply``) and the visibility ``(L, S)`` bool
         (``.visibility.npy``) beside the stack.
+    compression : str, optional
+        ``.h5`` only: codec of the counts, a ``shadowcarve.io.COMPRESSIONS`` name (None:
+        uncompressed; ``shadowcarve synth`` gives ``shadowcarve.io.DEFAULT_COMPRESSION``).
 
     Returns
     -------
@@ -200,7 +203,7 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
     extra = {"synth_photons": float(photons), "synth_dark": float(dark),
              "synth_alpha": alpha, "synth_seed": int(seed)}
     with StackWriter(out_path, geometry, patterns, n_bins, bin_width, t0, irf_fwhm, dtype,
-                     extra=extra) as writer:
+                     extra=extra, compression=compression) as writer:
         for k in tqdm(range(len(patterns)), desc="synth", unit="meas", disable=not progress):
             on = np.flatnonzero(patterns[k])
             rate = expected_transient(times[on], amps[on], t0, bin_width, n_bins, irf_fwhm)

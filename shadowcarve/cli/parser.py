@@ -3,6 +3,7 @@
 import argparse
 
 from .. import __version__
+from ..io.codecs import COMPRESSIONS, DEFAULT_COMPRESSION
 from . import commands
 
 __all__ = ["build_parser", "add_import_args"]
@@ -230,7 +231,9 @@ def build_parser(plugins=None):
     p.add_argument("--dtype", default=None,
                    help="tal output: stored dtype of H (default: that of the counts; "
                         "y-tal's reconstructions expect float32)")
-    p.add_argument("--compression", choices=("gzip", "lzf"), default=None,
-                   help="HDF5 output: compress the counts")
+    p.add_argument("--compression", choices=COMPRESSIONS, default=None,
+                   help=f"HDF5 output: codec of the counts (default none; "
+                        f"{DEFAULT_COMPRESSION} is what synth writes: small and fast to "
+                        f"gate; a tal capture takes gzip or lzf only). See docs/format.md")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser

@@ -8,12 +8,15 @@
 - :mod:`.mat`: the first paper's MATLAB ``.mat`` files, read;
 - :mod:`.formats`: any of them: :func:`detect_format`, :func:`read_any`, :func:`convert`,
   :func:`describe`; and :func:`read_points`;
+- :mod:`.codecs`: the codecs and chunks of HDF5 stacks (:data:`COMPRESSIONS`,
+  :data:`DEFAULT_COMPRESSION`) and h5py with hdf5plugin's filters registered;
 - :mod:`.files`: atomic output (:func:`atomic_path`).
 
-Nothing here imports numba or Open3D; h5py, SciPy and PyYAML are imported when a file
-needs them. Units: metres and seconds.
+Nothing here imports numba or Open3D; h5py (with hdf5plugin), SciPy and PyYAML are
+imported when a file needs them. Units: metres and seconds.
 """
 
+from .codecs import COMPRESSIONS, DEFAULT_COMPRESSION
 from .files import atomic_path, write_json
 from .formats import (FORMATS, convert, describe, detect_format, import_options, read_any,
                       read_points)
@@ -26,4 +29,4 @@ __all__ = ["TransientStack", "FORMAT", "read_stack", "write_stack", "StackWriter
            "ground_truth_paths", "stack_format_of", "FORMATS", "detect_format", "read_any",
            "convert", "read_tal", "write_tal", "tal_header", "read_mat", "mat_header",
            "atomic_path", "describe", "read_points", "pattern_kind", "import_options",
-           "write_json"]
+           "write_json", "COMPRESSIONS", "DEFAULT_COMPRESSION"]

@@ -11,6 +11,7 @@ import zipfile
 import numpy as np
 
 from ..errors import InputError
+from .codecs import codec_text
 from .mat import mat_header, mat_version, read_mat
 from .stack import FORMAT, pattern_kind
 from .stackfile import H5_EXTENSIONS, read_stack, stack_format_of, write_stack
@@ -164,8 +165,9 @@ def convert(src, dst, from_fmt=None, to_fmt=None, compression=None, dtype=None,
     to_fmt : {None, 'stack', 'tal'}
         None: ``.npz`` -> stack; ``.h5`` / ``.hdf5`` -> stack when ``src`` is tal or mat,
         and an error asking for ``to_fmt`` when ``src`` is a stack (both are HDF5).
-    compression : {None, 'gzip', 'lzf'}
-        HDF5 compression of the counts.
+    compression : {None, 'none', 'blosc2-lz4', 'blosc2-zstd', 'zstd', 'gzip', 'lzf'}
+        HDF5 compression of the counts (:mod:`.codecs`; a tal capture takes None, 'gzip'
+        or 'lzf', which y-tal reads without hdf5plugin).
     dtype : numpy dtype, optional
         tal only: stored dtype of ``H``.
     progress : bool
@@ -187,7 +189,8 @@ def convert(src, dst, from_fmt=None, to_fmt=None, compression=None, dtype=None,
     to_fmt = _output_format(kind, dst, to_fmt, dtype)
     with read_any(src, None if from_fmt is None else kind, **options) as stack:
         if to_fmt == "tal":
-            write_tal(stack, dst, dtype=dtype, compression=compression, progress=progress)
+            write_tal(stack, dst, dtype=dtype, progress=progress,
+                      compression=None if compression == "none" else compression)
         else:
             write_stack(stack, dst, compression=compression, progress=progress)
         return {"from": kind, "to": to_fmt, "K": stack.n_measurements, "L": stack.n_spots,
@@ -208,6 +211,15 @@ def _pattern_text(patterns):
         return "fully multiplexed"
     per = patterns.sum(axis=1)
     return f"grouped, {per.min()}-{per.max()} spots per measurement"
+
+
+def _storage_text(transients):
+    """How a stack file stores its counts (codec and chunks), for :func:`describe`."""
+    if isinstance(transients, np.memmap):
+        return "uncompressed, memory-mapped"
+    if isinstance(transients, np.ndarray):
+        return "compressed .npz member (deflate), loaded"
+    return codec_text(transients)
 
 
 def _stack_lines(stack):
@@ -308,6 +320,8 @@ def describe(path, **import_options):
         lines += mat_header(path)
     with read_any(path, fmt, **import_options) as stack:
         lines += _stack_lines(stack)
+        if fmt.startswith("stack"):
+            lines.append(f"  storage      {_storage_text(stack.transients)}")
     return lines
 
 

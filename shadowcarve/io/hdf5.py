@@ -1,12 +1,14 @@
 """Stack files as HDF5 (``.h5`` / ``.hdf5``): chunked transients, sliced on read.
 
-The schema is in ``docs/format.md``. h5py is imported when a file is opened (it is not
-needed to import shadowcarve).
+The schema is in ``docs/format.md``, the codecs and chunks in :mod:`.codecs`. h5py (with
+hdf5plugin's filters) is imported when a file is opened (it is not needed to import
+shadowcarve).
 """
 
 import numpy as np
 
 from ..errors import InputError
+from .codecs import CHUNK_BINS, chunk_shape, dataset_options, h5py_with_filters
 from .stack import FORMAT, check_stack_file, stack_from_fields
 
 __all__ = ["H5Sink", "read_h5"]
@@ -14,11 +16,16 @@ __all__ = ["H5Sink", "read_h5"]
 
 class H5Sink:
     """The HDF5 side of :class:`~shadowcarve.io.StackWriter`: the parameters of
-    :class:`~shadowcarve.io.npz.NpzSink`, and ``compression`` (None, 'gzip' or 'lzf') of
-    the chunked transients dataset."""
+    :class:`~shadowcarve.io.npz.NpzSink`, ``compression`` (a
+    :data:`~shadowcarve.io.codecs.COMPRESSIONS` name, None for none) of the transients
+    dataset and its ``chunk_bins`` (time bins per chunk, see
+    :func:`~shadowcarve.io.codecs.chunk_shape`)."""
 
-    def __init__(self, path, fields, dtype, shape, compression=None):
-        import h5py  # lazy: only HDF5 files need it
+    def __init__(self, path, fields, dtype, shape, compression=None, chunk_bins=CHUNK_BINS):
+        h5py = h5py_with_filters()
+        dtype = np.dtype(dtype)
+        options = dataset_options(compression, dtype)
+        chunks = chunk_shape(shape, dtype, chunk_bins)
         self._h5 = h5py.File(path, "w")
         for name, arr in fields.items():
             arr = np.asarray(arr)
@@ -28,11 +35,8 @@ class H5Sink:
             else:
                 self._h5.create_dataset(name, data=arr)
         self._h5.attrs["format"] = FORMAT
-        K, S, T = shape
-        dtype = np.dtype(dtype)
-        rows = max(1, min(S, (1 << 20) // max(T * dtype.itemsize, 1)))
         self._ds = self._h5.create_dataset("transients", shape=tuple(shape), dtype=dtype,
-                                           chunks=(1, rows, T), compression=compression)
+                                           chunks=chunks, **options)
 
     def write(self, k, block):
         """Store measurement ``k``, ``(S, T)`` counts."""
@@ -52,7 +56,7 @@ def _decoded(value):
 
 
 def _stack_of_open_file(f, path):
-    import h5py  # lazy: only HDF5 files need it
+    h5py = h5py_with_filters()
     fields = {name: _decoded(ds[()]) for name, ds in f.items()
               if name != "transients" and isinstance(ds, h5py.Dataset)}
     if "format" not in fields and "format" in f.attrs:
@@ -63,7 +67,7 @@ def _stack_of_open_file(f, path):
 
 def read_h5(path):
     """Read an HDF5 stack; the file stays open until the stack is closed."""
-    import h5py  # lazy: only HDF5 files need it
+    h5py = h5py_with_filters()
     try:
         f = h5py.File(path, "r")
     except OSError as err:

@@ -10,6 +10,7 @@ import os
 import numpy as np
 
 from ..errors import InputError, as_positive_scalar
+from .codecs import CHUNK_BINS, check_compression
 from .files import new_temp_path, publish
 from .hdf5 import H5Sink, read_h5
 from .npz import NpzSink, read_npz
@@ -84,9 +85,13 @@ class StackWriter:
         Stored dtype of the counts.
     extra : dict, optional
         Extra fields to store.
-    compression : {None, 'gzip', 'lzf'}
-        HDF5 only: compression of the transients dataset (``.npz`` is always stored
-        uncompressed so that it can be memory-mapped).
+    compression : {None, 'none', 'blosc2-lz4', 'blosc2-zstd', 'zstd', 'gzip', 'lzf'}
+        HDF5 only: codec of the transients dataset (:mod:`~shadowcarve.io.codecs`; None:
+        uncompressed). ``.npz`` is always stored uncompressed so that it can be
+        memory-mapped: any other codec is an error there.
+    chunk_bins : int
+        HDF5 only: time bins per chunk of the transients (default
+        :data:`~shadowcarve.io.codecs.CHUNK_BINS`).
 
     Examples
     --------
@@ -97,9 +102,13 @@ class StackWriter:
     """
 
     def __init__(self, path, geometry, patterns, n_bins, bin_width, t0, irf_fwhm, dtype,
-                 extra=None, compression=None):
+                 extra=None, compression=None, chunk_bins=CHUNK_BINS):
         self.path = str(path)
         self.kind = stack_format_of(path)
+        self.compression = check_compression(compression)
+        if self.kind == "npz" and self.compression != "none":
+            raise InputError("compression", f"a .npz stack is stored uncompressed (to be "
+                             f"memory-mapped); write a .h5 file for {self.compression!r}")
         self.dtype = np.dtype(dtype)
         if self.dtype.kind not in "iuf":
             raise InputError(f"field 'transients': expected an integer or float dtype, "
@@ -111,14 +120,13 @@ class StackWriter:
         if int(n_bins) < 1:
             raise InputError(f"field 'transients': expected T >= 1 bins, found {n_bins}")
         self.shape = (patterns.shape[0], geometry.n_detectors, int(n_bins))
-        self.compression = compression
         self._k = 0
         self._tmp = new_temp_path(self.path)
         try:
             self._sink = (NpzSink(self._tmp, self.fields, self.dtype, self.shape)
                           if self.kind == "npz" else
                           H5Sink(self._tmp, self.fields, self.dtype, self.shape,
-                                 compression=self.compression))
+                                 compression=self.compression, chunk_bins=chunk_bins))
         except BaseException:
             os.unlink(self._tmp)
             raise
@@ -159,22 +167,24 @@ class StackWriter:
             self.abort()
 
 
-def write_stack(stack, path, compression=None, progress=False):
+def write_stack(stack, path, compression=None, progress=False, chunk_bins=CHUNK_BINS):
     """Write ``stack`` to ``path`` (``.npz`` or ``.h5``), atomically.
 
     Parameters
     ----------
     stack : TransientStack
     path : str
-    compression : {None, 'gzip', 'lzf'}
-        HDF5 compression of the transients.
+    compression : {None, 'none', 'blosc2-lz4', 'blosc2-zstd', 'zstd', 'gzip', 'lzf'}
+        HDF5 codec of the transients (None: uncompressed; see :class:`StackWriter`).
     progress : bool
         Show a progress bar over measurements.
+    chunk_bins : int
+        HDF5 time bins per chunk.
     """
     from tqdm import tqdm  # lazy: only for the progress bar
     with StackWriter(path, stack.geometry, stack.patterns, stack.n_bins, stack.bin_width,
                      stack.t0, stack.irf_fwhm, stack.transients.dtype, extra=stack.extra,
-                     compression=compression) as w:
+                     compression=compression, chunk_bins=chunk_bins) as w:
         for k in tqdm(range(stack.n_measurements), desc="stack", unit="meas",
                       disable=not progress):
             w.write(stack.measurement(k))

@@ -23,6 +23,7 @@ from ._tal_fields import (GEOM_KEYS, GRID_FORMATS, H_FORMATS, TAL_KEYS, check_ta
 from ._tal_layout import (decode_extras, layout_of, narrow, scene_section, section_of,
                           tal_volume)
 from ._tal_transients import TalTransients, outside_windows_zero, write_h
+from .codecs import h5py_with_filters
 from .files import atomic_path
 from .stack import FORMAT, TransientStack, pattern_kind
 
@@ -39,7 +40,7 @@ ALIGN_TOLERANCE = 1e-6
 
 def tal_header(path):
     """Lines describing a tal file's own fields (for ``shadowcarve info``)."""
-    import h5py  # lazy: only HDF5 files need it
+    h5py = h5py_with_filters()
     with h5py.File(str(path), "r") as f:
         raw = read_tal_raw(f, str(path))
         lines = [f"  tal H        {raw['H_format']} {tuple(raw['H'].shape)} {raw['H'].dtype}"]
@@ -89,7 +90,7 @@ def read_tal(path, irf_fwhm=None, laser_origin=None, camera_origin=None, align="
         With the extra field ``tal_layout`` (JSON) from which :func:`write_tal` writes the
         file back unchanged.
     """
-    import h5py  # lazy: only HDF5 files need it
+    h5py = h5py_with_filters()  # a capture compressed with Blosc2 / Zstd reads too
     path = str(path)
     if align not in _ALIGN:
         raise InputError("align", f"expected one of {_ALIGN}, found {align!r}")

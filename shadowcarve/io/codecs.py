@@ -1,0 +1,129 @@
+"""Compression of HDF5 stack files: the codecs, the chunk layout of ``transients`` and
+h5py with the codec filters registered.
+
+HDF5 output compresses the counts with one of :data:`COMPRESSIONS`. The Blosc2 and Zstd
+filters come from hdf5plugin, which registers them with HDF5 when imported:
+:func:`h5py_with_filters` imports it (with h5py) before a file is opened, so every HDF5
+reader in :mod:`shadowcarve.io` decodes them. The layout and filter ids are in
+``docs/format.md``; ``benchmarks/bench_stack.py`` measures size and gating time of each.
+"""
+
+import numpy as np
+
+from ..errors import InputError
+
+__all__ = ["COMPRESSIONS", "DEFAULT_COMPRESSION", "CHUNK_BINS", "check_compression",
+           "h5py_with_filters", "dataset_options", "chunk_shape", "codec_text"]
+
+#: Codec names of the counts of an HDF5 stack: uncompressed, Blosc2 (LZ4 or Zstd inside,
+#: bit-shuffled integer / byte-shuffled float counts), plain Zstd, and HDF5's own gzip
+#: (deflate) and lzf.
+COMPRESSIONS = ("none", "blosc2-lz4", "blosc2-zstd", "zstd", "gzip", "lzf")
+
+#: The codec ``shadowcarve synth`` and the demo write ``.h5`` stacks with.
+DEFAULT_COMPRESSION = "blosc2-lz4"
+
+#: Time bins per chunk of ``transients``: gating reads only the bins inside the union of
+#: a measurement's gates, so only the chunks that overlap them are decompressed.
+CHUNK_BINS = 128
+
+# Largest chunk, bytes (a chunk is decompressed whole).
+_CHUNK_BYTES = 2 << 20
+
+# Blosc2 compression levels and hdf5plugin's Zstd level.
+_BLOSC2_LEVEL = {"lz4": 5, "zstd": 1}
+_ZSTD_LEVEL = 3
+
+# Blosc2 compressor codes in the filter's cd_values[6] (c-blosc2's BLOSC_*).
+_BLOSC2_NAMES = {0: "blosclz", 1: "lz4", 2: "lz4hc", 4: "zlib", 5: "zstd"}
+_SHUFFLE_NAMES = {0: "no shuffle", 1: "byte shuffle", 2: "bitshuffle"}
+
+
+def h5py_with_filters():
+    """The h5py module, with hdf5plugin's filters (Blosc2, Zstd, ...) registered.
+
+    Both imports are lazy (they are needed only for HDF5 files); every function of
+    :mod:`shadowcarve.io` that opens an HDF5 file goes through this one.
+    """
+    import h5py  # lazy: only HDF5 files need it
+    import hdf5plugin  # noqa: F401 - lazy: importing it registers the filters with HDF5
+    return h5py
+
+
+def check_compression(compression):
+    """A :data:`COMPRESSIONS` name (None means ``'none'``); InputError otherwise."""
+    name = "none" if compression is None else compression
+    if name not in COMPRESSIONS:
+        raise InputError("compression", f"expected one of {', '.join(COMPRESSIONS)}, "
+                         f"found {compression!r}")
+    return name
+
+
+def dataset_options(compression, dtype):
+    """``h5py.Group.create_dataset`` keywords of codec ``compression`` for counts of
+    ``dtype``: ``compression`` (and ``compression_opts``), nothing for ``'none'``."""
+    name = check_compression(compression)
+    if name == "none":
+        return {}
+    if name in ("gzip", "lzf"):
+        return {"compression": name}
+    import hdf5plugin  # lazy: only compressed HDF5 output needs it
+    if name == "zstd":
+        return dict(hdf5plugin.Zstd(clevel=_ZSTD_LEVEL))
+    cname = name.split("-", 1)[1]
+    shuffle = (hdf5plugin.Blosc2.BITSHUFFLE if np.dtype(dtype).kind in "iu"
+               else hdf5plugin.Blosc2.SHUFFLE)
+    return dict(hdf5plugin.Blosc2(cname=cname, clevel=_BLOSC2_LEVEL[cname],
+                                  filters=shuffle))
+
+
+def chunk_shape(shape, dtype, bins=CHUNK_BINS):
+    """Chunks of ``(K, S, T)`` transients: ``(1, rows, min(T, bins))``, one measurement
+    and ``bins`` time bins, rows = S split evenly so that a chunk holds at most 2 MiB.
+
+    Parameters
+    ----------
+    shape : (K, S, T) tuple of int
+    dtype : numpy dtype
+    bins : int
+        Time bins per chunk (T: whole transients).
+
+    Returns
+    -------
+    chunks : (3,) tuple of int
+    """
+    _, S, T = (int(n) for n in shape)
+    if int(bins) < 1:
+        raise InputError("chunk_bins", f"expected an integer >= 1, found {bins}")
+    width = min(T, int(bins))
+    row_bytes = max(width * np.dtype(dtype).itemsize, 1)
+    parts = -(-S * row_bytes // _CHUNK_BYTES)
+    return (1, max(1, -(-S // max(parts, 1))), width)
+
+
+def _filter_text(fid, values, name):
+    if fid == 32026 and len(values) > 6:
+        cname = _BLOSC2_NAMES.get(values[6], f"compressor {values[6]}")
+        return (f"blosc2 ({cname}, {_SHUFFLE_NAMES.get(values[5], 'shuffle ?')}, level "
+                f"{values[4]})")
+    if fid == 32015:
+        return f"zstd (level {values[0]})" if values else "zstd"
+    if fid == 1:
+        return f"gzip (level {values[0]})" if values else "gzip"
+    if fid == 2:
+        return "byte shuffle"
+    if fid == 32000:
+        return "lzf"
+    return name or f"filter {fid}"
+
+
+def codec_text(dataset):
+    """How an HDF5 dataset is stored, e.g. ``'blosc2 (lz4, bitshuffle, level 5), chunks
+    (1, 4400, 128)'``; ``'uncompressed'`` (with its chunks if chunked)."""
+    plist = dataset.id.get_create_plist()
+    filters = []
+    for i in range(plist.get_nfilters()):
+        fid, _, values, name = plist.get_filter(i)
+        filters.append(_filter_text(fid, tuple(values), name.decode(errors="replace")))
+    text = " + ".join(filters) if filters else "uncompressed"
+    return text + (f", chunks {tuple(dataset.chunks)}" if dataset.chunks else "")
