@@ -14,6 +14,9 @@ Sections (default: pareto scaling skips tradeoff):
                resolution, 128^3) and 3 (spatial against temporal resolution, 8
                measurements) for a box scene, as panel figures and metric heat maps
                (bench_tradeoff.py).
+  stack        size, write, gating and read-all time of the demo stack in each storage
+               codec (.npz uncompressed / deflate, .h5 none, gzip, lzf, zstd, Blosc2
+               LZ4 / Zstd) and chunk width (bench_stack.py); not run by default.
   carve, backproject, synth
                the older per-stage scripts (bench_carve.py, bench_backproject.py,
                bench_synth.py), run as they are in a child process with --quick passed
@@ -33,6 +36,7 @@ Usage:
   python benchmarks/run.py --quick                 # ~30 s on 2 cores (load ~1.5)
   python benchmarks/run.py                         # the full run, ~15 minutes
   python benchmarks/run.py --only scaling skips --out /tmp/bench
+  python benchmarks/run.py --only stack --quick
 """
 
 import argparse
@@ -45,6 +49,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
 NEW = ("pareto", "scaling", "skips", "tradeoff")
+EXTRA = ("stack",)  # sections of this process that run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
 
@@ -59,7 +64,8 @@ def _module(name):
     import importlib
     return importlib.import_module({"pareto": "bench_pareto", "scaling": "bench_scaling",
                                     "skips": "bench_skips",
-                                    "tradeoff": "bench_tradeoff"}[name])
+                                    "tradeoff": "bench_tradeoff",
+                                    "stack": "bench_stack"}[name])
 
 
 def main(argv=None):
@@ -69,9 +75,10 @@ def main(argv=None):
         formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true",
                     help="small configurations: about a minute in all")
-    ap.add_argument("--only", nargs="+", choices=list(NEW) + list(OLD), default=list(NEW),
-                    metavar="SECTION", help=f"sections to run: {' '.join(NEW)} (default) "
-                                            f"and {' '.join(OLD)}")
+    ap.add_argument("--only", nargs="+", choices=list(NEW) + list(EXTRA) + list(OLD),
+                    default=list(NEW), metavar="SECTION",
+                    help=f"sections to run: {' '.join(NEW)} (default) and "
+                         f"{' '.join(EXTRA + tuple(OLD))}")
     ap.add_argument("--scheduler", default="sync",
                     help="run_sweep scheduler: sync (default: honest timings), threads, "
                          "processes, local, or a Dask scheduler address")

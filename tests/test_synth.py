@@ -167,3 +167,25 @@ def test_default_setup_follows_the_papers():
     assert (setup.bin_width, setup.irf_fwhm) == (8e-12, 128e-12)
     assert np.ptp(g.detector_points[:, 0]) == 0 and g.laser_points[0, 0] - \
         g.detector_points[0, 0] == pytest.approx(1.2)
+
+
+def test_synth_compresses_h5_by_default_and_keeps_npz_uncompressed(tmp_path, capsys):
+    from shadowcarve.cli import main
+    from shadowcarve.io import DEFAULT_COMPRESSION, describe
+    small = ["--scene", "sphere", "--laser-grid", "3", "2", "--detector-grid", "6", "4",
+             "--quiet"]
+    assert main(["synth", "--out", str(tmp_path / "a.h5")] + small) == 0
+    assert main(["synth", "--out", str(tmp_path / "b.npz")] + small) == 0
+    assert main(["synth", "--out", str(tmp_path / "c.h5"), "--compression", "none"]
+                + small) == 0
+    assert DEFAULT_COMPRESSION == "blosc2-zstd"
+    assert "blosc2 (zstd, byte shuffle" in describe(tmp_path / "a.h5")[-1]
+    assert "uncompressed, memory-mapped" in describe(tmp_path / "b.npz")[-1]
+    assert "uncompressed, chunks" in describe(tmp_path / "c.h5")[-1]
+    with read_stack(tmp_path / "a.h5") as a, read_stack(tmp_path / "b.npz") as b:
+        np.testing.assert_array_equal(a.transients[()], b.transients)
+    capsys.readouterr()
+    assert main(["synth", "--out", str(tmp_path / "d.npz"), "--compression", "gzip"]
+                + small) != 0
+    assert "--compression: a .npz stack is stored uncompressed" in capsys.readouterr().err
+    assert not (tmp_path / "d.npz").exists()

@@ -16,12 +16,11 @@ __all__ = ["COMPRESSIONS", "DEFAULT_COMPRESSION", "CHUNK_BINS", "check_compressi
            "h5py_with_filters", "dataset_options", "chunk_shape", "codec_text"]
 
 #: Codec names of the counts of an HDF5 stack: uncompressed, Blosc2 (LZ4 or Zstd inside,
-#: bit-shuffled integer / byte-shuffled float counts), plain Zstd, and HDF5's own gzip
-#: (deflate) and lzf.
+#: byte-shuffled), plain Zstd, and HDF5's own gzip (deflate) and lzf.
 COMPRESSIONS = ("none", "blosc2-lz4", "blosc2-zstd", "zstd", "gzip", "lzf")
 
 #: The codec ``shadowcarve synth`` and the demo write ``.h5`` stacks with.
-DEFAULT_COMPRESSION = "blosc2-lz4"
+DEFAULT_COMPRESSION = "blosc2-zstd"
 
 #: Time bins per chunk of ``transients``: gating reads only the bins inside the union of
 #: a measurement's gates, so only the chunks that overlap them are decompressed.
@@ -59,9 +58,10 @@ def check_compression(compression):
     return name
 
 
-def dataset_options(compression, dtype):
-    """``h5py.Group.create_dataset`` keywords of codec ``compression`` for counts of
-    ``dtype``: ``compression`` (and ``compression_opts``), nothing for ``'none'``."""
+def dataset_options(compression):
+    """``h5py.Group.create_dataset`` keywords of codec ``compression``: ``compression``
+    (and ``compression_opts``), nothing for ``'none'``. Blosc2 shuffles by the dataset's
+    item size, which HDF5 passes to the filter."""
     name = check_compression(compression)
     if name == "none":
         return {}
@@ -70,11 +70,11 @@ def dataset_options(compression, dtype):
     import hdf5plugin  # lazy: only compressed HDF5 output needs it
     if name == "zstd":
         return dict(hdf5plugin.Zstd(clevel=_ZSTD_LEVEL))
+    # byte shuffle: smaller and faster to undo than bitshuffle on the demo's uint16 counts
+    # (benchmarks/bench_stack.py), float counts alike
     cname = name.split("-", 1)[1]
-    shuffle = (hdf5plugin.Blosc2.BITSHUFFLE if np.dtype(dtype).kind in "iu"
-               else hdf5plugin.Blosc2.SHUFFLE)
     return dict(hdf5plugin.Blosc2(cname=cname, clevel=_BLOSC2_LEVEL[cname],
-                                  filters=shuffle))
+                                  filters=hdf5plugin.Blosc2.SHUFFLE))
 
 
 def chunk_shape(shape, dtype, bins=CHUNK_BINS):
@@ -118,7 +118,7 @@ def _filter_text(fid, values, name):
 
 
 def codec_text(dataset):
-    """How an HDF5 dataset is stored, e.g. ``'blosc2 (lz4, bitshuffle, level 5), chunks
+    """How an HDF5 dataset is stored, e.g. ``'blosc2 (zstd, byte shuffle, level 1), chunks
     (1, 4400, 128)'``; ``'uncompressed'`` (with its chunks if chunked)."""
     plist = dataset.id.get_create_plist()
     filters = []

@@ -24,7 +24,7 @@ class H5Sink:
     def __init__(self, path, fields, dtype, shape, compression=None, chunk_bins=CHUNK_BINS):
         h5py = h5py_with_filters()
         dtype = np.dtype(dtype)
-        options = dataset_options(compression, dtype)
+        options = dataset_options(compression)
         chunks = chunk_shape(shape, dtype, chunk_bins)
         self._h5 = h5py.File(path, "w")
         for name, arr in fields.items():
