@@ -74,7 +74,7 @@ def test_codec_text_and_info_show_the_codec(tmp_path, small_geometry):
     stack = _stack(small_geometry, T=50)
     expect = {"none": "uncompressed, chunks",
               "blosc2-lz4": "blosc2 (lz4, byte shuffle, level 5)",
-              "blosc2-zstd": "blosc2 (zstd, byte shuffle, level 1)", "zstd": "zstd (level 3)",
+              "blosc2-zstd": "blosc2 (zstd, byte shuffle, level 1)", "zstd": "zstd (level 3)", "lz4": "lz4",
               "gzip": "gzip (level 4)", "lzf": "lzf"}
     for name, text in expect.items():
         path = tmp_path / f"{name}.h5"

@@ -178,8 +178,8 @@ def test_synth_compresses_h5_by_default_and_keeps_npz_uncompressed(tmp_path, cap
     assert main(["synth", "--out", str(tmp_path / "b.npz")] + small) == 0
     assert main(["synth", "--out", str(tmp_path / "c.h5"), "--compression", "none"]
                 + small) == 0
-    assert DEFAULT_COMPRESSION == "blosc2-zstd"
-    assert "blosc2 (zstd, byte shuffle" in describe(tmp_path / "a.h5")[-1]
+    assert DEFAULT_COMPRESSION == "lz4"
+    assert "storage      lz4, chunks (1, 24, " in describe(tmp_path / "a.h5")[-1]
     assert "uncompressed, memory-mapped" in describe(tmp_path / "b.npz")[-1]
     assert "uncompressed, chunks" in describe(tmp_path / "c.h5")[-1]
     with read_stack(tmp_path / "a.h5") as a, read_stack(tmp_path / "b.npz") as b:

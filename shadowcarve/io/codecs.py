@@ -16,11 +16,11 @@ __all__ = ["COMPRESSIONS", "DEFAULT_COMPRESSION", "CHUNK_BINS", "check_compressi
            "h5py_with_filters", "dataset_options", "chunk_shape", "codec_text"]
 
 #: Codec names of the counts of an HDF5 stack: uncompressed, Blosc2 (LZ4 or Zstd inside,
-#: byte-shuffled), plain Zstd, and HDF5's own gzip (deflate) and lzf.
-COMPRESSIONS = ("none", "blosc2-lz4", "blosc2-zstd", "zstd", "gzip", "lzf")
+#: byte-shuffled), plain Zstd and LZ4 (hdf5plugin), and HDF5's own gzip (deflate) and lzf.
+COMPRESSIONS = ("none", "blosc2-lz4", "blosc2-zstd", "zstd", "lz4", "gzip", "lzf")
 
 #: The codec ``shadowcarve synth`` and the demo write ``.h5`` stacks with.
-DEFAULT_COMPRESSION = "blosc2-zstd"
+DEFAULT_COMPRESSION = "lz4"
 
 #: Time bins per chunk of ``transients``: gating reads only the bins inside the union of
 #: a measurement's gates, so only the chunks that overlap them are decompressed.
@@ -70,6 +70,8 @@ def dataset_options(compression):
     import hdf5plugin  # lazy: only compressed HDF5 output needs it
     if name == "zstd":
         return dict(hdf5plugin.Zstd(clevel=_ZSTD_LEVEL))
+    if name == "lz4":
+        return dict(hdf5plugin.LZ4())
     # byte shuffle: smaller and faster to undo than bitshuffle on the demo's uint16 counts
     # (benchmarks/bench_stack.py), float counts alike
     cname = name.split("-", 1)[1]
@@ -108,6 +110,8 @@ def _filter_text(fid, values, name):
                 f"{values[4]})")
     if fid == 32015:
         return f"zstd (level {values[0]})" if values else "zstd"
+    if fid == 32004:
+        return "lz4"
     if fid == 1:
         return f"gzip (level {values[0]})" if values else "gzip"
     if fid == 2:

@@ -165,7 +165,7 @@ def convert(src, dst, from_fmt=None, to_fmt=None, compression=None, dtype=None,
     to_fmt : {None, 'stack', 'tal'}
         None: ``.npz`` -> stack; ``.h5`` / ``.hdf5`` -> stack when ``src`` is tal or mat,
         and an error asking for ``to_fmt`` when ``src`` is a stack (both are HDF5).
-    compression : {None, 'none', 'blosc2-lz4', 'blosc2-zstd', 'zstd', 'gzip', 'lzf'}
+    compression : {None, 'none', 'blosc2-lz4', 'blosc2-zstd', 'zstd', 'lz4', 'gzip', 'lzf'}
         HDF5 compression of the counts (:mod:`.codecs`; a tal capture takes None, 'gzip'
         or 'lzf', which y-tal reads without hdf5plugin).
     dtype : numpy dtype, optional

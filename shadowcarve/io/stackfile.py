@@ -85,7 +85,7 @@ class StackWriter:
         Stored dtype of the counts.
     extra : dict, optional
         Extra fields to store.
-    compression : {None, 'none', 'blosc2-lz4', 'blosc2-zstd', 'zstd', 'gzip', 'lzf'}
+    compression : {None, 'none', 'blosc2-lz4', 'blosc2-zstd', 'zstd', 'lz4', 'gzip', 'lzf'}
         HDF5 only: codec of the transients dataset (:mod:`~shadowcarve.io.codecs`; None:
         uncompressed). ``.npz`` is always stored uncompressed so that it can be
         memory-mapped: any other codec is an error there.
@@ -174,7 +174,7 @@ def write_stack(stack, path, compression=None, progress=False, chunk_bins=CHUNK_
     ----------
     stack : TransientStack
     path : str
-    compression : {None, 'none', 'blosc2-lz4', 'blosc2-zstd', 'zstd', 'gzip', 'lzf'}
+    compression : {None, 'none', 'blosc2-lz4', 'blosc2-zstd', 'zstd', 'lz4', 'gzip', 'lzf'}
         HDF5 codec of the transients (None: uncompressed; see :class:`StackWriter`).
     progress : bool
         Show a progress bar over measurements.
