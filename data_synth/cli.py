@@ -66,7 +66,7 @@ def _add_synth_args(p):
                    help="include Lambertian cosine factors at both walls")
     p.add_argument("--compression", choices=COMPRESSIONS, default=d["compression"],
                    help=f".h5 output: codec of the counts (default {DEFAULT_COMPRESSION}: "
-                        f"about 25x smaller than uncompressed and as fast to gate; "
+                        f"about 25x smaller than uncompressed, nearly as fast to gate; "
                         f"docs/format.md). A .npz stack is always uncompressed")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
