@@ -18,6 +18,9 @@ Sections (default: pareto scaling skips tradeoff defaults):
                fragment removal, smoothing) on scenes it was not tuned on: a multi-part
                figure, a blob, a thin ring, two objects, at 80 x 55 and 40 x 28 detectors
                (bench_defaults.py).
+  stack        size, write, gating and read-all time of the demo stack in each storage
+               codec (.npz uncompressed / deflate, .h5 none, gzip, lzf, zstd, Blosc2
+               LZ4 / Zstd) and chunk width (bench_stack.py); not run by default.
   carve, backproject, synth
                the older per-stage scripts (bench_carve.py, bench_backproject.py,
                bench_synth.py), run as they are in a child process with --quick passed
@@ -37,6 +40,7 @@ Usage:
   python benchmarks/run.py --quick                 # ~30 s on 2 cores (load ~1.5)
   python benchmarks/run.py                         # the full run, ~15 minutes
   python benchmarks/run.py --only scaling skips --out /tmp/bench
+  python benchmarks/run.py --only stack --quick
 """
 
 import argparse
@@ -49,6 +53,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
 NEW = ("pareto", "scaling", "skips", "tradeoff", "defaults")
+EXTRA = ("stack",)  # sections of this process that run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
 
@@ -64,7 +69,8 @@ def _module(name):
     return importlib.import_module({"pareto": "bench_pareto", "scaling": "bench_scaling",
                                     "skips": "bench_skips",
                                     "tradeoff": "bench_tradeoff",
-                                    "defaults": "bench_defaults"}[name])
+                                    "defaults": "bench_defaults",
+                                    "stack": "bench_stack"}[name])
 
 
 def main(argv=None):
@@ -74,9 +80,10 @@ def main(argv=None):
         formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true",
                     help="small configurations: about a minute in all")
-    ap.add_argument("--only", nargs="+", choices=list(NEW) + list(OLD), default=list(NEW),
-                    metavar="SECTION", help=f"sections to run: {' '.join(NEW)} (default) "
-                                            f"and {' '.join(OLD)}")
+    ap.add_argument("--only", nargs="+", choices=list(NEW) + list(EXTRA) + list(OLD),
+                    default=list(NEW), metavar="SECTION",
+                    help=f"sections to run: {' '.join(NEW)} (default) and "
+                         f"{' '.join(EXTRA + tuple(OLD))}")
     ap.add_argument("--scheduler", default="sync",
                     help="run_sweep scheduler: sync (default: honest timings), threads, "
                          "processes, local, or a Dask scheduler address")

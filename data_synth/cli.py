@@ -13,7 +13,8 @@ import numpy as np
 from shadowcarve.errors import InputError
 from shadowcarve.figures import mesh_figure
 from shadowcarve.geometry import MAX_BINS, path_times, radiance_weights
-from shadowcarve.io import ground_truth_paths, read_any, read_irf
+from shadowcarve.io import (COMPRESSIONS, DEFAULT_COMPRESSION, ground_truth_paths, read_any,
+                            read_irf, stack_format_of)
 from shadowcarve.memory import check_allocation, format_bytes
 from shadowcarve.pipeline import check_outputs, reconstruct, summary, write_reconstruction
 from shadowcarve.report import load_ground_truth, report_reconstructions, table_lines
@@ -30,7 +31,7 @@ DEFAULTS = dict(scene="mannequin", multiplex=None, multiplex_order="strided", ph
                 dark=0.002, noiseless=False, seed=0, bin_width=8e-12, irf_fwhm=128e-12,
                 laser_grid=(10, 6), detector_grid=(80, 55), wall_gap=1.2, fill=0.6,
                 no_fit=False, lambertian=False, irf=None, irf_tail=None, hide_irf=False,
-                laser_cycles=None)
+                laser_cycles=None, compression=None)
 
 
 def _add_synth_args(p):
@@ -84,7 +85,19 @@ def _add_synth_args(p):
     p.add_argument("--laser-cycles", type=int, metavar="N", default=d["laser_cycles"],
                    help="first-photon histograms of N laser cycles each (pile-up; stored "
                         "in the stack) instead of Poisson counts")
+    p.add_argument("--compression", choices=COMPRESSIONS, default=d["compression"],
+                   help=f".h5 output: codec of the counts (default {DEFAULT_COMPRESSION}: "
+                        f"about 25x smaller than uncompressed, nearly as fast to gate; "
+                        f"docs/format.md). A .npz stack is always uncompressed")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _compression(out, compression):
+    """The codec of a stack written to ``out``: ``compression``, or by default
+    DEFAULT_COMPRESSION for HDF5 and none for ``.npz`` (memory-mapped)."""
+    if compression is not None:
+        return compression
+    return DEFAULT_COMPRESSION if stack_format_of(out) == "h5" else "none"
 
 
 def _check(options):
@@ -182,7 +195,8 @@ def synth_from_options(out, progress=True, **options):
                       dark=o["dark"], noiseless=o["noiseless"], seed=o["seed"],
                       bin_width=o["bin_width"], irf_fwhm=o["irf_fwhm"], progress=progress,
                       response=_response(o), record_response=not o["hide_irf"],
-                      laser_cycles=o["laser_cycles"])
+                      laser_cycles=o["laser_cycles"],
+                      compression=_compression(out, o["compression"]))
 
 
 def _cmd_synth(args):
@@ -201,7 +215,7 @@ def _cmd_synth(args):
 def _cmd_demo(args):
     os.makedirs(args.out, exist_ok=True)
     t = time.perf_counter()
-    info = synth_from_options(os.path.join(args.out, "scene.npz"), progress=not args.quiet)
+    info = synth_from_options(os.path.join(args.out, "scene.h5"), progress=not args.quiet)
     print(f"synthesised the default scene in {time.perf_counter() - t:.1f} s")
     paths = info["paths"]
     outputs = {"mesh_path": os.path.join(args.out, "carved.ply"),
@@ -241,7 +255,9 @@ def register_synth(subparsers):
                     "(exact ray casting, Gaussian IRF integrated over bins, Poisson noise) "
                     "and write the stack, the ground-truth mesh (.gt.ply) and the true "
                     "visibility (.visibility.npy) beside it.")
-    p.add_argument("--out", required=True, metavar="STACK", help="output .npz or .h5")
+    p.add_argument("--out", required=True, metavar="STACK",
+                   help=f"output .h5 (compressed, {DEFAULT_COMPRESSION} by default) or .npz "
+                        f"(uncompressed, memory-mapped)")
     _add_synth_args(p)
     p.set_defaults(func=_cmd_synth, subparser=p)
 

@@ -190,7 +190,7 @@ def _write_ground_truth(mesh, visible, out_path):
 def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0,
                noiseless=False, seed=0, bin_width=8e-12, irf_fwhm=128e-12, dtype=None,
                progress=True, write_ground_truth=True, response=None, record_response=True,
-               laser_cycles=None):
+               laser_cycles=None, compression=None):
     """Render and write the transient stack of ``mesh`` seen by ``geometry``.
 
     Parameters
@@ -227,6 +227,9 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
         Store ``response`` in the stack (False: it says only ``irf_fwhm``, uncalibrated).
     laser_cycles : int, optional
         First-photon histograms of this many laser cycles (pile-up) instead of Poisson.
+    compression : str, optional
+        ``.h5`` only: codec of the counts, a ``shadowcarve.io.COMPRESSIONS`` name (None:
+        uncompressed; ``shadowcarve synth`` gives ``shadowcarve.io.DEFAULT_COMPRESSION``).
 
     Returns
     -------
@@ -257,7 +260,7 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
         (lambda r: pileup_histogram(r, laser_cycles, rng))
     with StackWriter(out_path, geometry, patterns, n_bins, bin_width, t0, irf_fwhm, dtype,
                      extra=extra, response=response if record_response else None,
-                     laser_cycles=laser_cycles) as writer:
+                     laser_cycles=laser_cycles, compression=compression) as writer:
         for k in tqdm(range(len(patterns)), desc="synth", unit="meas", disable=not progress):
             on = np.flatnonzero(patterns[k])
             rate = expected_transient(times[on], amps[on], t0, bin_width, n_bins, irf_fwhm,

@@ -5,6 +5,7 @@ import re
 
 from .. import __version__
 from ..bounds import EXPERIMENTS
+from ..io.codecs import COMPRESSIONS, DEFAULT_COMPRESSION
 from . import commands
 
 __all__ = ["build_parser", "add_import_args"]
@@ -227,8 +228,8 @@ def _file_commands(sub):
          "-> stack, .h5 -> stack from tal/.mat; needed for HDF5 from a stack)"),
         ("--dtype", dict(), "tal output: stored dtype of H (default: the counts'; y-tal's "
          "reconstructions expect float32)")))
-    p.add_argument("--compression", choices=("gzip", "lzf"), default=None,
-                   help="HDF5 output: compress the counts")
+    p.add_argument("--compression", choices=COMPRESSIONS, help=f"HDF5 output: codec of the "
+                   f"counts (default none; synth writes {DEFAULT_COMPRESSION}; tal: gzip, lzf)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p = _command(sub, "view", commands.view, "a PNG of a mesh or a stack, for a quick look",
                  "A mesh from two sides, or a stack's setup, counts and one transient.")

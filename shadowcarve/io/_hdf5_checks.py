@@ -12,6 +12,7 @@ import os
 
 from ..errors import InputError
 from ..memory import check_allocation
+from .codecs import h5py_with_filters
 
 __all__ = ["open_h5", "check_self_contained", "check_storage", "read_small"]
 
@@ -21,7 +22,7 @@ def open_h5(path, label):
 
     ``label`` starts the error messages (``"stack file"``, ``"tal file"``, ...).
     """
-    import h5py  # lazy: only HDF5 files need it
+    h5py = h5py_with_filters()      # lazy: only HDF5 files need it (and hdf5plugin)
     try:
         f = h5py.File(path, "r")
     except (OSError, ValueError) as err:
