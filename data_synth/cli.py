@@ -117,6 +117,11 @@ def _check(options):
     if options["laser_cycles"] is not None and options["laser_cycles"] < 1:
         raise InputError("laser_cycles", f"expected an integer >= 1, found "
                                          f"{options['laser_cycles']}")
+    L = options["laser_grid"][0] * options["laser_grid"][1]
+    S = options["detector_grid"][0] * options["detector_grid"][1]
+    # per segment: visibility, times, weights, amplitudes; per point: xyz and normals
+    check_allocation("laser_grid", L * S * 33 + (L + S) * 48,
+                     f"{L} spots x {S} detectors")
 
 
 def _response(options):
@@ -127,11 +132,6 @@ def _response(options):
         weight, tau = options["irf_tail"]
         return Response.spad(options["irf_fwhm"], options["bin_width"], weight, tau)
     return None
-    L = options["laser_grid"][0] * options["laser_grid"][1]
-    S = options["detector_grid"][0] * options["detector_grid"][1]
-    # per segment: visibility, times, weights, amplitudes; per point: xyz and normals
-    check_allocation("laser_grid", L * S * 33 + (L + S) * 48,
-                     f"{L} spots x {S} detectors")
 
 
 #: the largest expected count per bin that NumPy's Poisson sampler (and uint64) takes

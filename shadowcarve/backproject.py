@@ -44,7 +44,7 @@ from ._kernels import (TAIL, irf_window, n_chunks, pulses_adjoint, pulses_forwar
                        ray_sums)
 from .carve import default_volume, rays_in_box
 from .errors import InputError
-from .gating import dark_levels
+from .gating import dark_levels, is_photon_counts
 from .geometry import check_timing, irf_sigma, path_times, radiance_weights
 from .pileup import correct_pileup
 from .response import kernel_table
@@ -471,6 +471,18 @@ def shadow_significant(deficit, expected, variance, z=5.0, fraction=0.1):
     return bool(np.any((zs > z) & (frac > fraction)))
 
 
+def _check_options(solver, alpha, threshold, iterations):
+    if solver not in ("bp", "pgd", "lsq"):
+        raise InputError("solver", f"expected 'bp', 'pgd' or 'lsq', found {solver!r}")
+    if alpha is not None and not (np.isfinite(alpha) and alpha > 0):
+        raise InputError("alpha", f"expected a number > 0, found {alpha}")
+    if threshold is not None and not 0 < threshold < 1:
+        raise InputError("threshold", f"expected a fraction of f in (0, 1), found "
+                                      f"{threshold}")
+    if int(iterations) != iterations or iterations < 1:
+        raise InputError("iterations", f"expected an integer >= 1, found {iterations}")
+
+
 def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
                       threshold=None, solver="bp", iterations=20, progress=False,
                       response=None):
@@ -504,15 +516,7 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
     result : Backprojection
     """
 
-    if solver not in ("bp", "pgd", "lsq"):
-        raise InputError("solver", f"expected 'bp', 'pgd' or 'lsq', found {solver!r}")
-    if alpha is not None and not (np.isfinite(alpha) and alpha > 0):
-        raise InputError("alpha", f"expected a number > 0, found {alpha}")
-    if threshold is not None and not 0 < threshold < 1:
-        raise InputError("threshold", f"expected a fraction of f in (0, 1), found "
-                                      f"{threshold}")
-    if int(iterations) != iterations or iterations < 1:
-        raise InputError("iterations", f"expected an integer >= 1, found {iterations}")
+    _check_options(solver, alpha, threshold, iterations)
     vmin, vmax = default_volume(stack.geometry) if volume is None else volume
     grid = grid_for_volume(vmin, vmax, resolution)
     stack = correct_pileup(stack)
@@ -542,7 +546,7 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
     thr = auto_threshold(value[observed]) if threshold is None else float(threshold)
     shape = grid.shape
     occupied = (value >= thr) & observed
-    poisson = np.dtype(stack.transients.dtype).kind in "iu"    # counts, else expected
+    poisson = is_photon_counts(stack)                # counts, else expected counts
     peak = _peak_mass(op)
     var = var + op.weights * peak * alpha * m0 if poisson else np.zeros_like(var)
     if not shadow_significant(alpha * m0 - m1, alpha * m0, var):

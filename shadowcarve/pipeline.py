@@ -25,7 +25,7 @@ from .carve import (carve, carve_stack, default_volume, ray_spacing, write_evide
 from .cleanup import fill_cavities, remove_unsupported
 from .errors import InputError
 from .gating import ShadowRays
-from .io import atomic_path, read_any
+from .io import atomic_path, read_any, read_irf
 from .memory import check_allocation
 from .mesh import MESH_EXTENSIONS, EmptyVolumeError, volume_mesh, write_mesh
 from .voxels import Grid, grid_for_volume
@@ -443,9 +443,9 @@ def reconstruct_file(path, method="carve", *, reference=None, response=None, ver
     method : str
     reference : str, optional
         An empty-scene capture's file (carving's ``reference``).
-    response : Response, optional
-        A measured instrument response that replaces the stack's
-        (:meth:`TransientStack.with_response`).
+    response : Response or str, optional
+        A measured instrument response (or its ``.npz`` file, :func:`shadowcarve.io.read_irf`)
+        that replaces the stack's (:meth:`TransientStack.with_response`).
     verify : bool
         Check the stored counts' CRC (see :func:`shadowcarve.io.read_any`).
     **kwargs
@@ -457,6 +457,7 @@ def reconstruct_file(path, method="carve", *, reference=None, response=None, ver
         ``timings`` start with ``load`` (seconds to open the files).
     """
     t = time.perf_counter()
+    response = read_irf(response) if isinstance(response, (str, os.PathLike)) else response
     with read_any(path, verify=verify) as raw:
         stack = raw if response is None else raw.with_response(response)
         ref = read_any(reference, verify=verify) if reference else None

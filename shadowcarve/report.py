@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .figures import mesh_figure, volume_figure
-from .io import atomic_path, ground_truth_paths, read_any, write_json
+from .io import atomic_path, ground_truth_paths, read_any, read_irf, write_json
 from .mesh import read_mesh, write_mesh
 from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, surface_metrics,
                       volume_metrics)
@@ -201,8 +201,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         Smoothing before marching cubes, voxels (default: each method's own).
     methods : sequence of (label, method, tof)
         What to run (default :data:`METHODS`).
-    response : Response, optional
-        Instrument response that overrides the stack's (every method).
+    response : Response or str, optional
+        Instrument response (or its ``.npz`` file) that overrides the stack's.
 
     Returns
     -------
@@ -213,6 +213,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     options = {"carve": {"footprint": footprint, "mode": mode},
                "backproject": {"solver": solver}}
     recs = {}
+    response = read_irf(response) if isinstance(response, (str, os.PathLike)) else response
     with read_any(stack_path) as raw:
         stack = raw if response is None else raw.with_response(response)
         for name, kind, tof in tqdm(methods, desc="compare", disable=not progress):

@@ -109,7 +109,7 @@ def test_exact_and_robust_carving_equal_the_brute_force_rules(scene):
     g, _, paths = scene
     vis = analytic_visibility(g)
     ll, ss = all_segments(g)
-    rays, exact, _ = carve_stack(read_stack(paths["clean"]), resolution=RES)
+    rays, exact, _ = carve_stack(read_stack(paths["clean"]), resolution=RES, footprint=None)
     assert exact.mode == "exact"
     grid = exact.grid
     cross = crossing_matrix(g.laser_points[ll], g.detector_points[ss], grid)
@@ -124,7 +124,8 @@ def test_exact_and_robust_carving_equal_the_brute_force_rules(scene):
     np.testing.assert_array_equal(exact.lit.ravel(), carved)
     assert 50 < hull.sum() < grid.n_voxels / 2
     # robust mode on the Poisson stack: the documented log-odds, evaluated here
-    rays, robust, _ = carve_stack(read_stack(paths["poisson"]), resolution=RES)
+    rays, robust, _ = carve_stack(read_stack(paths["poisson"]), resolution=RES, mode="robust",
+                                  footprint=None)
     assert robust.mode == "robust" and np.all(rays.state != 0)
     eta, xi = 0.01, 0.85
     ev = np.clip(rays.evidence[ll, ss], -50, 50)

@@ -13,13 +13,12 @@ from .parser import build_parser
 
 __all__ = ["main", "flag_of", "plugins"]
 
-#: library parameter names whose flag is not ``--name-with-dashes``
-ALIASES = {"mesh_path": "--out", "voxels_path": "--voxels", "evidence_path": "--evidence",
-           "field_path": "--volume-out", "gt_path": "--gt", "report_dir": "--report",
-           "n_samples": "--samples", "to_fmt": "--to", "from_fmt": "--from",
+#: library parameter names whose flag is neither --name-with-dashes nor --name less "_path"
+ALIASES = {"mesh_path": "--out", "field_path": "--volume-out", "report_dir": "--report",
+           "n_samples": "--samples", "to_fmt": "--to", "from_fmt": "--from", "fmt": "--from",
            "volume_min": "--volume", "volume_max": "--volume", "tof": "--no-tof",
            "n_rows": "--rows", "detector_counts": "--detectors", "snrs_db": "--snr-db",
-           "fmt": "--from", "stack_path": "STACK", "path": "MESH_OR_STACK"}
+           "stack_path": "STACK", "path": "MESH_OR_STACK"}
 
 
 def plugins():
@@ -34,7 +33,7 @@ def flag_of(param, parser):
     if param is None or not param.isidentifier():
         return param
     for action in parser._actions if parser else ():
-        if action.dest == param and action.option_strings:
+        if action.dest in (param, param.removesuffix("_path")) and action.option_strings:
             return "/".join(s for s in action.option_strings if s.startswith("--"))
     return param                      # not a flag of this command: the name as it is
 

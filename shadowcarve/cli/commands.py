@@ -6,14 +6,15 @@ import time
 
 from ..errors import InputError
 from ..io import convert as convert_file
-from ..io import describe, detect_format, import_options, read_irf, write_json
+from ..io import describe, detect_format, import_options, write_json
 from ..io.files import stale_temps
 from ..pipeline import (METHODS, check_outputs, check_volume, reconstruct_file, summary,
                         write_reconstruction)
 
 __all__ = ["carve", "backproject", "compare", "bounds", "info", "convert", "view"]
 
-IMPORT_KEYS = ("irf_fwhm", "laser_origin", "camera_origin", "align")
+def _import_args(args):
+    return {k: getattr(args, k) for k in ("irf_fwhm", "laser_origin", "camera_origin", "align")}
 
 
 def _reconstruct_command(args, method, outputs, options):
@@ -21,15 +22,13 @@ def _reconstruct_command(args, method, outputs, options):
     check_outputs({"stack": args.stack, "reference": options.get("reference")}, outputs)
     rec = reconstruct_file(args.stack, method, resolution=args.resolution,
                            volume=check_volume(args.volume), tof=not args.no_tof,
-                           smooth=args.smooth, progress=not args.quiet,
-                           response=read_irf(args.irf) if args.irf else None,
+                           smooth=args.smooth, progress=not args.quiet, response=args.irf,
                            verify=not args.no_verify, **options)
     print("\n".join(summary(rec)))
     print("".join(f"note: {note}\n" for note in rec.notes), end="", file=sys.stderr)
     if rec.mesh is None:
-        print(f"shadowcarve {args.command}: nothing is occupied, so there is no mesh to "
-              f"write (nothing was written; see --min-evidence, --alpha, --threshold)",
-              file=sys.stderr)
+        print(f"shadowcarve {args.command}: nothing is occupied, so nothing was written (see "
+              f"--min-evidence, --alpha, --threshold)", file=sys.stderr)
         return 1
     for path, what in write_reconstruction(rec, **outputs):
         print(f"wrote {path} ({what})")
@@ -59,7 +58,7 @@ def compare(args):
                          volume=check_volume(args.volume), n_samples=args.samples,
                          taus=args.taus, progress=not args.quiet, footprint=args.footprint,
                          solver=args.solver, smooth=args.smooth, mode=args.mode,
-                         response=read_irf(args.irf) if args.irf else None)
+                         response=args.irf)
     print("\n".join(table_lines(report)))
     for path in report["written"]:
         print(f"wrote {path}")
@@ -88,9 +87,8 @@ def bounds(args):
 
 
 def info(args):
-    opts = {k: getattr(args, k) for k in IMPORT_KEYS}
-    print("\n".join(describe(args.stack, verify=not args.no_verify, **import_options(
-        detect_format(args.stack), info=True, **opts))))
+    opts = import_options(detect_format(args.stack), info=True, **_import_args(args))
+    print("\n".join(describe(args.stack, verify=not args.no_verify, **opts)))
     for path in stale_temps(os.path.dirname(os.path.abspath(args.stack))):
         print(f"note: {path} is a temporary file left by an interrupted write (over an hour "
               f"old); it can be removed", file=sys.stderr)
@@ -98,13 +96,11 @@ def info(args):
 
 
 def convert(args):
-    fmt = args.from_fmt or detect_format(args.input)
-    t = time.perf_counter()
+    fmt, t = args.from_fmt or detect_format(args.input), time.perf_counter()
     try:
         info = convert_file(args.input, args.output, from_fmt=args.from_fmt,
                             to_fmt=args.to_fmt, compression=args.compression, dtype=args.dtype,
-                            progress=not args.quiet,
-                            **import_options(fmt, **{k: getattr(args, k) for k in IMPORT_KEYS}))
+                            progress=not args.quiet, **import_options(fmt, **_import_args(args)))
     except InputError as err:      # without --to, the one to_fmt error: HDF5 from a stack
         if err.param != "to_fmt" or args.to_fmt is not None:
             raise

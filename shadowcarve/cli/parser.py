@@ -179,19 +179,19 @@ def build_parser(plugins=None):
 
 
 def _reconstruction_commands(sub):
-    p = _command(sub, "carve", commands.carve, "carve a voxel grid and mesh from a stack "
-                 "(main job)", "Gate each segment l -> s into a lit / shadowed / unknown ray (time of "
+    p = _command(sub, "carve", commands.carve, "carve a voxel grid and mesh (main job)",
+                 "Gate each segment l -> s into a lit / shadowed / unknown ray (time of "
                  "flight), carve the rays' visual hull and write a watertight mesh (metres).")
     _add_reconstruction_args(p)
     _add_table(p, (_FOOTPRINT,) + _CARVE)
-    p = _command(sub, "backproject", commands.backproject, "linear backprojection "
-                 "f = A^T I_s and a mesh", "Backproject the shadow transient I_s = alpha I0_hat - I, "
-                 "normalised per voxel (f in [0, 1]), threshold and mesh it.")
+    p = _command(sub, "backproject", commands.backproject, "backprojection and a mesh",
+                 "Backproject the shadow transient I_s = alpha I0_hat - I, normalised per "
+                 "voxel (f in [0, 1]), threshold and mesh it.")
     _add_reconstruction_args(p)
     _add_table(p, _BACKPROJECT)
-    p = _command(sub, "compare", commands.compare, "carving vs backprojection, scored "
-                 "against a mesh", "Run every method (time of flight and intensity only), score each "
-                 "mesh against the ground truth and write report.json, report.md, figures and "
+    p = _command(sub, "compare", commands.compare, "every method, scored against a mesh",
+                 "Run every method (time of flight and intensity only), score each mesh "
+                 "against the ground truth and write report.json, report.md, figures and "
                  "report.html (a self-contained page with an interactive 3D view).")
     _add_reconstruction_args(p, out=False)
     _add_table(p, (
