@@ -6,7 +6,8 @@ Poisson noise, 10 x 6 spots one at a time) and reconstructed at 128^3 through
 :func:`shadowcarve.pipeline.reconstruct`: once exactly as a newcomer's ``shadowcarve carve
 STACK --out MESH`` does (the ``default`` row), and once for every combination of ray
 footprint (thin, thick), mode (exact, robust), fragment removal (off, on) and smoothing
-(0, 1 voxel). Each mesh is scored against the ground truth: Chamfer-L1 and Hausdorff (mm),
+(0, 1 voxel), and the exact visual hull of the true visibility (the best any carving of
+these rays can reach, meshed the same way) as the bound. Each mesh is scored against the ground truth: Chamfer-L1 and Hausdorff (mm),
 Hausdorff relative to the object's size (its bounding-box diagonal), F@10mm, IoU of the
 occupied voxels (winding-number occupancy of the ground truth), and the number of
 connected components of the mesh against the number of objects in the scene (connected
@@ -51,9 +52,13 @@ def _score(rec, gt, truth, size, n_samples):
 def stack_task(scene, detectors, resolution, photons, n_samples, seed=0):
     """Every setting and the default on one synthesised stack (a run_sweep task)."""
     from data_synth import TwoWallSetup, load_scene, place_in_volume, synthesize
-    from shadowcarve.io import read_stack
+    from dataclasses import replace
+
+    from shadowcarve.cleanup import fill_cavities
+    from shadowcarve.io import ground_truth_paths, read_stack
+    from shadowcarve.mesh import volume_mesh
     from shadowcarve.metrics import grid_occupancy
-    from shadowcarve.pipeline import reconstruct
+    from shadowcarve.pipeline import exact_hull, reconstruct
     g = TwoWallSetup(detector_grid=tuple(detectors)).geometry()
     gt = place_in_volume(load_scene(scene), g.volume_min, g.volume_max)
     size = float(np.linalg.norm(gt.extents))
@@ -69,6 +74,13 @@ def stack_task(scene, detectors, resolution, photons, n_samples, seed=0):
             truth = grid_occupancy(gt, rec.grid)
             rows.append(dict(_score(rec, gt, truth, size, n_samples), setting="default",
                              wall_s=round(wall, 2), **_printable(rec.settings)))
+            vis = np.load(ground_truth_paths(path)["visibility"])
+            hull = exact_hull(stack.geometry, vis, rec.grid, rec.settings["footprint_m"])
+            hull_rec = replace(rec, occupied=hull, field=fill_cavities(hull), timings={},
+                               mesh=volume_mesh(fill_cavities(hull), rec.grid.origin,
+                                                rec.grid.voxel_size, smooth=1.0))
+            rows.append(dict(_score(hull_rec, gt, truth, size, n_samples),
+                             setting="exact hull (bound)"))
             for values in itertools.product(*SETTINGS.values()):
                 opts = dict(zip(SETTINGS, values))
                 rec = reconstruct(stack, resolution=resolution, **opts)
@@ -97,8 +109,8 @@ def summarize(results):
     """Per stack: the default against the best setting (Chamfer), components, Hausdorff."""
     out = []
     for r in results:
-        default = r["rows"][0]
-        options = [x for x in r["rows"][1:] if np.isfinite(x["chamfer_mm"])]
+        default, hull = r["rows"][0], r["rows"][1]
+        options = [x for x in r["rows"][2:] if np.isfinite(x["chamfer_mm"])]
         best = min(options, key=lambda x: x["chamfer_mm"])
         out.append({"scene": r["scene"], "detectors": r["detectors"],
                     "default_chamfer_mm": default["chamfer_mm"],
@@ -106,6 +118,7 @@ def summarize(results):
                     "default_over_best": round(default["chamfer_mm"] / best["chamfer_mm"], 3),
                     "default_components": default["components"], "objects": r["objects"],
                     "default_hausdorff_rel": default["hausdorff_rel"],
+                    "hull_chamfer_mm": hull["chamfer_mm"], "hull_hausdorff_rel": hull["hausdorff_rel"],
                     "default_fscore_10mm": default["fscore_10mm"],
                     "default_iou": default["iou"], "default_wall_s": default["wall_s"]})
     return out
@@ -129,6 +142,7 @@ def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
     print("\nthe default against the best setting (Chamfer-L1):")
     C.table(summary, ["scene", "detectors", "default_chamfer_mm", "best_chamfer_mm",
                       "best_setting", "default_over_best", "default_components", "objects",
-                      "default_hausdorff_rel", "default_wall_s"])
+                      "default_hausdorff_rel", "hull_chamfer_mm", "hull_hausdorff_rel",
+                      "default_wall_s"])
     return {"description": __doc__, "resolution": resolution, "settings": SETTINGS,
             "summary": summary, "results": results}

@@ -5,7 +5,7 @@ rays are sparse, e.g. near the volume's edges, that leaves fragments: small grou
 voxels that every shadowed ray through them also crosses the object itself. Such a
 fragment explains no measurement; removing it changes no ray's predicted state.
 
-The rule, per connected component (26-connected) of the occupied voxels: its **support**
+The rule, per connected component (face-connected) of the occupied voxels: its **support**
 is the number of shadowed rays that cross it and no other component. A component with
 support below ``min_rays`` is removed. A second object in the scene casts shadows of its
 own (rays blocked by it alone), so it keeps its support and stays; a cavity-free object
@@ -36,7 +36,8 @@ def component_support(occupied, grid, starts, ends):
     Returns
     -------
     labels : (nx, ny, nz) int32
-        0 outside, 1..n the components (26-connected).
+        0 outside, 1..n the components (face-connected, 6-neighbourhood: voxels that touch
+        only at an edge or a corner give separate surfaces in marching cubes).
     support : (n + 1,) int64
         ``support[c]``: rays that cross component c and no other; ``support[0] = 0``.
     """
@@ -48,7 +49,7 @@ def component_support(occupied, grid, starts, ends):
     if starts.ndim != 2 or starts.shape[1:] != (3,) or ends.shape != starts.shape:
         raise InputError("starts", f"expected starts and ends of one shape (N, 3), found "
                                    f"{starts.shape} and {ends.shape}")
-    labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3), bool))
+    labels, n = ndimage.label(occupied)      # face-connected: what marching cubes joins
     labels = labels.astype(np.int32)
     first = np.empty(len(starts), np.int64)
     second = np.empty(len(starts), np.int64)
@@ -61,8 +62,9 @@ def component_support(occupied, grid, starts, ends):
     return labels, support
 
 
-def remove_unsupported(occupied, grid, starts, ends, min_rays=3):
-    """Drop the occupied components that fewer than ``min_rays`` shadowed rays need.
+def remove_unsupported(occupied, grid, starts, ends, min_rays=3, min_fraction=0.0):
+    """Drop the occupied components that fewer than ``min_rays`` shadowed rays need, or
+    fewer than ``min_fraction`` of the rays the best-supported component needs.
 
     Parameters
     ----------
@@ -73,6 +75,10 @@ def remove_unsupported(occupied, grid, starts, ends, min_rays=3):
     min_rays : int
         Support a component needs to stay (see the module docstring). The best-supported
         component always stays.
+    min_fraction : float
+        Support relative to the best-supported component's that a component needs too
+        (e.g. 0.002: a second object explains its own shadows by the thousand; a sliver of
+        the hull that thick lit rays cut off the object explains a handful).
 
     Returns
     -------
@@ -83,9 +89,11 @@ def remove_unsupported(occupied, grid, starts, ends, min_rays=3):
     """
     if not (np.isfinite(min_rays) and min_rays >= 0):
         raise InputError("min_rays", f"expected a count >= 0, found {min_rays}")
+    if not (np.isfinite(min_fraction) and 0 <= min_fraction <= 1):
+        raise InputError("min_fraction", f"expected a fraction in [0, 1], found {min_fraction}")
     labels, support = component_support(occupied, grid, starts, ends)
     n = len(support) - 1
-    keep = support >= min_rays
+    keep = (support >= min_rays) & (support >= min_fraction * support.max())
     keep[0] = False
     if n and not keep.any():
         keep[1 + int(np.argmax(support[1:]))] = True

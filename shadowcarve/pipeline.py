@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
+from scipy import ndimage
 
 from ._kernels import n_chunks
 from .backproject import backproject_stack
@@ -37,6 +38,9 @@ __all__ = ["Method", "MethodOutput", "Reconstruction", "METHODS", "reconstruct",
 #: shadowed rays a connected component of a carving must explain alone to be kept
 #: (:func:`shadowcarve.cleanup.remove_unsupported`); 0 keeps every component
 MIN_SUPPORT = 3
+
+#: ... and at least this fraction of the support of the best-supported component
+MIN_SUPPORT_FRACTION = 0.002
 
 #: smoothing before marching cubes (voxels) when none is given
 DEFAULT_SMOOTH = {"carve": 1.0, "backproject": 0.0}
@@ -129,12 +133,14 @@ def _run_carve(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPP
     rays, carving, timings = carve_stack(stack, resolution=resolution, volume=volume,
                                          tof=tof, progress=progress, **options)
     occupied, settings = carving.occupied, {"mode": carving.mode,
-                                            "footprint_m": carving.params["footprint_m"]}
+                                            "footprint_m": carving.params["footprint_m"],
+                                            "min_support": int(min_support)}
     if min_support:
         t = time.perf_counter()
         ll, ss = np.nonzero(rays.state < 0)
         occupied, info = remove_unsupported(occupied, carving.grid, rays.laser_points[ll],
-                                            rays.detector_points[ss], min_support)
+                                            rays.detector_points[ss], min_support,
+                                            MIN_SUPPORT_FRACTION)
         timings["cleanup"] = time.perf_counter() - t
         settings["removed_fragments"] = info["removed"]
     return MethodOutput(grid=carving.grid, field=fill_cavities(occupied), level=0.5,
@@ -216,8 +222,8 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
     if mesh and out.occupied.any():      # nothing occupied (an empty scene): no mesh
         t = time.perf_counter()
         try:
-            surface = volume_mesh(out.field, out.grid.origin, out.grid.voxel_size,
-                                  level=out.level, smooth=smooth)
+            surface = volume_mesh(_mesh_field(out, smooth), out.grid.origin,
+                                  out.grid.voxel_size, level=out.level)
         except EmptyVolumeError:
             surface = None
         timings["mesh"] = time.perf_counter() - t
@@ -225,6 +231,27 @@ def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
     fields.update(timings=timings, settings=dict(out.settings, smooth=float(smooth)))
     return Reconstruction(method=method, mesh=surface, notes=_notes(out, stack.geometry),
                           **fields)
+
+
+def _mesh_field(out, smooth):
+    """The field marching cubes sees: smoothed (Gaussian, ``smooth`` voxels), without the
+    islands the smoothing cuts off that explain no shadow alone (the same rule as
+    :func:`shadowcarve.cleanup.remove_unsupported`, with the method's ``min_support``) and
+    without the pockets it opens inside the solid (they would be inner shells)."""
+    if smooth <= 0:
+        return out.field
+    field = ndimage.gaussian_filter(np.asarray(out.field, np.float32), smooth, mode="constant")
+    inside = field > out.level
+    min_support = out.settings.get("min_support", 0)
+    if out.rays is not None and min_support:
+        ll, ss = np.nonzero(out.rays.state < 0)
+        kept, _ = remove_unsupported(inside, out.grid, out.rays.laser_points[ll],
+                                     out.rays.detector_points[ss], min_support,
+                                     MIN_SUPPORT_FRACTION)
+        field[inside & ~kept] = min(0.0, out.level - 1.0)
+        inside = kept
+    field[fill_cavities(inside) & ~inside] = out.level + 1.0    # no inner shells
+    return field
 
 
 def check_memory(stack, method, resolution, volume=None):
