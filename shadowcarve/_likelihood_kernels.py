@@ -1,0 +1,213 @@
+"""Numba kernels of the transient likelihood (:mod:`shadowcarve.likelihood`).
+
+Private to the package: :mod:`shadowcarve.likelihood` checks shapes and values and calls
+these by their public names. Every kernel is cached (``cache=True``).
+
+- :func:`ray_depths` / :func:`spread_depths`: ``D x`` and ``D^T v`` with ``D`` the
+  ray-voxel path matrix in voxel lengths over the voxels the exact DDA of
+  :mod:`shadowcarve.voxels` says a segment crosses (:func:`path_weight`: the chord of the
+  ball at the voxel centre, or the length inside the cube);
+- :func:`window_layout` / :func:`fill_pulses`: the bins each transient reads (the union
+  of its rays' windows) and each ray's pulse on its window;
+- :func:`poisson_terms`: expected counts, Poisson negative log-likelihood and its
+  gradients with respect to every ray's transmittance and to alpha, per transient.
+"""
+
+import math
+
+import numba
+import numpy as np
+
+from .voxels import center_distance2, ray_voxels
+
+__all__ = ["ray_depths", "spread_depths", "window_layout", "fill_pulses",
+           "poisson_terms", "ray_zscores"]
+
+
+@numba.njit(cache=True)
+def normal_cdf(x):
+    """Standard normal CDF."""
+    return 0.5 * math.erfc(-x * 0.7071067811865476)
+
+
+@numba.njit(cache=True, inline="always")
+def path_weight(p0, p1, ijk, t0, t1, origin, h, radius, length):
+    """Weight of a voxel a segment crosses, in voxel lengths: the chord of the ball of
+    ``radius`` (voxels) at the voxel centre, or the length inside the cube when
+    ``radius <= 0`` (``length``: the segment's length / h)."""
+    if radius <= 0.0:
+        return (t1 - t0) * length
+    d2 = center_distance2(p0, p1, ijk[0], ijk[1], ijk[2], origin, h) / (h * h)
+    e = radius * radius - d2
+    return 2.0 * math.sqrt(e) if e > 0.0 else 0.0
+
+
+@numba.njit(cache=True)
+def seg_length(starts, ends, r, h):
+    d0 = ends[r, 0] - starts[r, 0]
+    d1 = ends[r, 1] - starts[r, 1]
+    d2 = ends[r, 2] - starts[r, 2]
+    return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) / h
+
+
+@numba.njit(parallel=True, cache=True)
+def ray_depths(starts, ends, origin, h, nx, ny, nz, radius, x, out):
+    """out[r] = sum over the voxels v ray r crosses of x[v] * path_weight(r, v)."""
+    m = nx + ny + nz + 3
+    for r in numba.prange(starts.shape[0]):
+        bi = np.empty(m, np.int64)
+        bijk = np.empty((m, 3), np.int64)
+        b0 = np.empty(m)
+        b1 = np.empty(m)
+        n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+        length = seg_length(starts, ends, r, h)
+        acc = 0.0
+        for q in range(n):
+            xv = x[bi[q]]
+            if xv != 0.0:
+                acc += xv * path_weight(starts[r], ends[r], bijk[q], b0[q], b1[q], origin,
+                                        h, radius, length)
+        out[r] = acc
+
+
+@numba.njit(parallel=True, cache=True)
+def spread_depths(starts, ends, origin, h, nx, ny, nz, radius, values, out):
+    """out[c, v] += values[r] * path_weight(r, v) (rows c: one per thread)."""
+    n_rays = starts.shape[0]
+    chunks = out.shape[0]
+    m = nx + ny + nz + 3
+    for c in numba.prange(chunks):
+        bi = np.empty(m, np.int64)
+        bijk = np.empty((m, 3), np.int64)
+        b0 = np.empty(m)
+        b1 = np.empty(m)
+        for r in range(c * n_rays // chunks, (c + 1) * n_rays // chunks):
+            val = values[r]
+            if val == 0.0:
+                continue
+            n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+            length = seg_length(starts, ends, r, h)
+            for q in range(n):
+                out[c, bi[q]] += val * path_weight(starts[r], ends[r], bijk[q], b0[q],
+                                                   b1[q], origin, h, radius, length)
+
+
+@numba.njit(cache=True)
+def _window(tau, half, t0, bw, nb):
+    a = int(math.floor((tau - half - t0) / bw))
+    b = int(math.floor((tau + half - t0) / bw)) + 1
+    return max(a, 0), max(min(b, nb), max(a, 0))
+
+
+@numba.njit(cache=True)
+def window_layout(offsets, taus, half, t0, bw, nb, counts_only, bin_offsets, bins,
+                  ray_pos, ray_len):
+    """Union of the rays' windows ``tau +- half`` of each transient (flat, CSR).
+
+    offsets : (Q + 1,) rays of transient q are ``offsets[q]:offsets[q + 1]``.
+    counts_only : first pass: ``bin_offsets[q + 1]`` = number of bins of q.
+    Second pass (``bin_offsets`` cumulative): ``bins`` (flat bin indices of each
+    transient, ascending), ``ray_pos[r]`` (position of ray r's first bin in ``bins``)
+    and ``ray_len[r]``.
+    """
+    for q in range(offsets.shape[0] - 1):
+        lo, hi = offsets[q], offsets[q + 1]
+        mark = np.zeros(nb, np.bool_)
+        for r in range(lo, hi):
+            a, b = _window(taus[r], half, t0, bw, nb)
+            for i in range(a, b):
+                mark[i] = True
+        if counts_only:
+            bin_offsets[q + 1] = np.count_nonzero(mark)
+            continue
+        pos = np.full(nb, -1, np.int64)
+        p = bin_offsets[q]
+        for i in range(nb):
+            if mark[i]:
+                bins[p] = i
+                pos[i] = p
+                p += 1
+        for r in range(lo, hi):
+            a, b = _window(taus[r], half, t0, bw, nb)
+            ray_pos[r] = pos[a] if b > a else bin_offsets[q]
+            ray_len[r] = b - a
+
+
+@numba.njit(parallel=True, cache=True)
+def fill_pulses(bin_offsets, bins, ray_q, ray_pos, ray_len, pulse_offsets, taus, sigma, t0,
+                bw, out):
+    """out[pulse_offsets[r] + j]: the IRF mass of ray r in its j-th window bin."""
+    for r in numba.prange(taus.shape[0]):
+        p = pulse_offsets[r]
+        for j in range(ray_len[r]):
+            i = bins[ray_pos[r] + j]
+            out[p + j] = (normal_cdf((t0 + (i + 1) * bw - taus[r]) / sigma)
+                          - normal_cdf((t0 + i * bw - taus[r]) / sigma))
+
+
+@numba.njit(parallel=True, cache=True)
+def poisson_terms(bin_offsets, counts, background, dark, ray_offsets, ray_pos, ray_len,
+                  pulse_offsets, pulses, amps, trans, mu, nll, grad_t, grad_alpha,
+                  deviance):
+    """Expected counts and Poisson terms of every transient q (parallel over q).
+
+    ``mu = dark + background + sum_r amps[r] * trans[r] * pulse_r`` on q's read bins
+    (floored at 1e-12); ``nll[q] = sum mu - n log mu``; ``grad_t[r] = d nll / d trans[r]``;
+    ``grad_alpha[q] = sum (1 - n / mu) (mu - dark)`` (the derivative with respect to
+    log alpha when ``amps`` and ``background`` scale with alpha); ``deviance[q]`` =
+    ``2 sum (mu - n + n log(n / mu))``.
+    """
+    Q = bin_offsets.shape[0] - 1
+    for q in numba.prange(Q):
+        a, b = bin_offsets[q], bin_offsets[q + 1]
+        for i in range(a, b):
+            mu[i] = dark[q] + background[i]
+        for r in range(ray_offsets[q], ray_offsets[q + 1]):
+            s = amps[r] * trans[r]
+            if s == 0.0:
+                continue
+            p0 = pulse_offsets[r]
+            b0 = ray_pos[r]
+            for j in range(ray_len[r]):
+                mu[b0 + j] += s * pulses[p0 + j]
+        f = 0.0
+        ga = 0.0
+        dv = 0.0
+        for i in range(a, b):
+            m = mu[i]
+            if m < 1e-12:
+                m = 1e-12
+                mu[i] = m
+            n = counts[i]
+            f += m
+            dv += m - n
+            if n > 0.0:
+                f -= n * math.log(m)
+                dv += n * math.log(n / m)
+            ga += (1.0 - n / m) * (m - dark[q])
+        nll[q] = f
+        grad_alpha[q] = ga
+        deviance[q] = 2.0 * dv
+        for r in range(ray_offsets[q], ray_offsets[q + 1]):
+            p0 = pulse_offsets[r]
+            b0 = ray_pos[r]
+            acc = 0.0
+            for j in range(ray_len[r]):
+                acc += (1.0 - counts[b0 + j] / mu[b0 + j]) * pulses[p0 + j]
+            grad_t[r] = amps[r] * acc
+
+
+@numba.njit(parallel=True, cache=True)
+def ray_zscores(counts, mu, ray_pos, ray_len, pulse_offsets, pulses, out):
+    """out[r] = sum_j g_j (n_j - mu_j) / sqrt(sum_j g_j^2 mu_j) over ray r's window:
+    the matched-filter residual of its pulse, about N(0, 1) where the model fits."""
+    for r in numba.prange(ray_pos.shape[0]):
+        p0 = pulse_offsets[r]
+        b0 = ray_pos[r]
+        num = 0.0
+        var = 0.0
+        for j in range(ray_len[r]):
+            g = pulses[p0 + j]
+            num += g * (counts[b0 + j] - mu[b0 + j])
+            var += g * g * mu[b0 + j]
+        out[r] = num / math.sqrt(var) if var > 0.0 else 0.0

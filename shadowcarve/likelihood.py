@@ -1,0 +1,659 @@
+"""Occupancy from the whole transient: the Poisson likelihood of the stack (issue #13).
+
+Gating decides each ray alone; here the occupancy of every voxel is fitted to every read
+bin of every transient at once, so rays that gating leaves unknown (their pulses overlap
+in a multiplexed measurement) still count, and a ray's weak evidence is weighed against
+its neighbours' instead of drilling a line through the object.
+
+Model
+-----
+Voxel v holds an optical depth ``x_v >= 0`` per voxel length (``sigma_v = x_v / h``, h the
+voxel size): a segment r = (l -> s) is unoccluded with transmittance
+``T_r = exp(-sum_v x_v len_rv / h)``, ``len_rv`` the length of r inside v (the exact DDA of
+:mod:`shadowcarve.voxels`). The occupancy probability of a voxel is ``p_v = 1 - exp(-x_v)``
+(the chance that a ray crossing it over one voxel length is blocked); the mesh is the
+surface ``p = 0.5``. The expected counts of transient (k, s) are THE model of the
+synthesizer and of :mod:`shadowcarve.gating`::
+
+    mu_ks(t) = sum_{l on in k} alpha g_ks w(l, s) T_ls IRF(t - tau_ls) + d_ks
+
+with ``w`` the radiance weight, IRF the Gaussian integrated over each bin, ``d_ks`` the
+dark counts per bin (:func:`shadowcarve.gating.dark_levels`) and ``g_ks = 1`` or, with a
+reference capture of the empty scene, the reference's counts over the modelled ones (as
+in gating). Rays that miss the grid are always lit. Only the bins inside some ray's
+window ``tau +- window_sigmas * sigma`` are read (the union per transient, precomputed
+once), so an evaluation costs O(rays x window), not O(K S T).
+
+Fit
+---
+Minimise ``sum_bins (mu - n log mu) + smoothness * TV(p) + sparsity * sum p`` over
+``0 <= x <= max_depth`` (and ``log alpha`` when alpha is fitted) with SciPy's L-BFGS-B,
+started from the carving (``init_depth`` where it is occupied, 0 elsewhere).
+``TV(p) = sum over neighbour pairs sqrt((p_u - p_v)^2 + eps^2) - eps``: nats per unit
+jump of p across a voxel face, so a wrong "lit" ray drills only when its evidence beats
+the surface it would open. The gradient is exact: with ``r_t = 1 - n_t / mu_t``,
+``dF/dT_r = alpha g w_r sum_t r_t IRF_r(t)``, ``dT_r / dx_v = -T_r len_rv / h``, so
+``grad_x = D^T (-T * dF/dT)`` with ``D`` the length matrix (matrix-free, numba).
+
+Outputs: the occupancy probability field, the occupied voxels ``p >= 0.5``, and per-ray
+residuals: the matched-filter z-score of each segment's pulse, about N(0, 1) where the
+result explains the data; ``|z| > 4`` flags segments the model explains badly (model
+mismatch, calibration, a wrong geometry).
+"""
+
+import time
+from dataclasses import dataclass, field
+
+import numba
+import numpy as np
+from scipy.ndimage import binary_fill_holes
+from scipy.optimize import minimize
+
+from ._likelihood_kernels import (fill_pulses, poisson_terms, ray_depths, ray_zscores,
+                                  spread_depths, window_layout)
+from .backproject import shadow_operator
+from .carve import carve, default_volume
+from .errors import InputError
+from .gating import dark_levels, gate_stack, irf_sigma
+from .voxels import grid_for_volume
+
+__all__ = ["TransientModel", "transient_model", "LikelihoodFit", "fit_occupancy",
+           "likelihood_stack", "objective", "alpha_given_transmittance", "tv_prior"]
+
+_TV_EPS = 0.05
+
+
+# ---------------------------------------------------------------------------------------
+# the model
+
+@dataclass(frozen=True, eq=False)
+class TransientModel:
+    """The read bins of a stack and the rays that light them, on a grid.
+
+    Transients are ``q = k * S + s``. Flat arrays over the read bins of all transients
+    (transient q owns ``bin_offsets[q]:bin_offsets[q + 1]``); rays as in the
+    :class:`~shadowcarve.backproject.ShadowOperator` (``operator``), ray r's window
+    starting at flat position ``ray_pos[r]`` over ``ray_len[r]`` bins.
+
+    Attributes
+    ----------
+    operator : ShadowOperator
+        Rays (segments entering the grid) and the grid.
+    bin_offsets : (Q + 1,) int
+    bins : (B,) int
+        Time bin index of each read bin.
+    counts : (B,) float
+        Measured counts.
+    background : (B,) float
+        Per unit alpha: pulses of the rays that miss the grid (always lit).
+    dark : (Q,) float
+        Dark counts per bin of each transient.
+    ray_offsets : (Q + 1,) int
+        Rays of transient q: ``ray_offsets[q]:ray_offsets[q + 1]``.
+    ray_pos, ray_len, pulse_offsets : (R,) int, (R,) int, (R + 1,) int
+    pulses : (P,) float
+        IRF mass of ray r in its window bins: ``pulses[pulse_offsets[r]:][:ray_len[r]]``.
+    unit_amps : (R,) float
+        ``g_ks w(l, s)``: expected photons of each unoccluded ray per unit alpha.
+    alpha : float
+        Radiance scale the model was built with (a start when it is fitted).
+    window_sigmas : float
+    radius : float
+        Path weights (voxels): a ray crossing a voxel passes through the ball of this
+        radius at its centre over a chord; 0: the length inside the cube.
+    """
+
+    operator: object
+    bin_offsets: np.ndarray
+    bins: np.ndarray
+    counts: np.ndarray
+    background: np.ndarray
+    dark: np.ndarray
+    ray_offsets: np.ndarray
+    ray_pos: np.ndarray
+    ray_len: np.ndarray
+    pulse_offsets: np.ndarray
+    pulses: np.ndarray
+    unit_amps: np.ndarray
+    alpha: float
+    window_sigmas: float
+    radius: float = 0.5
+
+    @property
+    def grid(self):
+        return self.operator.grid
+
+    @property
+    def n_rays(self):
+        return len(self.ray_pos)
+
+    def depths(self, x):
+        """(R,) optical depth ``sum_v x_v len_rv / h`` of every ray."""
+        x = np.ascontiguousarray(np.asarray(x, np.float64).ravel())
+        if x.size != self.grid.n_voxels:
+            raise InputError("x", f"expected {self.grid.n_voxels} voxels, found {x.size}")
+        op, g = self.operator, self.grid
+        out = np.empty(self.n_rays)
+        ray_depths(op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size, *g.shape,
+                   self.radius, x, out)
+        return out
+
+    def spread(self, values):
+        """(n_voxels,) ``D^T values``: each ray's value times its length in each voxel / h."""
+        values = np.ascontiguousarray(values, dtype=np.float64)
+        op, g = self.operator, self.grid
+        chunks = max(1, min(numba.get_num_threads(), len(values) // 4096 + 1))
+        out = np.zeros((chunks, g.n_voxels))
+        spread_depths(op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size,
+                      *g.shape, self.radius, values, out)
+        return out.sum(axis=0)
+
+    def poisson(self, transmittance, alpha):
+        """Expected counts and Poisson terms for per-ray transmittances.
+
+        Returns
+        -------
+        terms : dict
+            ``mu`` (B,) expected counts on the read bins; ``deviance`` (Q,) Poisson
+            deviance of each transient; ``grad_t`` (R,) d(deviance / 2) / dT_r;
+            ``grad_log_alpha`` float, its derivative with respect to log alpha.
+        """
+        t = np.ascontiguousarray(transmittance, dtype=np.float64)
+        if t.shape != (self.n_rays,):
+            raise InputError("transmittance", f"expected shape ({self.n_rays},), found "
+                             f"{t.shape}")
+        Q = len(self.dark)
+        mu = np.empty(len(self.counts))
+        nll, ga, dev = np.empty(Q), np.empty(Q), np.empty(Q)
+        grad_t = np.empty(self.n_rays)
+        poisson_terms(self.bin_offsets, self.counts, alpha * self.background, self.dark,
+                      self.ray_offsets, self.ray_pos, self.ray_len, self.pulse_offsets,
+                      self.pulses, alpha * self.unit_amps, t, mu, nll, grad_t, ga, dev)
+        return {"mu": mu, "deviance": dev, "grad_t": grad_t,
+                "grad_log_alpha": float(ga.sum())}
+
+    def ray_zscores(self, mu):
+        """(R,) matched-filter residual of each ray's pulse (see the module notes)."""
+        out = np.empty(self.n_rays)
+        ray_zscores(self.counts, mu, self.ray_pos, self.ray_len, self.pulse_offsets,
+                    self.pulses, out)
+        return out
+
+    def dense(self, flat, k):
+        """(S, T) transients of measurement k from values on the read bins (0 elsewhere)."""
+        op = self.operator
+        S, T = op.n_detectors, op.n_bins
+        out = np.zeros((S, T))
+        lo, hi = self.bin_offsets[k * S], self.bin_offsets[(k + 1) * S]
+        rows = np.repeat(np.arange(S), np.diff(self.bin_offsets[k * S:(k + 1) * S + 1]))
+        out[rows, self.bins[lo:hi]] = np.asarray(flat)[lo:hi]
+        return out
+
+
+def _read_counts(stack, bin_offsets, bins, S):
+    """Measured counts on the read bins, measurement by measurement."""
+    counts = np.empty(len(bins))
+    for k in range(stack.n_measurements):
+        lo, hi = bin_offsets[k * S], bin_offsets[(k + 1) * S]
+        if hi == lo:
+            continue
+        rows = np.repeat(np.arange(S), np.diff(bin_offsets[k * S:(k + 1) * S + 1]))
+        counts[lo:hi] = stack.measurement(k)[rows, bins[lo:hi]]
+    return counts
+
+
+def _outside_background(op, bin_offsets, bins):
+    """Pulses (per unit alpha) of the rays that miss the grid, on the read bins."""
+    background = np.zeros(len(bins))
+    if op.outside is None:
+        return background
+    S = op.n_detectors
+    offsets = op.outside[0]
+    for k in range(op.n_measurements):
+        lo, hi = bin_offsets[k * S], bin_offsets[(k + 1) * S]
+        if offsets[k, -1] == offsets[k, 0] or hi == lo:
+            continue
+        extra = op.unoccluded(k) - op.pulses(k, np.ones(op.offsets[k, -1] - op.offsets[k, 0]))
+        rows = np.repeat(np.arange(S), np.diff(bin_offsets[k * S:(k + 1) * S + 1]))
+        background[lo:hi] = extra[rows, bins[lo:hi]]
+    return background
+
+
+def _layout(op, window_sigmas):
+    """Read bins of every transient and each ray's window (see :class:`TransientModel`)."""
+    K, S, T = op.n_measurements, op.n_detectors, op.n_bins
+    ray_offsets = np.concatenate([op.offsets[:, :-1].ravel(), [op.offsets[-1, -1]]])
+    half = float(window_sigmas) * op.sigma
+    R = len(op.taus)
+    bin_offsets = np.zeros(K * S + 1, np.int64)
+    ray_pos, ray_len = np.zeros(R, np.int64), np.zeros(R, np.int64)
+    empty = np.empty(0, np.int64)
+    window_layout(ray_offsets, op.taus, half, op.t0, op.bin_width, T, True, bin_offsets,
+                  empty, ray_pos, ray_len)
+    bin_offsets = np.cumsum(bin_offsets)
+    bins = np.empty(bin_offsets[-1], np.int64)
+    window_layout(ray_offsets, op.taus, half, op.t0, op.bin_width, T, False, bin_offsets,
+                  bins, ray_pos, ray_len)
+    pulse_offsets = np.concatenate([[0], np.cumsum(ray_len)])
+    pulses = np.empty(pulse_offsets[-1])
+    ray_q = np.repeat(np.arange(K * S), np.diff(ray_offsets))
+    fill_pulses(bin_offsets, bins, ray_q, ray_pos, ray_len, pulse_offsets, op.taus,
+                op.sigma, op.t0, op.bin_width, pulses)
+    return ray_offsets, bin_offsets, bins, ray_pos, ray_len, pulse_offsets, pulses
+
+
+def _reference_gains(reference, layout, op, background, window_sigmas):
+    """(Q,) reference counts over modelled counts of every transient (0 without signal)."""
+    ray_offsets, bin_offsets, bins, _, _, pulse_offsets, pulses = layout
+    S = op.n_detectors
+    ref = _read_counts(reference, bin_offsets, bins, S)
+    dark = dark_levels(reference, gate_sigmas=window_sigmas).ravel()
+    nb = np.diff(bin_offsets)
+    q_of_bin = np.repeat(np.arange(len(nb)), nb)
+    measured = np.bincount(q_of_bin, ref, len(nb)) - dark * nb
+    mass = np.add.reduceat(pulses, pulse_offsets[:-1]) if len(pulses) else np.zeros(0)
+    ray_q = np.repeat(np.arange(len(nb)), np.diff(ray_offsets))
+    model = (np.bincount(ray_q, op.weights * mass[:len(ray_q)], len(nb))
+             + np.bincount(q_of_bin, background, len(nb)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gain = measured / model
+    return np.where(np.isfinite(gain) & (gain > 0), gain, 0.0)
+
+
+def transient_model(stack, grid, alpha, dark=None, reference=None, window_sigmas=3.0,
+                    radius=0.5):
+    """Precompute the likelihood's data: read bins, windows, pulses and amplitudes.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    grid : Grid
+    alpha : float
+        Radiance scale (photons m^2 per unit radiance weight), e.g. from gating.
+    dark : (K, S) float, optional
+        Dark counts per bin; default :func:`shadowcarve.gating.dark_levels`.
+    reference : TransientStack, optional
+        A capture of the empty scene (same geometry, patterns and bins): the expected
+        unoccluded counts of each transient are scaled to it, as in gating.
+    window_sigmas : float
+        Half-width of each ray's window in IRF standard deviations.
+    radius : float
+        Voxels: a ray's path through a voxel it crosses is its chord of the ball of this
+        radius at the voxel centre (default 0.5, the inscribed ball: the carving's lit
+        radius, so a ray that clips a voxel's corner does not see it); 0: the length of
+        the segment inside the cube.
+
+    Returns
+    -------
+    model : TransientModel
+    """
+    if not (np.isfinite(alpha) and alpha > 0):
+        raise InputError("alpha", f"expected a number > 0, found {alpha}")
+    if not window_sigmas > 0:
+        raise InputError("window_sigmas", f"expected > 0, found {window_sigmas}")
+    if not (np.isfinite(radius) and 0 <= radius <= 0.5):
+        raise InputError("radius", f"expected voxels in [0, 0.5], found {radius}")
+    op = shadow_operator(stack.geometry, stack.patterns, grid, stack.n_bins, stack.t0,
+                         stack.bin_width, stack.irf_fwhm)
+    K, S = op.n_measurements, op.n_detectors
+    dark = dark_levels(stack) if dark is None else np.asarray(dark, float)
+    if dark.shape != (K, S):
+        raise InputError("dark", f"expected shape ({K}, {S}), found {dark.shape}")
+    layout = _layout(op, window_sigmas)
+    ray_offsets, bin_offsets, bins, ray_pos, ray_len, pulse_offsets, pulses = layout
+    background = _outside_background(op, bin_offsets, bins)
+    gains = np.ones(K * S)
+    if reference is not None:
+        gains = _reference_gains(reference, layout, op, background, window_sigmas)
+        nb = np.diff(bin_offsets)
+        background = background * np.repeat(gains, nb)
+    ray_q = np.repeat(np.arange(K * S), np.diff(ray_offsets))
+    return TransientModel(
+        operator=op, bin_offsets=bin_offsets, bins=bins,
+        counts=_read_counts(stack, bin_offsets, bins, S), background=background,
+        dark=np.ascontiguousarray(dark.ravel()), ray_offsets=ray_offsets, ray_pos=ray_pos,
+        ray_len=ray_len, pulse_offsets=pulse_offsets, pulses=pulses,
+        unit_amps=np.ascontiguousarray(op.weights * gains[ray_q]), alpha=float(alpha),
+        window_sigmas=float(window_sigmas), radius=float(radius))
+
+
+# ---------------------------------------------------------------------------------------
+# priors and the fit
+
+def tv_prior(p, weight, eps=_TV_EPS):
+    """Smoothed total variation ``weight * sum (sqrt(dp^2 + eps^2) - eps)`` over the
+    6-neighbour pairs of a volume, and its gradient.
+
+    Parameters
+    ----------
+    p : (nx, ny, nz) float
+    weight : float
+    eps : float
+
+    Returns
+    -------
+    value : float
+    grad : (nx, ny, nz) float
+    """
+    value = 0.0
+    grad = np.zeros_like(p)
+    if weight == 0:
+        return value, grad
+    for axis in range(3):
+        d = np.diff(p, axis=axis)
+        r = np.sqrt(d * d + eps * eps)
+        value += float((r - eps).sum())
+        g = d / r
+        lo = [slice(None)] * 3
+        hi = [slice(None)] * 3
+        lo[axis] = slice(0, -1)
+        hi[axis] = slice(1, None)
+        grad[tuple(lo)] -= g
+        grad[tuple(hi)] += g
+    return weight * value, weight * grad
+
+
+@dataclass(frozen=True, eq=False)
+class LikelihoodFit:
+    """Result of :func:`fit_occupancy`.
+
+    Attributes
+    ----------
+    grid : Grid
+    probability : (nx, ny, nz) float
+        Occupancy probability ``p = 1 - exp(-x)``.
+    depth : (nx, ny, nz) float
+        Optical depth per voxel length x (``sigma = depth / voxel_size``, 1/m).
+    occupied : (nx, ny, nz) bool
+        ``probability >= 0.5``.
+    alpha : float
+        Radiance scale (fitted or given).
+    ray_residual : (L, S) float
+        Matched-filter z-score of each segment's pulse, combined over the measurements
+        it is on in (``sum z / sqrt(n)``); NaN for segments never on or missing the grid.
+    transient_deviance : (K, S) float
+        Poisson deviance of each transient over its read bins.
+    read_bins : (K, S) int
+        Read bins of each transient (the deviance's degrees of freedom, about).
+    objective : float
+        Final value: deviance / 2 + priors.
+    iterations : int
+    params : dict
+        The settings used and the optimiser's message.
+    """
+
+    grid: object
+    probability: np.ndarray
+    depth: np.ndarray
+    occupied: np.ndarray
+    alpha: float
+    ray_residual: np.ndarray
+    transient_deviance: np.ndarray
+    read_bins: np.ndarray
+    objective: float
+    iterations: int
+    params: dict = field(default_factory=dict)
+
+    def solid(self):
+        """(nx, ny, nz) bool: occupied voxels with enclosed cavities filled."""
+        return binary_fill_holes(self.occupied)
+
+    def mesh_field(self):
+        """(nx, ny, nz) float: the probability with enclosed cavities set to 1; its 0.5
+        level set (:func:`shadowcarve.mesh.volume_mesh`) is the result's surface."""
+        return np.where(self.solid() & ~self.occupied, 1.0, self.probability)
+
+
+def objective(model, x, alpha, smoothness=1.0, sparsity=0.01):
+    """The fit's objective and its exact gradient.
+
+    Parameters
+    ----------
+    model : TransientModel
+    x : (n_voxels,) float
+        Optical depth per voxel length, >= 0.
+    alpha : float
+    smoothness, sparsity : float
+        See :func:`fit_occupancy`.
+
+    Returns
+    -------
+    value : float
+        Poisson deviance / 2 over the read bins + smoothness * TV(p) + sparsity * sum p.
+    grad_x : (n_voxels,) float
+    grad_log_alpha : float
+        Derivative with respect to log alpha (the data term alone).
+    """
+    x = np.asarray(x, np.float64).ravel()
+    trans = np.exp(-model.depths(x))
+    terms = model.poisson(trans, alpha)
+    value = 0.5 * float(terms["deviance"].sum())
+    grad = model.spread(-terms["grad_t"] * trans)
+    decay = np.exp(-x)
+    p = (1.0 - decay).reshape(model.grid.shape)
+    tv, g_tv = tv_prior(p, smoothness)
+    value += tv + sparsity * float(p.sum())
+    grad += (g_tv.ravel() + sparsity) * decay
+    return value, grad, terms["grad_log_alpha"]
+
+
+def alpha_given_transmittance(model, transmittance, alpha, steps=30):
+    """Maximum-likelihood alpha for fixed per-ray transmittances (1-D root of the
+    derivative with respect to log alpha, bracketed and bisected in log alpha).
+
+    Parameters
+    ----------
+    model : TransientModel
+    transmittance : (R,) float
+    alpha : float
+        Start.
+    steps : int
+        Bisection steps (each one Poisson evaluation; 30 give 1e-8 relative).
+
+    Returns
+    -------
+    alpha : float
+    """
+    def slope(a):
+        return model.poisson(transmittance, a)["grad_log_alpha"]
+
+    lo = hi = float(alpha)
+    g = slope(lo)
+    factor = 1.5 if g < 0 else 1 / 1.5       # the NLL falls towards larger alpha if g < 0
+    for _ in range(20):                       # bracket the root
+        hi = lo * factor
+        if (slope(hi) < 0) != (g < 0):
+            break
+        lo = hi
+    else:
+        return hi
+    a, b = sorted((np.log(lo), np.log(hi)))
+    ga = slope(np.exp(a))
+    for _ in range(int(steps)):
+        m = 0.5 * (a + b)
+        gm = slope(np.exp(m))
+        if (gm < 0) == (ga < 0):
+            a, ga = m, gm
+        else:
+            b = m
+    return float(np.exp(0.5 * (a + b)))
+
+
+def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state):
+    """One L-BFGS-B run over x in [0, max_depth] at fixed alpha."""
+    def fun(z):
+        value, grad, _ = objective(model, z, alpha, smoothness, sparsity)
+        state["evaluations"] += 1
+        return value, grad
+
+    return minimize(fun, x, jac=True, method="L-BFGS-B",
+                    bounds=[(0.0, float(max_depth))] * len(x),
+                    options={"maxiter": int(iterations), "maxcor": 10, "ftol": 1e-10,
+                             "gtol": 1e-8})
+
+
+def _residuals(model, trans, alpha, shape_ls):
+    """Per-segment z-scores and per-transient deviances of a fitted transmittance."""
+    op = model.operator
+    terms = model.poisson(trans, alpha)
+    z = model.ray_zscores(terms["mu"])
+    L, S = shape_ls
+    zsum = np.zeros((L, S))
+    n = np.zeros((L, S))
+    np.add.at(zsum, (op.ray_l, op.ray_s), z)
+    np.add.at(n, (op.ray_l, op.ray_s), 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        resid = np.where(n > 0, zsum / np.sqrt(n), np.nan)
+    K = op.n_measurements
+    return (resid, terms["deviance"].reshape(K, S),
+            np.diff(model.bin_offsets).reshape(K, S), terms)
+
+
+def fit_occupancy(model, x0=None, smoothness=1.0, sparsity=0.01, iterations=60,
+                  fit_alpha=False, alpha_rounds=1, max_depth=8.0, n_spots=None):
+    """Fit the optical depth of every voxel to the stack (see the module notes).
+
+    Parameters
+    ----------
+    model : TransientModel
+    x0 : (nx, ny, nz) float, optional
+        Start (optical depth per voxel length; default 0: all empty).
+    smoothness : float
+        Weight of the total-variation prior on p, nats per unit jump across a face.
+    sparsity : float
+        Weight of ``sum p``, nats per occupied voxel.
+    iterations : int
+        L-BFGS-B iterations at most (of the first round; later rounds half as many).
+    fit_alpha : bool
+        Refit alpha: before the fit and ``alpha_rounds`` times after it, the
+        maximum-likelihood alpha given the current transmittances
+        (:func:`alpha_given_transmittance`), each time followed by a fit of x from where
+        it was (later rounds: a quarter of the iterations). (A joint fit is degenerate: a
+        larger alpha with a thin fog along every ray explains the data as well.) False:
+        keep ``model.alpha``.
+    alpha_rounds : int
+    max_depth : float
+        Upper bound of x (p <= 1 - exp(-max_depth)).
+    n_spots : int, optional
+        L, for the shape of the per-segment residuals (default: the largest spot index
+        of the rays + 1).
+
+    Returns
+    -------
+    fit : LikelihoodFit
+    """
+    for name, value in (("smoothness", smoothness), ("sparsity", sparsity)):
+        if not (np.isfinite(value) and value >= 0):
+            raise InputError(name, f"expected a number >= 0, found {value}")
+    if not (np.isfinite(max_depth) and max_depth > 0):
+        raise InputError("max_depth", f"expected a number > 0, found {max_depth}")
+    if int(iterations) != iterations or iterations < 0:
+        raise InputError("iterations", f"expected an integer >= 0, found {iterations}")
+    grid = model.grid
+    n = grid.n_voxels
+    x = np.zeros(n) if x0 is None else np.clip(np.asarray(x0, float).ravel(), 0, max_depth)
+    if x.size != n:
+        raise InputError("x0", f"expected {n} voxels, found {x.size}")
+    state = {"evaluations": 0}
+    alpha, nit, history = model.alpha, 0, [model.alpha]
+    for r in range(1 + (int(alpha_rounds) if fit_alpha else 0)):
+        if fit_alpha:   # maximum-likelihood alpha given the current transmittances
+            alpha = alpha_given_transmittance(model, np.exp(-model.depths(x)), alpha)
+            history.append(alpha)
+        res = _lbfgsb(model, x, alpha, float(smoothness), float(sparsity),
+                      iterations if r == 0 else max(1, iterations // 4), max_depth, state)
+        x, nit = res.x, nit + int(res.nit)
+    op = model.operator
+    L = int(op.ray_l.max()) + 1 if n_spots is None and len(op.ray_l) else int(n_spots or 1)
+    resid, dev, nbins, _ = _residuals(model, np.exp(-model.depths(x)), alpha,
+                                      (L, op.n_detectors))
+    prob = (1.0 - np.exp(-x)).reshape(grid.shape)
+    params = {"smoothness": float(smoothness), "sparsity": float(sparsity),
+              "max_depth": float(max_depth), "fit_alpha": bool(fit_alpha),
+              "alpha_history": history,
+              "window_sigmas": model.window_sigmas, "evaluations": state["evaluations"],
+              "message": str(res.message), "read_bins": int(len(model.counts)),
+              "rays": model.n_rays}
+    return LikelihoodFit(grid=grid, probability=prob, depth=x.reshape(grid.shape),
+                         occupied=prob >= 0.5, alpha=alpha, ray_residual=resid,
+                         transient_deviance=dev, read_bins=nbins, objective=float(res.fun),
+                         iterations=nit, params=params)
+
+
+# ---------------------------------------------------------------------------------------
+# the whole job
+
+def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=None,
+                     smoothness=1.0, sparsity=0.01, iterations=60, init_depth=3.0,
+                     max_depth=8.0, fit_alpha=None, alpha_rounds=1, window_sigmas=3.0,
+                     radius=0.5, mode="auto",
+                     footprint=None, gate_sigmas=3.0, min_evidence=3.0, progress=False,
+                     **carve_options):
+    """Gate, carve and fit the occupancy to the whole transient: the main job, as one call.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    resolution : int
+        Voxels along the longest side of the volume.
+    volume : ((3,) float, (3,) float), optional
+        ``(volume_min, volume_max)`` in metres; default
+        :func:`shadowcarve.carve.default_volume`.
+    alpha : float, optional
+        Radiance scale; default: gating's estimate, refined by the fit.
+    reference : TransientStack, optional
+        Empty-scene capture (see :func:`shadowcarve.gating.gate_stack`).
+    smoothness, sparsity, iterations, max_depth
+        See :func:`fit_occupancy`.
+    init_depth : float
+        Start x of the voxels the carving calls occupied (0 elsewhere).
+    fit_alpha : bool, optional
+        Refit alpha (:func:`fit_occupancy`). Default: when alpha is not given and gating
+        estimated it from the upper envelope (no isolated lit rays: low by the shadowed
+        fraction), not when it came from isolated lit rays (unbiased).
+    alpha_rounds : int
+        See :func:`fit_occupancy`.
+    window_sigmas, radius : float
+        See :func:`transient_model`.
+    mode, footprint, gate_sigmas, min_evidence, **carve_options
+        The carving that starts the fit (:func:`shadowcarve.carve.carve_stack`).
+    progress : bool
+
+    Returns
+    -------
+    rays : ShadowRays
+    carving : Carving
+        The start.
+    fit : LikelihoodFit
+    timings : dict
+        Seconds: gating, carving, model (precomputation), fit.
+    """
+    if not (np.isfinite(init_depth) and 0 <= init_depth <= max_depth):
+        raise InputError("init_depth", f"expected a number in [0, max_depth = "
+                         f"{max_depth}], found {init_depth}")
+    if mode == "auto":
+        mode = "robust" if stack.transients.dtype.kind in "iu" else "exact"
+    vmin, vmax = default_volume(stack.geometry) if volume is None else volume
+    grid = grid_for_volume(vmin, vmax, resolution)
+    timings = {}
+    t = time.perf_counter()
+    rays = gate_stack(stack, alpha=alpha, gate_sigmas=gate_sigmas,
+                      min_evidence=min_evidence, reference=reference, progress=progress)
+    timings["gating"] = time.perf_counter() - t
+    t = time.perf_counter()
+    carving = carve(rays, grid, mode=mode, footprint=footprint, **carve_options)
+    timings["carving"] = time.perf_counter() - t
+    t = time.perf_counter()
+    model = transient_model(stack, grid, rays.alpha, dark=rays.dark, reference=reference,
+                            window_sigmas=window_sigmas, radius=radius)
+    timings["model"] = time.perf_counter() - t
+    t = time.perf_counter()
+    if fit_alpha is None:       # gating's alpha is unbiased from isolated lit rays
+        fit_alpha = alpha is None and rays.alpha_source != "isolated lit rays"
+    x0 = np.where(carving.occupied, float(init_depth), 0.0)
+    fit = fit_occupancy(model, x0, smoothness=smoothness, sparsity=sparsity,
+                        iterations=iterations,
+                        fit_alpha=fit_alpha, alpha_rounds=alpha_rounds,
+                        max_depth=max_depth, n_spots=stack.n_spots)
+    timings["fit"] = time.perf_counter() - t
+    return rays, carving, fit, timings

@@ -1,0 +1,199 @@
+"""The transient likelihood: gradient, forward model against the synthesizer, fits."""
+
+import numpy as np
+import pytest
+
+from data_synth import (TwoWallSetup, alpha_for_photons, grouped_patterns, place_in_volume,
+                        segment_visibility)
+from data_synth.scenes import make_scene
+from shadowcarve.carve import carve
+from shadowcarve.errors import InputError
+from shadowcarve.gating import ShadowRays
+from shadowcarve.likelihood import (fit_occupancy, likelihood_stack, objective,
+                                    transient_model, tv_prior)
+from shadowcarve.metrics import grid_occupancy, volume_metrics
+from shadowcarve.voxels import grid_for_volume
+
+
+@pytest.fixture(scope="module")
+def tiny_geometry():
+    return TwoWallSetup(laser_grid=(3, 2), detector_grid=(6, 4)).geometry()
+
+
+@pytest.fixture(scope="module")
+def torus_setup():
+    """6 x 4 spots, 16 x 12 detectors and a torus (the tests' own small scene)."""
+    geometry = TwoWallSetup(laser_grid=(6, 4), detector_grid=(16, 12)).geometry()
+    mesh = place_in_volume(make_scene("torus"), geometry.volume_min, geometry.volume_max,
+                           fill=0.5)
+    vis = segment_visibility(mesh, geometry.laser_points, geometry.detector_points)
+    return geometry, mesh, vis
+
+
+def _truth_of(geometry, vis):
+    """Per-ray visibility of a model's rays (the synthesizer's true geometry)."""
+    return lambda model: vis[model.operator.ray_l, model.operator.ray_s].astype(float)
+
+
+@pytest.mark.parametrize("radius", [0.5, 0.0])
+def test_gradient_matches_finite_differences(tiny_geometry, sphere_visibility_tiny, radius,
+                                             stack_from_visibility):
+    stack = stack_from_visibility(tiny_geometry, sphere_visibility_tiny,
+                                  patterns=grouped_patterns(6, 2), alpha=80.0, dark=0.01,
+                                  seed=3)
+    grid = grid_for_volume(tiny_geometry.volume_min, tiny_geometry.volume_max, 8)
+    model = transient_model(stack, grid, 60.0, radius=radius)
+    rng = np.random.default_rng(0)
+    x = rng.random(grid.n_voxels) * 1.5
+    _, grad, grad_a = objective(model, x, 60.0, smoothness=0.7, sparsity=0.1)
+    # voxels that some ray sees (the others have the priors' gradient only)
+    seen = np.flatnonzero(model.spread(np.ones(model.n_rays)) > 0.05)
+    for v in list(rng.choice(seen, 6, replace=False)) + list(rng.choice(grid.n_voxels, 2)):
+        e = np.zeros_like(x)
+        e[v] = 1e-6
+        fd = (objective(model, x + e, 60.0, 0.7, 0.1)[0]
+              - objective(model, x - e, 60.0, 0.7, 0.1)[0]) / 2e-6
+        assert grad[v] == pytest.approx(fd, rel=1e-4, abs=1e-6)
+    fd = (objective(model, x, 60.0 * np.exp(1e-6), 0.7, 0.1)[0]
+          - objective(model, x, 60.0 * np.exp(-1e-6), 0.7, 0.1)[0]) / 2e-6
+    assert grad_a == pytest.approx(fd, rel=1e-5)
+
+
+@pytest.fixture(scope="module")
+def sphere_visibility_tiny(tiny_geometry):
+    mesh = place_in_volume(make_scene("sphere"), tiny_geometry.volume_min,
+                           tiny_geometry.volume_max, fill=0.5)
+    return segment_visibility(mesh, tiny_geometry.laser_points,
+                              tiny_geometry.detector_points)
+
+
+def test_tv_prior_gradient():
+    p = np.random.default_rng(1).random((4, 5, 3))
+    value, grad = tv_prior(p, 1.3)
+    e = np.zeros_like(p)
+    e[1, 2, 1] = 1e-6
+    fd = (tv_prior(p + e, 1.3)[0] - tv_prior(p - e, 1.3)[0]) / 2e-6
+    assert grad[1, 2, 1] == pytest.approx(fd, rel=1e-5)
+    assert tv_prior(np.ones((3, 3, 3)), 1.0)[0] == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("K", [24, 4, 1])
+def test_forward_model_is_the_synthesizer(torus_setup, stack_from_visibility, K):
+    """With the true visibilities the model's expected counts are the synthesizer's
+    (up to the IRF tails beyond the windows when pulses overlap)."""
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, K),
+                                  alpha=200.0, dark=0.05)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 16)
+    model = transient_model(stack, grid, 200.0, dark=np.full((K, geometry.n_detectors),
+                                                                 0.05))
+    mu = model.poisson(_truth_of(geometry, vis)(model), 200.0)["mu"]
+    # per spot each transient reads its ray's window alone: the same numbers; else a
+    # bin can miss a neighbouring pulse's tail beyond its window (< 3e-3 of a pulse)
+    photons = 200.0 * model.unit_amps.max()
+    tol = 1e-9 if K == 24 else 3e-3
+    assert np.max(np.abs(mu - model.counts)) <= tol * photons
+    k = 0
+    np.testing.assert_allclose(model.dense(mu, k)[:, model.bins[:5]].sum(),
+                               model.dense(model.counts, k)[:, model.bins[:5]].sum(),
+                               rtol=1e-2)
+
+
+def test_forward_model_at_the_poisson_level(torus_setup, stack_from_visibility):
+    """On a Poisson draw with the true geometry, every segment's residual is N(0, 1)."""
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=150.0, dark=0.02, seed=5)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 16)
+    model = transient_model(stack, grid, 150.0)
+    terms = model.poisson(_truth_of(geometry, vis)(model), 150.0)
+    z = model.ray_zscores(terms["mu"])
+    assert abs(z.mean()) < 0.1
+    assert 0.9 < z.std() < 1.1
+    assert np.mean(np.abs(z) > 4) < 1e-3
+    # Pearson chi^2 per read bin near 1
+    chi2 = np.sum((model.counts - terms["mu"]) ** 2 / terms["mu"]) / len(model.counts)
+    assert 0.9 < chi2 < 1.1
+
+
+def test_voxelised_truth_explains_the_rays(torus_setup, stack_from_visibility):
+    """The voxel transmittance of the true shape agrees with the true visibility."""
+    geometry, mesh, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, alpha=100.0)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 48)
+    model = transient_model(stack, grid, 100.0)
+    x = np.where(grid_occupancy(mesh, grid), 8.0, 0.0)
+    lit = np.exp(-model.depths(x)) > 0.5
+    assert np.mean(lit == _truth_of(geometry, vis)(model).astype(bool)) > 0.95
+
+
+def test_residuals_flag_a_wrong_segment(torus_setup, stack_from_visibility):
+    geometry, _, vis = torus_setup
+    wrong = vis.copy()
+    l, s = np.argwhere(vis)[7]
+    wrong[l, s] = False     # the data: segment (l, s) is dark although nothing blocks it
+    stack = stack_from_visibility(geometry, wrong, alpha=300.0, dark=0.01, seed=2)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 16)
+    model = transient_model(stack, grid, 300.0)
+    z = model.ray_zscores(model.poisson(_truth_of(geometry, vis)(model), 300.0)["mu"])
+    ray = np.flatnonzero((model.operator.ray_l == l) & (model.operator.ray_s == s))
+    assert z[ray] < -10
+    assert np.sum(np.abs(z) > 6) == 1
+
+
+def _hull(geometry, vis, grid):
+    return carve(ShadowRays.from_visibility(geometry, vis), grid, mode="exact").occupied
+
+
+def test_noiseless_per_spot_keeps_the_hull(torus_setup, stack_from_visibility):
+    geometry, mesh, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, alpha=500.0)
+    rays, carving, fit, timings = likelihood_stack(stack, resolution=24, iterations=40)
+    hull = _hull(geometry, vis, carving.grid)
+    assert volume_metrics(fit.occupied, hull)["iou"] >= 0.95
+    assert fit.probability.min() >= 0 and fit.probability.max() <= 1
+    assert fit.ray_residual.shape == (24, 192)
+    assert set(timings) == {"gating", "carving", "model", "fit"}
+    assert np.isclose(fit.alpha, rays.alpha)
+
+
+def test_multiplexed_noisy_fit_beats_gating(torus_setup, stack_from_visibility):
+    """K = 1 at 300 photons: the fit recovers the voxels gating loses, without bloat."""
+    geometry, mesh, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 1),
+                                  alpha=alpha_for_photons(geometry, 300.0), dark=0.002,
+                                  seed=4)
+    rays, carving, fit, _ = likelihood_stack(stack, resolution=24, iterations=40)
+    truth = grid_occupancy(mesh, carving.grid)
+    ours, theirs = volume_metrics(fit.occupied, truth), volume_metrics(carving.occupied,
+                                                                       truth)
+    assert ours["recall"] >= theirs["recall"] - 0.02
+    assert ours["iou"] >= theirs["iou"]
+
+
+def test_reference_capture_sets_the_gains(torus_setup, stack_from_visibility):
+    """With an empty-scene capture of different brightness, the model's unoccluded counts
+    are the reference's (alpha is then the exposure ratio)."""
+    geometry, _, vis = torus_setup
+    empty = np.ones_like(vis)
+    ref = stack_from_visibility(geometry, empty, alpha=400.0, dark=0.0)
+    stack = stack_from_visibility(geometry, vis, alpha=200.0, dark=0.0)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 16)
+    model = transient_model(stack, grid, 0.5, dark=np.zeros((24, 192)), reference=ref)
+    mu = model.poisson(_truth_of(geometry, vis)(model), 0.5)["mu"]
+    np.testing.assert_allclose(mu, model.counts, rtol=1e-3, atol=1e-6 * mu.max())
+
+
+def test_bad_inputs(torus_setup, stack_from_visibility):
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, alpha=100.0)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 8)
+    with pytest.raises(InputError, match="^alpha: "):
+        transient_model(stack, grid, -1.0)
+    with pytest.raises(InputError, match="^radius: "):
+        transient_model(stack, grid, 1.0, radius=0.7)
+    model = transient_model(stack, grid, 100.0)
+    with pytest.raises(InputError, match="^smoothness: "):
+        fit_occupancy(model, smoothness=-1)
+    with pytest.raises(InputError, match="^x: "):
+        model.depths(np.zeros(3))
