@@ -37,12 +37,15 @@ the surface it would open. The gradient is exact: with ``r_t = 1 - n_t / mu_t``,
 
 Outputs: the occupancy probability field, the occupied voxels ``p >= 0.5``, and per-ray
 residuals: the matched-filter z-score of each segment's pulse, about N(0, 1) where the
-result explains the data; ``|z| > 4`` flags segments the model explains badly (model
-mismatch, calibration, a wrong geometry).
+result explains the data; ``z < -4`` (less light than modelled) or ``z > 4`` on a
+segment the fit calls lit flags segments the model explains badly (model mismatch,
+calibration, a wrong geometry). On segments the fit calls blocked the expected counts are
+the dark counts alone, a few counts per window: there z is skewed (a few dark counts give
+z of 3 to 6) and means little.
 """
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numba
 import numpy as np
@@ -117,7 +120,7 @@ class TransientModel:
     unit_amps: np.ndarray
     alpha: float
     window_sigmas: float
-    radius: float = 0.5
+    radius: float = 0.4
 
     @property
     def grid(self):
@@ -261,7 +264,7 @@ def _reference_gains(reference, layout, op, background, window_sigmas):
 
 
 def transient_model(stack, grid, alpha, dark=None, reference=None, window_sigmas=3.0,
-                    radius=0.5):
+                    radius=0.4):
     """Precompute the likelihood's data: read bins, windows, pulses and amplitudes.
 
     Parameters
@@ -279,9 +282,11 @@ def transient_model(stack, grid, alpha, dark=None, reference=None, window_sigmas
         Half-width of each ray's window in IRF standard deviations.
     radius : float
         Voxels: a ray's path through a voxel it crosses is its chord of the ball of this
-        radius at the voxel centre (default 0.5, the inscribed ball: the carving's lit
-        radius, so a ray that clips a voxel's corner does not see it); 0: the length of
-        the segment inside the cube.
+        radius at the voxel centre, so a ray that clips a voxel's corner does not see it
+        (0.5 is the inscribed ball, the carving's lit radius; the default 0.4 keeps the
+        voxels whose centre lies just inside the surface from being emptied by a lit ray
+        passing just outside it: GT recall 0.94 -> 0.97 at K = 1, 300 photons, with IoU
+        and Chamfer better too); 0: the length of the segment inside the cube.
 
     Returns
     -------
@@ -404,7 +409,7 @@ class LikelihoodFit:
         return np.where(self.solid() & ~self.occupied, 1.0, self.probability)
 
 
-def objective(model, x, alpha, smoothness=1.0, sparsity=0.01):
+def objective(model, x, alpha, smoothness=3.0, sparsity=0.0):
     """The fit's objective and its exact gradient.
 
     Parameters
@@ -479,6 +484,13 @@ def alpha_given_transmittance(model, transmittance, alpha, steps=30):
     return float(np.exp(0.5 * (a + b)))
 
 
+def _binary_transmittance(model, x):
+    """Rays lit (1) or blocked (0) by the volume x: what alpha is fitted on. The object is
+    opaque; the partial transmittances of the rays that graze a soft surface would bias
+    alpha up (at 5 photons per ray by 10 %)."""
+    return (model.depths(x) < np.log(2.0)).astype(np.float64)
+
+
 def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state):
     """One L-BFGS-B run over x in [0, max_depth] at fixed alpha."""
     def fun(z):
@@ -509,8 +521,8 @@ def _residuals(model, trans, alpha, shape_ls):
             np.diff(model.bin_offsets).reshape(K, S), terms)
 
 
-def fit_occupancy(model, x0=None, smoothness=1.0, sparsity=0.01, iterations=60,
-                  fit_alpha=False, alpha_rounds=1, max_depth=8.0, n_spots=None):
+def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
+                  fit_alpha=False, alpha_rounds=1, max_depth=5.0, n_spots=None):
     """Fit the optical depth of every voxel to the stack (see the module notes).
 
     Parameters
@@ -526,7 +538,7 @@ def fit_occupancy(model, x0=None, smoothness=1.0, sparsity=0.01, iterations=60,
         L-BFGS-B iterations at most (of the first round; later rounds half as many).
     fit_alpha : bool
         Refit alpha: before the fit and ``alpha_rounds`` times after it, the
-        maximum-likelihood alpha given the current transmittances
+        maximum-likelihood alpha given the current rays, each lit (T > 0.5) or blocked
         (:func:`alpha_given_transmittance`), each time followed by a fit of x from where
         it was (later rounds: a quarter of the iterations). (A joint fit is degenerate: a
         larger alpha with a thin fog along every ray explains the data as well.) False:
@@ -558,7 +570,7 @@ def fit_occupancy(model, x0=None, smoothness=1.0, sparsity=0.01, iterations=60,
     alpha, nit, history = model.alpha, 0, [model.alpha]
     for r in range(1 + (int(alpha_rounds) if fit_alpha else 0)):
         if fit_alpha:   # maximum-likelihood alpha given the current transmittances
-            alpha = alpha_given_transmittance(model, np.exp(-model.depths(x)), alpha)
+            alpha = alpha_given_transmittance(model, _binary_transmittance(model, x), alpha)
             history.append(alpha)
         res = _lbfgsb(model, x, alpha, float(smoothness), float(sparsity),
                       iterations if r == 0 else max(1, iterations // 4), max_depth, state)
@@ -583,12 +595,41 @@ def fit_occupancy(model, x0=None, smoothness=1.0, sparsity=0.01, iterations=60,
 # ---------------------------------------------------------------------------------------
 # the whole job
 
+def _gate_and_carve(stack, grid, alpha, options, timings):
+    """Gating and the carving that starts the fit (times added to ``timings``)."""
+    t = time.perf_counter()
+    rays = gate_stack(stack, alpha=alpha, gate_sigmas=options["gate_sigmas"],
+                      min_evidence=options["min_evidence"], reference=options["reference"],
+                      progress=options["progress"])
+    timings["gating"] = timings.get("gating", 0.0) + time.perf_counter() - t
+    t = time.perf_counter()
+    carving = carve(rays, grid, mode=options["mode"], footprint=options["footprint"],
+                    **options["carve_options"])
+    timings["carving"] = timings.get("carving", 0.0) + time.perf_counter() - t
+    return rays, carving
+
+
+def _calibrate(stack, grid, model, carving, fit_options, options, timings):
+    """alpha by maximum likelihood: given the carving's transmittances, then after a
+    short fit; then gating and carving again with it (their decisions depend on it)."""
+    t = time.perf_counter()
+    x0 = np.where(carving.occupied, fit_options["init_depth"], 0.0)
+    pre = fit_occupancy(model, x0, smoothness=fit_options["smoothness"],
+                        sparsity=fit_options["sparsity"],
+                        iterations=max(1, fit_options["iterations"] // 4), fit_alpha=True,
+                        alpha_rounds=0, max_depth=fit_options["max_depth"])
+    alpha = alpha_given_transmittance(model, _binary_transmittance(model, pre.depth),
+                                      pre.alpha)
+    timings["alpha"] = time.perf_counter() - t
+    rays, carving = _gate_and_carve(stack, grid, alpha, options, timings)
+    return replace(model, alpha=alpha), rays, carving, [model.alpha, pre.alpha, alpha]
+
+
 def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=None,
-                     smoothness=1.0, sparsity=0.01, iterations=60, init_depth=3.0,
-                     max_depth=8.0, fit_alpha=None, alpha_rounds=1, window_sigmas=3.0,
-                     radius=0.5, mode="auto",
-                     footprint=None, gate_sigmas=3.0, min_evidence=3.0, progress=False,
-                     **carve_options):
+                     smoothness=3.0, sparsity=0.0, iterations=60, init_depth=1.5,
+                     max_depth=5.0, fit_alpha=None, window_sigmas=3.0, radius=0.4,
+                     mode="auto", footprint=None, gate_sigmas=3.0, min_evidence=3.0,
+                     progress=False, **carve_options):
     """Gate, carve and fit the occupancy to the whole transient: the main job, as one call.
 
     Parameters
@@ -600,7 +641,7 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         ``(volume_min, volume_max)`` in metres; default
         :func:`shadowcarve.carve.default_volume`.
     alpha : float, optional
-        Radiance scale; default: gating's estimate, refined by the fit.
+        Radiance scale; default: estimated (see ``fit_alpha``).
     reference : TransientStack, optional
         Empty-scene capture (see :func:`shadowcarve.gating.gate_stack`).
     smoothness, sparsity, iterations, max_depth
@@ -608,11 +649,13 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     init_depth : float
         Start x of the voxels the carving calls occupied (0 elsewhere).
     fit_alpha : bool, optional
-        Refit alpha (:func:`fit_occupancy`). Default: when alpha is not given and gating
-        estimated it from the upper envelope (no isolated lit rays: low by the shadowed
-        fraction), not when it came from isolated lit rays (unbiased).
-    alpha_rounds : int
-        See :func:`fit_occupancy`.
+        Calibrate alpha (default: when it is not given). Gating's estimate is low by the
+        shadowed fraction when no ray is alone in its gate (multiplexing) and high at a
+        few photons per ray (the isolated rays it picks are the bright ones), and its
+        decisions depend on it. So: the maximum-likelihood alpha given the carving's
+        rays (lit or blocked), a fit of a quarter of ``iterations``, the
+        maximum-likelihood alpha given its rays; then gating and carving again with that
+        alpha, and the fit.
     window_sigmas, radius : float
         See :func:`transient_model`.
     mode, footprint, gate_sigmas, min_evidence, **carve_options
@@ -626,7 +669,8 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         The start.
     fit : LikelihoodFit
     timings : dict
-        Seconds: gating, carving, model (precomputation), fit.
+        Seconds: gating, carving, model (precomputation), alpha (calibration, when
+        fitted; gating and carving include their second pass), fit.
     """
     if not (np.isfinite(init_depth) and 0 <= init_depth <= max_depth):
         raise InputError("init_depth", f"expected a number in [0, max_depth = "
@@ -635,25 +679,25 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         mode = "robust" if stack.transients.dtype.kind in "iu" else "exact"
     vmin, vmax = default_volume(stack.geometry) if volume is None else volume
     grid = grid_for_volume(vmin, vmax, resolution)
+    options = {"gate_sigmas": gate_sigmas, "min_evidence": min_evidence,
+               "reference": reference, "progress": progress, "mode": mode,
+               "footprint": footprint, "carve_options": carve_options}
+    fit_options = {"smoothness": smoothness, "sparsity": sparsity, "iterations": iterations,
+                   "init_depth": float(init_depth), "max_depth": max_depth}
     timings = {}
-    t = time.perf_counter()
-    rays = gate_stack(stack, alpha=alpha, gate_sigmas=gate_sigmas,
-                      min_evidence=min_evidence, reference=reference, progress=progress)
-    timings["gating"] = time.perf_counter() - t
-    t = time.perf_counter()
-    carving = carve(rays, grid, mode=mode, footprint=footprint, **carve_options)
-    timings["carving"] = time.perf_counter() - t
+    rays, carving = _gate_and_carve(stack, grid, alpha, options, timings)
     t = time.perf_counter()
     model = transient_model(stack, grid, rays.alpha, dark=rays.dark, reference=reference,
                             window_sigmas=window_sigmas, radius=radius)
     timings["model"] = time.perf_counter() - t
+    history = [model.alpha]
+    if alpha is None if fit_alpha is None else fit_alpha:
+        model, rays, carving, history = _calibrate(stack, grid, model, carving, fit_options,
+                                                   options, timings)
     t = time.perf_counter()
-    if fit_alpha is None:       # gating's alpha is unbiased from isolated lit rays
-        fit_alpha = alpha is None and rays.alpha_source != "isolated lit rays"
     x0 = np.where(carving.occupied, float(init_depth), 0.0)
     fit = fit_occupancy(model, x0, smoothness=smoothness, sparsity=sparsity,
-                        iterations=iterations,
-                        fit_alpha=fit_alpha, alpha_rounds=alpha_rounds,
-                        max_depth=max_depth, n_spots=stack.n_spots)
+                        iterations=iterations, max_depth=max_depth, n_spots=stack.n_spots)
     timings["fit"] = time.perf_counter() - t
-    return rays, carving, fit, timings
+    return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), \
+        timings
