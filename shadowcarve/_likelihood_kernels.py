@@ -50,15 +50,19 @@ def seg_length(starts, ends, r, h):
     return math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) / h
 
 
+@numba.njit(cache=True)
+def traversal_buffers(nx, ny, nz):
+    """Scratch arrays of :func:`shadowcarve.voxels.ray_voxels` for one thread."""
+    m = nx + ny + nz + 3
+    return (np.empty(m, np.int64), np.empty((m, 3), np.int64), np.empty(m),
+            np.empty(m))
+
+
 @numba.njit(parallel=True, cache=True)
 def ray_depths(starts, ends, origin, h, nx, ny, nz, radius, x, out):
     """out[r] = sum over the voxels v ray r crosses of x[v] * path_weight(r, v)."""
-    m = nx + ny + nz + 3
     for r in numba.prange(starts.shape[0]):
-        bi = np.empty(m, np.int64)
-        bijk = np.empty((m, 3), np.int64)
-        b0 = np.empty(m)
-        b1 = np.empty(m)
+        bi, bijk, b0, b1 = traversal_buffers(nx, ny, nz)
         n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
         length = seg_length(starts, ends, r, h)
         acc = 0.0
@@ -72,16 +76,12 @@ def ray_depths(starts, ends, origin, h, nx, ny, nz, radius, x, out):
 
 @numba.njit(parallel=True, cache=True)
 def spread_depths(starts, ends, origin, h, nx, ny, nz, radius, values, out):
-    """out[c, v] += values[r] * path_weight(r, v) (rows c: one per thread)."""
-    n_rays = starts.shape[0]
-    chunks = out.shape[0]
-    m = nx + ny + nz + 3
-    for c in numba.prange(chunks):
-        bi = np.empty(m, np.int64)
-        bijk = np.empty((m, 3), np.int64)
-        b0 = np.empty(m)
-        b1 = np.empty(m)
-        for r in range(c * n_rays // chunks, (c + 1) * n_rays // chunks):
+    """out[c, v] += values[r] * path_weight(r, v) (rows c: one per thread, each holding
+    a contiguous share of the rays)."""
+    share = (starts.shape[0] + out.shape[0] - 1) // out.shape[0]
+    for c in numba.prange(out.shape[0]):
+        bi, bijk, b0, b1 = traversal_buffers(nx, ny, nz)
+        for r in range(c * share, min((c + 1) * share, starts.shape[0])):
             val = values[r]
             if val == 0.0:
                 continue

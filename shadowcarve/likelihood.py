@@ -360,11 +360,12 @@ def tv_prior(p, weight, eps=_TV_EPS):
 
 @dataclass(frozen=True, eq=False)
 class LikelihoodFit:
-    """Result of :func:`fit_occupancy`.
+    """What :func:`fit_occupancy` found: occupancy, alpha and the per-ray residuals.
 
     Attributes
     ----------
     grid : Grid
+        The voxels (as the carving's).
     probability : (nx, ny, nz) float
         Occupancy probability ``p = 1 - exp(-x)``.
     depth : (nx, ny, nz) float
@@ -635,11 +636,9 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     Parameters
     ----------
     stack : TransientStack
-    resolution : int
-        Voxels along the longest side of the volume.
-    volume : ((3,) float, (3,) float), optional
-        ``(volume_min, volume_max)`` in metres; default
-        :func:`shadowcarve.carve.default_volume`.
+    resolution, volume
+        The grid, as for :func:`shadowcarve.carve.carve_stack` (voxels along the longest
+        side; ``(volume_min, volume_max)`` in metres, default the stack's).
     alpha : float, optional
         Radiance scale; default: estimated (see ``fit_alpha``).
     reference : TransientStack, optional
