@@ -178,10 +178,13 @@ def cost(folder, resolution, iterations, photons=300.0):
                      "evaluations": fit.params["evaluations"],
                      "total_s": round(time.perf_counter() - t, 2),
                      **{f"{k}_s": round(v, 2) for k, v in tm.items()}})
+        rows[-1]["s_per_evaluation"] = round(tm["fit"] / max(fit.params["evaluations"], 1),
+                                             3)
         print(f"  cost {label}: {rows[-1]['total_s']} s", flush=True)
     ratio = rows[1]["total_s"] / rows[0]["total_s"]
     table(rows, ["stack", "K", "bins", "rays", "read_bins", "gating_s", "carving_s",
-                 "model_s", "alpha_s", "fit_s", "total_s"])
+                 "model_s", "alpha_s", "fit_s", "evaluations", "s_per_evaluation",
+                 "total_s"])
     print(f"cost ratio K=1 / per-spot: {ratio:.2f} (target <= 2; {iterations} iterations, "
           f"{resolution}^3)")
     return {"rows": rows, "ratio": ratio, "iterations": iterations,

@@ -9,10 +9,11 @@ Model
 -----
 Voxel v holds an optical depth ``x_v >= 0`` per voxel length (``sigma_v = x_v / h``, h the
 voxel size): a segment r = (l -> s) is unoccluded with transmittance
-``T_r = exp(-sum_v x_v len_rv / h)``, ``len_rv`` the length of r inside v (the exact DDA of
-:mod:`shadowcarve.voxels`). The occupancy probability of a voxel is ``p_v = 1 - exp(-x_v)``
-(the chance that a ray crossing it over one voxel length is blocked); the mesh is the
-surface ``p = 0.5``. The expected counts of transient (k, s) are THE model of the
+``T_r = exp(-sum_v x_v c_rv)``, ``c_rv`` the chord of r, in voxel lengths, through the ball
+of ``radius`` voxels at the centre of each voxel v that r crosses (the exact DDA of
+:mod:`shadowcarve.voxels`; ``radius = 0``: the length of r inside the cube). The
+occupancy probability of a voxel is ``p_v = 1 - exp(-x_v)`` (the chance that a ray
+through its centre is blocked); the mesh is the surface ``p = 0.5``. The expected counts of transient (k, s) are THE model of the
 synthesizer and of :mod:`shadowcarve.gating`::
 
     mu_ks(t) = sum_{l on in k} alpha g_ks w(l, s) T_ls IRF(t - tau_ls) + d_ks
@@ -26,14 +27,15 @@ once), so an evaluation costs O(rays x window), not O(K S T).
 
 Fit
 ---
-Minimise ``sum_bins (mu - n log mu) + smoothness * TV(p) + sparsity * sum p`` over
-``0 <= x <= max_depth`` (and ``log alpha`` when alpha is fitted) with SciPy's L-BFGS-B,
-started from the carving (``init_depth`` where it is occupied, 0 elsewhere).
+Minimise ``sum_bins (mu - n log mu) + smoothness * TV(p) + sparsity * sum p`` (the
+data term as the deviance / 2) over ``0 <= x <= max_depth`` with SciPy's L-BFGS-B, started
+from the carving (``init_depth`` where it is occupied, 0 elsewhere); alpha is calibrated by
+maximum likelihood in alternation (:func:`likelihood_stack`).
 ``TV(p) = sum over neighbour pairs sqrt((p_u - p_v)^2 + eps^2) - eps``: nats per unit
 jump of p across a voxel face, so a wrong "lit" ray drills only when its evidence beats
 the surface it would open. The gradient is exact: with ``r_t = 1 - n_t / mu_t``,
-``dF/dT_r = alpha g w_r sum_t r_t IRF_r(t)``, ``dT_r / dx_v = -T_r len_rv / h``, so
-``grad_x = D^T (-T * dF/dT)`` with ``D`` the length matrix (matrix-free, numba).
+``dF/dT_r = alpha g w_r sum_t r_t IRF_r(t)``, ``dT_r / dx_v = -T_r c_rv``, so
+``grad_x = D^T (-T * dF/dT)`` with ``D`` the chord matrix (matrix-free, numba).
 
 Outputs: the occupancy probability field, the occupied voxels ``p >= 0.5``, and per-ray
 residuals: the matched-filter z-score of each segment's pulse, about N(0, 1) where the
