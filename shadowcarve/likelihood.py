@@ -63,7 +63,8 @@ from .gating import dark_levels, gate_stack, irf_sigma
 from .voxels import grid_for_volume
 
 __all__ = ["TransientModel", "transient_model", "LikelihoodFit", "fit_occupancy",
-           "likelihood_stack", "objective", "alpha_given_transmittance", "tv_prior"]
+           "likelihood_stack", "objective", "alpha_given_transmittance", "tv_prior",
+           "auto_smoothness"]
 
 _TV_EPS = 0.05
 
@@ -598,6 +599,17 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
 # ---------------------------------------------------------------------------------------
 # the whole job
 
+def auto_smoothness(model, scale=0.6, lo=1.0, hi=6.0):
+    """The default TV weight: ``scale * sqrt(photons)`` clipped to ``[lo, hi]`` nats per
+    face, with ``photons = alpha * mean(unit_amps)`` the mean expected photons of an
+    unoccluded ray. The data's evidence grows with the photons; a fixed weight either
+    erodes the object at a few photons per ray (GT recall 0.88 at 5 photons with 3) or
+    lets wrong lit rays drill at hundreds (0.95 at K = 1, 300 photons with 1.5, 0.97
+    with 6): 1.3 at 5 photons, 3.3 at 30, 6 from 100 up."""
+    photons = model.alpha * float(np.mean(model.unit_amps)) if model.n_rays else 0.0
+    return float(np.clip(scale * np.sqrt(max(photons, 0.0)), lo, hi))
+
+
 def _gate_and_carve(stack, grid, alpha, options, timings):
     """Gating and the carving that starts the fit (times added to ``timings``)."""
     t = time.perf_counter()
@@ -629,7 +641,7 @@ def _calibrate(stack, grid, model, carving, fit_options, options, timings):
 
 
 def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=None,
-                     smoothness=3.0, sparsity=0.0, iterations=60, init_depth=1.5,
+                     smoothness=None, sparsity=0.0, iterations=60, init_depth=1.5,
                      max_depth=5.0, fit_alpha=None, window_sigmas=3.0, radius=0.4,
                      mode="auto", footprint=None, gate_sigmas=3.0, min_evidence=3.0,
                      progress=False, **carve_options):
@@ -645,7 +657,10 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         Radiance scale; default: estimated (see ``fit_alpha``).
     reference : TransientStack, optional
         Empty-scene capture (see :func:`shadowcarve.gating.gate_stack`).
-    smoothness, sparsity, iterations, max_depth
+    smoothness : float, optional
+        See :func:`fit_occupancy`. Default :func:`auto_smoothness` of the photons of an
+        unoccluded ray (with the calibrated alpha).
+    sparsity, iterations, max_depth
         See :func:`fit_occupancy`.
     init_depth : float
         Start x of the voxels the carving calls occupied (0 elsewhere).
@@ -692,9 +707,12 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
                             window_sigmas=window_sigmas, radius=radius)
     timings["model"] = time.perf_counter() - t
     history = [model.alpha]
+    if smoothness is None:
+        fit_options["smoothness"] = auto_smoothness(model)
     if alpha is None if fit_alpha is None else fit_alpha:
         model, rays, carving, history = _calibrate(stack, grid, model, carving, fit_options,
                                                    options, timings)
+    smoothness = auto_smoothness(model) if smoothness is None else smoothness
     t = time.perf_counter()
     x0 = np.where(carving.occupied, float(init_depth), 0.0)
     fit = fit_occupancy(model, x0, smoothness=smoothness, sparsity=sparsity,

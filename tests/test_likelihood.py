@@ -213,3 +213,17 @@ def test_bad_inputs(torus_setup, stack_from_visibility):
         fit_occupancy(model, smoothness=-1)
     with pytest.raises(InputError, match="^x: "):
         model.depths(np.zeros(3))
+
+
+def test_auto_smoothness_follows_the_photons(torus_setup, stack_from_visibility):
+    from dataclasses import replace
+
+    from shadowcarve.likelihood import auto_smoothness
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, alpha=1.0)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 8)
+    model = transient_model(stack, grid, 1.0)
+    per_alpha = float(np.mean(model.unit_amps))
+    assert auto_smoothness(replace(model, alpha=25.0 / per_alpha)) == pytest.approx(3.0)
+    assert auto_smoothness(replace(model, alpha=0.1 / per_alpha)) == 1.0
+    assert auto_smoothness(replace(model, alpha=1e4 / per_alpha)) == 6.0
