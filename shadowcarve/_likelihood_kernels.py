@@ -134,8 +134,7 @@ def window_layout(offsets, taus, half, t0, bw, nb, counts_only, bin_offsets, bin
 
 
 @numba.njit(parallel=True, cache=True)
-def fill_pulses(bin_offsets, bins, ray_q, ray_pos, ray_len, pulse_offsets, taus, sigma, t0,
-                bw, out):
+def fill_pulses(bins, ray_pos, ray_len, pulse_offsets, taus, sigma, t0, bw, out):
     """out[pulse_offsets[r] + j]: the IRF mass of ray r in its j-th window bin."""
     for r in numba.prange(taus.shape[0]):
         p = pulse_offsets[r]

@@ -13,8 +13,8 @@ voxel size): a segment r = (l -> s) is unoccluded with transmittance
 of ``radius`` voxels at the centre of each voxel v that r crosses (the exact DDA of
 :mod:`shadowcarve.voxels`; ``radius = 0``: the length of r inside the cube). The
 occupancy probability of a voxel is ``p_v = 1 - exp(-x_v)`` (the chance that a ray
-through its centre is blocked); the mesh is the surface ``p = 0.5``. The expected counts of transient (k, s) are THE model of the
-synthesizer and of :mod:`shadowcarve.gating`::
+through its centre is blocked); the mesh is the surface ``p = 0.5``. The expected counts
+of transient (k, s) are THE model of the synthesizer and of :mod:`shadowcarve.gating`::
 
     mu_ks(t) = sum_{l on in k} alpha g_ks w(l, s) T_ls IRF(t - tau_ls) + d_ks
 
@@ -59,7 +59,7 @@ from ._likelihood_kernels import (fill_pulses, poisson_terms, ray_depths, ray_zs
 from .backproject import shadow_operator
 from .carve import carve, default_volume
 from .errors import InputError
-from .gating import dark_levels, gate_stack, irf_sigma
+from .gating import dark_levels, gate_stack
 from .voxels import grid_for_volume
 
 __all__ = ["TransientModel", "transient_model", "LikelihoodFit", "fit_occupancy",
@@ -242,9 +242,8 @@ def _layout(op, window_sigmas):
                   bins, ray_pos, ray_len)
     pulse_offsets = np.concatenate([[0], np.cumsum(ray_len)])
     pulses = np.empty(pulse_offsets[-1])
-    ray_q = np.repeat(np.arange(K * S), np.diff(ray_offsets))
-    fill_pulses(bin_offsets, bins, ray_q, ray_pos, ray_len, pulse_offsets, op.taus,
-                op.sigma, op.t0, op.bin_width, pulses)
+    fill_pulses(bins, ray_pos, ray_len, pulse_offsets, op.taus, op.sigma, op.t0,
+                op.bin_width, pulses)
     return ray_offsets, bin_offsets, bins, ray_pos, ray_len, pulse_offsets, pulses
 
 
