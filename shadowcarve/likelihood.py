@@ -54,17 +54,18 @@ import numpy as np
 from scipy.ndimage import binary_fill_holes
 from scipy.optimize import minimize
 
-from ._likelihood_kernels import (fill_pulses, poisson_terms, ray_depths, ray_zscores,
-                                  spread_depths, window_layout)
+from ._kernels import (fill_pulses, poisson_terms, ray_depths, ray_zscores, spread_depths,
+                       window_layout)
 from .backproject import shadow_operator
 from .carve import carve, default_volume
 from .errors import InputError
+from .io import atomic_path
 from .gating import dark_levels, gate_stack
 from .voxels import grid_for_volume
 
 __all__ = ["TransientModel", "transient_model", "LikelihoodFit", "fit_occupancy",
            "likelihood_stack", "objective", "alpha_given_transmittance", "tv_prior",
-           "auto_smoothness"]
+           "auto_smoothness", "write_fit"]
 
 _TV_EPS = 0.05
 
@@ -719,3 +720,24 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     timings["fit"] = time.perf_counter() - t
     return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), \
         timings
+
+
+def write_fit(fit, rays, path):
+    """Write a fit's fields and per-ray residuals to ``.npz``, atomically.
+
+    Fields: ``probability``, ``depth`` (nx, ny, nz) float32; ``occupied`` bool; ``origin``
+    (3,), ``voxel_size`` (metres); ``ray_residual`` (L, S) float32 (z-scores: segments the
+    fit explains badly have |z| > 4); ``transient_deviance`` (K, S); ``ray_state`` (L, S)
+    int8 (gating's decisions that started the fit); ``alpha``.
+    """
+    if not str(path).lower().endswith(".npz"):
+        raise InputError("evidence_path", f"expected a .npz file name, found '{path}'")
+    data = dict(probability=fit.probability.astype(np.float32),
+                depth=fit.depth.astype(np.float32), occupied=fit.occupied,
+                origin=fit.grid.origin, voxel_size=fit.grid.voxel_size,
+                ray_residual=fit.ray_residual.astype(np.float32),
+                transient_deviance=fit.transient_deviance, ray_state=rays.state,
+                alpha=fit.alpha)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **data)

@@ -27,6 +27,7 @@ from .cleanup import fill_cavities, remove_unsupported
 from .errors import InputError
 from .gating import ShadowRays
 from .io import atomic_path, read_any, read_irf
+from .likelihood import likelihood_stack, write_fit
 from .memory import check_allocation
 from .mesh import MESH_EXTENSIONS, EmptyVolumeError, volume_mesh, write_mesh
 from .voxels import Grid, grid_for_volume
@@ -39,11 +40,14 @@ __all__ = ["Method", "MethodOutput", "Reconstruction", "METHODS", "reconstruct",
 #: (:func:`shadowcarve.cleanup.remove_unsupported`); 0 keeps every component
 MIN_SUPPORT = 3
 
+#: ``method='auto'`` fits the likelihood when more than this fraction of the rays is unsure
+AUTO_LIKELIHOOD_FRACTION = 0.005
+
 #: ... and at least this fraction of the support of the best-supported component
 MIN_SUPPORT_FRACTION = 0.002
 
 #: smoothing before marching cubes (voxels) when none is given
-DEFAULT_SMOOTH = {"carve": 1.0, "backproject": 0.0}
+DEFAULT_SMOOTH = {"auto": 1.0, "carve": 1.0, "likelihood": 1.0, "backproject": 0.0}
 
 #: file name endings of the outputs :func:`write_reconstruction` writes, by parameter
 OUTPUT_TYPES = {"mesh_path": MESH_EXTENSIONS, "voxels_path": (".ply",),
@@ -132,20 +136,70 @@ def _run_carve(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPP
                **options):
     rays, carving, timings = carve_stack(stack, resolution=resolution, volume=volume,
                                          tof=tof, progress=progress, **options)
-    occupied, settings = carving.occupied, {"mode": carving.mode,
-                                            "footprint_m": carving.params["footprint_m"],
-                                            "min_support": int(min_support)}
-    if min_support:
-        t = time.perf_counter()
-        ll, ss = np.nonzero(rays.state < 0)
-        occupied, info = remove_unsupported(occupied, carving.grid, rays.laser_points[ll],
-                                            rays.detector_points[ss], min_support,
-                                            MIN_SUPPORT_FRACTION)
-        timings["cleanup"] = time.perf_counter() - t
-        settings["removed_fragments"] = info["removed"]
+    settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
+                "min_support": int(min_support)}
+    occupied = _without_fragments(carving.occupied, rays, carving.grid, min_support,
+                                  settings, timings)
     return MethodOutput(grid=carving.grid, field=fill_cavities(occupied), level=0.5,
                         occupied=occupied, unobserved=carving.unobserved, result=carving,
                         rays=rays, timings=timings, settings=settings)
+
+
+def _without_fragments(occupied, rays, grid, min_support, settings, timings):
+    """``occupied`` less the components that explain no shadow (``min_support`` rays)."""
+    if not min_support:
+        return occupied
+    t = time.perf_counter()
+    ll, ss = np.nonzero(rays.state < 0)
+    occupied, info = remove_unsupported(occupied, grid, rays.laser_points[ll],
+                                        rays.detector_points[ss], min_support,
+                                        MIN_SUPPORT_FRACTION)
+    timings["cleanup"] = time.perf_counter() - t
+    settings["removed_fragments"] = info["removed"]
+    return occupied
+
+
+def _run_likelihood(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
+                    **options):
+    if not tof:
+        raise InputError("tof", "the likelihood method fits the transients themselves: it "
+                                "needs time of flight")
+    rays, carving, fit, timings = likelihood_stack(stack, resolution=resolution,
+                                                   volume=volume, progress=progress,
+                                                   **options)
+    settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
+                "min_support": int(min_support), "alpha": round(fit.alpha, 6),
+                "smoothness": round(float(fit.params.get("smoothness", 0.0)), 3)}
+    occupied = _without_fragments(fit.occupied, rays, fit.grid, min_support, settings,
+                                  timings)
+    field = np.where(occupied, fit.mesh_field(), np.minimum(fit.probability, 0.0))
+    return MethodOutput(grid=fit.grid, field=field, level=0.5, occupied=occupied,
+                        unobserved=carving.unobserved, result=fit, rays=rays,
+                        timings=timings, settings=settings)
+
+
+def _run_auto(stack, *, resolution, volume, tof, progress, **options):
+    """Carving; the likelihood fit instead where gating leaves rays unsure."""
+    out = _run_carve(stack, resolution=resolution, volume=volume, tof=tof,
+                     progress=progress, **options)
+    unsure = unsure_fraction(out.rays)
+    if not tof or unsure <= AUTO_LIKELIHOOD_FRACTION:
+        return replace(out, settings={"method": "carve", **out.settings})
+    opts = {k: v for k, v in options.items() if k in METHODS["likelihood"].options}
+    fit = _run_likelihood(stack, resolution=resolution, volume=volume, tof=tof,
+                          progress=progress, **opts)
+    timings = {f"carve {k}": v for k, v in out.timings.items()}
+    return replace(fit, timings={**timings, **fit.timings},
+                   settings={"method": f"likelihood ({100 * unsure:.1f} % of the rays unsure)",
+                             **fit.settings})
+
+
+def unsure_fraction(rays, miss_prob=0.01):
+    """Fraction of the rays gating leaves unknown or lit with less confidence than a sure
+    ray's (evidence below ``log(1/miss_prob - 1)`` nats; see
+    :func:`shadowcarve.carve.auto_mode`)."""
+    sure = np.log(1.0 / miss_prob - 1.0)
+    return float(((rays.state == 0) | ((rays.state > 0) & (rays.evidence < sure))).mean())
 
 
 def _run_backproject(stack, *, resolution, volume, tof, progress, **options):
@@ -168,10 +222,17 @@ METHODS = {
     "backproject": Method("backproject", _run_backproject,
                           ("alpha", "threshold", "solver", "iterations"),
                           "normalised linear backprojection of the shadow transient"),
+    "likelihood": Method("likelihood", _run_likelihood,
+                         ("alpha", "reference", "smoothness", "sparsity", "iterations",
+                          "mode", "footprint", "gate_sigmas", "min_evidence", "min_support"),
+                         "occupancy fitted to the whole transient (Poisson likelihood)"),
 }
+#: the default: carving, or the likelihood fit where gating leaves rays unsure
+METHODS["auto"] = Method("auto", _run_auto, METHODS["carve"].options,
+                         "carve, or likelihood where more than 0.5 % of the rays are unsure")
 
 
-def reconstruct(stack, method="carve", *, resolution=128, volume=None, tof=True,
+def reconstruct(stack, method="auto", *, resolution=128, volume=None, tof=True,
                 smooth=None, mesh=True, progress=False, **options):
     """Reconstruct a stack with one method and mesh the result.
 
@@ -341,8 +402,11 @@ def _write_outputs(rec, written, mesh_path, voxels_path, evidence_path, field_pa
         if rec.rays is None:
             raise InputError("evidence_path", f"the {rec.method} method keeps no ray "
                                               f"evidence")
-        # the carving's evidence with the occupancy that was kept (fragments removed)
-        write_evidence(replace(rec.result, occupied=rec.occupied), rec.rays, evidence_path)
+        if hasattr(rec.result, "ray_residual"):          # a likelihood fit
+            write_fit(rec.result, rec.rays, evidence_path)
+        else:   # the carving's evidence with the occupancy that was kept (no fragments)
+            write_evidence(replace(rec.result, occupied=rec.occupied), rec.rays,
+                           evidence_path)
         written.append((evidence_path, "evidence"))
     if field_path:
         with atomic_path(field_path) as tmp:
@@ -460,7 +524,7 @@ def summary(rec):
     return lines
 
 
-def reconstruct_file(path, method="carve", *, reference=None, response=None, verify=True,
+def reconstruct_file(path, method="auto", *, reference=None, response=None, verify=True,
                      **kwargs):
     """:func:`reconstruct` of a file of any format :func:`shadowcarve.io.read_any` reads.
 

@@ -30,7 +30,8 @@ __all__ = ["METHODS", "compare", "report_reconstructions", "score", "load_ground
 #: (name, kind, time of flight)
 METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
            ("backproject-tof", "backproject", True),
-           ("backproject-intensity", "backproject", False))
+           ("backproject-intensity", "backproject", False),
+           ("likelihood", "likelihood", True))
 
 
 def load_ground_truth(gt_path):
@@ -70,8 +71,8 @@ def _explain(rec, gt, truth, hull, n_samples):
 def _hull_footprint(recs):
     """The ray model of the carving among ``recs`` (radii in metres, or None: thin)."""
     for rec in recs.values():
-        if rec.method == "carve":
-            return rec.result.params.get("footprint_m")
+        if "footprint_m" in rec.settings:
+            return rec.settings["footprint_m"]
     return None
 
 
@@ -211,6 +212,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
     load_ground_truth(gt_path)                    # a bad mesh fails before any work
     _check_report_paths(stack_path, gt_path, report_dir, [name for name, _, _ in methods])
     options = {"carve": {"footprint": footprint, "mode": mode},
+               "likelihood": {"footprint": footprint, "mode": mode},
                "backproject": {"solver": solver}}
     recs = {}
     response = read_irf(response) if isinstance(response, (str, os.PathLike)) else response

@@ -38,8 +38,8 @@ def _reconstruct_command(args, method, outputs, options):
 
 
 def carve(args):
-    options = {name: getattr(args, name) for name in METHODS["carve"].options}
-    return _reconstruct_command(args, "carve", {"mesh_path": args.out,
+    options = {k: getattr(args, k) for k in METHODS[args.method].options if hasattr(args, k)}
+    return _reconstruct_command(args, args.method, {"mesh_path": args.out,
                                                 "voxels_path": args.voxels,
                                                 "evidence_path": args.evidence}, options)
 

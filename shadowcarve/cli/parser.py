@@ -70,6 +70,8 @@ _FOOTPRINT = ("--footprint", dict(type=_footprint, nargs="?", const=1.0, default
 
 
 _CARVE = (  # flag, argparse keywords, help
+    ("--method", dict(choices=("auto", "carve", "likelihood"), default="auto"), "auto: carve, "
+     "or fit the whole transient where over 0.5 %% of the rays are unsure (likelihood)"),
     ("--reference", dict(metavar="EMPTY_STACK"), "a capture of the empty scene (same geometry, "
      "patterns, bins): expected unoccluded counts are taken from it"),
     ("--gate-sigmas", dict(type=float, default=3.0), "gate half-width in IRF standard "
@@ -96,9 +98,8 @@ _CARVE = (  # flag, argparse keywords, help
      "voxel is kept"))
 
 _BACKPROJECT = (
-    ("--volume-out", dict(metavar="F.npy"), "also write the volume f (nx, ny, nz) as .npy"),
-    ("--threshold", dict(type=float), "occupancy threshold on f (default: 0.9 x the 99.9th "
-     "percentile)"),
+    ("--volume-out", dict(metavar="F.npy"), "also write f (nx, ny, nz) as .npy"),
+    ("--threshold", dict(type=float), "threshold on f (default 0.9 x its 99.9th percentile)"),
     ("--solver", dict(choices=("bp", "pgd", "lsq"), default="bp"), "bp: normalised "
      "backprojection; pgd / lsq: least squares with bounds [0, 1], started from it"),
     ("--iterations", dict(type=int, default=20), "iterations of pgd / lsq (default 20)"))

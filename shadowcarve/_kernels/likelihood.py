@@ -18,7 +18,7 @@ import math
 import numba
 import numpy as np
 
-from .voxels import center_distance2, ray_voxels
+from .traversal import center_distance2, ray_voxels
 
 __all__ = ["ray_depths", "spread_depths", "window_layout", "fill_pulses",
            "poisson_terms", "ray_zscores"]
