@@ -60,7 +60,7 @@ from .backproject import shadow_operator
 from .carve import carve, default_volume
 from .errors import InputError
 from .io import atomic_path
-from .gating import dark_levels, gate_stack
+from .gating import dark_levels, gate_stack, is_photon_counts
 from .voxels import grid_for_volume
 
 __all__ = ["TransientModel", "transient_model", "LikelihoodFit", "fit_occupancy",
@@ -692,7 +692,7 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         raise InputError("init_depth", f"expected a number in [0, max_depth = "
                          f"{max_depth}], found {init_depth}")
     if mode == "auto":
-        mode = "robust" if stack.transients.dtype.kind in "iu" else "exact"
+        mode = "robust" if is_photon_counts(stack) else "exact"
     vmin, vmax = default_volume(stack.geometry) if volume is None else volume
     grid = grid_for_volume(vmin, vmax, resolution)
     options = {"gate_sigmas": gate_sigmas, "min_evidence": min_evidence,

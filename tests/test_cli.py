@@ -136,7 +136,7 @@ def test_compare_writes_report_and_figures(tmp_path, small_stack, capsys):
     report = json.loads((rep / "report.json").read_text())
     names = [m["method"] for m in report["methods"]]
     assert names == ["carve-tof", "carve-intensity", "backproject-tof",
-                     "backproject-intensity"]
+                     "backproject-intensity", "likelihood"]          # issue 13: its own row
     for m in report["methods"]:
         assert 0 <= m["volume_iou"] <= 1 and "iou_to_exact_hull" in m
         if "chamfer_l1" in m:

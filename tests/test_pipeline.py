@@ -69,7 +69,7 @@ def test_auto_mode_is_decided_from_the_data(small_geometry, sphere_mesh, tmp_pat
         stack = read_stack(path)
         assert stack.transients.dtype == np.float32
         assert is_photon_counts(stack) is counts
-        assert reconstruct(stack, resolution=16, mesh=False).settings["mode"] == mode
+        assert reconstruct(stack, "carve", resolution=16, mesh=False).settings["mode"] == mode
 
 
 def test_outputs_are_checked_before_any_work(tmp_path):
@@ -95,3 +95,14 @@ def test_reconstruct_names_bad_options(noiseless_stack_path):
         reconstruct(stack, "carve", solver="bp")
     with pytest.raises(InputError, match="^smooth"):
         reconstruct(stack, "carve", smooth=float("nan"))
+
+
+def test_auto_method_fits_the_likelihood_only_where_rays_are_unsure(small_geometry,
+                                                                   sphere_mesh, tmp_path):
+    """Sure decisions (many photons, one spot at a time): carving; few photons: the fit."""
+    for photons, method in ((2000.0, "carve"), (2.0, "likelihood")):
+        path = tmp_path / f"p{photons:g}.npz"
+        synthesize(sphere_mesh, small_geometry, str(path), photons=photons, dark=0.01,
+                   progress=False)
+        rec = reconstruct(read_stack(path), resolution=16, mesh=False)
+        assert rec.settings["method"].startswith(method)
