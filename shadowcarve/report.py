@@ -175,7 +175,7 @@ def _load_visibility(path):
 
 def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samples=100_000,
             taus=None, progress=False, footprint="auto", solver="bp", smooth=None,
-            mode="auto", methods=METHODS, response=None):
+            mode="auto", methods=METHODS, response=None, verify=True):
     """Run every method on a stack through :func:`shadowcarve.pipeline.reconstruct`,
     score each against the ground truth and write the report.
 
@@ -204,6 +204,8 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         What to run (default :data:`METHODS`).
     response : Response or str, optional
         Instrument response (or its ``.npz`` file) that overrides the stack's.
+    verify : bool
+        Check the stored counts' CRC (:func:`shadowcarve.io.read_any`).
 
     Returns
     -------
@@ -216,7 +218,7 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
                "backproject": {"solver": solver}}
     recs = {}
     response = read_irf(response) if isinstance(response, (str, os.PathLike)) else response
-    with read_any(stack_path) as raw:
+    with read_any(stack_path, verify=verify) as raw:
         stack = raw if response is None else raw.with_response(response)
         for name, kind, tof in tqdm(methods, desc="compare", disable=not progress):
             extra = {} if smooth is None else {"smooth": smooth}

@@ -58,7 +58,7 @@ def compare(args):
                          volume=check_volume(args.volume), n_samples=args.samples,
                          taus=args.taus, progress=not args.quiet, footprint=args.footprint,
                          solver=args.solver, smooth=args.smooth, mode=args.mode,
-                         response=args.irf)
+                         response=args.irf, verify=not args.no_verify)
     print("\n".join(table_lines(report)))
     for path in report["written"]:
         print(f"wrote {path}")
