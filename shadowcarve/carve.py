@@ -52,11 +52,11 @@ AUTO_FOOTPRINT_RATIO = 1.0
 
 @dataclass(frozen=True, eq=False)
 class Carving:
-    """Result of carving.
+    """Result of carving: the evidence each voxel collects from the rays that cross it,
+    and what it makes of it (occupied, empty, unobserved) on ``grid`` (a :class:`Grid`).
 
     Attributes
     ----------
-    grid : Grid
     lit : (nx, ny, nz) float32
         Lit evidence of each voxel: the number of lit rays carving it (exact mode), or
         their summed confidence weights (robust mode, 1 for a sure ray).
