@@ -571,7 +571,8 @@ def explain_hausdorff(reconstruction, ground_truth, n_samples=100_000, seed=0,
         out["farthest_unconstrained"] = float(_near_mask(pts, unobserved, grid).mean())
     if out["fragments"] and rest < 0.5 * hausdorff:
         out["cause"] = "fragments"
-    elif (out["farthest_unconstrained"] or 0.0) > 0.5:
+    elif (out["farthest_unconstrained"] or 0.0) > 0.5 and \
+            out["farthest_on"] == "reconstruction":     # extra shape the rays allow
         out["cause"] = "unconstrained region"
     else:
         out["cause"] = "shape"

@@ -18,6 +18,7 @@ from typing import Callable
 
 import numpy as np
 from scipy import ndimage
+from tqdm import tqdm
 
 from ._kernels import n_chunks
 from .backproject import backproject_stack
@@ -276,18 +277,22 @@ def reconstruct(stack, method="auto", *, resolution=128, volume=None, tof=True,
     if smooth > max(grid.shape):
         raise InputError("smooth", f"expected voxels <= {max(grid.shape)} (the grid's "
                                    f"longest side), found {smooth}")
-    out = spec.run(stack, resolution=resolution, volume=volume, tof=tof, progress=progress,
-                   **options)
-    timings = dict(out.timings)
-    surface = None
-    if mesh and out.occupied.any():      # nothing occupied (an empty scene): no mesh
-        t = time.perf_counter()
-        try:
-            surface = volume_mesh(_mesh_field(out, smooth), out.grid.origin,
-                                  out.grid.voxel_size, level=out.level)
-        except EmptyVolumeError:
-            surface = None
-        timings["mesh"] = time.perf_counter() - t
+    with tqdm(total=2, desc=f"{method}: reconstruct, mesh", unit="stage",
+              disable=not progress, leave=False) as stages:
+        out = spec.run(stack, resolution=resolution, volume=volume, tof=tof,
+                       progress=progress, **options)
+        stages.update()
+        timings = dict(out.timings)
+        surface = None
+        if mesh and out.occupied.any():      # nothing occupied (an empty scene): no mesh
+            t = time.perf_counter()
+            try:
+                surface = volume_mesh(_mesh_field(out, smooth), out.grid.origin,
+                                      out.grid.voxel_size, level=out.level)
+            except EmptyVolumeError:
+                surface = None
+            timings["mesh"] = time.perf_counter() - t
+        stages.update()
     fields = {name: getattr(out, name) for name in MethodOutput.__dataclass_fields__}
     fields.update(timings=timings, settings=dict(out.settings, smooth=float(smooth)))
     return Reconstruction(method=method, mesh=surface, notes=_notes(out, stack.geometry),
