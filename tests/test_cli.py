@@ -199,3 +199,16 @@ def test_synth_with_a_tail_and_carve_with_irf(tmp_path, capsys):
                  str(tmp_path / "x.ply"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--irf" in err and "no such file" in err
+
+
+def test_demo_writes_its_picture_and_report(tmp_path, monkeypatch, capsys):
+    """The demo's outputs, on a small version of its scene (the full one takes ~20 s)."""
+    import data_synth.cli as plugin
+    monkeypatch.setitem(plugin.DEFAULTS, "laser_grid", (4, 3))
+    monkeypatch.setitem(plugin.DEFAULTS, "detector_grid", (24, 16))
+    assert main(["demo", "--out", str(tmp_path), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    for name in ("scene.h5", "carved.ply", "carved.png", "report/report.html"):
+        assert (tmp_path / name).stat().st_size > 1000 and name.split("/")[-1] in out
+    html = (tmp_path / "report" / "report.html").read_text()
+    assert "Mesh3d" in html or "mesh3d" in html
