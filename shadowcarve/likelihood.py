@@ -51,13 +51,13 @@ from dataclasses import dataclass, field, replace
 
 import numba
 import numpy as np
-from scipy.ndimage import binary_fill_holes
 from scipy.optimize import minimize
 
 from ._kernels import (fill_pulses, poisson_terms, ray_depths, ray_zscores, spread_depths,
                        window_layout)
 from .backproject import shadow_operator
 from .carve import carve, default_volume
+from .cleanup import fill_cavities
 from .errors import InputError
 from .io import atomic_path
 from .gating import dark_levels, gate_stack, is_photon_counts
@@ -405,7 +405,7 @@ class LikelihoodFit:
 
     def solid(self):
         """(nx, ny, nz) bool: occupied voxels with enclosed cavities filled."""
-        return binary_fill_holes(self.occupied)
+        return fill_cavities(self.occupied)
 
     def mesh_field(self):
         """(nx, ny, nz) float: the probability with enclosed cavities set to 1; its 0.5
