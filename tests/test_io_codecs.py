@@ -139,3 +139,28 @@ def test_a_fresh_process_reads_blosc2_without_importing_hdf5plugin(tmp_path, sma
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert int(out) == int(stack.transients.astype(np.int64).sum())
+
+
+def test_a_changed_byte_in_an_hdf5_stack_fails_the_read(tmp_path, capsys):
+    """Every chunk of the counts carries a Fletcher-32 checksum: corruption never gives a
+    result silently (the npz path checks its CRC-32)."""
+    import h5py
+
+    from shadowcarve.cli import main
+    good, bad = tmp_path / "s.h5", tmp_path / "bad.h5"
+    assert main(["synth", "--scene", "sphere", "--laser-grid", "3", "2", "--detector-grid",
+                 "8", "6", "--out", str(good), "--quiet"]) == 0
+    with h5py.File(good, "r") as f:
+        assert f["transients"].fletcher32
+        chunk = f["transients"].id.get_chunk_info(0)
+    data = bytearray(good.read_bytes())
+    data[chunk.byte_offset + chunk.size // 2] ^= 0x40
+    bad.write_bytes(bytes(data))
+    capsys.readouterr()
+    assert main(["carve", str(bad), "--out", str(tmp_path / "m.ply"), "--resolution", "16",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "read" in err
+    assert not (tmp_path / "m.ply").exists()
+    assert main(["carve", str(good), "--out", str(tmp_path / "m.ply"), "--resolution", "16",
+                 "--quiet"]) == 0

@@ -121,13 +121,21 @@ def _filter_text(fid, values, name):
     return name or f"filter {fid}"
 
 
+#: HDF5's id of the Fletcher-32 checksum filter
+_FLETCHER32 = 3
+
+
 def codec_text(dataset):
     """How an HDF5 dataset is stored, e.g. ``'blosc2 (zstd, byte shuffle, level 1), chunks
     (1, 4400, 128)'``; ``'uncompressed'`` (with its chunks if chunked)."""
     plist = dataset.id.get_create_plist()
-    filters = []
+    filters, checksum = [], False
     for i in range(plist.get_nfilters()):
         fid, _, values, name = plist.get_filter(i)
+        if fid == _FLETCHER32:
+            checksum = True
+            continue
         filters.append(_filter_text(fid, tuple(values), name.decode(errors="replace")))
     text = " + ".join(filters) if filters else "uncompressed"
-    return text + (f", chunks {tuple(dataset.chunks)}" if dataset.chunks else "")
+    return text + (f", chunks {tuple(dataset.chunks)}" if dataset.chunks else "") + \
+        (", Fletcher-32 checksums" if checksum else "")

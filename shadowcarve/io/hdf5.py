@@ -36,8 +36,9 @@ class H5Sink:
             else:
                 self._h5.create_dataset(name, data=arr)
         self._h5.attrs["format"] = FORMAT
+        # fletcher32: a checksum per chunk, so a changed byte fails the read, never a result
         self._ds = self._h5.create_dataset("transients", shape=tuple(shape), dtype=dtype,
-                                           chunks=chunks, **options)
+                                           chunks=chunks, fletcher32=True, **options)
 
     def write(self, k, block):
         """Store measurement ``k``, ``(S, T)`` counts."""
