@@ -125,7 +125,7 @@ def multiplex(folder, quick):
         row = {"K": K, "spots_per_meas": int(pat.sum(axis=1).max())}
         for tof in (True, False):
             t = time.perf_counter()
-            rays, carving, _ = carve_stack(stack, resolution=128, tof=tof)
+            rays, carving, _ = carve_stack(stack, resolution=128, tof=tof, footprint=None)
             dt = time.perf_counter() - t
             if K == 60 and tof:
                 reference = carving.occupied
@@ -156,10 +156,10 @@ def noise(folder, quick):
                            dark=0.002, seed=11)
         if clean is None:
             clean = carve(ShadowRays.from_visibility(geometry, vis), grid,
-                          mode="exact").occupied
+                          mode="exact", footprint=None).occupied
         stack = read_stack(path)
         for mode in ("exact", "robust"):
-            rays, carving, _ = carve_stack(stack, resolution=128, mode=mode)
+            rays, carving, _ = carve_stack(stack, resolution=128, mode=mode, footprint=None)
             kept = carving.occupied | carving.unobserved
             decided = rays.state != 0
             rows.append({"photons": photons, "mode": mode,

@@ -92,7 +92,8 @@ def _carving_costs(geometry, visibility, grid, repeats=3):
         t_trav = min(t_trav, C.best_time(traverse, 1)[0])
     del lit_out, shadow_out
     t_count, _ = C.best_time(lambda: count_ray_evidence(a, b, lit, grid), repeats)
-    t_carve, carving = C.best_time(lambda: carve(rays, grid, mode="exact"), repeats)
+    t_carve, carving = C.best_time(lambda: carve(rays, grid, mode="exact", footprint=None),
+                                 repeats)
     t_mesh, _ = C.best_time(lambda: volume_mesh(carving.solid(), grid.origin,
                                                 grid.voxel_size), max(repeats - 1, 1))
     op = shadow_operator(geometry, np.eye(geometry.n_spots), grid, 1, 0.0, 1.0, 1.0,
@@ -102,7 +103,8 @@ def _carving_costs(geometry, visibility, grid, repeats=3):
     return {"rays": int(len(a)), "visits": _visits(a, b, grid),
             "traverse_s": t_trav, "count_s": t_count, "carve_s": t_carve, "mesh_s": t_mesh,
             "bp_RT_s": t_rt,
-            "carve_peak_mib": C.peak_traced(lambda: carve(rays, grid, mode="exact")),
+            "carve_peak_mib": C.peak_traced(lambda: carve(rays, grid, mode="exact",
+                                                                      footprint=None)),
             "bp_RT_peak_mib": C.peak_traced(lambda: op.ray_backproject(values))}
 
 

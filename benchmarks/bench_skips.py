@@ -153,8 +153,10 @@ def skip_clipping(detector_grid, scene, resolution, repeats, seed):
     below, above = np.maximum(below, 0), np.maximum(above, 0)
     big = Grid(origin=grid.origin - below * h, voxel_size=h,
                shape=tuple(np.array(grid.shape) + below + above))
-    t_on, r_on = C.best_time(lambda: carve(rays, grid, mode="exact"), repeats)
-    t_off, r_off = C.best_time(lambda: carve(rays, big, mode="exact"), repeats)
+    t_on, r_on = C.best_time(lambda: carve(rays, grid, mode="exact", footprint=None),
+                             repeats)
+    t_off, r_off = C.best_time(lambda: carve(rays, big, mode="exact", footprint=None),
+                               repeats)
     crop = tuple(slice(lo, lo + n) for lo, n in zip(below, grid.shape))
     diff = int(np.count_nonzero(r_on.occupied != r_off.occupied[crop]))
     diff += int(np.count_nonzero(r_on.shadow != r_off.shadow[crop]))
@@ -295,7 +297,8 @@ def skip_unknown(folder, multiplexed, resolution, repeats, seed):
     ua = np.ascontiguousarray(rays.laser_points[ll])
     ub = np.ascontiguousarray(rays.detector_points[ss])
     zeros = np.zeros(len(ua), np.float32)
-    t_on, _ = C.best_time(lambda: carve(rays, grid, mode="robust"), repeats)
+    t_on, _ = C.best_time(lambda: carve(rays, grid, mode="robust", footprint=None),
+                          repeats)
     t_extra, _ = C.best_time(lambda: count_ray_evidence(ua, ub, zeros, grid), repeats)
     stack.close()
     return [{"measure": "unknown rays never traversed", "stage": "carving",
@@ -343,7 +346,7 @@ _CHILD = ("import json, sys, time, hashlib, tracemalloc, numpy as np\n"
           "    tracemalloc.start()\n"
           "t = time.perf_counter()\n"
           "st = read_stack(sys.argv[1], mmap=sys.argv[2] == '1')\n"
-          "rays, c, _ = carve_stack(st, resolution=128)\n"
+          "rays, c, _ = carve_stack(st, resolution=128, footprint=None)\n"
           "dt = time.perf_counter() - t\n"
           "peak = tracemalloc.get_traced_memory()[1] / 2**20 if trace else 0.0\n"
           "hwm = open('/proc/self/status').read().split('VmHWM:')[1].split()[0]\n"

@@ -9,7 +9,7 @@ import math
 import numba
 import numpy as np
 
-from .traversal import center_distance2, chunk_range, clip_box, dda_scratch, ray_voxels
+from .traversal import center_distance2, chunk_range, dda_scratch, ray_voxels
 
 
 @numba.njit(parallel=True, cache=True)

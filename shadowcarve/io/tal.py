@@ -24,7 +24,6 @@ from ._tal_fields import (GEOM_KEYS, GRID_FORMATS, H_FORMATS, TAL_KEYS, check_ta
 from ._tal_layout import (decode_extras, layout_of, narrow, scene_section, section_of,
                           tal_volume)
 from ._tal_transients import TalTransients, outside_windows_zero, write_h
-from .codecs import h5py_with_filters
 from .files import atomic_path
 from .stack import FORMAT, TransientStack, pattern_kind, sensor_from_fields
 
@@ -90,7 +89,6 @@ def read_tal(path, irf_fwhm=None, laser_origin=None, camera_origin=None, align="
         With the extra field ``tal_layout`` (JSON) from which :func:`write_tal` writes the
         file back unchanged.
     """
-    h5py = h5py_with_filters()  # a capture compressed with Blosc2 / Zstd reads too
     path = str(path)
     if align not in _ALIGN:
         raise InputError("align", f"expected one of {_ALIGN}, found {align!r}")
