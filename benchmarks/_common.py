@@ -255,8 +255,8 @@ def reconstruct(stack, method, tof, resolution, **options):
     out : dict
         ``grid``, ``occupied`` (bool volume), ``mesh`` (trimesh or None when nothing is
         occupied), ``seconds`` (the method: gating and carving, or the whole
-        backprojection), ``mesh_s`` (cavity fill and marching cubes), and for carving
-        ``unknown_rays``, ``gating_s``, ``carving_s``.
+        backprojection), ``mesh_s`` (cavity fill and marching cubes), ``settings`` (as
+        the pipeline resolved them), and for carving ``unknown_rays``, ``gating_s``, ``carving_s``.
     """
     from shadowcarve.pipeline import reconstruct as run
     t = time.perf_counter()
@@ -268,7 +268,7 @@ def reconstruct(stack, method, tof, resolution, **options):
         extra = {"unknown_rays": int((rec.rays.state == 0).sum()),
                  "gating_s": rec.timings["gating"], "carving_s": rec.timings["carving"]}
     return dict(extra, grid=rec.grid, occupied=rec.occupied, mesh=rec.mesh,
-                seconds=total - mesh_s, mesh_s=mesh_s)
+                seconds=total - mesh_s, mesh_s=mesh_s, settings=rec.settings)
 
 
 def score(rec, truth, hull, gt_mesh, n_samples):

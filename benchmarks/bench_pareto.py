@@ -35,15 +35,29 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
-#: (method, time of flight, footprint): carving with thin rays, carving with thick rays
-#: (``--footprint 1``, as the demo does), backprojection.
-METHODS = (("carve", True, None), ("carve", False, None), ("carve", True, 1.0),
-           ("backproject", True, None), ("backproject", False, None))
+#: label -> (pipeline method, time of flight, options). "default" is the command exactly
+#: as a newcomer types it (``shadowcarve carve STACK --out MESH``: method auto, every
+#: option at its default); "carve" is the carve method as it is (footprint chosen from
+#: the rays); thin and thick rays (``--footprint none`` / ``1``) are forced in the others.
+RUNS = {"default": ("auto", True, {}),
+        "carve": ("carve", True, {}),
+        "carve-tof": ("carve", True, {"footprint": None}),
+        "carve-int": ("carve", False, {"footprint": None}),
+        "carve-tof-thick": ("carve", True, {"footprint": 1.0}),
+        "backproject-tof": ("backproject", True, {}),
+        "backproject-int": ("backproject", False, {}),
+        "likelihood": ("likelihood", True, {})}
+#: what the resolution, multiplex, temporal and photons axes run
+METHODS = ("default", "carve-tof", "carve-int", "carve-tof-thick", "backproject-tof",
+           "backproject-int")
 BASE = dict(K=15, bin_ps=8.0, irf_ps=128.0, photons=1000.0)
 
-
-def _name(method, tof, footprint=None):
-    return f"{method}-{'tof' if tof else 'int'}" + ("-thick" if footprint else "")
+#: the noise section (issue #13): every K x photons, the default against carving and the
+#: likelihood fit, at NOISE_RESOLUTION
+NOISE_K = (60, 15, 4, 1)
+NOISE_PHOTONS = (5.0, 30.0, 300.0)
+NOISE_METHODS = ("default", "carve", "likelihood")
+NOISE_RESOLUTION = 64
 
 
 def axes(quick):
@@ -61,8 +75,9 @@ def axes(quick):
 
 
 def pareto_task(scene, laser_grid, detector_grid, K, bin_ps, irf_ps, photons, dark,
-                resolutions, n_samples, seed):
-    """Synthesise one stack, reconstruct it with every method at every resolution, score.
+                resolutions, n_samples, seed, methods=METHODS):
+    """Synthesise one stack, reconstruct it with every method (labels of :data:`RUNS`) at
+    every resolution, score.
 
     Returns a list of rows (dicts), one per method and resolution.
     """
@@ -85,17 +100,22 @@ def pareto_task(scene, laser_grid, detector_grid, K, bin_ps, irf_ps, photons, da
         for res in resolutions:
             grid = grid_for_volume(geometry.volume_min, geometry.volume_max, res)
             truth, hull = C.truth_and_hull(mesh, geometry, visibility, grid)
-            hulls = {None: hull, 1.0: C.truth_and_hull(mesh, geometry, visibility, grid,
-                                                       footprint=1.0)[1]}
-            for method, tof, fp in METHODS:
+            hulls = {None: hull}
+            for label in methods:
+                method, tof, options = RUNS[label]
+                rec = C.reconstruct(stack, method, tof, res, **options)
+                fp = rec["settings"].get("footprint_m")
+                if fp not in hulls:     # the exact hull with the rays' own footprint
+                    hulls[fp] = C.truth_and_hull(mesh, geometry, visibility, grid,
+                                                 footprint=fp)[1]
                 hull = hulls[fp]
                 hull_iou = float((truth & hull).sum() / max((truth | hull).sum(), 1))
-                rec = C.reconstruct(stack, method, tof, res, footprint=fp)
-                row = {"method": _name(method, tof, fp), "resolution": res, "K": K,
+                row = {"method": label, "resolution": res, "K": K,
                        "bin_ps": bin_ps, "irf_ps": irf_ps, "photons": photons,
                        "n_bins": stack.n_bins, "seconds": rec["seconds"],
                        "mesh_s": rec["mesh_s"], "total_s": rec["seconds"] + rec["mesh_s"],
-                       "exact_hull_iou": hull_iou}
+                       "exact_hull_iou": hull_iou,
+                       "chosen": rec["settings"].get("method", method)}
                 row.update(C.score(rec, truth, hull, mesh, n_samples))
                 rows.append(C.rounded(row))
         stack.close()
@@ -122,6 +142,7 @@ def pareto_front(points):
 
 def _label(row, axis):
     return {"resolution": f"{row['resolution']}^3", "multiplex": f"K={row['K']}",
+            "noise": f"K={row['K']} {row['photons']:g} ph",
             "temporal": f"{row['bin_ps']:g}/{row['irf_ps']:g}ps",
             "photons": f"{row['photons']:g} ph"}[axis]
 
@@ -130,7 +151,9 @@ def plot(rows, path, title):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    style = {"carve-tof": ("tab:blue", "o", True), "carve-int": ("tab:blue", "o", False),
+    style = {"default": ("k", "*", True), "carve": ("tab:purple", "D", True),
+             "likelihood": ("tab:red", "P", True),
+             "carve-tof": ("tab:blue", "o", True), "carve-int": ("tab:blue", "o", False),
              "carve-tof-thick": ("tab:green", "s", True),
              "backproject-tof": ("tab:orange", "^", True),
              "backproject-int": ("tab:orange", "^", False)}
@@ -147,7 +170,7 @@ def plot(rows, path, title):
                            facecolors=color if filled else "none", edgecolors=color)
         front = pareto_front(vals)
         fx, fy = zip(*[vals[i] for i in front])
-        ax.step(fx, fy, where="post", color="k", lw=1.2, label="Pareto front (both)")
+        ax.step(fx, fy, where="post", color="k", lw=1.2, label="Pareto front (all methods)")
         for i in front:
             ax.annotate(_label(rows[i], rows[i]["axis"]), vals[i], fontsize=6,
                         xytext=(3, 3), textcoords="offset points")
@@ -226,6 +249,48 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin", progres
                         "iou_hull": "IoU to the exact visual hull of the true visibility "
                                     "(thick rays for carve-tof-thick)",
                         "exact_hull_iou": "IoU of that exact hull to the ground truth"}}
+
+
+def run_noise(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin",
+              progress=False):
+    """The noise section: for every K in :data:`NOISE_K` and photons in
+    :data:`NOISE_PHOTONS` (the baseline otherwise), the default, the carve method and the
+    likelihood fit at :data:`NOISE_RESOLUTION`; tables, the Pareto fronts, the plot."""
+    detector_grid = (20, 14) if quick else (80, 55)
+    res = 32 if quick else NOISE_RESOLUTION
+    ks, photons = ((60, 4), (5.0, 300.0)) if quick else (NOISE_K, NOISE_PHOTONS)
+    tasks = [dict(BASE, scene=scene, laser_grid=(10, 6), detector_grid=detector_grid,
+                  dark=0.002, n_samples=10_000 if quick else 100_000, K=k, photons=p,
+                  resolutions=[res], methods=NOISE_METHODS)
+             for k in ks for p in photons]
+    results = C.sweep(pareto_task, tasks, scheduler=scheduler, progress=progress)
+    rows = [dict(r, axis="noise") for rr in results for r in rr]
+    print(f"\n-- noise: K x photons ({scene}, {detector_grid[0]}x{detector_grid[1]} "
+          f"detectors, 10x6 spots, {BASE['bin_ps']:g} ps bins, {BASE['irf_ps']:g} ps IRF, "
+          f"{res}^3) --")
+    C.table(rows, ["method", "chosen", "K", "photons", "seconds", "mesh_s", "chamfer_mm",
+                   "fscore_10mm", "iou", "iou_hull", "exact_hull_iou"])
+    fronts = {}
+    for key, err in (("chamfer", lambda r: r["chamfer_mm"]), ("iou", _miss)):
+        fronts[key] = [rows[i] for i in pareto_front([(r["total_s"], err(r))
+                                                      for r in rows])]
+        print(f"\n-- Pareto front, time (reconstruction + mesh) against "
+              f"{'Chamfer-L1' if key == 'chamfer' else '1 - IoU'} --")
+        C.table(fronts[key], ["method", "K", "photons", "total_s", "chamfer_mm", "iou"])
+    name = "noise_quick" if quick else "noise"
+    png = os.path.join(out, name + ".png")
+    plot(rows, png, f"{scene}, {detector_grid[0]}x{detector_grid[1]} detectors, 10x6 "
+                    f"spots, {res}^3: K measurements x photons per unoccluded segment")
+    print(f"\nplot: {png}")
+    return {"baseline": dict(BASE, scene=scene, detector_grid=detector_grid,
+                             resolution=res), "K": list(ks), "photons": list(photons),
+            "rows": rows, "pareto_chamfer": fronts["chamfer"], "pareto_iou": fronts["iou"],
+            "figure": os.path.basename(png),
+            "columns": {"chosen": "the method the default (auto) chose",
+                        "seconds": "the pipeline's method (gating, carving, fit, ...), s",
+                        "mesh_s": "smoothing + marching cubes, s",
+                        "iou_hull": "IoU to the exact visual hull of the true visibility "
+                                    "(the rays' own footprint)"}}
 
 
 def main():

@@ -1,11 +1,14 @@
 """shadowcarve benchmarks: one entry point for what each method costs and what it gets.
 
-Sections (default: pareto scaling skips tradeoff defaults):
+Sections (default: pareto noise scaling skips tradeoff defaults):
   pareto       run time against error (Chamfer-L1, F-score, IoU to the ground truth and
-               to the exact visual hull) of carving (thin and thick rays) and
-               backprojection, ToF and intensity only, over resolution, number of
-               measurements, temporal resolution (bins, IRF) and photon budget; the
+               to the exact visual hull) of the default command, carving (thin and thick
+               rays) and backprojection, ToF and intensity only, over resolution, number
+               of measurements, temporal resolution (bins, IRF) and photon budget; the
                Pareto front as a plot (bench_pareto.py).
+  noise        the same for every number of measurements K in {60, 15, 4, 1} and photons
+               {5, 30, 300}: the default against the carve method and the likelihood fit,
+               at 64^3 (bench_pareto.py run_noise).
   scaling      time and peak memory against voxels, rays and time bins, with fitted
                exponents; carving separated from gating and meshing (bench_scaling.py).
   skips        each "skip what the scene does not need" measure on and off: time and
@@ -52,7 +55,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
-NEW = ("pareto", "scaling", "skips", "tradeoff", "defaults")
+NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults")
 EXTRA = ("stack",)  # sections of this process that run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
@@ -66,6 +69,9 @@ TIMING_NOTE = ("Times are wall-clock seconds measured serially (scheduler 'sync'
 
 def _module(name):
     import importlib
+    if name == "noise":
+        from types import SimpleNamespace
+        return SimpleNamespace(run=importlib.import_module("bench_pareto").run_noise)
     return importlib.import_module({"pareto": "bench_pareto", "scaling": "bench_scaling",
                                     "skips": "bench_skips",
                                     "tradeoff": "bench_tradeoff",

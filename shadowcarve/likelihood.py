@@ -65,7 +65,7 @@ from .voxels import grid_for_volume
 
 __all__ = ["TransientModel", "transient_model", "LikelihoodFit", "fit_occupancy",
            "likelihood_stack", "objective", "alpha_given_transmittance", "tv_prior",
-           "auto_smoothness", "write_fit"]
+           "auto_smoothness", "write_fit", "decided_exactly", "carving_fit"]
 
 _TV_EPS = 0.05
 
@@ -665,13 +665,10 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     init_depth : float
         Start x of the voxels the carving calls occupied (0 elsewhere).
     fit_alpha : bool, optional
-        Calibrate alpha (default: when it is not given). Gating's estimate is low by the
-        shadowed fraction when no ray is alone in its gate (multiplexing) and high at a
-        few photons per ray (the isolated rays it picks are the bright ones), and its
-        decisions depend on it. So: the maximum-likelihood alpha given the carving's
-        rays (lit or blocked), a fit of a quarter of ``iterations``, the
-        maximum-likelihood alpha given its rays; then gating and carving again with that
-        alpha, and the fit.
+        Calibrate alpha (default: when it is not given; gating's estimate is biased
+        under multiplexing and at a few photons per ray, see docs/likelihood.md): the
+        maximum-likelihood alpha given the carving's rays, a fit of a quarter of
+        ``iterations``, the same given its rays; gating and carving again, the fit.
     window_sigmas, radius : float
         See :func:`transient_model`.
     mode, footprint, gate_sigmas, min_evidence, **carve_options
@@ -684,17 +681,19 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     carving : Carving
         The start.
     fit : LikelihoodFit
+        The carving itself (:func:`carving_fit`, not fitted) when the stack is noiseless
+        and gating decided every ray (:func:`decided_exactly`).
     timings : dict
         Seconds: gating, carving, model (precomputation), alpha (calibration, when
-        fitted; gating and carving include their second pass), fit.
+        fitted; gating and carving include their second pass), fit (when fitted).
     """
     if not (np.isfinite(init_depth) and 0 <= init_depth <= max_depth):
         raise InputError("init_depth", f"expected a number in [0, max_depth = "
                          f"{max_depth}], found {init_depth}")
     if mode == "auto":
         mode = "robust" if is_photon_counts(stack) else "exact"
-    vmin, vmax = default_volume(stack.geometry) if volume is None else volume
-    grid = grid_for_volume(vmin, vmax, resolution)
+    grid = grid_for_volume(*(default_volume(stack.geometry) if volume is None else volume),
+                           resolution)
     options = {"gate_sigmas": gate_sigmas, "min_evidence": min_evidence,
                "reference": reference, "progress": progress, "mode": mode,
                "footprint": footprint, "carve_options": carve_options}
@@ -706,9 +705,11 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     model = transient_model(stack, grid, rays.alpha, dark=rays.dark, reference=reference,
                             window_sigmas=window_sigmas, radius=radius)
     timings["model"] = time.perf_counter() - t
+    if decided_exactly(stack, rays):     # nothing to fit: the carving (see there)
+        return rays, carving, carving_fit(model, carving.occupied, max_depth,
+                                          stack.n_spots), timings
     history = [model.alpha]
-    if smoothness is None:
-        fit_options["smoothness"] = auto_smoothness(model)
+    fit_options["smoothness"] = auto_smoothness(model) if smoothness is None else smoothness
     if alpha is None if fit_alpha is None else fit_alpha:
         model, rays, carving, history = _calibrate(stack, grid, model, carving, fit_options,
                                                    options, timings)
@@ -718,8 +719,63 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     fit = fit_occupancy(model, x0, smoothness=smoothness, sparsity=sparsity,
                         iterations=iterations, max_depth=max_depth, n_spots=stack.n_spots)
     timings["fit"] = time.perf_counter() - t
-    return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), \
-        timings
+    return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), timings
+
+
+def decided_exactly(stack, rays):
+    """Whether gating decided every ray of a noiseless stack: expected counts
+    (:func:`shadowcarve.gating.is_photon_counts` is False) and no ray unknown.
+
+    Then every decision is right (there is no noise to get one wrong) and the carving is
+    the largest occupancy consistent with them all; the likelihood holds nothing more,
+    only its own discretisation (a ray's path as chords through balls at voxel centres),
+    and fitting it anyway moves the result away from the truth: on the noiseless
+    per-spot torus of ``benchmarks/bench_likelihood.py`` (64^3) it added 3 % recall but
+    lowered the IoU to the truth from 0.46 to 0.36-0.41 and the IoU to the exact hull to
+    0.75-0.78, Chamfer-L1 60 -> 66-71 mm, with or without the TV prior. So
+    :func:`likelihood_stack` returns the carving there (:func:`carving_fit`).
+    """
+    return not is_photon_counts(stack) and not np.any(rays.state == 0)
+
+
+def carving_fit(model, occupied, max_depth=5.0, n_spots=None):
+    """A :class:`LikelihoodFit` of the occupancy ``occupied`` itself: optical depth
+    ``max_depth`` in its voxels, 0 elsewhere; the residuals and deviances are those of
+    its rays, each lit or blocked.
+
+    Parameters
+    ----------
+    model : TransientModel
+    occupied : (nx, ny, nz) bool
+    max_depth : float
+    n_spots : int, optional
+        L (see :func:`fit_occupancy`).
+
+    Returns
+    -------
+    fit : LikelihoodFit
+        ``iterations`` 0; ``params['message']`` says the fit was not run.
+    """
+    occupied = np.asarray(occupied, bool)
+    if occupied.shape != model.grid.shape:
+        raise InputError("occupied", f"expected shape {model.grid.shape}, found "
+                         f"{occupied.shape}")
+    x = np.where(occupied, float(max_depth), 0.0)
+    op = model.operator
+    L = int(op.ray_l.max()) + 1 if n_spots is None and len(op.ray_l) else int(n_spots or 1)
+    trans = _binary_transmittance(model, x)
+    resid, dev, nbins, _ = _residuals(model, trans, model.alpha, (L, op.n_detectors))
+    value = 0.5 * float(dev.sum())
+    params = {"smoothness": 0.0, "sparsity": 0.0, "max_depth": float(max_depth),
+              "fit_alpha": False, "alpha_history": [model.alpha],
+              "window_sigmas": model.window_sigmas, "evaluations": 0,
+              "message": "not fitted: noiseless stack with every ray decided (its "
+                         "likelihood ranks no consistent occupancy above the carving)",
+              "read_bins": int(len(model.counts)), "rays": model.n_rays}
+    return LikelihoodFit(grid=model.grid, probability=(1.0 - np.exp(-x)),
+                         depth=x, occupied=occupied.copy(), alpha=model.alpha,
+                         ray_residual=resid, transient_deviance=dev, read_bins=nbins,
+                         objective=value, iterations=0, params=params)
 
 
 def write_fit(fit, rays, path):

@@ -9,8 +9,8 @@ from data_synth.scenes import make_scene
 from shadowcarve.carve import carve
 from shadowcarve.errors import InputError
 from shadowcarve.gating import ShadowRays
-from shadowcarve.likelihood import (fit_occupancy, likelihood_stack, objective,
-                                    transient_model, tv_prior)
+from shadowcarve.likelihood import (decided_exactly, fit_occupancy, likelihood_stack,
+                                    objective, transient_model, tv_prior)
 from shadowcarve.metrics import grid_occupancy, volume_metrics
 from shadowcarve.voxels import grid_for_volume
 
@@ -154,20 +154,34 @@ def _hull(geometry, vis, grid):
     return carve(ShadowRays.from_visibility(geometry, vis), grid, mode="exact").occupied
 
 
-def test_noiseless_per_spot(torus_setup, stack_from_visibility):
-    """Without priors and with the carving's radius the fit keeps the visual hull (and
-    adds a few voxels that no ray says are empty)."""
+def test_noiseless_per_spot_is_the_exact_hull(torus_setup, stack_from_visibility):
+    """A noiseless per-spot stack: gating decides every ray right, so the likelihood
+    method returns the carving, which is the exact hull of the true visibility."""
     geometry, mesh, vis = torus_setup
     stack = stack_from_visibility(geometry, vis, alpha=500.0)
-    rays, carving, fit, timings = likelihood_stack(stack, resolution=24, iterations=20,
-                                                   alpha=500.0, smoothness=0.0,
-                                                   radius=0.5)
+    rays, carving, fit, timings = likelihood_stack(stack, resolution=24, alpha=500.0)
     hull = _hull(geometry, vis, carving.grid)
+    assert decided_exactly(stack, rays)
+    assert np.array_equal(fit.occupied, hull) and np.array_equal(carving.occupied, hull)
+    assert fit.iterations == 0 and fit.params["evaluations"] == 0
+    assert fit.ray_residual.shape == (24, 192)
+    assert set(timings) == {"gating", "carving", "model"}
+    noisy = stack_from_visibility(geometry, vis, alpha=500.0, dark=0.002, seed=1)
+    assert not decided_exactly(noisy, rays)          # photon counts: fitted
+
+
+def test_noiseless_fit_keeps_the_hull(torus_setup, stack_from_visibility):
+    """Fitted anyway, without priors and with the carving's radius, the fit keeps the
+    visual hull (and adds a few voxels that no ray says are empty)."""
+    geometry, mesh, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, alpha=500.0)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 24)
+    hull = _hull(geometry, vis, grid)
+    model = transient_model(stack, grid, 500.0, dark=np.zeros((24, 192)), radius=0.5)
+    fit = fit_occupancy(model, np.where(hull, 1.5, 0.0), smoothness=0.0, iterations=20)
     assert np.all(fit.occupied[hull])
     assert volume_metrics(fit.occupied, hull)["iou"] >= 0.85
     assert fit.probability.min() >= 0 and fit.probability.max() <= 1
-    assert fit.ray_residual.shape == (24, 192)
-    assert set(timings) == {"gating", "carving", "model", "fit"}
     assert fit.alpha == 500.0
 
 
