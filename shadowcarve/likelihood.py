@@ -643,7 +643,7 @@ def _calibrate(stack, grid, model, carving, fit_options, options, timings):
 def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=None,
                      smoothness=None, sparsity=0.0, iterations=60, init_depth=1.5,
                      max_depth=5.0, fit_alpha=None, window_sigmas=3.0, radius=0.4,
-                     mode="auto", footprint=None, gate_sigmas=3.0, min_evidence=3.0,
+                     mode="auto", footprint="auto", gate_sigmas=3.0, min_evidence=3.0,
                      progress=False, **carve_options):
     """Gate, carve and fit the occupancy to the whole transient: the main job, as one call.
 

@@ -241,3 +241,17 @@ def test_auto_smoothness_follows_the_photons(torus_setup, stack_from_visibility)
     assert auto_smoothness(replace(model, alpha=25.0 / per_alpha)) == pytest.approx(3.0)
     assert auto_smoothness(replace(model, alpha=0.1 / per_alpha)) == 1.0
     assert auto_smoothness(replace(model, alpha=1e4 / per_alpha)) == 6.0
+
+
+def test_likelihood_method_is_never_worse_on_noiseless_stacks(torus_setup,
+                                                              stack_from_visibility):
+    """Through the pipeline, the likelihood method on a noiseless per-spot stack gives the
+    carve method's voxels (and so its scores)."""
+    from shadowcarve.pipeline import reconstruct
+    geometry, mesh, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, alpha=500.0)
+    ours = reconstruct(stack, "likelihood", resolution=24, alpha=500.0)
+    carved = reconstruct(stack, "carve", resolution=24, alpha=500.0)
+    assert np.array_equal(ours.occupied, carved.occupied)
+    assert ours.occupied.sum() > 50
+    np.testing.assert_allclose(ours.mesh.volume, carved.mesh.volume, rtol=0.02)
