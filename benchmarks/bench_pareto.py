@@ -175,6 +175,8 @@ def plot(rows, path, title):
             ax.annotate(_label(rows[i], rows[i]["axis"]), vals[i], fontsize=6,
                         xytext=(3, 3), textcoords="offset points")
         ax.set_xscale("log")
+        if key == "chamfer_mm":     # intensity-only backprojection errs by 100+ mm
+            ax.set_yscale("log")
         ax.set_xlabel("time: reconstruction + mesh (s)")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
