@@ -53,21 +53,32 @@ import numba
 import numpy as np
 from scipy.optimize import minimize
 
-from ._kernels import (fill_pulses, poisson_terms, ray_depths, ray_zscores, spread_depths,
-                       window_layout)
+from ._kernels import (alpha_slope, fill_pulses, path_depths, path_matrix, path_spread,
+                       poisson_terms, ray_depths, ray_zscores, saturated_terms,
+                       spread_depths, tv_terms, unit_rates, window_layout)
 from .backproject import shadow_operator
-from .carve import carve, default_volume
+from .carve import carve, default_volume, rays_in_box
 from .cleanup import fill_cavities
 from .errors import InputError
 from .io import atomic_path
 from .gating import dark_levels, gate_stack, is_photon_counts
-from .voxels import grid_for_volume
+from .memory import available_bytes
+from .voxels import Grid, grid_for_volume
 
 __all__ = ["TransientModel", "transient_model", "LikelihoodFit", "fit_occupancy",
            "likelihood_stack", "objective", "alpha_given_transmittance", "tv_prior",
-           "auto_smoothness", "write_fit"]
+           "crop_box", "auto_smoothness", "write_fit"]
 
 _TV_EPS = 0.05
+
+#: Voxels the crop box of the fit extends beyond the start's occupied voxels on each side
+#: (:func:`crop_box`).
+CROP_MARGIN = 3
+
+#: Most memory the stored path matrix of a model may take (bytes), and at most this
+#: fraction of the available memory; above, every evaluation traverses the rays again.
+PATHS_MAX_BYTES = 4 * 2**30
+PATHS_MEMORY_FRACTION = 0.25
 
 
 # ---------------------------------------------------------------------------------------
@@ -108,6 +119,16 @@ class TransientModel:
     radius : float
         Path weights (voxels): a ray crossing a voxel passes through the ball of this
         radius at its centre over a chord; 0: the length inside the cube.
+    saturated : (Q,) float
+        ``sum n log n - n`` over each transient's read bins (the deviance's constant;
+        computed when not given).
+    parent : Grid, optional
+        For a crop (:meth:`crop`): the whole grid, of which ``grid`` is the voxels
+        ``box[0]:box[1]``; the parent's other voxels are fixed empty (x = 0), and the rays
+        that miss ``grid`` are in ``background`` (always lit). None: the model's grid is
+        the whole volume.
+    box : ((3,) int, (3,) int), optional
+        The crop's voxel index range in ``parent``.
     """
 
     operator: object
@@ -125,10 +146,29 @@ class TransientModel:
     alpha: float
     window_sigmas: float
     radius: float = 0.4
+    saturated: np.ndarray = None
+    parent: object = None
+    box: tuple = None
+    cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        if self.saturated is None:
+            sat = np.empty(len(self.dark))
+            saturated_terms(self.bin_offsets, self.counts, sat)
+            object.__setattr__(self, "saturated", sat)
 
     @property
     def grid(self):
         return self.operator.grid
+
+    @property
+    def empty_faces(self):
+        """(2, 3) bool: faces of the grid beyond which lie voxels fixed empty (a crop's
+        surroundings in its parent): lower faces, upper faces."""
+        if self.box is None:
+            return np.zeros((2, 3), bool)
+        lo, hi = self.box
+        return np.array([np.asarray(lo) > 0, np.asarray(hi) < self.parent.shape])
 
     @property
     def n_rays(self):
@@ -141,43 +181,123 @@ class TransientModel:
             raise InputError("x", f"expected {self.grid.n_voxels} voxels, found {x.size}")
         op, g = self.operator, self.grid
         out = np.empty(self.n_rays)
-        ray_depths(op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size, *g.shape,
-                   self.radius, x, out)
+        paths = self.cache.get("paths")
+        if paths is not None:
+            path_depths(*paths, x, out)
+        else:
+            ray_depths(op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size,
+                       *g.shape, self.radius, x, out)
         return out
 
     def spread(self, values):
         """(n_voxels,) ``D^T values``: each ray's value times its length in each voxel / h."""
         values = np.ascontiguousarray(values, dtype=np.float64)
+        if values.shape != (self.n_rays,):
+            raise InputError("values", f"expected shape ({self.n_rays},), found "
+                             f"{values.shape}")
         op, g = self.operator, self.grid
         chunks = max(1, min(numba.get_num_threads(), len(values) // 4096 + 1))
         out = np.zeros((chunks, g.n_voxels))
-        spread_depths(op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size,
-                      *g.shape, self.radius, values, out)
-        return out.sum(axis=0)
+        paths = self.cache.get("paths")
+        if paths is not None:
+            path_spread(*paths, values, out)
+        else:
+            spread_depths(op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size,
+                          *g.shape, self.radius, values, out)
+        return out[0] if chunks == 1 else out.sum(axis=0)
 
-    def poisson(self, transmittance, alpha):
+    def store_paths(self, max_bytes=None):
+        """Store ``D`` (the non-zero path weights of every ray, one traversal), so that
+        :meth:`depths` and :meth:`spread` read it instead of traversing the grid: the same
+        numbers (the same traversal and weights, summed in the same order).
+
+        Parameters
+        ----------
+        max_bytes : float, optional
+            Most bytes it may take (default: ``PATHS_MAX_BYTES`` and at most
+            ``PATHS_MEMORY_FRACTION`` of the available memory); larger: not stored.
+
+        Returns
+        -------
+        stored : bool
+        """
+        if "paths" in self.cache:
+            return True
+        op, g = self.operator, self.grid
+        args = (op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size, *g.shape,
+                self.radius, max(1, min(numba.get_num_threads(), self.n_rays)))
+        offsets = np.zeros(self.n_rays + 1, np.int64)
+        path_matrix(*args, True, offsets, np.empty(0, np.int32), np.empty(0))
+        offsets = np.cumsum(offsets)
+        itype = np.int32 if g.n_voxels < 2**31 else np.int64
+        need = offsets[-1] * (8 + np.dtype(itype).itemsize) + offsets.nbytes
+        if max_bytes is None:
+            avail = available_bytes()
+            max_bytes = PATHS_MAX_BYTES if avail is None else min(
+                PATHS_MAX_BYTES, PATHS_MEMORY_FRACTION * avail)
+        if need > max_bytes:
+            return False
+        index, weight = np.empty(offsets[-1], itype), np.empty(offsets[-1])
+        path_matrix(*args, False, offsets, index, weight)
+        self.cache["paths"] = (offsets, index, weight)
+        return True
+
+    def poisson(self, transmittance, alpha, mu=True):
         """Expected counts and Poisson terms for per-ray transmittances.
+
+        Parameters
+        ----------
+        transmittance : (R,) float
+        alpha : float
+        mu : bool
+            Return the expected counts (False: they stay in a per-transient scratch,
+            which saves writing B numbers; the objective needs none).
 
         Returns
         -------
         terms : dict
-            ``mu`` (B,) expected counts on the read bins; ``deviance`` (Q,) Poisson
-            deviance of each transient; ``grad_t`` (R,) d(deviance / 2) / dT_r;
-            ``grad_log_alpha`` float, its derivative with respect to log alpha.
+            ``mu`` (B,) expected counts on the read bins (with ``mu=True``);
+            ``deviance`` (Q,) Poisson deviance of each transient; ``grad_t`` (R,)
+            d(deviance / 2) / dT_r; ``grad_log_alpha`` float, its derivative with respect
+            to log alpha.
         """
         t = np.ascontiguousarray(transmittance, dtype=np.float64)
         if t.shape != (self.n_rays,):
             raise InputError("transmittance", f"expected shape ({self.n_rays},), found "
                              f"{t.shape}")
         Q = len(self.dark)
-        mu = np.empty(len(self.counts))
+        out = np.empty(len(self.counts) if mu else 0)
         nll, ga, dev = np.empty(Q), np.empty(Q), np.empty(Q)
         grad_t = np.empty(self.n_rays)
-        poisson_terms(self.bin_offsets, self.counts, alpha * self.background, self.dark,
-                      self.ray_offsets, self.ray_pos, self.ray_len, self.pulse_offsets,
-                      self.pulses, alpha * self.unit_amps, t, mu, nll, grad_t, ga, dev)
-        return {"mu": mu, "deviance": dev, "grad_t": grad_t,
-                "grad_log_alpha": float(ga.sum())}
+        has_background, max_bins = self._bin_layout()
+        poisson_terms(self.bin_offsets, self.counts, self.background, has_background,
+                      self.dark, self.ray_offsets, self.ray_pos, self.ray_len,
+                      self.pulse_offsets, self.pulses, self.unit_amps, float(alpha), t,
+                      self.saturated, max_bins, out, nll, grad_t, ga, dev)
+        terms = {"deviance": dev, "grad_t": grad_t, "grad_log_alpha": float(ga.sum())}
+        return {"mu": out, **terms} if mu else terms
+
+    def _bin_layout(self):
+        """(Q,) whether each transient has background, and the most bins of one."""
+        if "bin_layout" not in self.cache:
+            nz = np.concatenate([[0], np.cumsum(self.background != 0)])
+            nb = np.diff(self.bin_offsets)
+            self.cache["bin_layout"] = (
+                nz[self.bin_offsets[1:]] - nz[self.bin_offsets[:-1]] > 0,
+                int(nb.max()) if len(nb) else 0)
+        return self.cache["bin_layout"]
+
+    def unit_rates(self, transmittance):
+        """(B,) expected counts per unit alpha above the dark counts, ``(mu - dark) /
+        alpha``, of per-ray transmittances (R,)."""
+        t = np.ascontiguousarray(transmittance, dtype=np.float64)
+        if t.shape != (self.n_rays,):
+            raise InputError("transmittance", f"expected shape ({self.n_rays},), found "
+                             f"{t.shape}")
+        out = np.empty(len(self.counts))
+        unit_rates(self.bin_offsets, self.background, self.ray_offsets, self.ray_pos,
+                   self.ray_len, self.pulse_offsets, self.pulses, self.unit_amps, t, out)
+        return out
 
     def ray_zscores(self, mu):
         """(R,) matched-filter residual of each ray's pulse (see the module notes)."""
@@ -195,6 +315,97 @@ class TransientModel:
         rows = np.repeat(np.arange(S), np.diff(self.bin_offsets[k * S:(k + 1) * S + 1]))
         out[rows, self.bins[lo:hi]] = np.asarray(flat)[lo:hi]
         return out
+
+    def crop(self, lo, hi):
+        """The model on the voxels ``lo:hi`` of its grid, every other voxel fixed empty.
+
+        The crop keeps every read bin (counts, dark counts, windows: the same data) and
+        the rays that enter its box; the rays that miss it cross only voxels fixed at
+        x = 0, so they are always lit (T = 1, whatever the fit does), and their pulses
+        join ``background`` as those of the rays that miss the grid. So at any x that is
+        0 outside the box the crop's expected counts, Poisson terms and (with
+        :attr:`empty_faces` in the prior) objective are the whole model's, to round-off.
+
+        Parameters
+        ----------
+        lo, hi : (3,) int
+            Voxel index range (e.g. :func:`crop_box`), ``0 <= lo < hi <= shape``.
+
+        Returns
+        -------
+        model : TransientModel
+            On the sub-grid, with ``parent`` (the whole grid) and ``box``.
+        """
+        g = self.grid
+        lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)
+        if lo.shape != (3,) or hi.shape != (3,) or np.any(lo < 0) or np.any(hi <= lo) \
+                or np.any(hi > g.shape):
+            raise InputError("crop", f"expected 0 <= lo < hi <= {g.shape}, found "
+                             f"{lo.tolist()}, {hi.tolist()}")
+        sub = Grid(origin=g.origin + lo * g.voxel_size, voxel_size=g.voxel_size,
+                   shape=tuple(hi - lo))
+        op = self.operator
+        keep = rays_in_box(op.starts, op.ends, sub.origin, sub.upper)
+        drop = np.flatnonzero(~keep)
+        # the dropped rays' pulses (per unit alpha, T = 1) on their windows' bins
+        at = _ragged(self.ray_pos[drop], self.ray_len[drop])
+        lit = np.repeat(self.unit_amps[drop], self.ray_len[drop]) \
+            * self.pulses[_ragged(self.pulse_offsets[drop], self.ray_len[drop])]
+        background = self.background + np.bincount(at, lit, len(self.counts))
+        ray_len = self.ray_len[keep]
+        ray_q = np.repeat(np.arange(len(self.dark)), np.diff(self.ray_offsets))[keep]
+        parent = self.grid if self.parent is None else self.parent
+        base = 0 if self.box is None else np.asarray(self.box[0])
+        return replace(
+            self, operator=_crop_operator(op, keep, sub), background=background,
+            ray_offsets=np.concatenate([[0], np.cumsum(np.bincount(
+            ray_q, minlength=len(self.dark)))]),
+            ray_pos=self.ray_pos[keep], ray_len=ray_len,
+            pulse_offsets=np.concatenate([[0], np.cumsum(ray_len)]),
+            pulses=self.pulses[_ragged(self.pulse_offsets[:-1][keep], ray_len)],
+            unit_amps=self.unit_amps[keep], parent=parent,
+            box=(base + lo, base + hi))
+
+
+def _ragged(starts, lengths):
+    """Flat indices ``starts[i] + arange(lengths[i])`` for every i, concatenated."""
+    lengths = np.asarray(lengths, np.int64)
+    if lengths.sum() == 0:
+        return np.zeros(0, np.int64)
+    first = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    return np.repeat(np.asarray(starts, np.int64) - first, lengths) + np.arange(
+        lengths.sum())
+
+
+def _offsets_of(q, K, S):
+    """(K, S + 1) ray offsets of the shadow operator from each ray's transient q = kS + s
+    (rays ordered by q)."""
+    flat = np.concatenate([[0], np.cumsum(np.bincount(q, minlength=K * S))])
+    return flat[np.arange(K)[:, None] * S + np.arange(S + 1)]
+
+
+def _crop_operator(op, keep, grid):
+    """The shadow operator's rays that enter ``grid`` (``keep``); the others join the
+    rays that miss it (``outside``)."""
+    K, S = op.n_measurements, op.n_detectors
+    q = op.ray_k * S + op.ray_s
+    drop = ~keep
+    q_out, taus, weights = q[drop], op.taus[drop], op.weights[drop]
+    if op.outside is not None:
+        offsets, t, w = op.outside
+        q_old = np.repeat(np.arange(K * S), np.diff(offsets, axis=1).ravel())
+        q_out, taus, weights = (np.concatenate([q_old, q_out]), np.concatenate([t, taus]),
+                                np.concatenate([w, weights]))
+    order = np.argsort(q_out, kind="stable")
+    outside = None if len(q_out) == 0 else (
+        _offsets_of(q_out[order], K, S), np.ascontiguousarray(taus[order]),
+        np.ascontiguousarray(weights[order]))
+    return replace(op, grid=grid, starts=np.ascontiguousarray(op.starts[keep]),
+                   ends=np.ascontiguousarray(op.ends[keep]), ray_k=op.ray_k[keep],
+                   ray_s=op.ray_s[keep], ray_l=op.ray_l[keep],
+                   taus=np.ascontiguousarray(op.taus[keep]),
+                   weights=np.ascontiguousarray(op.weights[keep]),
+                   offsets=_offsets_of(q[keep], K, S), outside=outside)
 
 
 def _read_counts(stack, bin_offsets, bins, S):
@@ -328,7 +539,7 @@ def transient_model(stack, grid, alpha, dark=None, reference=None, window_sigmas
 # ---------------------------------------------------------------------------------------
 # priors and the fit
 
-def tv_prior(p, weight, eps=_TV_EPS):
+def tv_prior(p, weight, eps=_TV_EPS, empty_faces=None):
     """Smoothed total variation ``weight * sum (sqrt(dp^2 + eps^2) - eps)`` over the
     6-neighbour pairs of a volume, and its gradient.
 
@@ -337,28 +548,31 @@ def tv_prior(p, weight, eps=_TV_EPS):
     p : (nx, ny, nz) float
     weight : float
     eps : float
+    empty_faces : (2, 3) bool, optional
+        Lower and upper faces of the volume beyond which lies a layer of voxels with
+        p = 0 (a crop inside a larger grid, :attr:`TransientModel.empty_faces`): their
+        pairs with the face's voxels count too, so the value is that of the larger
+        volume (its other pairs, between empty voxels, add 0). Default: none.
 
     Returns
     -------
     value : float
     grad : (nx, ny, nz) float
     """
-    value = 0.0
-    grad = np.zeros_like(p)
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    if p.ndim != 3:
+        raise InputError("p", f"expected a volume (nx, ny, nz), found shape {p.shape}")
+    faces = np.zeros((2, 3), bool) if empty_faces is None else np.asarray(empty_faces,
+                                                                            bool)
+    if faces.shape != (2, 3):
+        raise InputError("empty_faces", f"expected shape (2, 3), found {faces.shape}")
+    grad = np.empty_like(p)
     if weight == 0:
-        return value, grad
-    for axis in range(3):
-        d = np.diff(p, axis=axis)
-        r = np.sqrt(d * d + eps * eps)
-        value += float((r - eps).sum())
-        g = d / r
-        lo = [slice(None)] * 3
-        hi = [slice(None)] * 3
-        lo[axis] = slice(0, -1)
-        hi[axis] = slice(1, None)
-        grad[tuple(lo)] -= g
-        grad[tuple(hi)] += g
-    return weight * value, weight * grad
+        grad[...] = 0.0
+        return 0.0, grad
+    value = tv_terms(p, float(eps), faces[0], faces[1], grad)
+    grad *= weight
+    return weight * float(value), grad
 
 
 @dataclass(frozen=True, eq=False)
@@ -419,6 +633,8 @@ def objective(model, x, alpha, smoothness=3.0, sparsity=0.0):
     Parameters
     ----------
     model : TransientModel
+        The whole model, or a crop (:meth:`TransientModel.crop`): then the value and the
+        gradient are the whole model's at x embedded in the parent grid with 0 elsewhere.
     x : (n_voxels,) float
         Optical depth per voxel length, >= 0.
     alpha : float
@@ -435,20 +651,25 @@ def objective(model, x, alpha, smoothness=3.0, sparsity=0.0):
     """
     x = np.asarray(x, np.float64).ravel()
     trans = np.exp(-model.depths(x))
-    terms = model.poisson(trans, alpha)
+    terms = model.poisson(trans, alpha, mu=False)
     value = 0.5 * float(terms["deviance"].sum())
     grad = model.spread(-terms["grad_t"] * trans)
     decay = np.exp(-x)
     p = (1.0 - decay).reshape(model.grid.shape)
-    tv, g_tv = tv_prior(p, smoothness)
+    tv, g_tv = tv_prior(p, smoothness, empty_faces=model.empty_faces)
     value += tv + sparsity * float(p.sum())
     grad += (g_tv.ravel() + sparsity) * decay
     return value, grad, terms["grad_log_alpha"]
 
 
 def alpha_given_transmittance(model, transmittance, alpha, steps=30):
-    """Maximum-likelihood alpha for fixed per-ray transmittances (1-D root of the
-    derivative with respect to log alpha, bracketed and bisected in log alpha).
+    """Maximum-likelihood alpha for fixed per-ray transmittances: the root of the NLL's
+    derivative with respect to log alpha (one root: the NLL is convex in alpha),
+    bracketed, then found by Newton's method in log alpha safeguarded by bisection.
+
+    The expected counts are ``dark + alpha * rates`` with the rates per unit alpha
+    (:meth:`TransientModel.unit_rates`) computed once, so each step is one pass over the
+    read bins, not a Poisson evaluation.
 
     Parameters
     ----------
@@ -457,35 +678,78 @@ def alpha_given_transmittance(model, transmittance, alpha, steps=30):
     alpha : float
         Start.
     steps : int
-        Bisection steps (each one Poisson evaluation; 30 give 1e-8 relative).
+        Precision: the root to within the bracket's width (log 1.5) / 2**steps (30 give
+        4e-10 relative, as many bisection steps would; Newton needs about 5).
 
     Returns
     -------
     alpha : float
     """
-    def slope(a):
-        return model.poisson(transmittance, a)["grad_log_alpha"]
+    rates = model.unit_rates(transmittance)
 
-    lo = hi = float(alpha)
-    g = slope(lo)
-    factor = 1.5 if g < 0 else 1 / 1.5       # the NLL falls towards larger alpha if g < 0
-    for _ in range(20):                       # bracket the root
-        hi = lo * factor
-        if (slope(hi) < 0) != (g < 0):
+    def slope(y):
+        return alpha_slope(model.bin_offsets, model.counts, rates, model.dark,
+                           float(np.exp(y)))
+
+    lo = hi = float(np.log(alpha))
+    at_lo = at_hi = slope(lo)
+    step = np.log(1.5) if at_lo[0] < 0 else -np.log(1.5)   # the NLL falls towards larger
+    for _ in range(20):                                     # alpha if g < 0: bracket
+        hi = lo + step
+        at_hi = slope(hi)
+        if (at_hi[0] < 0) != (at_lo[0] < 0):
             break
-        lo = hi
+        lo, at_lo = hi, at_hi
     else:
-        return hi
-    a, b = sorted((np.log(lo), np.log(hi)))
-    ga = slope(np.exp(a))
-    for _ in range(int(steps)):
-        m = 0.5 * (a + b)
-        gm = slope(np.exp(m))
-        if (gm < 0) == (ga < 0):
-            a, ga = m, gm
+        return float(np.exp(hi))
+    (a, ga), (b, gb) = sorted(((lo, at_lo), (hi, at_hi)))     # g(a) < 0 < g(b)
+    tol = (b - a) / 2.0 ** int(steps)
+    y, (gy, dg) = (a, ga) if abs(ga[0]) < abs(gb[0]) else (b, gb)   # Newton from the
+    for _ in range(int(steps) + 1):                                  # end nearer the root
+        newton = y - gy / dg if dg > 0 else np.nan
+        if abs(newton - y) <= tol:
+            return float(np.exp(newton))
+        nxt = newton if a < newton < b else 0.5 * (a + b)
+        if b - a <= tol:
+            return float(np.exp(nxt))
+        y = nxt
+        gy, dg = slope(y)
+        if gy < 0:
+            a = y
         else:
-            b = m
-    return float(np.exp(0.5 * (a + b)))
+            b = y
+    return float(np.exp(y))
+
+
+def crop_box(occupied, margin=CROP_MARGIN):
+    """The voxels a fit started from ``occupied`` leaves free: the bounding box of
+    ``binary_dilation(occupied, margin)`` (the occupied voxels' box grown by ``margin``
+    voxels on each side), inside the grid.
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+    margin : int
+        Voxels, >= 0.
+
+    Returns
+    -------
+    box : ((3,) int, (3,) int) or None
+        ``lo, hi``: the voxels ``lo:hi``; None when nothing is occupied.
+    """
+    occ = np.asarray(occupied, bool)
+    if occ.ndim != 3:
+        raise InputError("occupied", f"expected a volume (nx, ny, nz), found shape "
+                         f"{occ.shape}")
+    if int(margin) != margin or margin < 0:
+        raise InputError("margin", f"expected an integer >= 0, found {margin}")
+    if not occ.any():
+        return None
+    lo = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[0]
+                   for a in range(3)])
+    hi = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[-1]
+                   for a in range(3)]) + 1
+    return np.maximum(lo - int(margin), 0), np.minimum(hi + int(margin), occ.shape)
 
 
 def _binary_transmittance(model, x):
@@ -508,10 +772,12 @@ def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state)
                              "gtol": 1e-8})
 
 
-def _residuals(model, trans, alpha, shape_ls):
-    """Per-segment z-scores and per-transient deviances of a fitted transmittance."""
+def _residuals(model, fit_model, x, alpha, shape_ls):
+    """Per-segment z-scores and per-transient deviances of a fitted volume x (on
+    ``fit_model``, the model or its crop: the same read bins, so the crop's expected
+    counts give every segment of ``model`` its z-score, the rays outside the crop lit)."""
     op = model.operator
-    terms = model.poisson(trans, alpha)
+    terms = fit_model.poisson(np.exp(-fit_model.depths(x)), alpha)
     z = model.ray_zscores(terms["mu"])
     L, S = shape_ls
     zsum = np.zeros((L, S))
@@ -525,8 +791,34 @@ def _residuals(model, trans, alpha, shape_ls):
             np.diff(model.bin_offsets).reshape(K, S), terms)
 
 
+def _fit_rounds(model, x, alpha, smoothness, sparsity, iterations, fit_alpha, alpha_rounds,
+                max_depth):
+    """The alternation of :func:`fit_occupancy` on one model: (x, alpha, last L-BFGS-B
+    result, iterations, alpha history, evaluations)."""
+    state = {"evaluations": 0}
+    nit, history = 0, [alpha]
+    for r in range(1 + (int(alpha_rounds) if fit_alpha else 0)):
+        if fit_alpha:   # maximum-likelihood alpha given the current transmittances
+            alpha = alpha_given_transmittance(model, _binary_transmittance(model, x), alpha)
+            history.append(alpha)
+        res = _lbfgsb(model, x, alpha, float(smoothness), float(sparsity),
+                      iterations if r == 0 else max(1, iterations // 4), max_depth, state)
+        x, nit = res.x, nit + int(res.nit)
+    return x, alpha, res, nit, history, state["evaluations"]
+
+
+def _check_fit_options(smoothness, sparsity, max_depth, iterations):
+    for name, value in (("smoothness", smoothness), ("sparsity", sparsity)):
+        if not (np.isfinite(value) and value >= 0):
+            raise InputError(name, f"expected a number >= 0, found {value}")
+    if not (np.isfinite(max_depth) and max_depth > 0):
+        raise InputError("max_depth", f"expected a number > 0, found {max_depth}")
+    if int(iterations) != iterations or iterations < 0:
+        raise InputError("iterations", f"expected an integer >= 0, found {iterations}")
+
+
 def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
-                  fit_alpha=False, alpha_rounds=1, max_depth=5.0, n_spots=None):
+                  fit_alpha=False, alpha_rounds=1, max_depth=5.0, n_spots=None, crop=None):
     """Fit the optical depth of every voxel to the stack (see the module notes).
 
     Parameters
@@ -553,43 +845,51 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
     n_spots : int, optional
         L, for the shape of the per-segment residuals (default: the largest spot index
         of the rays + 1).
+    crop : ((3,) int, (3,) int), optional
+        Free voxels ``lo:hi`` (:func:`crop_box` of the start); every other voxel is fixed
+        at x = 0 (empty; x0 there is ignored). The fit runs on
+        :meth:`TransientModel.crop`, whose objective and gradient are the whole model's
+        at x = 0 outside the box, over fewer voxels and rays; the result is on the whole
+        grid, with every segment's residual. Default: every voxel is free.
 
     Returns
     -------
     fit : LikelihoodFit
     """
-    for name, value in (("smoothness", smoothness), ("sparsity", sparsity)):
-        if not (np.isfinite(value) and value >= 0):
-            raise InputError(name, f"expected a number >= 0, found {value}")
-    if not (np.isfinite(max_depth) and max_depth > 0):
-        raise InputError("max_depth", f"expected a number > 0, found {max_depth}")
-    if int(iterations) != iterations or iterations < 0:
-        raise InputError("iterations", f"expected an integer >= 0, found {iterations}")
+    _check_fit_options(smoothness, sparsity, max_depth, iterations)
     grid = model.grid
     n = grid.n_voxels
     x = np.zeros(n) if x0 is None else np.clip(np.asarray(x0, float).ravel(), 0, max_depth)
     if x.size != n:
         raise InputError("x0", f"expected {n} voxels, found {x.size}")
-    state = {"evaluations": 0}
-    alpha, nit, history = model.alpha, 0, [model.alpha]
-    for r in range(1 + (int(alpha_rounds) if fit_alpha else 0)):
-        if fit_alpha:   # maximum-likelihood alpha given the current transmittances
-            alpha = alpha_given_transmittance(model, _binary_transmittance(model, x), alpha)
-            history.append(alpha)
-        res = _lbfgsb(model, x, alpha, float(smoothness), float(sparsity),
-                      iterations if r == 0 else max(1, iterations // 4), max_depth, state)
-        x, nit = res.x, nit + int(res.nit)
+    if crop is None:
+        fit_model, xs = model, x
+    else:
+        fit_model = model.crop(*crop)
+        box = tuple(slice(a, b) for a, b in zip(*fit_model.box))
+        xs = x.reshape(grid.shape)[box].ravel()
+    stored = fit_model.store_paths()
+    xs, alpha, res, nit, history, evaluations = _fit_rounds(
+        fit_model, xs, model.alpha, smoothness, sparsity, iterations, fit_alpha,
+        alpha_rounds, max_depth)
+    if crop is None:
+        x = xs
+    else:
+        x = np.zeros(grid.shape)
+        x[box] = xs.reshape(fit_model.grid.shape)
     op = model.operator
     L = int(op.ray_l.max()) + 1 if n_spots is None and len(op.ray_l) else int(n_spots or 1)
-    resid, dev, nbins, _ = _residuals(model, np.exp(-model.depths(x)), alpha,
-                                      (L, op.n_detectors))
+    resid, dev, nbins, _ = _residuals(model, fit_model, xs, alpha, (L, op.n_detectors))
     prob = (1.0 - np.exp(-x)).reshape(grid.shape)
     params = {"smoothness": float(smoothness), "sparsity": float(sparsity),
               "max_depth": float(max_depth), "fit_alpha": bool(fit_alpha),
               "alpha_history": history,
-              "window_sigmas": model.window_sigmas, "evaluations": state["evaluations"],
+              "window_sigmas": model.window_sigmas, "evaluations": evaluations,
               "message": str(res.message), "read_bins": int(len(model.counts)),
-              "rays": model.n_rays}
+              "rays": model.n_rays, "free_voxels": fit_model.grid.n_voxels,
+              "free_rays": fit_model.n_rays, "stored_paths": stored,
+              "crop": None if crop is None else [np.asarray(c).tolist()
+                                                 for c in fit_model.box]}
     return LikelihoodFit(grid=grid, probability=prob, depth=x.reshape(grid.shape),
                          occupied=prob >= 0.5, alpha=alpha, ray_residual=resid,
                          transient_deviance=dev, read_bins=nbins, objective=float(res.fun),
@@ -624,6 +924,11 @@ def _gate_and_carve(stack, grid, alpha, options, timings):
     return rays, carving
 
 
+def _crop_of(carving, margin):
+    """The fit's free voxels given its start (None: all of them)."""
+    return None if margin is None else crop_box(carving.occupied, margin)
+
+
 def _calibrate(stack, grid, model, carving, fit_options, options, timings):
     """alpha by maximum likelihood: given the carving's transmittances, then after a
     short fit; then gating and carving again with it (their decisions depend on it)."""
@@ -632,7 +937,8 @@ def _calibrate(stack, grid, model, carving, fit_options, options, timings):
     pre = fit_occupancy(model, x0, smoothness=fit_options["smoothness"],
                         sparsity=fit_options["sparsity"],
                         iterations=max(1, fit_options["iterations"] // 4), fit_alpha=True,
-                        alpha_rounds=0, max_depth=fit_options["max_depth"])
+                        alpha_rounds=0, max_depth=fit_options["max_depth"],
+                        crop=_crop_of(carving, fit_options["margin"]))
     alpha = alpha_given_transmittance(model, _binary_transmittance(model, pre.depth),
                                       pre.alpha)
     timings["alpha"] = time.perf_counter() - t
@@ -640,11 +946,23 @@ def _calibrate(stack, grid, model, carving, fit_options, options, timings):
     return replace(model, alpha=alpha), rays, carving, [model.alpha, pre.alpha, alpha]
 
 
+def _check_job(stack, init_depth, max_depth, margin, mode):
+    """The carving's mode, once the fit's options are checked."""
+    if not (np.isfinite(init_depth) and 0 <= init_depth <= max_depth):
+        raise InputError("init_depth", f"expected a number in [0, max_depth = "
+                         f"{max_depth}], found {init_depth}")
+    if margin is not None and (int(margin) != margin or margin < 0):
+        raise InputError("margin", f"expected an integer >= 0 or None, found {margin}")
+    if mode == "auto":
+        return "robust" if is_photon_counts(stack) else "exact"
+    return mode
+
+
 def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=None,
                      smoothness=None, sparsity=0.0, iterations=60, init_depth=1.5,
                      max_depth=5.0, fit_alpha=None, window_sigmas=3.0, radius=0.4,
                      mode="auto", footprint=None, gate_sigmas=3.0, min_evidence=3.0,
-                     progress=False, **carve_options):
+                     progress=False, margin=CROP_MARGIN, **carve_options):
     """Gate, carve and fit the occupancy to the whole transient: the main job, as one call.
 
     Parameters
@@ -677,6 +995,10 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     mode, footprint, gate_sigmas, min_evidence, **carve_options
         The carving that starts the fit (:func:`shadowcarve.carve.carve_stack`).
     progress : bool
+    margin : int, optional
+        Voxels: the fits are free inside the carving's bounding box grown by this many
+        (:func:`crop_box`, ``CROP_MARGIN``), every other voxel empty; None (or an empty
+        carving): every voxel is free (slower).
 
     Returns
     -------
@@ -688,35 +1010,30 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         Seconds: gating, carving, model (precomputation), alpha (calibration, when
         fitted; gating and carving include their second pass), fit.
     """
-    if not (np.isfinite(init_depth) and 0 <= init_depth <= max_depth):
-        raise InputError("init_depth", f"expected a number in [0, max_depth = "
-                         f"{max_depth}], found {init_depth}")
-    if mode == "auto":
-        mode = "robust" if is_photon_counts(stack) else "exact"
-    vmin, vmax = default_volume(stack.geometry) if volume is None else volume
-    grid = grid_for_volume(vmin, vmax, resolution)
+    mode = _check_job(stack, init_depth, max_depth, margin, mode)
+    grid = grid_for_volume(*(default_volume(stack.geometry) if volume is None else volume),
+                           resolution)
     options = {"gate_sigmas": gate_sigmas, "min_evidence": min_evidence,
                "reference": reference, "progress": progress, "mode": mode,
                "footprint": footprint, "carve_options": carve_options}
     fit_options = {"smoothness": smoothness, "sparsity": sparsity, "iterations": iterations,
-                   "init_depth": float(init_depth), "max_depth": max_depth}
+                   "init_depth": float(init_depth), "max_depth": max_depth, "margin": margin}
     timings = {}
     rays, carving = _gate_and_carve(stack, grid, alpha, options, timings)
     t = time.perf_counter()
     model = transient_model(stack, grid, rays.alpha, dark=rays.dark, reference=reference,
                             window_sigmas=window_sigmas, radius=radius)
-    timings["model"] = time.perf_counter() - t
-    history = [model.alpha]
-    if smoothness is None:
-        fit_options["smoothness"] = auto_smoothness(model)
+    timings["model"], history = time.perf_counter() - t, [model.alpha]
+    fit_options["smoothness"] = auto_smoothness(model) if smoothness is None else smoothness
     if alpha is None if fit_alpha is None else fit_alpha:
         model, rays, carving, history = _calibrate(stack, grid, model, carving, fit_options,
                                                    options, timings)
     smoothness = auto_smoothness(model) if smoothness is None else smoothness
     t = time.perf_counter()
-    x0 = np.where(carving.occupied, float(init_depth), 0.0)
-    fit = fit_occupancy(model, x0, smoothness=smoothness, sparsity=sparsity,
-                        iterations=iterations, max_depth=max_depth, n_spots=stack.n_spots)
+    fit = fit_occupancy(model, np.where(carving.occupied, float(init_depth), 0.0),
+                        smoothness=smoothness, sparsity=sparsity, iterations=iterations,
+                        max_depth=max_depth, n_spots=stack.n_spots,
+                        crop=_crop_of(carving, margin))
     timings["fit"] = time.perf_counter() - t
     return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), \
         timings

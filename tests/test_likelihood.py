@@ -227,3 +227,124 @@ def test_auto_smoothness_follows_the_photons(torus_setup, stack_from_visibility)
     assert auto_smoothness(replace(model, alpha=25.0 / per_alpha)) == pytest.approx(3.0)
     assert auto_smoothness(replace(model, alpha=0.1 / per_alpha)) == 1.0
     assert auto_smoothness(replace(model, alpha=1e4 / per_alpha)) == 6.0
+
+
+# ---------------------------------------------------------------------------------------
+# the fit on a crop of the grid
+
+def _embed(values, shape, box):
+    out = np.zeros(shape)
+    inside = tuple(slice(a, b) for a, b in zip(*box))
+    out[inside] = np.reshape(values, np.subtract(box[1], box[0]))
+    return out
+
+
+@pytest.mark.parametrize("radius", [0.4, 0.0])
+@pytest.mark.parametrize("K", [24, 4])
+def test_cropped_objective_is_the_whole_grids(torus_setup, stack_from_visibility, K,
+                                              radius):
+    """On a crop (x = 0 outside it) the objective, its gradient on the crop's voxels, the
+    alpha slope and the expected counts are the whole grid's at the embedded x."""
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, K),
+                                  alpha=150.0, dark=0.02, seed=5)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 20)
+    model = transient_model(stack, grid, 150.0, radius=radius)
+    box = (np.array([4, 6, 0]), np.array([15, 16, 20]))   # interior in x, y; whole in z
+    sub = model.crop(*box)
+    assert 0 < sub.n_rays < model.n_rays                  # some rays miss the crop
+    assert sub.empty_faces.tolist() == [[True, True, False], [True, True, False]]
+    xs = np.random.default_rng(1).random(sub.grid.n_voxels) * 2.0
+    x = _embed(xs, grid.shape, box).ravel()
+    value, grad, grad_a = objective(model, x, 140.0, smoothness=2.0, sparsity=0.3)
+    value_c, grad_c, grad_ac = objective(sub, xs, 140.0, smoothness=2.0, sparsity=0.3)
+    assert value_c == pytest.approx(value, rel=1e-9)
+    inside = grad.reshape(grid.shape)[tuple(slice(a, b) for a, b in zip(*box))].ravel()
+    np.testing.assert_allclose(grad_c, inside, rtol=1e-9, atol=1e-9 * np.abs(inside).max())
+    assert grad_ac == pytest.approx(grad_a, rel=1e-9)
+    mu = model.poisson(np.exp(-model.depths(x)), 140.0)["mu"]
+    np.testing.assert_allclose(sub.poisson(np.exp(-sub.depths(xs)), 140.0)["mu"], mu,
+                               rtol=1e-12)
+    # the stored path matrix gives the traversal's numbers
+    sub.store_paths()
+    assert objective(sub, xs, 140.0, 2.0, 0.3)[0] == pytest.approx(value_c, rel=1e-13)
+
+
+def test_tv_prior_with_empty_faces():
+    """A crop's TV with its empty faces is the TV of the crop embedded in zeros."""
+    rng = np.random.default_rng(2)
+    p = rng.random((5, 4, 6))
+    faces = np.array([[True, False, True], [False, True, True]])
+    big = np.zeros((6, 5, 8))        # zeros beyond: lower x, upper y, both z
+    big[1:6, 0:4, 1:7] = p           # (no neighbour above x nor below y)
+    value, grad = tv_prior(p, 1.7, empty_faces=faces)
+    value_big, grad_big = tv_prior(big, 1.7)
+    assert value == pytest.approx(value_big, rel=1e-12)
+    np.testing.assert_allclose(grad, grad_big[1:6, 0:4, 1:7], rtol=1e-12, atol=1e-14)
+
+
+def test_crop_box_is_the_dilated_bounding_box():
+    from scipy.ndimage import binary_dilation
+    from shadowcarve.likelihood import crop_box
+    occ = np.zeros((12, 10, 9), bool)
+    occ[3:5, 6:8, 2] = True
+    occ[9, 9, 4] = True
+    lo, hi = crop_box(occ, 2)
+    grown = np.argwhere(binary_dilation(occ, iterations=2))
+    assert lo.tolist() == grown.min(axis=0).tolist()
+    assert hi.tolist() == (grown.max(axis=0) + 1).tolist()     # clipped to the grid
+    assert crop_box(np.zeros((3, 3, 3), bool)) is None
+
+
+def test_alpha_is_the_root_of_the_poisson_slope(torus_setup, stack_from_visibility):
+    """alpha_given_transmittance finds the zero of the Poisson terms' d/d log alpha."""
+    from scipy.optimize import brentq
+
+    from shadowcarve.likelihood import alpha_given_transmittance
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=150.0, dark=0.02, seed=5)
+    model = transient_model(stack, grid_for_volume(geometry.volume_min,
+                                                   geometry.volume_max, 12), 100.0)
+    t = _truth_of(geometry, vis)(model)
+    want = np.exp(brentq(lambda y: model.poisson(t, np.exp(y))["grad_log_alpha"],
+                         np.log(50.0), np.log(400.0), xtol=1e-12))
+    for start in (30.0, 150.0, 900.0):
+        assert alpha_given_transmittance(model, t, start) == pytest.approx(want, rel=1e-8)
+    assert want == pytest.approx(150.0, rel=0.02)
+
+
+def test_cropped_fit_is_the_whole_grids(torus_setup, stack_from_visibility):
+    """The fit on the crop of the carving finds the fit over the whole grid: no voxel
+    outside the crop is occupied in the latter; the occupied voxels agree but for a
+    handful (L-BFGS-B's steps depend on every variable's gradient, so its 60 iterations
+    end a little apart: measured 0 to 13 of 450 to 1300 voxels on these scenes), and
+    every segment has its residual, from the lit model outside the crop."""
+    geometry, mesh, vis = torus_setup
+    alpha = alpha_for_photons(geometry, 300.0)
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=alpha, dark=0.002, seed=4)
+    _, carving, fit, _ = likelihood_stack(stack, resolution=24, alpha=alpha)
+    _, carving_all, whole, _ = likelihood_stack(stack, resolution=24, alpha=alpha,
+                                                margin=None)
+    assert np.array_equal(carving.occupied, carving_all.occupied)
+    assert whole.params["crop"] is None and fit.params["crop"] is not None
+    box = fit.params["crop"]
+    assert fit.params["free_voxels"] == np.prod(np.subtract(box[1], box[0]))
+    outside = _embed(np.ones(fit.params["free_voxels"]), fit.grid.shape, box) == 0
+    assert outside.any() and not whole.occupied[outside].any()
+    assert np.all(fit.depth[outside] == 0)
+    assert fit.probability.shape == whole.probability.shape == carving.grid.shape
+    assert np.sum(fit.occupied != whole.occupied) <= 0.02 * whole.occupied.sum()
+    assert fit.objective == pytest.approx(whole.objective, rel=1e-3)
+    assert np.array_equal(np.isnan(fit.ray_residual), np.isnan(whole.ray_residual))
+    # the residuals are the whole model's at the fitted volume
+    model = transient_model(stack, fit.grid, alpha, radius=0.4)
+    z = model.ray_zscores(model.poisson(np.exp(-model.depths(fit.depth)), alpha)["mu"])
+    op = model.operator
+    resid = np.full_like(fit.ray_residual, np.nan)
+    resid[op.ray_l, op.ray_s] = 0.0
+    np.add.at(resid, (op.ray_l, op.ray_s), z)
+    n = np.zeros_like(resid)
+    np.add.at(n, (op.ray_l, op.ray_s), 1.0)
+    np.testing.assert_allclose(fit.ray_residual, resid / np.sqrt(n), rtol=1e-9, atol=1e-9)

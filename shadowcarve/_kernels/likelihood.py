@@ -7,10 +7,17 @@ these by their public names. Every kernel is cached (``cache=True``).
   ray-voxel path matrix in voxel lengths over the voxels the exact DDA of
   :mod:`shadowcarve.voxels` says a segment crosses (:func:`path_weight`: the chord of the
   ball at the voxel centre, or the length inside the cube);
+- :func:`path_matrix` / :func:`path_depths` / :func:`path_spread`: the same ``D`` stored
+  (its non-zero entries by rays, from one traversal) and its products, for a model that
+  evaluates many times;
+- :func:`tv_terms`: the smoothed total variation and its gradient in one pass;
 - :func:`window_layout` / :func:`fill_pulses`: the bins each transient reads (the union
   of its rays' windows) and each ray's pulse on its window;
 - :func:`poisson_terms`: expected counts, Poisson negative log-likelihood and its
-  gradients with respect to every ray's transmittance and to alpha, per transient.
+  gradients with respect to every ray's transmittance and to alpha, per transient
+  (:func:`saturated_terms`: the data's own part of the deviance);
+- :func:`unit_rates` / :func:`alpha_slope`: the expected counts per unit alpha of fixed
+  transmittances and the NLL's slope in log alpha, one pass over the bins per alpha.
 """
 
 import math
@@ -20,8 +27,9 @@ import numpy as np
 
 from .traversal import center_distance2, ray_voxels
 
-__all__ = ["ray_depths", "spread_depths", "window_layout", "fill_pulses",
-           "poisson_terms", "ray_zscores"]
+__all__ = ["ray_depths", "spread_depths", "path_matrix", "path_depths", "path_spread",
+           "tv_terms", "window_layout", "fill_pulses", "poisson_terms", "saturated_terms",
+           "unit_rates", "alpha_slope", "ray_zscores"]
 
 
 @numba.njit(cache=True)
@@ -92,6 +100,103 @@ def spread_depths(starts, ends, origin, h, nx, ny, nz, radius, values, out):
                                                    b1[q], origin, h, radius, length)
 
 
+@numba.njit(parallel=True, cache=True)
+def path_matrix(starts, ends, origin, h, nx, ny, nz, radius, chunks, counts_only, offsets,
+                index, weight):
+    """The non-zero entries of ``D`` by rays (CSR), from the same traversal and weights as
+    :func:`ray_depths`: first the counts (``offsets[r + 1]``, ``counts_only``), then
+    (``offsets`` cumulative) ``index`` and ``weight`` of each ray's voxels, in the order
+    the ray crosses them (parallel over ``chunks`` shares of the rays)."""
+    R = starts.shape[0]
+    share = (R + chunks - 1) // chunks
+    for c in numba.prange(chunks):
+        bi, bijk, b0, b1 = traversal_buffers(nx, ny, nz)
+        for r in range(c * share, min((c + 1) * share, R)):
+            n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+            length = seg_length(starts, ends, r, h)
+            o = 0 if counts_only else offsets[r]
+            m = 0
+            for q in range(n):
+                w = path_weight(starts[r], ends[r], bijk[q], b0[q], b1[q], origin, h,
+                                radius, length)
+                if w == 0.0:
+                    continue
+                if not counts_only:
+                    index[o + m] = bi[q]
+                    weight[o + m] = w
+                m += 1
+            if counts_only:
+                offsets[r + 1] = m
+
+
+@numba.njit(parallel=True, cache=True)
+def path_depths(offsets, index, weight, x, out):
+    """out[r] = sum_j x[index[j]] * weight[j] over ray r's entries (:func:`ray_depths`)."""
+    for r in numba.prange(out.shape[0]):
+        acc = 0.0
+        for j in range(offsets[r], offsets[r + 1]):
+            acc += x[index[j]] * weight[j]
+        out[r] = acc
+
+
+@numba.njit(parallel=True, cache=True)
+def path_spread(offsets, index, weight, values, out):
+    """out[c, index[j]] += values[r] * weight[j] (rows c: one per thread, each holding a
+    contiguous share of the rays, as :func:`spread_depths`)."""
+    R = offsets.shape[0] - 1
+    share = (R + out.shape[0] - 1) // out.shape[0]
+    for c in numba.prange(out.shape[0]):
+        for r in range(c * share, min((c + 1) * share, R)):
+            val = values[r]
+            if val == 0.0:
+                continue
+            for j in range(offsets[r], offsets[r + 1]):
+                out[c, index[j]] += val * weight[j]
+
+
+@numba.njit(parallel=True, cache=True)
+def tv_terms(p, eps, empty_lo, empty_hi, grad):
+    """Smoothed TV ``sum (sqrt(d^2 + eps^2) - eps)`` over the 6-neighbour pairs of ``p``
+    (nx, ny, nz) and, where ``empty_lo[a]`` / ``empty_hi[a]``, over the pairs with a
+    voxel of p = 0 beyond the lower / upper face along axis a; ``grad`` (nx, ny, nz) its
+    gradient. Returns the value (parallel over x-slices, no temporaries)."""
+    nx, ny, nz = p.shape
+    e2 = eps * eps
+    total = 0.0
+    for i in numba.prange(nx):
+        acc = 0.0
+        for j in range(ny):
+            for k in range(nz):
+                v = p[i, j, k]
+                g = 0.0
+                for a in range(3):
+                    n_a = nx if a == 0 else (ny if a == 1 else nz)
+                    c = i if a == 0 else (j if a == 1 else k)
+                    if c > 0:       # the pair with the lower neighbour (counted here)
+                        u = p[i - 1, j, k] if a == 0 else (p[i, j - 1, k] if a == 1
+                                                           else p[i, j, k - 1])
+                        d = v - u
+                        r = math.sqrt(d * d + e2)
+                        acc += r - eps
+                        g += d / r
+                    elif empty_lo[a]:
+                        r = math.sqrt(v * v + e2)
+                        acc += r - eps
+                        g += v / r
+                    if c < n_a - 1:  # the pair with the upper neighbour (counted there)
+                        w = p[i + 1, j, k] if a == 0 else (p[i, j + 1, k] if a == 1
+                                                           else p[i, j, k + 1])
+                        d = w - v
+                        g -= d / math.sqrt(d * d + e2)
+                    elif empty_hi[a]:
+                        r = math.sqrt(v * v + e2)
+                        acc += r - eps
+                        g += v / r
+                grad[i, j, k] = g
+        total += acc
+    return total
+
+
 @numba.njit(cache=True)
 def _window(tau, half, t0, bw, nb):
     a = int(math.floor((tau - half - t0) / bw))
@@ -145,55 +250,122 @@ def fill_pulses(bins, ray_pos, ray_len, pulse_offsets, taus, sigma, t0, bw, out)
 
 
 @numba.njit(parallel=True, cache=True)
-def poisson_terms(bin_offsets, counts, background, dark, ray_offsets, ray_pos, ray_len,
-                  pulse_offsets, pulses, amps, trans, mu, nll, grad_t, grad_alpha,
-                  deviance):
-    """Expected counts and Poisson terms of every transient q (parallel over q).
+def poisson_terms(bin_offsets, counts, background, has_background, dark, ray_offsets,
+                  ray_pos, ray_len, pulse_offsets, pulses, unit_amps, alpha, trans,
+                  saturated, max_bins, mu, nll, grad_t, grad_alpha, deviance):
+    """Expected counts and Poisson terms of every transient q (parallel over shares of q).
 
-    ``mu = dark + background + sum_r amps[r] * trans[r] * pulse_r`` on q's read bins
-    (floored at 1e-12); ``nll[q] = sum mu - n log mu``; ``grad_t[r] = d nll / d trans[r]``;
-    ``grad_alpha[q] = sum (1 - n / mu) (mu - dark)`` (the derivative with respect to
-    log alpha when ``amps`` and ``background`` scale with alpha); ``deviance[q]`` =
-    ``2 sum (mu - n + n log(n / mu))``.
+    ``mu = dark + alpha * background + sum_r (alpha * unit_amps[r]) * trans[r] * pulse_r``
+    on q's read bins (floored at 1e-12; ``background`` read only where
+    ``has_background[q]``); ``nll[q] = sum mu - n log mu``; ``grad_t[r] = d nll /
+    d trans[r]``; ``grad_alpha[q] = sum (1 - n / mu) (mu - dark)`` (the derivative with
+    respect to log alpha); ``deviance[q] = 2 sum (mu - n + n log(n / mu)) = 2 (nll[q] +
+    saturated[q])`` with ``saturated[q] = sum n log n - n`` (one logarithm per bin).
+    Each transient's counts are built in a scratch of ``max_bins`` (its most bins) and
+    copied to ``mu`` (B,) only when ``mu`` is not empty.
     """
     Q = bin_offsets.shape[0] - 1
-    for q in numba.prange(Q):
-        a, b = bin_offsets[q], bin_offsets[q + 1]
-        for i in range(a, b):
-            mu[i] = dark[q] + background[i]
+    store = mu.shape[0] > 0
+    shares = min(Q, 256)
+    for c in numba.prange(shares):
+        w = np.empty(max(max_bins, 1))
+        for q in range(c * Q // shares, (c + 1) * Q // shares):
+            a, b = bin_offsets[q], bin_offsets[q + 1]
+            d = dark[q]
+            if has_background[q]:
+                for i in range(b - a):
+                    w[i] = d + alpha * background[a + i]
+            else:
+                for i in range(b - a):
+                    w[i] = d
+            for r in range(ray_offsets[q], ray_offsets[q + 1]):
+                s = (alpha * unit_amps[r]) * trans[r]
+                if s == 0.0:
+                    continue
+                p0 = pulse_offsets[r]
+                b0 = ray_pos[r] - a
+                for j in range(ray_len[r]):
+                    w[b0 + j] += s * pulses[p0 + j]
+            f = 0.0
+            ga = 0.0
+            for i in range(b - a):
+                m = w[i]
+                if m < 1e-12:
+                    m = 1e-12
+                    w[i] = m
+                n = counts[a + i]
+                f += m
+                if n > 0.0:
+                    f -= n * math.log(m)
+                ga += (1.0 - n / m) * (m - d)
+            nll[q] = f
+            grad_alpha[q] = ga
+            deviance[q] = 2.0 * (f + saturated[q])
+            if store:
+                for i in range(b - a):
+                    mu[a + i] = w[i]
+            for r in range(ray_offsets[q], ray_offsets[q + 1]):
+                p0 = pulse_offsets[r]
+                b0 = ray_pos[r]
+                acc = 0.0
+                for j in range(ray_len[r]):
+                    acc += (1.0 - counts[b0 + j] / w[b0 - a + j]) * pulses[p0 + j]
+                grad_t[r] = alpha * unit_amps[r] * acc
+
+
+@numba.njit(parallel=True, cache=True)
+def saturated_terms(bin_offsets, counts, out):
+    """out[q] = sum over q's read bins of ``n log n - n`` (0 log 0 = 0)."""
+    for q in numba.prange(bin_offsets.shape[0] - 1):
+        acc = 0.0
+        for i in range(bin_offsets[q], bin_offsets[q + 1]):
+            n = counts[i]
+            if n > 0.0:
+                acc += n * math.log(n) - n
+        out[q] = acc
+
+
+@numba.njit(parallel=True, cache=True)
+def unit_rates(bin_offsets, background, ray_offsets, ray_pos, ray_len, pulse_offsets,
+               pulses, unit_amps, trans, out):
+    """out = ``(mu - dark) / alpha`` on the read bins: ``background + sum_r unit_amps[r]
+    trans[r] pulse_r``, the expected counts per unit alpha above the dark counts."""
+    for q in numba.prange(bin_offsets.shape[0] - 1):
+        for i in range(bin_offsets[q], bin_offsets[q + 1]):
+            out[i] = background[i]
         for r in range(ray_offsets[q], ray_offsets[q + 1]):
-            s = amps[r] * trans[r]
+            s = unit_amps[r] * trans[r]
             if s == 0.0:
                 continue
             p0 = pulse_offsets[r]
             b0 = ray_pos[r]
             for j in range(ray_len[r]):
-                mu[b0 + j] += s * pulses[p0 + j]
-        f = 0.0
-        ga = 0.0
-        dv = 0.0
-        for i in range(a, b):
-            m = mu[i]
+                out[b0 + j] += s * pulses[p0 + j]
+
+
+@numba.njit(parallel=True, cache=True)
+def alpha_slope(bin_offsets, counts, rates, dark, alpha):
+    """``g = sum (1 - n / mu) (mu - dark)`` with ``mu = max(dark + alpha * rates, 1e-12)``:
+    the derivative of the NLL with respect to log alpha (as :func:`poisson_terms`), and
+    ``dg / d log alpha = sum (n / mu^2) (mu - dark)^2 + (1 - n / mu) (mu - dark)``.
+    Returns (g, dg)."""
+    total = 0.0
+    curve = 0.0
+    for q in numba.prange(bin_offsets.shape[0] - 1):
+        d = dark[q]
+        acc = 0.0
+        acc2 = 0.0
+        for i in range(bin_offsets[q], bin_offsets[q + 1]):
+            m = d + alpha * rates[i]
             if m < 1e-12:
                 m = 1e-12
-                mu[i] = m
-            n = counts[i]
-            f += m
-            dv += m - n
-            if n > 0.0:
-                f -= n * math.log(m)
-                dv += n * math.log(n / m)
-            ga += (1.0 - n / m) * (m - dark[q])
-        nll[q] = f
-        grad_alpha[q] = ga
-        deviance[q] = 2.0 * dv
-        for r in range(ray_offsets[q], ray_offsets[q + 1]):
-            p0 = pulse_offsets[r]
-            b0 = ray_pos[r]
-            acc = 0.0
-            for j in range(ray_len[r]):
-                acc += (1.0 - counts[b0 + j] / mu[b0 + j]) * pulses[p0 + j]
-            grad_t[r] = amps[r] * acc
+            e = m - d
+            r = counts[i] / m
+            acc += (1.0 - r) * e
+            acc2 += (r / m) * e * e + (1.0 - r) * e
+        total += acc
+        curve += acc2
+    return total, curve
 
 
 @numba.njit(parallel=True, cache=True)
