@@ -53,9 +53,10 @@ import numba
 import numpy as np
 from scipy.optimize import minimize
 
-from ._kernels import (alpha_slope, fill_pulses, path_depths, path_matrix, path_spread,
-                       poisson_terms, ray_depths, ray_zscores, saturated_terms,
-                       spread_depths, tv_terms, unit_rates, window_layout)
+from ._kernels import (add_pulses, alpha_slope, fill_pulses, gather_windows, path_depths,
+                       path_matrix, path_spread, poisson_terms, pulses_on_bins, ray_depths,
+                       ray_zscores, saturated_terms, spread_depths, transient_flags,
+                       tv_terms, unit_rates, window_layout)
 from .backproject import shadow_operator
 from .carve import carve, default_volume, rays_in_box
 from .cleanup import fill_cavities
@@ -280,11 +281,9 @@ class TransientModel:
     def _bin_layout(self):
         """(Q,) whether each transient has background, and the most bins of one."""
         if "bin_layout" not in self.cache:
-            nz = np.concatenate([[0], np.cumsum(self.background != 0)])
-            nb = np.diff(self.bin_offsets)
-            self.cache["bin_layout"] = (
-                nz[self.bin_offsets[1:]] - nz[self.bin_offsets[:-1]] > 0,
-                int(nb.max()) if len(nb) else 0)
+            has = np.empty(len(self.dark), np.bool_)
+            most = transient_flags(self.bin_offsets, self.background, has)
+            self.cache["bin_layout"] = (has, int(most))
         return self.cache["bin_layout"]
 
     def unit_rates(self, transmittance):
@@ -346,35 +345,23 @@ class TransientModel:
                    shape=tuple(hi - lo))
         op = self.operator
         keep = rays_in_box(op.starts, op.ends, sub.origin, sub.upper)
-        drop = np.flatnonzero(~keep)
-        # the dropped rays' pulses (per unit alpha, T = 1) on their windows' bins
-        at = _ragged(self.ray_pos[drop], self.ray_len[drop])
-        lit = np.repeat(self.unit_amps[drop], self.ray_len[drop]) \
-            * self.pulses[_ragged(self.pulse_offsets[drop], self.ray_len[drop])]
-        background = self.background + np.bincount(at, lit, len(self.counts))
+        background = self.background.copy()   # + the dropped rays' pulses, lit
+        add_pulses(background, np.flatnonzero(~keep), self.ray_pos, self.ray_len,
+                   self.pulse_offsets, self.pulses, self.unit_amps)
         ray_len = self.ray_len[keep]
-        ray_q = np.repeat(np.arange(len(self.dark)), np.diff(self.ray_offsets))[keep]
-        parent = self.grid if self.parent is None else self.parent
+        pulse_offsets = np.concatenate([[0], np.cumsum(ray_len)])
+        pulses = np.empty(pulse_offsets[-1])
+        gather_windows(self.pulses, self.pulse_offsets[:-1][keep], ray_len, pulse_offsets,
+                       pulses)
+        kept = np.concatenate([[0], np.cumsum(keep)])
         base = 0 if self.box is None else np.asarray(self.box[0])
         return replace(
             self, operator=_crop_operator(op, keep, sub), background=background,
-            ray_offsets=np.concatenate([[0], np.cumsum(np.bincount(
-            ray_q, minlength=len(self.dark)))]),
-            ray_pos=self.ray_pos[keep], ray_len=ray_len,
-            pulse_offsets=np.concatenate([[0], np.cumsum(ray_len)]),
-            pulses=self.pulses[_ragged(self.pulse_offsets[:-1][keep], ray_len)],
-            unit_amps=self.unit_amps[keep], parent=parent,
+            ray_offsets=kept[self.ray_offsets], ray_pos=self.ray_pos[keep],
+            ray_len=ray_len, pulse_offsets=pulse_offsets, pulses=pulses,
+            unit_amps=self.unit_amps[keep],
+            parent=self.grid if self.parent is None else self.parent,
             box=(base + lo, base + hi))
-
-
-def _ragged(starts, lengths):
-    """Flat indices ``starts[i] + arange(lengths[i])`` for every i, concatenated."""
-    lengths = np.asarray(lengths, np.int64)
-    if lengths.sum() == 0:
-        return np.zeros(0, np.int64)
-    first = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    return np.repeat(np.asarray(starts, np.int64) - first, lengths) + np.arange(
-        lengths.sum())
 
 
 def _offsets_of(q, K, S):
@@ -421,19 +408,15 @@ def _read_counts(stack, bin_offsets, bins, S):
 
 
 def _outside_background(op, bin_offsets, bins):
-    """Pulses (per unit alpha) of the rays that miss the grid, on the read bins."""
+    """Pulses (per unit alpha) of the rays that miss the grid, on the read bins (the
+    operator's pulses: each over its window of TAIL sigmas)."""
     background = np.zeros(len(bins))
     if op.outside is None:
         return background
-    S = op.n_detectors
-    offsets = op.outside[0]
-    for k in range(op.n_measurements):
-        lo, hi = bin_offsets[k * S], bin_offsets[(k + 1) * S]
-        if offsets[k, -1] == offsets[k, 0] or hi == lo:
-            continue
-        extra = op.unoccluded(k) - op.pulses(k, np.ones(op.offsets[k, -1] - op.offsets[k, 0]))
-        rows = np.repeat(np.arange(S), np.diff(bin_offsets[k * S:(k + 1) * S + 1]))
-        background[lo:hi] = extra[rows, bins[lo:hi]]
+    offsets, taus, weights = op.outside
+    ray_offsets = np.concatenate([offsets[:, :-1].ravel(), [offsets[-1, -1]]])
+    pulses_on_bins(bin_offsets, bins, ray_offsets, taus, weights, op.pulse_table, op.t0,
+                   op.bin_width, op.n_bins, background)
     return background
 
 

@@ -17,18 +17,20 @@ nothing here checks its inputs.
 from .carving import count_thick, count_thin
 from .gating import (D_FLOOR, MAX_ENUMERATE, coord_newton, enumerate_cluster, fit_visibilities,
                      gate_evidence, gate_stats, poisson_nll, poisson_term)
-from .likelihood import (alpha_slope, fill_pulses, path_depths, path_matrix, path_spread,
-                         poisson_terms, ray_depths, ray_zscores, saturated_terms,
-                         spread_depths, tv_terms, unit_rates, window_layout)
+from .likelihood import (add_pulses, alpha_slope, fill_pulses, gather_windows, path_depths,
+                         path_matrix, path_spread, poisson_terms, pulses_on_bins,
+                         ray_depths, ray_zscores, saturated_terms, spread_depths,
+                         transient_flags, tv_terms, unit_rates, window_layout)
 from .pulses import (TAIL, irf_cdf, irf_extent, irf_quantile, irf_window, phi, pulses_adjoint,
                      pulses_forward, window_mass)
 from .traversal import (RAYS_PER_CHUNK, axis_setup, center_distance2, chunk_range, clip_box,
                         clip_to_box, dda_scratch, first_two_labels, hits_box, n_chunks,
                         ray_spread, ray_sums, ray_voxels, segment_lists, slab)
 
-__all__ = ["alpha_slope", "fill_pulses", "path_depths", "path_matrix", "path_spread",
-           "poisson_terms", "ray_depths", "ray_zscores", "saturated_terms", "spread_depths",
-           "tv_terms", "unit_rates", "window_layout", "count_thick", "count_thin", "D_FLOOR", "MAX_ENUMERATE", "coord_newton",
+__all__ = ["add_pulses", "alpha_slope", "fill_pulses", "gather_windows", "path_depths",
+           "path_matrix", "path_spread", "poisson_terms", "pulses_on_bins", "ray_depths",
+           "ray_zscores", "saturated_terms", "spread_depths", "transient_flags", "tv_terms",
+           "unit_rates", "window_layout", "count_thick", "count_thin", "D_FLOOR", "MAX_ENUMERATE", "coord_newton",
            "enumerate_cluster", "fit_visibilities", "gate_evidence", "gate_stats",
            "poisson_nll", "poisson_term", "TAIL", "irf_cdf", "irf_extent", "irf_quantile",
            "irf_window", "phi", "pulses_adjoint",

@@ -17,7 +17,10 @@ these by their public names. Every kernel is cached (``cache=True``).
   gradients with respect to every ray's transmittance and to alpha, per transient
   (:func:`saturated_terms`: the data's own part of the deviance);
 - :func:`unit_rates` / :func:`alpha_slope`: the expected counts per unit alpha of fixed
-  transmittances and the NLL's slope in log alpha, one pass over the bins per alpha.
+  transmittances and the NLL's slope in log alpha, one pass over the bins per alpha;
+- :func:`transient_flags`, :func:`gather_windows`, :func:`add_pulses`,
+  :func:`pulses_on_bins`: bookkeeping of the read bins (a crop's rays and background,
+  the pulses of the rays that miss the grid).
 """
 
 import math
@@ -25,11 +28,13 @@ import math
 import numba
 import numpy as np
 
+from .pulses import TAIL, irf_window, window_mass
 from .traversal import center_distance2, ray_voxels
 
 __all__ = ["ray_depths", "spread_depths", "path_matrix", "path_depths", "path_spread",
            "tv_terms", "window_layout", "fill_pulses", "poisson_terms", "saturated_terms",
-           "unit_rates", "alpha_slope", "ray_zscores"]
+           "unit_rates", "alpha_slope", "transient_flags", "gather_windows", "add_pulses",
+           "pulses_on_bins", "ray_zscores"]
 
 
 @numba.njit(cache=True)
@@ -269,6 +274,7 @@ def poisson_terms(bin_offsets, counts, background, has_background, dark, ray_off
     shares = min(Q, 256)
     for c in numba.prange(shares):
         w = np.empty(max(max_bins, 1))
+        resid = np.empty(max(max_bins, 1))      # 1 - n / mu of each bin
         for q in range(c * Q // shares, (c + 1) * Q // shares):
             a, b = bin_offsets[q], bin_offsets[q + 1]
             d = dark[q]
@@ -297,7 +303,9 @@ def poisson_terms(bin_offsets, counts, background, has_background, dark, ray_off
                 f += m
                 if n > 0.0:
                     f -= n * math.log(m)
-                ga += (1.0 - n / m) * (m - d)
+                e = 1.0 - n / m
+                resid[i] = e
+                ga += e * (m - d)
             nll[q] = f
             grad_alpha[q] = ga
             deviance[q] = 2.0 * (f + saturated[q])
@@ -306,10 +314,10 @@ def poisson_terms(bin_offsets, counts, background, has_background, dark, ray_off
                     mu[a + i] = w[i]
             for r in range(ray_offsets[q], ray_offsets[q + 1]):
                 p0 = pulse_offsets[r]
-                b0 = ray_pos[r]
+                b0 = ray_pos[r] - a
                 acc = 0.0
                 for j in range(ray_len[r]):
-                    acc += (1.0 - counts[b0 + j] / w[b0 - a + j]) * pulses[p0 + j]
+                    acc += resid[b0 + j] * pulses[p0 + j]
                 grad_t[r] = alpha * unit_amps[r] * acc
 
 
@@ -366,6 +374,62 @@ def alpha_slope(bin_offsets, counts, rates, dark, alpha):
         total += acc
         curve += acc2
     return total, curve
+
+
+@numba.njit(parallel=True, cache=True)
+def transient_flags(bin_offsets, background, has_background):
+    """has_background[q]: whether any of q's read bins has background; returns the most
+    read bins of one transient."""
+    Q = bin_offsets.shape[0] - 1
+    most = 0
+    for q in numba.prange(Q):
+        flag = False
+        for i in range(bin_offsets[q], bin_offsets[q + 1]):
+            if background[i] != 0.0:
+                flag = True
+                break
+        has_background[q] = flag
+        most = max(most, bin_offsets[q + 1] - bin_offsets[q])
+    return most
+
+
+@numba.njit(parallel=True, cache=True)
+def gather_windows(src, starts, lengths, out_offsets, out):
+    """out[out_offsets[i] + j] = src[starts[i] + j] for j < lengths[i]."""
+    for i in numba.prange(starts.shape[0]):
+        o, a = out_offsets[i], starts[i]
+        for j in range(lengths[i]):
+            out[o + j] = src[a + j]
+
+
+@numba.njit(cache=True)
+def add_pulses(out, rays, ray_pos, ray_len, pulse_offsets, pulses, amps):
+    """out[ray_pos[r] + j] += amps[r] * pulses[pulse_offsets[r] + j] for the rays r in
+    ``rays`` (in order)."""
+    for r in rays:
+        p0, b0, amp = pulse_offsets[r], ray_pos[r], amps[r]
+        for j in range(ray_len[r]):
+            out[b0 + j] += amp * pulses[p0 + j]
+
+
+@numba.njit(parallel=True, cache=True)
+def pulses_on_bins(bin_offsets, bins, ray_offsets, taus, amps, irf, t0, bw, nb, out):
+    """out[i] = sum over the rays r of transient q of ``amps[r]`` times their pulse's mass
+    in read bin ``bins[i]`` of q (each pulse over its window of TAIL sigmas, as
+    :func:`~shadowcarve._kernels.pulses.pulses_forward`); ``out`` starts at 0."""
+    for q in numba.prange(bin_offsets.shape[0] - 1):
+        lo, hi = bin_offsets[q], bin_offsets[q + 1]
+        if hi == lo:
+            continue
+        for r in range(ray_offsets[q], ray_offsets[q + 1]):
+            amp = amps[r]
+            if amp == 0.0:
+                continue
+            a, b = irf_window(taus[r], irf, TAIL, t0, bw, nb)
+            for i in range(lo, hi):
+                k = bins[i]
+                if a <= k < b:
+                    out[i] += amp * window_mass(taus[r], irf, t0, bw, k, k + 1)
 
 
 @numba.njit(parallel=True, cache=True)
