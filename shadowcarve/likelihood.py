@@ -243,7 +243,7 @@ class TransientModel:
         self.cache["paths"] = (offsets, index, weight)
         return True
 
-    def poisson(self, transmittance, alpha, mu=True):
+    def poisson(self, transmittance, alpha, mu=True, reuse=False):
         """Expected counts and Poisson terms for per-ray transmittances.
 
         Parameters
@@ -253,6 +253,10 @@ class TransientModel:
         mu : bool
             Return the expected counts (False: they stay in a per-transient scratch,
             which saves writing B numbers; the objective needs none).
+        reuse : bool
+            (With ``mu=False``.) Keep the terms between such calls and recompute only the
+            transients whose rays' transmittances changed (the rest are the same numbers):
+            the arrays returned are then the model's own, overwritten by the next call.
 
         Returns
         -------
@@ -266,16 +270,22 @@ class TransientModel:
         if t.shape != (self.n_rays,):
             raise InputError("transmittance", f"expected shape ({self.n_rays},), found "
                              f"{t.shape}")
-        Q = len(self.dark)
+        Q, alpha = len(self.dark), float(alpha)
         out = np.empty(len(self.counts) if mu else 0)
-        nll, ga, dev = np.empty(Q), np.empty(Q), np.empty(Q)
-        grad_t = np.empty(self.n_rays)
+        kept = self.cache.get("terms") if reuse and not mu else None
+        if kept is None or kept["alpha"] != alpha:
+            kept = {"alpha": alpha, "trans": np.empty(0), "nll": np.empty(Q),
+                    "ga": np.empty(Q), "dev": np.empty(Q), "grad_t": np.empty(self.n_rays)}
         has_background, max_bins = self._bin_layout()
         poisson_terms(self.bin_offsets, self.counts, self.background, has_background,
                       self.dark, self.ray_offsets, self.ray_pos, self.ray_len,
-                      self.pulse_offsets, self.pulses, self.unit_amps, float(alpha), t,
-                      self.saturated, max_bins, out, nll, grad_t, ga, dev)
-        terms = {"deviance": dev, "grad_t": grad_t, "grad_log_alpha": float(ga.sum())}
+                      self.pulse_offsets, self.pulses, self.unit_amps, alpha, t,
+                      self.saturated, max_bins, kept["trans"], out, kept["nll"],
+                      kept["grad_t"], kept["ga"], kept["dev"])
+        if reuse and not mu:
+            self.cache["terms"] = {**kept, "trans": t.copy()}
+        terms = {"deviance": kept["dev"], "grad_t": kept["grad_t"],
+                 "grad_log_alpha": float(kept["ga"].sum())}
         return {"mu": out, **terms} if mu else terms
 
     def _bin_layout(self):
@@ -634,7 +644,7 @@ def objective(model, x, alpha, smoothness=3.0, sparsity=0.0):
     """
     x = np.asarray(x, np.float64).ravel()
     trans = np.exp(-model.depths(x))
-    terms = model.poisson(trans, alpha, mu=False)
+    terms = model.poisson(trans, alpha, mu=False, reuse=True)
     value = 0.5 * float(terms["deviance"].sum())
     grad = model.spread(-terms["grad_t"] * trans)
     decay = np.exp(-x)

@@ -1,5 +1,7 @@
 """The transient likelihood: gradient, forward model against the synthesizer, fits."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -268,6 +270,13 @@ def test_cropped_objective_is_the_whole_grids(torus_setup, stack_from_visibility
     # the stored path matrix gives the traversal's numbers
     sub.store_paths()
     assert objective(sub, xs, 140.0, 2.0, 0.3)[0] == pytest.approx(value_c, rel=1e-13)
+    # the next evaluation recomputes only the transients whose rays changed: the same
+    # numbers as a fresh model's
+    xs[:40] = 0.0
+    again = objective(sub, xs, 140.0, 2.0, 0.3)
+    fresh = objective(replace(sub), xs, 140.0, 2.0, 0.3)
+    assert again[0] == fresh[0] and again[2] == fresh[2]
+    np.testing.assert_array_equal(again[1], fresh[1])
 
 
 def test_tv_prior_with_empty_faces():

@@ -257,7 +257,7 @@ def fill_pulses(bins, ray_pos, ray_len, pulse_offsets, taus, sigma, t0, bw, out)
 @numba.njit(parallel=True, cache=True)
 def poisson_terms(bin_offsets, counts, background, has_background, dark, ray_offsets,
                   ray_pos, ray_len, pulse_offsets, pulses, unit_amps, alpha, trans,
-                  saturated, max_bins, mu, nll, grad_t, grad_alpha, deviance):
+                  saturated, max_bins, previous, mu, nll, grad_t, grad_alpha, deviance):
     """Expected counts and Poisson terms of every transient q (parallel over shares of q).
 
     ``mu = dark + alpha * background + sum_r (alpha * unit_amps[r]) * trans[r] * pulse_r``
@@ -267,15 +267,26 @@ def poisson_terms(bin_offsets, counts, background, has_background, dark, ray_off
     respect to log alpha); ``deviance[q] = 2 sum (mu - n + n log(n / mu)) = 2 (nll[q] +
     saturated[q])`` with ``saturated[q] = sum n log n - n`` (one logarithm per bin).
     Each transient's counts are built in a scratch of ``max_bins`` (its most bins) and
-    copied to ``mu`` (B,) only when ``mu`` is not empty.
+    copied to ``mu`` (B,) only when ``mu`` is not empty. ``previous`` (R,), when not
+    empty: the transmittances the outputs hold the terms of (at this alpha); the
+    transients none of whose rays' transmittance differs keep them.
     """
     Q = bin_offsets.shape[0] - 1
     store = mu.shape[0] > 0
+    reuse = previous.shape[0] > 0
     shares = min(Q, 256)
     for c in numba.prange(shares):
         w = np.empty(max(max_bins, 1))
         resid = np.empty(max(max_bins, 1))      # 1 - n / mu of each bin
         for q in range(c * Q // shares, (c + 1) * Q // shares):
+            if reuse:
+                same = True
+                for r in range(ray_offsets[q], ray_offsets[q + 1]):
+                    if trans[r] != previous[r]:
+                        same = False
+                        break
+                if same:
+                    continue
             a, b = bin_offsets[q], bin_offsets[q + 1]
             d = dark[q]
             if has_background[q]:
