@@ -37,6 +37,21 @@ the surface it would open. The gradient is exact: with ``r_t = 1 - n_t / mu_t``,
 ``dF/dT_r = alpha g w_r sum_t r_t IRF_r(t)``, ``dT_r / dx_v = -T_r c_rv``, so
 ``grad_x = D^T (-T * dF/dT)`` with ``D`` the chord matrix (matrix-free, numba).
 
+Crop
+----
+The fit's free voxels are the bounding box of the start's occupied voxels grown by
+``margin`` (:func:`crop_box`, default ``CROP_MARGIN`` = 3); the others stay at x = 0
+(empty), where the fit over the whole grid starts them and, on the scenes measured,
+leaves them below p = 0.5 but for a little fog far from the object (see
+``CROP_MARGIN``). The crop
+(:meth:`TransientModel.crop`) keeps every read bin and the rays that enter its box;
+the others cross only voxels fixed empty, so they are lit whatever the fit does and
+their pulses join the background, like those of the rays that miss the grid. Its
+objective and gradient are the whole grid's at x = 0 outside (to round-off): fewer
+variables, fewer and shorter rays, the same function. L-BFGS-B's steps, though, depend
+on every variable's gradient (its scaling is ``y^T y / s^T y`` over all of them), so
+after the same iterations the two fits end a little apart (a few voxels of a thousand).
+
 Outputs: the occupancy probability field, the occupied voxels ``p >= 0.5``, and per-ray
 residuals: the matched-filter z-score of each segment's pulse, about N(0, 1) where the
 result explains the data; ``z < -4`` (less light than modelled) or ``z > 4`` on a
@@ -73,7 +88,13 @@ __all__ = ["TransientModel", "transient_model", "LikelihoodFit", "fit_occupancy"
 _TV_EPS = 0.05
 
 #: Voxels the crop box of the fit extends beyond the start's occupied voxels on each side
-#: (:func:`crop_box`).
+#: (:func:`crop_box`). The fit over the whole grid grows its occupied voxels (p >= 0.5)
+#: at most 2 voxels beyond the carving's box near the object (64^3 torus, K = 4 at 30
+#: photons: 7, 4, 0 of 7371 outside with margins 0, 1, 2; its largest p outside the box
+#: with margin 3 is 0.014); 3 leaves one voxel to spare. (On a paper-scale per-spot
+#: stack at 300 photons it also grows fog on the detector-wall side of the volume, 8-10
+#: voxels beyond the box, 8 of its 7692 occupied voxels (0.1 %): no margin short of the
+#: whole grid would hold it; the cropped fit leaves it empty.)
 CROP_MARGIN = 3
 
 #: Most memory the stored path matrix of a model may take (bytes), and at most this
