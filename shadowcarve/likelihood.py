@@ -66,7 +66,7 @@ from dataclasses import dataclass, field, replace
 
 import numba
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import Bounds, minimize
 
 from ._kernels import (add_pulses, alpha_slope, fill_pulses, gather_windows, path_depths,
                        path_matrix, path_spread, poisson_terms, pulses_on_bins, ray_depths,
@@ -780,8 +780,10 @@ def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state)
         state["evaluations"] += 1
         return value, grad
 
+    # Bounds, not a list of n pairs: SciPy converts the list to arrays and back (seconds
+    # at a million voxels); the bounds are the same
     return minimize(fun, x, jac=True, method="L-BFGS-B",
-                    bounds=[(0.0, float(max_depth))] * len(x),
+                    bounds=Bounds(0.0, float(max_depth)),
                     options={"maxiter": int(iterations), "maxcor": 10, "ftol": 1e-10,
                              "gtol": 1e-8})
 
