@@ -213,6 +213,10 @@ def test_bad_inputs(torus_setup, stack_from_visibility):
     model = transient_model(stack, grid, 100.0)
     with pytest.raises(InputError, match="^smoothness: "):
         fit_occupancy(model, smoothness=-1)
+    with pytest.raises(InputError, match="^crop: "):
+        model.crop([0, 0, 0], [9, 1, 1])
+    with pytest.raises(InputError, match="^margin: "):
+        likelihood_stack(stack, resolution=8, margin=-1)
     with pytest.raises(InputError, match="^x: "):
         model.depths(np.zeros(3))
 
@@ -267,8 +271,10 @@ def test_cropped_objective_is_the_whole_grids(torus_setup, stack_from_visibility
     mu = model.poisson(np.exp(-model.depths(x)), 140.0)["mu"]
     np.testing.assert_allclose(sub.poisson(np.exp(-sub.depths(xs)), 140.0)["mu"], mu,
                                rtol=1e-12)
-    # the stored path matrix gives the traversal's numbers
-    sub.store_paths()
+    # the stored path matrix gives the traversal's numbers (and is not stored when it
+    # would not fit)
+    assert not replace(sub).store_paths(max_bytes=0)
+    assert sub.store_paths()
     assert objective(sub, xs, 140.0, 2.0, 0.3)[0] == pytest.approx(value_c, rel=1e-13)
     # the next evaluation recomputes only the transients whose rays changed: the same
     # numbers as a fresh model's
