@@ -67,6 +67,7 @@ from dataclasses import dataclass, field, replace
 import numba
 import numpy as np
 from scipy.optimize import Bounds, minimize
+from tqdm import tqdm
 
 from ._kernels import (add_pulses, alpha_slope, fill_pulses, gather_windows, path_depths,
                        path_matrix, path_spread, poisson_terms, pulses_on_bins, ray_depths,
@@ -774,7 +775,8 @@ def _binary_transmittance(model, x):
 
 
 def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state):
-    """One L-BFGS-B run over x in [0, max_depth] at fixed alpha."""
+    """One L-BFGS-B run over x in [0, max_depth] at fixed alpha (a tqdm bar of its
+    iterations when ``state['progress']``)."""
     def fun(z):
         value, grad, _ = objective(model, z, alpha, smoothness, sparsity)
         state["evaluations"] += 1
@@ -782,10 +784,13 @@ def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state)
 
     # Bounds, not a list of n pairs: SciPy converts the list to arrays and back (seconds
     # at a million voxels); the bounds are the same
-    return minimize(fun, x, jac=True, method="L-BFGS-B",
-                    bounds=Bounds(0.0, float(max_depth)),
-                    options={"maxiter": int(iterations), "maxcor": 10, "ftol": 1e-10,
-                             "gtol": 1e-8})
+    with tqdm(total=int(iterations), desc="likelihood fit", unit="iteration", leave=False,
+              disable=not state.get("progress")) as bar:
+        return minimize(fun, x, jac=True, method="L-BFGS-B",
+                        bounds=Bounds(0.0, float(max_depth)),
+                        callback=lambda _: bar.update(),
+                        options={"maxiter": int(iterations), "maxcor": 10, "ftol": 1e-10,
+                                 "gtol": 1e-8})
 
 
 def _residuals(model, fit_model, x, alpha, shape_ls):
@@ -808,10 +813,10 @@ def _residuals(model, fit_model, x, alpha, shape_ls):
 
 
 def _fit_rounds(model, x, alpha, smoothness, sparsity, iterations, fit_alpha, alpha_rounds,
-                max_depth):
+                max_depth, progress=False):
     """The alternation of :func:`fit_occupancy` on one model: (x, alpha, last L-BFGS-B
     result, iterations, alpha history, evaluations)."""
-    state = {"evaluations": 0}
+    state = {"evaluations": 0, "progress": progress}
     nit, history = 0, [alpha]
     for r in range(1 + (int(alpha_rounds) if fit_alpha else 0)):
         if fit_alpha:   # maximum-likelihood alpha given the current transmittances
@@ -834,7 +839,8 @@ def _check_fit_options(smoothness, sparsity, max_depth, iterations):
 
 
 def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
-                  fit_alpha=False, alpha_rounds=1, max_depth=5.0, n_spots=None, crop=None):
+                  fit_alpha=False, alpha_rounds=1, max_depth=5.0, n_spots=None, crop=None,
+                  progress=False):
     """Fit the optical depth of every voxel to the stack (see the module notes).
 
     Parameters
@@ -867,6 +873,8 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
         :meth:`TransientModel.crop`, whose objective and gradient are the whole model's
         at x = 0 outside the box, over fewer voxels and rays; the result is on the whole
         grid, with every segment's residual. Default: every voxel is free.
+    progress : bool
+        A tqdm bar of the L-BFGS-B iterations.
 
     Returns
     -------
@@ -887,7 +895,7 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
     stored = fit_model.store_paths()
     xs, alpha, res, nit, history, evaluations = _fit_rounds(
         fit_model, xs, model.alpha, smoothness, sparsity, iterations, fit_alpha,
-        alpha_rounds, max_depth)
+        alpha_rounds, max_depth, progress)
     if crop is None:
         x = xs
     else:
@@ -954,11 +962,13 @@ def _calibrate(stack, grid, model, carving, fit_options, options, timings):
                         sparsity=fit_options["sparsity"],
                         iterations=max(1, fit_options["iterations"] // 4), fit_alpha=True,
                         alpha_rounds=0, max_depth=fit_options["max_depth"],
-                        crop=_crop_of(carving, fit_options["margin"]))
+                        crop=_crop_of(carving, fit_options["margin"]),
+                        progress=options["progress"])
     alpha = alpha_given_transmittance(model, _binary_transmittance(model, pre.depth),
                                       pre.alpha)
     timings["alpha"] = time.perf_counter() - t
     rays, carving = _gate_and_carve(stack, grid, alpha, options, timings)
+    rays = replace(rays, alpha_source="maximum likelihood")
     return replace(model, alpha=alpha), rays, carving, [model.alpha, pre.alpha, alpha]
 
 
@@ -1051,7 +1061,7 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     fit = fit_occupancy(model, np.where(carving.occupied, float(init_depth), 0.0),
                         smoothness=smoothness, sparsity=sparsity, iterations=iterations,
                         max_depth=max_depth, n_spots=stack.n_spots,
-                        crop=_crop_of(carving, margin))
+                        crop=_crop_of(carving, margin), progress=progress)
     timings["fit"] = time.perf_counter() - t
     return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), timings
 
