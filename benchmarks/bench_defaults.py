@@ -5,13 +5,15 @@ ring, two separate objects) and detector grid, the stack is synthesised (1000 ph
 Poisson noise, 10 x 6 spots one at a time) and reconstructed at 128^3 through
 :func:`shadowcarve.pipeline.reconstruct`: once exactly as a newcomer's ``shadowcarve carve
 STACK --out MESH`` does (the ``default`` row), and once for every combination of ray
-footprint (thin, thick), mode (exact, robust), fragment removal (off, on) and smoothing
-(0, 1 voxel), and the exact visual hull of the true visibility (the best any carving of
-these rays can reach, meshed the same way) as the bound. Each mesh is scored against the ground truth: Chamfer-L1 and Hausdorff (mm),
-Hausdorff relative to the object's size (its bounding-box diagonal), F@10mm, IoU of the
-occupied voxels (winding-number occupancy of the ground truth), and the number of
-connected components of the mesh against the number of objects in the scene (connected
-components of the ground truth's occupancy).
+footprint (thin, thick), mode (exact, robust), fragment removal (off, on), smoothing
+(0, 1 voxel) and what is kept of the space no ray constrains (midway, inner, hull; see
+:func:`shadowcarve.cleanup.trim_unconstrained`), and the exact visual hull of the true
+visibility (the best any carving of these rays can reach without a shape prior, meshed
+the same way) as the bound. Each mesh is scored against the ground truth: Chamfer-L1 and
+Hausdorff (mm), Hausdorff relative to the object's size (its bounding-box diagonal),
+F@10mm, IoU of the occupied voxels (winding-number occupancy of the ground truth), and
+the number of connected components of the mesh against the number of objects in the
+scene (connected components of the ground truth's occupancy).
 """
 
 import itertools
@@ -26,7 +28,7 @@ import _common as C
 SCENES = ("figure", "blob", "plate", "pair")
 GRIDS = ((80, 55), (40, 28))
 SETTINGS = {"footprint": (None, 1.0), "mode": ("exact", "robust"), "min_support": (0, 3),
-            "smooth": (0.0, 1.0)}
+            "smooth": (0.0, 1.0), "unconstrained": ("midway", "inner", "hull")}
 
 
 def _objects(truth):
@@ -92,7 +94,8 @@ def stack_task(scene, detectors, resolution, photons, n_samples, seed=0):
 
 def _label(opts):
     fp = "thin" if opts["footprint"] is None else "thick"
-    return (f"{fp} {opts['mode']} clean{opts['min_support']} smooth{opts['smooth']:g}")
+    return (f"{fp} {opts['mode']} clean{opts['min_support']} smooth{opts['smooth']:g} "
+            f"{opts['unconstrained']}")
 
 
 def _printable(settings):
@@ -112,10 +115,14 @@ def summarize(results):
         default, hull = r["rows"][0], r["rows"][1]
         options = [x for x in r["rows"][2:] if np.isfinite(x["chamfer_mm"])]
         best = min(options, key=lambda x: x["chamfer_mm"])
+        same = min((x for x in options if x["unconstrained"] == default["unconstrained"]),
+                   key=lambda x: x["chamfer_mm"])
         out.append({"scene": r["scene"], "detectors": r["detectors"],
                     "default_chamfer_mm": default["chamfer_mm"],
                     "best_chamfer_mm": best["chamfer_mm"], "best_setting": best["setting"],
                     "default_over_best": round(default["chamfer_mm"] / best["chamfer_mm"], 3),
+                    "best_same_prior_mm": same["chamfer_mm"],
+                    "default_over_same_prior": round(default["chamfer_mm"] / same["chamfer_mm"], 3),
                     "default_components": default["components"], "objects": r["objects"],
                     "default_hausdorff_rel": default["hausdorff_rel"],
                     "hull_chamfer_mm": hull["chamfer_mm"], "hull_hausdorff_rel": hull["hausdorff_rel"],
@@ -141,7 +148,8 @@ def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
     summary = summarize(results)
     print("\nthe default against the best setting (Chamfer-L1):")
     C.table(summary, ["scene", "detectors", "default_chamfer_mm", "best_chamfer_mm",
-                      "best_setting", "default_over_best", "default_components", "objects",
+                      "best_setting", "default_over_best", "best_same_prior_mm",
+                      "default_over_same_prior", "default_components", "objects",
                       "default_hausdorff_rel", "hull_chamfer_mm", "hull_hausdorff_rel",
                       "default_wall_s"])
     return {"description": __doc__, "resolution": resolution, "settings": SETTINGS,

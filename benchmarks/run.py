@@ -18,7 +18,7 @@ Sections (default: pareto noise scaling skips tradeoff defaults):
                measurements) for a box scene, as panel figures and metric heat maps
                (bench_tradeoff.py).
   defaults     the default carve against every setting of its options (footprint, mode,
-               fragment removal, smoothing) on scenes it was not tuned on: a multi-part
+               fragment removal, smoothing, unconstrained space) on scenes it was not tuned on: a multi-part
                figure, a blob, a thin ring, two objects, at 80 x 55 and 40 x 28 detectors
                (bench_defaults.py).
   stack        size, write, gating and read-all time of the demo stack in each storage

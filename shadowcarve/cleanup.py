@@ -1,4 +1,5 @@
-"""Remove what no evidence supports: occupied fragments that explain no shadow.
+"""Remove what no evidence supports: occupied fragments that explain no shadow, and the
+space no ray constrains.
 
 A carving (or any occupancy volume) keeps every voxel that no lit ray rules out. Where the
 rays are sparse, e.g. near the volume's edges, that leaves fragments: small groups of
@@ -12,15 +13,58 @@ own (rays blocked by it alone), so it keeps its support and stays; a cavity-free
 cut into two by a sliver of unobserved voxels also keeps both halves when each half alone
 blocks some rays. Rays are traversed with the exact segment-voxel rule
 (:mod:`shadowcarve.voxels`).
+
+**Unconstrained space.** Behind an object as seen from the laser spots (and in front of it
+as seen from the detectors) lies space that every ray through it also crosses the object:
+no ray can carve it, so the visual hull carries it as a flare (the umbra), up to tens of
+centimetres long. :func:`trim_unconstrained` bounds it by what the shadowed rays pin down:
+a shadowed ray that crosses the occupied voxels in a single short run (a grazing ray; it
+also crosses a one-voxel dilation of them in one run, so the run is not a remnant of a
+rim that thick lit rays cut away) has its blocker in that run. The convex hull of these
+pinned voxels, per connected component and within the hull, is the *inner* solid: the
+tightest one the rays pin down. It is grown until it blocks the shadowed rays again: a ray
+that passes it by more than a voxel pins the voxel of its path nearest to it. Between the
+inner solid and the visual hull the truth can lie anywhere (a flat plate facing the walls
+fills neither flare, a sphere fills part of both); ``midway`` keeps the hull voxels nearer
+to the inner solid than to the hull's outside, which halves the worst case of either
+guess. A short run is at most ``sqrt(8 R)`` voxels,
+R the component's largest inscribed radius in voxels: the chord a ray grazing a ball of
+that radius one voxel deep makes.
 """
 
 import numpy as np
 from scipy import ndimage
+from scipy.spatial import ConvexHull, QhullError
 
-from ._kernels import first_two_labels
+from ._kernels import first_two_labels, nearest_unblocked, pin_runs
 from .errors import InputError
+from .voxels import Grid
 
-__all__ = ["component_support", "remove_unsupported", "fill_cavities"]
+__all__ = ["component_support", "remove_unsupported", "fill_cavities", "pinned_voxels",
+           "inner_solid", "midway_solid", "trim_unconstrained", "UNCONSTRAINED"]
+
+#: what :func:`trim_unconstrained` keeps of the space no ray constrains
+UNCONSTRAINED = ("midway", "inner", "hull")
+
+#: times :func:`trim_unconstrained` grows the inner solid to block the rays it unblocked
+MAX_GROWTH = 8
+
+#: ... when at least this many shadowed rays, and this fraction of those that cross the
+#: occupied voxels, are unblocked (fewer are taken for wrong decisions, as with fragments)
+GROW_MIN_RAYS = 3
+GROW_MIN_FRACTION = 0.002
+
+
+def _rays(occupied, grid, starts, ends):
+    occupied = np.asarray(occupied, bool)
+    if occupied.shape != grid.shape:
+        raise InputError("occupied", f"expected shape {grid.shape}, found {occupied.shape}")
+    starts = np.ascontiguousarray(starts, float)
+    ends = np.ascontiguousarray(ends, float)
+    if starts.ndim != 2 or starts.shape[1:] != (3,) or ends.shape != starts.shape:
+        raise InputError("starts", f"expected starts and ends of one shape (N, 3), found "
+                                   f"{starts.shape} and {ends.shape}")
+    return occupied, starts, ends
 
 
 def component_support(occupied, grid, starts, ends):
@@ -41,14 +85,7 @@ def component_support(occupied, grid, starts, ends):
     support : (n + 1,) int64
         ``support[c]``: rays that cross component c and no other; ``support[0] = 0``.
     """
-    occupied = np.asarray(occupied, bool)
-    if occupied.shape != grid.shape:
-        raise InputError("occupied", f"expected shape {grid.shape}, found {occupied.shape}")
-    starts = np.ascontiguousarray(starts, float)
-    ends = np.ascontiguousarray(ends, float)
-    if starts.ndim != 2 or starts.shape[1:] != (3,) or ends.shape != starts.shape:
-        raise InputError("starts", f"expected starts and ends of one shape (N, 3), found "
-                                   f"{starts.shape} and {ends.shape}")
+    occupied, starts, ends = _rays(occupied, grid, starts, ends)
     labels, n = ndimage.label(occupied)      # face-connected: what marching cubes joins
     labels = labels.astype(np.int32)
     first = np.empty(len(starts), np.int64)
@@ -60,6 +97,157 @@ def component_support(occupied, grid, starts, ends):
     support = np.bincount(first[alone], minlength=n + 1).astype(np.int64)
     support[0] = 0
     return labels, support
+
+
+def pinned_voxels(occupied, grid, starts, ends):
+    """The occupied voxels a shadowed ray pins down: those of every ray that crosses the
+    occupied voxels in one run no longer than ``sqrt(8 R)`` voxels (R: the largest
+    inscribed radius of the run's component, voxels) and their one-voxel dilation in one
+    run too (see the module docstring).
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+    grid : Grid
+    starts, ends : (N, 3) float
+        The shadowed rays (spot, detector point), metres.
+
+    Returns
+    -------
+    pinned : (nx, ny, nz) bool
+    labels : (nx, ny, nz) int32
+        The face-connected components of ``occupied`` (0 outside).
+    """
+    occupied, starts, ends = _rays(occupied, grid, starts, ends)
+    labels, n = ndimage.label(occupied)
+    inscribed = ndimage.maximum(ndimage.distance_transform_edt(occupied), labels,
+                                np.arange(n + 1))
+    max_run = np.ceil(np.sqrt(8.0 * np.asarray(inscribed, float))).astype(np.int64)
+    out = np.zeros(occupied.size, np.uint8)
+    nx, ny, nz = grid.shape
+    pin_runs(starts, ends, occupied.ravel().view(np.uint8),
+             ndimage.binary_dilation(occupied).ravel().view(np.uint8),
+             max_run[labels].ravel(), np.asarray(grid.origin, float), float(grid.voxel_size),
+             nx, ny, nz, out)
+    return out.reshape(grid.shape).view(bool) & occupied, labels.astype(np.int32)
+
+
+_CORNERS = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float)
+
+
+def inner_solid(occupied, pinned, labels):
+    """(nx, ny, nz) bool: per component of ``labels``, the occupied voxels whose centre
+    lies in the convex hull of the pinned voxels (cubes, in voxel units). A component
+    with fewer than 4 pinned voxels is kept whole."""
+    inner = np.zeros(occupied.shape, bool)
+    for c, box in enumerate(ndimage.find_objects(labels), start=1):
+        if box is None:
+            continue
+        comp = labels[box] == c
+        pins = np.argwhere(pinned[box] & comp).astype(float)
+        if len(pins) < 4:
+            inner[box] |= comp
+            continue
+        try:        # the pins' hull first, then the cubes of its vertices
+            pins = pins[ConvexHull(pins).vertices]
+        except QhullError:       # coplanar pins: their cubes are not
+            pass
+        corners = (pins[:, None, :] + _CORNERS[None]).reshape(-1, 3)
+        cells = np.argwhere(comp)
+        centres = cells + 0.5
+        left = np.flatnonzero(np.all((centres >= corners.min(0)) &
+                                     (centres <= corners.max(0)), axis=1))
+        eq = ConvexHull(corners).equations
+        for f in range(0, len(eq), 64):        # facet by facet, on the cells still in
+            e = eq[f:f + 64]
+            left = left[np.all(centres[left] @ e[:, :3].T + e[:, 3] <= 1e-9, axis=1)]
+        inner[box][tuple(cells[left].T)] = True
+    return inner & occupied
+
+
+def _crossing(occupied, grid, starts, ends):
+    """The number of rays that cross ``occupied``."""
+    out = np.empty(len(starts), np.int64)
+    nearest_unblocked(starts, ends, occupied.ravel().view(np.uint8),
+                      np.zeros(occupied.size, np.uint8), np.zeros(occupied.size),
+                      np.asarray(grid.origin, float), float(grid.voxel_size), *grid.shape, out)
+    return int(np.count_nonzero(out >= 0))
+
+
+def midway_solid(occupied, inner, to_inner=None):
+    """(nx, ny, nz) bool: the ``occupied`` voxels whose centre is no farther from the
+    nearest ``inner`` voxel's centre than from the nearest centre outside ``occupied``
+    (beyond the grid counts as outside). ``inner`` must be non-empty; ``to_inner``, its
+    distance transform (voxels), is computed when not given."""
+    occupied = np.asarray(occupied, bool)
+    inner = np.asarray(inner, bool) & occupied
+    if not inner.any():
+        raise InputError("inner", "expected at least one voxel of the inner solid")
+    if to_inner is None:
+        to_inner = ndimage.distance_transform_edt(~inner)
+    to_outside = ndimage.distance_transform_edt(np.pad(occupied, 1))[1:-1, 1:-1, 1:-1]
+    return occupied & (to_inner <= to_outside)
+
+
+def trim_unconstrained(occupied, grid, starts, ends, keep="midway"):
+    """``occupied`` less the space the shadowed rays leave unconstrained (module docstring).
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+        A carving (the visual hull of the rays) or a fitted occupancy.
+    grid : Grid
+    starts, ends : (N, 3) float
+        The shadowed rays, metres.
+    keep : {'midway', 'inner', 'hull'}
+        midway: the voxels nearer to the inner solid than to the outside of ``occupied``;
+        inner: the inner solid; hull: everything (no trimming).
+
+    Returns
+    -------
+    kept : (nx, ny, nz) bool
+    info : dict
+        ``pinned`` (voxels the rays pin), ``grown`` (times the inner solid grew to block
+        rays), ``unblocked`` (shadowed rays it still does not block), ``removed_voxels``.
+    """
+    if keep not in UNCONSTRAINED:
+        raise InputError("unconstrained", f"expected one of {', '.join(UNCONSTRAINED)}, "
+                                          f"found {keep!r}")
+    occupied, starts, ends = _rays(occupied, grid, starts, ends)
+    if keep == "hull" or not occupied.any():
+        return occupied, {"pinned": 0, "grown": 0, "unblocked": 0, "removed_voxels": 0}
+    # on the occupied voxels' box grown by one voxel: the same rays, a smaller grid
+    box = tuple(slice(max(s.start - 1, 0), s.stop + 1)
+                for s in ndimage.find_objects(occupied.astype(np.int8))[0])
+    sub = occupied[box]
+    sub_grid = Grid(np.asarray(grid.origin) + grid.voxel_size * np.array([b.start for b in box]),
+                    grid.voxel_size, sub.shape)
+    pinned, labels = pinned_voxels(sub, sub_grid, starts, ends)
+    n_pinned = int(pinned.sum())
+    n_crossing = _crossing(sub, sub_grid, starts, ends)
+    for grown in range(MAX_GROWTH + 1):
+        inner = inner_solid(sub, pinned, labels)
+        to_inner = ndimage.distance_transform_edt(~inner)
+        kept_sub = midway_solid(sub, inner, to_inner) if keep == "midway" else inner
+        # a shadowed ray that passes the trimmed solid by more than a voxel: its blocker
+        # is in the part removed; pin the voxel of its path nearest the inner solid and
+        # grow. (Passing within a voxel, it grazes a rim thick lit rays cut away; a
+        # handful of such rays are taken for wrong decisions, as with fragments.)
+        missed = np.empty(len(starts), np.int64)
+        nearest_unblocked(starts, ends, sub.ravel().view(np.uint8),
+                          ndimage.binary_dilation(kept_sub).ravel().view(np.uint8),
+                          to_inner.ravel(),
+                          np.asarray(sub_grid.origin, float), float(grid.voxel_size),
+                          *sub.shape, missed)
+        missed = missed[missed >= 0]
+        if len(missed) < max(GROW_MIN_RAYS, GROW_MIN_FRACTION * n_crossing) or \
+                grown == MAX_GROWTH:
+            break
+        pinned.ravel()[missed] = True
+    kept = np.zeros_like(occupied)
+    kept[box] = kept_sub
+    return kept, {"pinned": n_pinned, "grown": grown, "unblocked": int(len(missed)),
+                  "removed_voxels": int(occupied.sum() - kept.sum())}
 
 
 def remove_unsupported(occupied, grid, starts, ends, min_rays=3, min_fraction=0.0):

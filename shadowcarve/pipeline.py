@@ -24,7 +24,7 @@ from ._kernels import n_chunks
 from .backproject import backproject_stack
 from .carve import (carve, carve_stack, default_volume, ray_spacing, write_evidence,
                     write_voxel_grid)
-from .cleanup import fill_cavities, remove_unsupported
+from .cleanup import fill_cavities, remove_unsupported, trim_unconstrained
 from .errors import InputError
 from .gating import ShadowRays
 from .io import atomic_path, read_any, read_irf
@@ -134,34 +134,41 @@ class Method:
 
 
 def _run_carve(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
-               **options):
+               unconstrained="midway", **options):
     rays, carving, timings = carve_stack(stack, resolution=resolution, volume=volume,
                                          tof=tof, progress=progress, **options)
     settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
                 "min_support": int(min_support)}
     occupied = _without_fragments(carving.occupied, rays, carving.grid, min_support,
-                                  settings, timings)
+                                  settings, timings, unconstrained)
     return MethodOutput(grid=carving.grid, field=fill_cavities(occupied), level=0.5,
                         occupied=occupied, unobserved=carving.unobserved, result=carving,
                         rays=rays, timings=timings, settings=settings)
 
 
-def _without_fragments(occupied, rays, grid, min_support, settings, timings):
-    """``occupied`` less the components that explain no shadow (``min_support`` rays)."""
-    if not min_support:
+def _without_fragments(occupied, rays, grid, min_support, settings, timings,
+                       unconstrained):
+    """``occupied`` less the components that explain no shadow (``min_support`` rays) and
+    less the space no ray constrains (``unconstrained``, see
+    :func:`shadowcarve.cleanup.trim_unconstrained`)."""
+    if not min_support and unconstrained == "hull":
         return occupied
     t = time.perf_counter()
     ll, ss = np.nonzero(rays.state < 0)
-    occupied, info = remove_unsupported(occupied, grid, rays.laser_points[ll],
-                                        rays.detector_points[ss], min_support,
-                                        MIN_SUPPORT_FRACTION)
+    starts, ends = rays.laser_points[ll], rays.detector_points[ss]
+    if min_support:
+        occupied, info = remove_unsupported(occupied, grid, starts, ends, min_support,
+                                            MIN_SUPPORT_FRACTION)
+        settings["removed_fragments"] = info["removed"]
+    occupied, info = trim_unconstrained(occupied, grid, starts, ends, unconstrained)
+    settings["unconstrained"] = unconstrained
+    settings["trimmed_voxels"] = info["removed_voxels"]
     timings["cleanup"] = time.perf_counter() - t
-    settings["removed_fragments"] = info["removed"]
     return occupied
 
 
 def _run_likelihood(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
-                    **options):
+                    unconstrained="midway", **options):
     if not tof:
         raise InputError("tof", "the likelihood method fits the transients themselves: it "
                                 "needs time of flight")
@@ -172,7 +179,7 @@ def _run_likelihood(stack, *, resolution, volume, tof, progress, min_support=MIN
                 "min_support": int(min_support), "alpha": round(fit.alpha, 6),
                 "smoothness": round(float(fit.params.get("smoothness", 0.0)), 3)}
     occupied = _without_fragments(fit.occupied, rays, fit.grid, min_support, settings,
-                                  timings)
+                                  timings, unconstrained)
     field = np.where(occupied, fit.mesh_field(), np.minimum(fit.probability, 0.0))
     return MethodOutput(grid=fit.grid, field=field, level=0.5, occupied=occupied,
                         unobserved=carving.unobserved, result=fit, rays=rays,
@@ -218,14 +225,15 @@ METHODS = {
     "carve": Method("carve", _run_carve,
                     ("mode", "alpha", "gate_sigmas", "min_evidence", "reference",
                      "lit_radius", "miss_prob", "false_alarm", "prior", "threshold",
-                     "footprint", "min_support", "ambient"),
+                     "footprint", "min_support", "unconstrained", "ambient"),
                     "ToF-gated shadow rays carve the visual hull (exact or robust)"),
     "backproject": Method("backproject", _run_backproject,
                           ("alpha", "threshold", "solver", "iterations"),
                           "normalised linear backprojection of the shadow transient"),
     "likelihood": Method("likelihood", _run_likelihood,
                          ("alpha", "reference", "smoothness", "sparsity", "iterations",
-                          "mode", "footprint", "gate_sigmas", "min_evidence", "min_support"),
+                          "mode", "footprint", "gate_sigmas", "min_evidence", "min_support",
+                          "unconstrained"),
                          "occupancy fitted to the whole transient (Poisson likelihood)"),
 }
 #: the default: carving, or the likelihood fit where gating leaves rays unsure
@@ -346,7 +354,7 @@ def check_memory(stack, method, resolution, volume=None):
 
 def exact_hull(geometry, visibility, grid, footprint=None):
     """The exact visual hull of the true visibility on a grid: the best any carving of
-    these rays can reach.
+    these rays can reach without a shape prior.
 
     Parameters
     ----------

@@ -291,7 +291,8 @@ def report_notes(report):
     if "exact_hull_iou_to_truth" in report:
         notes.append(f"The exact visual hull of the true visibility reaches IoU "
                      f"{report['exact_hull_iou_to_truth']:.3f} with the ground truth on "
-                     f"this grid: the best any carving of these rays can do.")
+                     f"this grid: the best any carving of these rays can do without a shape "
+                     f"prior (the default trims the space no ray constrains).")
     if "exact_hull_rays" in report:
         notes.append(f"Ray model of the exact hull: {report['exact_hull_rays']} rays, the "
                      f"carving's own.")

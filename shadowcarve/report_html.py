@@ -31,7 +31,7 @@ img { max-width: 100%; border: 1px solid #eee; margin: 0.5em 0; }
 """
 
 
-def mesh_traces(meshes, max_faces=60_000, colours=PALETTE, opacity=0.55):
+def mesh_traces(meshes, max_faces=60_000, colours=PALETTE, opacity=0.85, truth_opacity=0.3):
     """plotly ``Mesh3d`` traces of meshes, one per mesh, decimated for the page.
 
     Parameters
@@ -43,8 +43,10 @@ def mesh_traces(meshes, max_faces=60_000, colours=PALETTE, opacity=0.55):
     colours : sequence of colours
         One per entry of ``meshes``, in order (cycled).
     opacity : float
-        Of every mesh but the first (the ground truth stays opaque, visible inside the
-        reconstructions around it).
+        Of every mesh but the first.
+    truth_opacity : float
+        Of the first, the ground truth: a translucent ghost, so that a reconstruction
+        shows where it lies inside the truth as well as where it sticks out.
 
     Returns
     -------
@@ -64,7 +66,7 @@ def mesh_traces(meshes, max_faces=60_000, colours=PALETTE, opacity=0.55):
         traces.append(go.Mesh3d(
             x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
             name=name, legendgroup=name, showlegend=True, color=colours[n % len(colours)],
-            opacity=1.0 if n == 0 else opacity, flatshading=True, hoverinfo="text",
+            opacity=truth_opacity if n == 0 else opacity, flatshading=True, hoverinfo="text",
             hovertext=f"{name}{note}",
             lighting=dict(ambient=0.5, diffuse=0.7, specular=0.1, roughness=0.7),
             lightposition=dict(x=-1e5, y=-5e4, z=1e5)))
@@ -177,8 +179,8 @@ def write_html(path, report, meshes, ground_truth, figures, table, notes):
             "<h2>Meshes</h2>",
             "<p class=note>Drag to turn, scroll to zoom; every mesh shares the one camera. "
             "Click a legend entry to show or hide that mesh, double-click to show it alone; "
-            "the menu at the top left picks a combination. The reconstructions are "
-            "translucent around the opaque ground truth. Axes in metres.</p>",
+            "the menu at the top left picks a combination. The ground truth is a translucent "
+            "grey ghost over the reconstructions. Axes in metres.</p>",
             _scene_html({"ground truth": ground_truth, **meshes})]
     if missing:
         body.append(f"<p class=note>No surface (nothing to mesh): {esc(', '.join(missing))}"

@@ -66,3 +66,176 @@ def test_bad_inputs_name_the_parameter(two_blobs):
         component_support(occ, grid, np.zeros((1, 2)), np.ones((1, 2)))
     with pytest.raises(InputError, match="^min_rays"):
         remove_unsupported(occ, grid, np.zeros((1, 3)), np.ones((1, 3)), min_rays=-1)
+
+
+# --- the space no ray constrains (trim_unconstrained) -----------------------------------
+
+from scipy import ndimage                                          # noqa: E402
+from scipy.spatial import Delaunay                                 # noqa: E402
+
+from shadowcarve.cleanup import (inner_solid, midway_solid, pinned_voxels,  # noqa: E402
+                                 trim_unconstrained)
+from shadowcarve.voxels import segment_voxel_lists                 # noqa: E402
+
+
+def _brute_pins(occ, grid, starts, ends):
+    """The pinning rule written out ray by ray in plain Python."""
+    labels, n = ndimage.label(occ)
+    edt = ndimage.distance_transform_edt(occ)
+    near = ndimage.binary_dilation(occ).ravel()
+    flat, lab = occ.ravel(), labels.ravel()
+    offsets, index, _, _ = segment_voxel_lists(starts, ends, grid)
+    pins = np.zeros(occ.size, bool)
+    for r in range(len(starts)):
+        cells = index[offsets[r]:offsets[r + 1]]
+        inside, close = flat[cells], near[cells]
+        runs = np.count_nonzero(np.diff(np.r_[0, inside.astype(int)]) == 1)
+        near_runs = np.count_nonzero(np.diff(np.r_[0, close.astype(int)]) == 1)
+        if runs != 1 or near_runs != 1:
+            continue
+        run = cells[inside]
+        radius = edt[labels == lab[run[0]]].max()
+        if len(run) <= np.ceil(np.sqrt(8 * radius)):
+            pins[run] = True
+    return pins.reshape(occ.shape)
+
+
+def test_pinned_voxels_follow_the_rule_ray_by_ray():
+    rng = np.random.default_rng(4)
+    grid = Grid(origin=np.zeros(3), voxel_size=1.0, shape=(18, 16, 14))
+    occ = np.zeros(grid.shape, bool)
+    occ[3:9, 4:12, 3:10] = True                      # a box ...
+    occ[12:16, 2:6, 5:9] = True                      # ... a second one
+    occ[8:12, 7:9, 6:8] = True                       # ... and a bar joining them
+    starts = rng.uniform([-2, -2, -2], [20, 18, 16], (3000, 3))
+    ends = rng.uniform([-2, -2, -2], [20, 18, 16], (3000, 3))
+    pins, labels = pinned_voxels(occ, grid, starts, ends)
+    expected = _brute_pins(occ, grid, starts, ends)
+    assert expected.sum() > 50                       # the rule does pin something here
+    np.testing.assert_array_equal(pins, expected)
+    np.testing.assert_array_equal(labels > 0, occ)
+
+
+def test_inner_solid_is_the_convex_hull_of_the_pinned_cubes():
+    rng = np.random.default_rng(5)
+    occ = np.zeros((20, 20, 20), bool)
+    occ[2:18, 3:17, 4:16] = True
+    pins = np.zeros_like(occ)
+    cells = np.argwhere(occ)
+    pins[tuple(cells[rng.choice(len(cells), 9, replace=False)].T)] = True
+    labels, _ = ndimage.label(occ)
+    inner = inner_solid(occ, pins, labels)
+    corners = (np.argwhere(pins)[:, None, :] +
+               np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+               ).reshape(-1, 3)
+    expected = np.zeros_like(occ)
+    inside = Delaunay(corners).find_simplex(cells + 0.5, tol=1e-9) >= 0
+    expected[tuple(cells[inside].T)] = True
+    assert 0 < expected.sum() < occ.sum()
+    np.testing.assert_array_equal(inner, expected)
+    few = np.zeros_like(occ)
+    few[5, 5, 5] = few[9, 9, 9] = True               # under 4 pins: the component stays
+    np.testing.assert_array_equal(inner_solid(occ, few, labels), occ)
+
+
+def test_midway_keeps_the_voxels_nearer_the_inner_solid_than_the_outside():
+    occ = np.zeros((9, 14, 8), bool)
+    occ[1:8, 1:6, 1:7] = True                        # the pinned part ...
+    occ[2:7, 6:13, 2:6] = True                       # ... and a flare beyond it
+    inner = np.zeros_like(occ)
+    inner[1:8, 1:6, 1:7] = True
+    centres = np.argwhere(np.ones(occ.shape, bool)).astype(float)
+    padded = np.pad(occ, 1)                          # outside the grid counts as outside
+    out = np.argwhere(~padded).astype(float) - 1.0
+    inn = np.argwhere(inner).astype(float)
+    d_in = np.sqrt(((centres[:, None] - inn[None]) ** 2).sum(-1)).min(1)
+    d_out = np.sqrt(((centres[:, None] - out[None]) ** 2).sum(-1)).min(1)
+    expected = occ & (d_in <= d_out).reshape(occ.shape)
+    kept = midway_solid(occ, inner)
+    np.testing.assert_array_equal(kept, expected)
+    assert inner.sum() < kept.sum() < occ.sum()
+    with pytest.raises(InputError, match="inner"):
+        midway_solid(occ, np.zeros_like(occ))
+
+
+@pytest.fixture(scope="module")
+def convex_hulls():
+    """Exact visual hulls (64^3, the default footprint, fragments removed) of three convex
+    objects facing a 6 x 4-spot, 40 x 28-detector two-wall setup, their true occupancy
+    and their shadowed rays."""
+    from data_synth import TwoWallSetup, place_in_volume, segment_visibility
+    from data_synth.scenes import make_scene
+
+    from shadowcarve.carve import auto_footprint
+    from shadowcarve.metrics import grid_occupancy
+    from shadowcarve.pipeline import exact_hull
+    from shadowcarve.voxels import grid_for_volume
+    g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(40, 28)).geometry()
+    grid = grid_for_volume(g.volume_min, g.volume_max, 64)
+    footprint = auto_footprint(g.laser_points, g.detector_points, grid.voxel_size)
+    out = {}
+    for name in ("box", "sphere", "capsule"):
+        if name == "capsule":
+            import trimesh
+            mesh = trimesh.creation.capsule(height=0.5, radius=0.25)
+            mesh.apply_transform(trimesh.transformations.rotation_matrix(0.6, [1, 1, 0]))
+        else:
+            mesh = make_scene(name)
+        mesh = place_in_volume(mesh, g.volume_min, g.volume_max, fill=0.45)
+        vis = segment_visibility(mesh, g.laser_points, g.detector_points)
+        ll, ss = np.nonzero(~vis)
+        hull, _ = remove_unsupported(exact_hull(g, vis, grid, footprint), grid,
+                                     g.laser_points[ll], g.detector_points[ss], 3, 0.002)
+        out[name] = (grid, hull, grid_occupancy(mesh, grid), g.laser_points[ll],
+                     g.detector_points[ss])
+    return out
+
+
+def _extent(kept, truth):
+    """Farthest kept voxel from the truth (voxels)."""
+    return ndimage.distance_transform_edt(~truth)[kept].max()
+
+
+def _blocked(kept, grid, starts, ends):
+    """Per ray: does it cross a ``kept`` voxel (plain CSR lists, no kernel of the rule)."""
+    offsets, index, _, _ = segment_voxel_lists(starts, ends, grid)
+    counts = np.add.reduceat(np.r_[kept.ravel()[index], 0].astype(int), offsets[:-1])
+    return (counts > 0) & (np.diff(offsets) > 0)
+
+
+@pytest.mark.parametrize("name", ["box", "sphere", "capsule"])
+def test_trimming_shortens_the_flares_and_blocks_every_shadowed_ray(convex_hulls, name):
+    grid, hull, truth, starts, ends = convex_hulls[name]
+    inner, info = trim_unconstrained(hull, grid, starts, ends, keep="inner")
+    midway, _ = trim_unconstrained(hull, grid, starts, ends)
+    assert info["pinned"] > 20 and info["unblocked"] == 0
+    assert (inner <= hull).all() and (midway <= hull).all()
+    # the hull's flares reach far beyond the object; midway keeps less than half of
+    # them: on a flare's axis its boundary is where the distance to the inner solid
+    # equals that to the flare's side, L s / (1 + s) < L / 2 from the inner solid
+    assert _extent(hull, truth) > 8
+    assert _extent(midway, truth) <= 0.5 * _extent(hull, truth) + 2.0
+    # every shadowed ray that crosses the hull still crosses what is kept, or passes
+    # within a voxel of it (grazing a rim that thick lit rays cut)
+    crossing = _blocked(hull, grid, starts, ends)
+    assert crossing.sum() > 500
+    assert _blocked(ndimage.binary_dilation(inner), grid, starts, ends)[crossing].all()
+    assert _blocked(inner, grid, starts, ends)[crossing].mean() >= 0.99
+
+
+def test_the_inner_solid_of_a_box_facing_the_walls_is_the_box(convex_hulls):
+    """Rays that clip its edges pin them; the convex hull of its edges is the box."""
+    grid, hull, truth, starts, ends = convex_hulls["box"]
+    inner, _ = trim_unconstrained(hull, grid, starts, ends, keep="inner")
+    assert (inner & truth).sum() >= 0.99 * (hull & truth).sum()
+    assert _extent(inner, truth) <= 4.0 < _extent(hull, truth) / 4
+
+
+def test_hull_keeps_everything_and_bad_keep_is_named(two_blobs):
+    grid, occ = two_blobs
+    starts, ends = (np.array(x) for x in zip(_ray_along_x(1, 1)))
+    kept, info = trim_unconstrained(occ, grid, starts, ends, keep="hull")
+    np.testing.assert_array_equal(kept, occ)
+    assert info["removed_voxels"] == 0
+    with pytest.raises(InputError, match="unconstrained"):
+        trim_unconstrained(occ, grid, starts, ends, keep="convex")

@@ -30,7 +30,7 @@ def test_reconstruct_is_the_stages_it_names(noiseless_stack_path):
     cavity-filled carving."""
     stack = read_stack(noiseless_stack_path)
     rec = reconstruct(stack, "carve", resolution=24, footprint=None, min_support=0,
-                      smooth=0.0)
+                      unconstrained="hull", smooth=0.0)
     _, carving, _ = carve_stack(stack, resolution=24, footprint=None)
     np.testing.assert_array_equal(rec.occupied, carving.occupied)
     mesh = volume_mesh(carving.solid(), carving.grid.origin, carving.grid.voxel_size)
@@ -50,6 +50,22 @@ def test_default_pipeline_gives_one_component_per_object(pair_stack):
     # without the fragment removal and the smoothing the mesh falls apart
     raw = reconstruct_file(str(path), resolution=64, min_support=0, smooth=0.0)
     assert len(raw.mesh.split(only_watertight=False)) > objects
+
+
+def test_default_pipeline_trims_the_flares_and_keeps_the_objects(pair_stack):
+    """The default against ``unconstrained='hull'``: the farthest occupied voxel from the
+    truth at most about half as far (midway stops short of half a flare), the truth's
+    voxels the hull holds kept, one component per object either way."""
+    path, mesh = pair_stack
+    rec = reconstruct_file(str(path), resolution=64)
+    hull = reconstruct_file(str(path), resolution=64, unconstrained="hull")
+    truth = grid_occupancy(mesh, rec.grid)
+    to_truth = ndimage.distance_transform_edt(~truth)
+    assert rec.settings["unconstrained"] == "midway" and rec.settings["trimmed_voxels"] > 0
+    assert to_truth[hull.occupied].max() > 8
+    assert to_truth[rec.occupied].max() <= 0.5 * to_truth[hull.occupied].max() + 2
+    assert (rec.occupied & truth).sum() >= 0.97 * (hull.occupied & truth).sum()
+    assert len(rec.mesh.split(only_watertight=False)) == 2
 
 
 def test_auto_mode_is_decided_from_the_data(small_geometry, sphere_mesh, tmp_path):

@@ -73,7 +73,7 @@ def test_mesh_traces_decimate_and_skip_missing_meshes():
     traces = mesh_traces({"truth": big, "none": None, "a": big}, max_faces=3000)
     assert [t.name for t in traces] == ["truth", "a"]
     assert all(len(t.i) <= 3000 for t in traces)
-    assert traces[0].opacity == 1.0 and traces[1].opacity < 1.0
+    assert traces[0].opacity < traces[1].opacity < 1.0       # the truth: a ghost
 
 
 def test_write_html_notes_missing_meshes(tmp_path, sphere_mesh):
@@ -118,7 +118,7 @@ def test_report_html_renders_meshes_in_chromium(report_dir, tmp_path):
                 int(0.1 * rgb.shape[1]):int(0.7 * rgb.shape[1])]
     tones = np.unique((scene * 255).astype(np.uint8).reshape(-1, 3), axis=0)
     assert len(tones) > 300, "the scene looks blank"
-    # carve-tof (blue, translucent) over the grey ground truth: many bluish pixels
+    # carve-tof (blue) under the grey, translucent ground truth: many bluish pixels
     r, g, b = scene[..., 0], scene[..., 1], scene[..., 2]
     assert np.mean((b > r + 0.15) & (b > g + 0.05)) > 0.02, "no mesh colour in the scene"
     # nothing fetched by the page: the only traffic is Chromium's own (Google services)

@@ -25,6 +25,7 @@ from .pulses import (TAIL, irf_cdf, irf_extent, irf_quantile, irf_window, phi, p
                      pulses_forward, window_mass)
 from .traversal import (RAYS_PER_CHUNK, axis_setup, center_distance2, chunk_range, clip_box,
                         clip_to_box, dda_scratch, first_two_labels, hits_box, n_chunks,
+                        nearest_unblocked, pin_runs,
                         ray_spread, ray_sums, ray_voxels, segment_lists, slab)
 
 __all__ = ["add_pulses", "alpha_slope", "fill_pulses", "gather_windows", "path_depths",
@@ -36,6 +37,6 @@ __all__ = ["add_pulses", "alpha_slope", "fill_pulses", "gather_windows", "path_d
            "irf_window", "phi", "pulses_adjoint",
            "pulses_forward", "window_mass", "RAYS_PER_CHUNK", "axis_setup",
            "center_distance2", "chunk_range", "clip_box", "clip_to_box", "dda_scratch",
-           "first_two_labels",
+           "first_two_labels", "nearest_unblocked", "pin_runs",
            "hits_box", "n_chunks", "ray_spread", "ray_sums", "ray_voxels", "segment_lists",
            "slab"]

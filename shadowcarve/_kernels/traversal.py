@@ -257,3 +257,58 @@ def first_two_labels(starts, ends, labels, origin, h, nx, ny, nz, first, second)
                 break
         first[r] = a
         second[r] = b
+
+
+@numba.njit(parallel=True, cache=True)
+def pin_runs(starts, ends, occupied, near, max_run, origin, h, nx, ny, nz, out):
+    """out[v] = 1 for the voxels v of every ray that crosses ``occupied`` (flat uint8) in one
+    run of at most ``max_run[first voxel of the run]`` voxels and ``near`` (a superset of
+    ``occupied``) in one run too; other voxels are left as they are."""
+    for r in numba.prange(starts.shape[0]):
+        bi, bijk, b0, b1 = dda_scratch(nx, ny, nz)
+        n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+        runs = 0
+        near_runs = 0
+        first = -1
+        last = -1
+        was_in = False
+        was_near = False
+        for q in range(n):
+            v = bi[q]
+            is_in = occupied[v] != 0
+            is_near = near[v] != 0
+            if is_near and not was_near:
+                near_runs += 1
+            if is_in and not was_in:
+                runs += 1
+                if first < 0:
+                    first = q
+            if is_in:
+                last = q
+            was_in = is_in
+            was_near = is_near
+        if runs != 1 or near_runs != 1 or last - first + 1 > max_run[bi[first]]:
+            continue
+        for q in range(first, last + 1):
+            out[bi[q]] = 1
+
+
+@numba.njit(parallel=True, cache=True)
+def nearest_unblocked(starts, ends, occupied, kept, dist, origin, h, nx, ny, nz, out):
+    """out[r] = the flat index of the ``occupied`` voxel with the least ``dist`` (flat)
+    that ray r crosses, where it crosses ``occupied`` but no ``kept`` voxel (flat uint8
+    both); -1 elsewhere."""
+    for r in numba.prange(starts.shape[0]):
+        bi, bijk, b0, b1 = dda_scratch(nx, ny, nz)
+        n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+        best = -1
+        best_d = np.inf
+        for q in range(n):
+            v = bi[q]
+            if kept[v] != 0:
+                best = -1
+                break
+            if occupied[v] != 0 and dist[v] < best_d:
+                best = v
+                best_d = dist[v]
+        out[r] = best

@@ -39,17 +39,14 @@ def _reconstruct_command(args, method, outputs, options):
 
 def carve(args):
     options = {k: getattr(args, k) for k in METHODS[args.method].options if hasattr(args, k)}
-    return _reconstruct_command(args, args.method, {"mesh_path": args.out,
-                                                "voxels_path": args.voxels,
-                                                "evidence_path": args.evidence}, options)
+    outputs = {"mesh_path": args.out, "voxels_path": args.voxels, "evidence_path": args.evidence}
+    return _reconstruct_command(args, args.method, outputs, options)
 
 
 def backproject(args):
     options = {name: getattr(args, name) for name in METHODS["backproject"].options}
-    return _reconstruct_command(args, "backproject", {"mesh_path": args.out,
-                                                      "voxels_path": args.voxels,
-                                                      "field_path": args.volume_out},
-                                options)
+    outputs = {"mesh_path": args.out, "voxels_path": args.voxels, "field_path": args.volume_out}
+    return _reconstruct_command(args, "backproject", outputs, options)
 
 
 def compare(args):

@@ -89,6 +89,9 @@ _CARVE = (  # flag, argparse keywords, help
      "only within this distance of its centre (default 0.5)"),
     ("--min-support", dict(type=int, default=3, metavar="RAYS"), "remove occupied fragments "
      "that fewer than RAYS shadowed rays cross alone (default 3, 0 keeps everything)"),
+    ("--unconstrained", dict(choices=("midway", "inner", "hull"), default="midway"), "space "
+     "no ray can carve (umbra flares): midway (default) between the tightest solid the "
+     "shadowed rays pin down and the visual hull; inner: that solid; hull: keep it all"),
     ("--miss-prob", dict(type=float, default=0.01), "robust: probability floor that a ray "
      "decided lit is shadowed"),
     ("--false-alarm", dict(type=float, default=0.85), "robust: probability that a ray through "
