@@ -49,10 +49,9 @@ UNCONSTRAINED = ("midway", "inner", "hull")
 #: times :func:`trim_unconstrained` grows the inner solid to block the rays it unblocked
 MAX_GROWTH = 8
 
-#: ... when at least this many shadowed rays, and this fraction of those that cross the
-#: occupied voxels, are unblocked (fewer are taken for wrong decisions, as with fragments)
+#: ... when at least this many shadowed rays are unblocked (fewer are taken for wrong
+#: decisions, as with fragments)
 GROW_MIN_RAYS = 3
-GROW_MIN_FRACTION = 0.002
 
 
 def _rays(occupied, grid, starts, ends):
@@ -165,15 +164,6 @@ def inner_solid(occupied, pinned, labels):
     return inner & occupied
 
 
-def _crossing(occupied, grid, starts, ends):
-    """The number of rays that cross ``occupied``."""
-    out = np.empty(len(starts), np.int64)
-    nearest_unblocked(starts, ends, occupied.ravel().view(np.uint8),
-                      np.zeros(occupied.size, np.uint8), np.zeros(occupied.size),
-                      np.asarray(grid.origin, float), float(grid.voxel_size), *grid.shape, out)
-    return int(np.count_nonzero(out >= 0))
-
-
 def midway_solid(occupied, inner, to_inner=None):
     """(nx, ny, nz) bool: the ``occupied`` voxels whose centre is no farther from the
     nearest ``inner`` voxel's centre than from the nearest centre outside ``occupied``
@@ -224,7 +214,6 @@ def trim_unconstrained(occupied, grid, starts, ends, keep="midway"):
                     grid.voxel_size, sub.shape)
     pinned, labels = pinned_voxels(sub, sub_grid, starts, ends)
     n_pinned = int(pinned.sum())
-    n_crossing = _crossing(sub, sub_grid, starts, ends)
     for grown in range(MAX_GROWTH + 1):
         inner = inner_solid(sub, pinned, labels)
         to_inner = ndimage.distance_transform_edt(~inner)
@@ -240,8 +229,7 @@ def trim_unconstrained(occupied, grid, starts, ends, keep="midway"):
                           np.asarray(sub_grid.origin, float), float(grid.voxel_size),
                           *sub.shape, missed)
         missed = missed[missed >= 0]
-        if len(missed) < max(GROW_MIN_RAYS, GROW_MIN_FRACTION * n_crossing) or \
-                grown == MAX_GROWTH:
+        if len(missed) < GROW_MIN_RAYS or grown == MAX_GROWTH:
             break
         pinned.ravel()[missed] = True
     kept = np.zeros_like(occupied)
