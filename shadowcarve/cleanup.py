@@ -164,19 +164,26 @@ def inner_solid(occupied, pinned, labels):
     return inner & occupied
 
 
-def midway_solid(occupied, inner, to_inner=None):
+def midway_solid(occupied, inner, to_inner=None, to_outside=None):
     """(nx, ny, nz) bool: the ``occupied`` voxels whose centre is no farther from the
     nearest ``inner`` voxel's centre than from the nearest centre outside ``occupied``
-    (beyond the grid counts as outside). ``inner`` must be non-empty; ``to_inner``, its
-    distance transform (voxels), is computed when not given."""
+    (beyond the grid counts as outside). ``inner`` must be non-empty; ``to_inner`` and
+    ``to_outside``, the two distance transforms (voxels), are computed when not given."""
     occupied = np.asarray(occupied, bool)
     inner = np.asarray(inner, bool) & occupied
     if not inner.any():
         raise InputError("inner", "expected at least one voxel of the inner solid")
     if to_inner is None:
         to_inner = ndimage.distance_transform_edt(~inner)
-    to_outside = ndimage.distance_transform_edt(np.pad(occupied, 1))[1:-1, 1:-1, 1:-1]
+    if to_outside is None:
+        to_outside = _to_outside(occupied)
     return occupied & (to_inner <= to_outside)
+
+
+def _to_outside(occupied):
+    """Distance (voxels) of each centre to the nearest centre outside ``occupied``, the
+    space beyond the grid included."""
+    return ndimage.distance_transform_edt(np.pad(occupied, 1))[1:-1, 1:-1, 1:-1]
 
 
 def trim_unconstrained(occupied, grid, starts, ends, keep="midway"):
@@ -214,10 +221,12 @@ def trim_unconstrained(occupied, grid, starts, ends, keep="midway"):
                     grid.voxel_size, sub.shape)
     pinned, labels = pinned_voxels(sub, sub_grid, starts, ends)
     n_pinned = int(pinned.sum())
+    to_outside = _to_outside(sub) if keep == "midway" else None
     for grown in range(MAX_GROWTH + 1):
         inner = inner_solid(sub, pinned, labels)
         to_inner = ndimage.distance_transform_edt(~inner)
-        kept_sub = midway_solid(sub, inner, to_inner) if keep == "midway" else inner
+        kept_sub = midway_solid(sub, inner, to_inner, to_outside) if keep == "midway" \
+            else inner
         # a shadowed ray that passes the trimmed solid by more than a voxel: its blocker
         # is in the part removed; pin the voxel of its path nearest the inner solid and
         # grow. (Passing within a voxel, it grazes a rim thick lit rays cut away; a

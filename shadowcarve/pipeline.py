@@ -139,14 +139,14 @@ def _run_carve(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPP
                                          tof=tof, progress=progress, **options)
     settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
                 "min_support": int(min_support)}
-    occupied = _without_fragments(carving.occupied, rays, carving.grid, min_support,
+    occupied = _cleaned(carving.occupied, rays, carving.grid, min_support,
                                   settings, timings, unconstrained)
     return MethodOutput(grid=carving.grid, field=fill_cavities(occupied), level=0.5,
                         occupied=occupied, unobserved=carving.unobserved, result=carving,
                         rays=rays, timings=timings, settings=settings)
 
 
-def _without_fragments(occupied, rays, grid, min_support, settings, timings,
+def _cleaned(occupied, rays, grid, min_support, settings, timings,
                        unconstrained):
     """``occupied`` less the components that explain no shadow (``min_support`` rays) and
     less the space no ray constrains (``unconstrained``, see
@@ -178,7 +178,7 @@ def _run_likelihood(stack, *, resolution, volume, tof, progress, min_support=MIN
     settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
                 "min_support": int(min_support), "alpha": round(fit.alpha, 6),
                 "smoothness": round(float(fit.params.get("smoothness", 0.0)), 3)}
-    occupied = _without_fragments(fit.occupied, rays, fit.grid, min_support, settings,
+    occupied = _cleaned(fit.occupied, rays, fit.grid, min_support, settings,
                                   timings, unconstrained)
     field = np.where(occupied, fit.mesh_field(), np.minimum(fit.probability, 0.0))
     return MethodOutput(grid=fit.grid, field=field, level=0.5, occupied=occupied,
