@@ -38,7 +38,7 @@ from scipy.spatial import ConvexHull, QhullError
 
 from ._kernels import first_two_labels, nearest_unblocked, pin_runs
 from .errors import InputError
-from .voxels import Grid
+from .voxels import bounding_box
 
 __all__ = ["component_support", "remove_unsupported", "fill_cavities", "pinned_voxels",
            "inner_solid", "midway_solid", "trim_unconstrained", "UNCONSTRAINED"]
@@ -213,12 +213,8 @@ def trim_unconstrained(occupied, grid, starts, ends, keep="midway"):
     occupied, starts, ends = _rays(occupied, grid, starts, ends)
     if keep == "hull" or not occupied.any():
         return occupied, {"pinned": 0, "grown": 0, "unblocked": 0, "removed_voxels": 0}
-    # on the occupied voxels' box grown by one voxel: the same rays, a smaller grid
-    box = tuple(slice(max(s.start - 1, 0), s.stop + 1)
-                for s in ndimage.find_objects(occupied.astype(np.int8))[0])
+    box, sub_grid = grid.crop(occupied)    # the same rays, a smaller grid
     sub = occupied[box]
-    sub_grid = Grid(np.asarray(grid.origin) + grid.voxel_size * np.array([b.start for b in box]),
-                    grid.voxel_size, sub.shape)
     pinned, labels = pinned_voxels(sub, sub_grid, starts, ends)
     n_pinned = int(pinned.sum())
     to_outside = _to_outside(sub) if keep == "midway" else None
@@ -276,13 +272,19 @@ def remove_unsupported(occupied, grid, starts, ends, min_rays=3, min_fraction=0.
         raise InputError("min_rays", f"expected a count >= 0, found {min_rays}")
     if not (np.isfinite(min_fraction) and 0 <= min_fraction <= 1):
         raise InputError("min_fraction", f"expected a fraction in [0, 1], found {min_fraction}")
-    labels, support = component_support(occupied, grid, starts, ends)
+    occupied, starts, ends = _rays(occupied, grid, starts, ends)
+    box, sub_grid = grid.crop(occupied)    # the same rays, a smaller grid
+    if box is None:
+        return occupied.copy(), {"components": 0, "removed": 0, "removed_voxels": 0,
+                                 "kept_support": []}
+    labels, support = component_support(occupied[box], sub_grid, starts, ends)
     n = len(support) - 1
     keep = (support >= min_rays) & (support >= min_fraction * support.max())
     keep[0] = False
     if n and not keep.any():
         keep[1 + int(np.argmax(support[1:]))] = True
-    kept = keep[labels]
+    kept = np.zeros_like(occupied)
+    kept[box] = keep[labels]
     info = {"components": int(n), "removed": int(n - keep.sum()),
             "removed_voxels": int(np.count_nonzero(occupied) - np.count_nonzero(kept)),
             "kept_support": sorted((int(s) for s in support[keep]), reverse=True)}
@@ -295,10 +297,16 @@ def fill_cavities(occupied):
     Voxels inside an object that no ray crosses are unobserved, not occupied; a cavity of
     such voxels enclosed by occupied ones would give the mesh an inner shell.
     """
-    space, n = ndimage.label(~np.asarray(occupied, bool))   # components of the rest
-    outside = np.zeros(n + 1, bool)          # components that reach the grid border
+    occupied = np.asarray(occupied, bool)
+    box = bounding_box(occupied)   # beyond the box grown by one: outside, as the margin
+    filled = occupied.copy()
+    if box is None:
+        return filled
+    space, n = ndimage.label(~occupied[box])   # components of the rest
+    outside = np.zeros(n + 1, bool)          # components that reach the box's border
     for face in (space[0], space[-1], space[:, 0], space[:, -1], space[:, :, 0],
                  space[:, :, -1]):
         outside[face.ravel()] = True
     outside[0] = False                        # label 0: the occupied voxels
-    return ~outside[space]
+    filled[box] = ~outside[space]
+    return filled

@@ -90,6 +90,9 @@ _MIN_ISOLATED = 200
 _DECIDED_PASSES = 3
 #: Intensity only: every pulse is a narrow Gaussian in the middle of one unit "bin".
 _ONE_BIN = np.array([1e-3])
+#: The gated bins pass 1 reads are kept for pass 2 up to this many bytes in all (the rest
+#: are read again).
+_KEEP_BLOCK_BYTES = 256 * 2**20
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,6 +213,7 @@ def _transient_stats(stack, k, taus, weights, irf, gate_sigmas):
                   gate_sigmas, stack.t0 + lo * stack.bin_width, stack.bin_width,
                   st["out_sum"], st["out_n"], st["gate_sum"], st["gate_n"], st["expect"],
                   st["isolated"], st["ray_sum"], st["ray_n"], st["ray_mass"])
+    st["block"] = block
     # dark: the read bins outside this transient's own gates, shrunk to the mean of k
     total_n = st["out_n"].sum()
     d_k = st["out_sum"].sum() / total_n if total_n else 0.0
@@ -461,8 +465,9 @@ def _calibrate(stack, model, reference, tof, progress, ambient=None):
     times, weights, irf, gate_sigmas = model
     K, S, T = stack.n_measurements, stack.n_detectors, stack.n_bins
     cal = {"ranges": [], "dark": np.zeros((K, S)), "gains": np.ones((K, S)), "ratios": [],
-           "excess": [], "expect": [], "ray_mass": [],
+           "excess": [], "expect": [], "ray_mass": [], "blocks": [],
            "iso_sig": [], "iso_mass": [], "signal": 0.0, "counts": 0.0}
+    kept = 0                     # bytes of the blocks kept for pass 2 (read once, not twice)
     gains, dark = cal["gains"], cal["dark"]    # per transient: reference / modelled counts
     for k in tqdm(range(K), desc="gating: dark/alpha", disable=not progress, unit="meas"):
         on = stack.spots_on(k)
@@ -483,6 +488,10 @@ def _calibrate(stack, model, reference, tof, progress, ambient=None):
         cal["iso_sig"].append((st["ray_sum"] - dark[k] * st["ray_n"])[st["isolated"]])
         cal["iso_mass"].append(st["ray_mass"][st["isolated"]])
         cal["ranges"].append(st["range"] if tof else (0, T))  # intensity only: all bins
+        block = st.pop("block")
+        keep = tof and kept + block.nbytes <= _KEEP_BLOCK_BYTES
+        kept += block.nbytes if keep else 0
+        cal["blocks"].append(block if keep else None)
     return cal
 
 
@@ -529,7 +538,8 @@ def _decide(stack, model, cal, alpha, tof, progress):
             continue
         llr, vis = np.zeros((m, S)), np.zeros((m, S))
         isolated = np.zeros((m, S), bool)
-        block = np.asarray(stack.transients[k, :, lo:hi])
+        block = cal["blocks"][k] if cal["blocks"][k] is not None else \
+            np.asarray(stack.transients[k, :, lo:hi])
         amps = np.ascontiguousarray(alpha * weights[on] * gains[k])
         if tof:
             gate_evidence(block, np.ascontiguousarray(times[on]), amps, dark[k], irf,

@@ -31,7 +31,7 @@ from .io import atomic_path, read_any, read_irf
 from .likelihood import likelihood_stack, write_fit
 from .memory import check_allocation
 from .mesh import MESH_EXTENSIONS, EmptyVolumeError, volume_mesh, write_mesh
-from .voxels import Grid, grid_for_volume
+from .voxels import Grid, bounding_box, grid_for_volume
 
 __all__ = ["Method", "MethodOutput", "Reconstruction", "METHODS", "reconstruct",
            "exact_hull", "write_reconstruction", "check_outputs", "check_volume", "summary",
@@ -314,7 +314,13 @@ def _mesh_field(out, smooth):
     without the pockets it opens inside the solid (they would be inner shells)."""
     if smooth <= 0:
         return out.field
-    field = ndimage.gaussian_filter(np.asarray(out.field, np.float32), smooth, mode="constant")
+    # on the box of the field's positive voxels grown by twice the kernel's reach: beyond
+    # it the smoothed field stays <= 0, and every cell the level crosses sees the same
+    field = np.minimum(np.asarray(out.field, np.float32), 0.0)
+    box = bounding_box(out.field > 0, 2 * int(4.0 * smooth + 0.5) + 1)
+    if box is not None:
+        field[box] = ndimage.gaussian_filter(np.asarray(out.field[box], np.float32), smooth,
+                                             mode="constant")
     inside = field > out.level
     min_support = out.settings.get("min_support", 0)
     if out.rays is not None and min_support:

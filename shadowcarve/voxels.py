@@ -22,7 +22,7 @@ import numpy as np
 from ._kernels import ray_voxels, segment_lists
 from .errors import InputError, as_array
 
-__all__ = ["Grid", "grid_for_volume", "ray_voxels", "segment_voxel_lists", "as_segments"]
+__all__ = ["Grid", "grid_for_volume", "bounding_box", "ray_voxels", "segment_voxel_lists", "as_segments"]
 
 #: Most voxels a grid may have: flat indices are int64.
 MAX_VOXELS = 2**63 - 1
@@ -78,10 +78,47 @@ class Grid:
                 for a, n in enumerate(self.shape)]
         return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
 
+    def crop(self, occupied, margin=1):
+        """The box of the ``occupied`` voxels grown by ``margin`` voxels
+        (:func:`bounding_box`) and the grid of that box (same voxel size, shifted origin);
+        ``(None, None)`` when nothing is occupied."""
+        occupied = np.asarray(occupied, bool)
+        if occupied.shape != self.shape:
+            raise InputError("occupied", f"expected shape {self.shape}, found {occupied.shape}")
+        box = bounding_box(occupied, margin)
+        if box is None:
+            return None, None
+        lo = np.array([b.start for b in box], float)
+        return box, Grid(self.origin + self.voxel_size * lo, self.voxel_size,
+                         tuple(b.stop - b.start for b in box))
+
     def index_of(self, points):
         """(N, 3) int: voxel index of each point (may lie outside the grid)."""
         return np.floor((np.asarray(points, float) - self.origin) / self.voxel_size).astype(
             np.int64)
+
+
+def bounding_box(occupied, margin=1):
+    """Slices of the box of the True voxels grown by ``margin`` voxels on every side
+    (clipped to the array); None when none is True.
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+    margin : int
+
+    Returns
+    -------
+    box : tuple of 3 slices, or None
+    """
+    occupied = np.asarray(occupied, bool)
+    box = []
+    for a, n in enumerate(occupied.shape):
+        idx = np.flatnonzero(np.any(occupied, axis=tuple(b for b in range(3) if b != a)))
+        if idx.size == 0:
+            return None
+        box.append(slice(max(int(idx[0]) - margin, 0), min(int(idx[-1]) + 1 + margin, n)))
+    return tuple(box)
 
 
 def grid_for_volume(volume_min, volume_max, resolution):

@@ -239,3 +239,17 @@ def test_hull_keeps_everything_and_bad_keep_is_named(two_blobs):
     assert info["removed_voxels"] == 0
     with pytest.raises(InputError, match="unconstrained"):
         trim_unconstrained(occ, grid, starts, ends, keep="convex")
+
+
+def test_fill_cavities_on_the_box_equals_labelling_the_whole_grid():
+    from scipy import ndimage
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        occ = np.zeros((14, 12, 10), bool)
+        lo = rng.integers(0, 4, 3)      # a 7^3 block anywhere, touching the border too
+        occ[tuple(slice(a, a + 7) for a in lo)] = rng.random((7, 7, 7)) < 0.7
+        space, _ = ndimage.label(~occ)          # reference: the whole grid's border
+        border = np.unique(np.concatenate([f.ravel() for f in (
+            space[0], space[-1], space[:, 0], space[:, -1], space[:, :, 0], space[:, :, -1])]))
+        reference = ~np.isin(space, border[border > 0])
+        np.testing.assert_array_equal(fill_cavities(occ), reference)

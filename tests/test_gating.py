@@ -140,3 +140,16 @@ def test_reference_capture_corrects_detector_gains(small_geometry, sphere_visibi
     assert with_ref.alpha == pytest.approx(1.0, rel=1e-3)   # same exposure as the reference
     with pytest.raises(InputError, match="reference: expected n_bins"):
         gate_stack(scaled, reference=reference.with_transients(reference.transients[..., :-1]))
+
+
+def test_blocks_kept_from_pass_one_give_the_decisions_of_reading_twice(
+        small_geometry, sphere_visibility, stack_from_visibility, monkeypatch):
+    import shadowcarve.gating as gating
+    stack = stack_from_visibility(small_geometry, sphere_visibility, alpha=3e3, dark=0.01,
+                                  seed=2)
+    kept = gate_stack(stack)
+    monkeypatch.setattr(gating, "_KEEP_BLOCK_BYTES", 0)      # every block read again
+    read = gate_stack(stack)
+    np.testing.assert_array_equal(kept.state, read.state)
+    np.testing.assert_array_equal(kept.evidence, read.evidence)
+    assert kept.alpha == read.alpha

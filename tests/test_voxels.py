@@ -89,3 +89,24 @@ def test_segment_lists_check_the_segments():
         with pytest.raises(InputError) as err:
             segment_voxel_lists(starts, ends, grid)
         assert err.value.param == param
+
+
+def test_bounding_box_and_crop_match_the_extremes_of_the_true_voxels():
+    from shadowcarve.voxels import bounding_box
+    grid = Grid(origin=[-0.4, -0.3, -0.2], voxel_size=0.1, shape=(9, 7, 6))
+    rng = np.random.default_rng(3)
+    for margin in (0, 1, 2):
+        occ = np.zeros(grid.shape, bool)
+        occ[tuple(rng.integers(0, grid.shape, size=(4, 3)).T)] = True
+        ijk = np.argwhere(occ)
+        lo = np.maximum(ijk.min(0) - margin, 0)
+        hi = np.minimum(ijk.max(0) + 1 + margin, grid.shape)
+        box, sub = grid.crop(occ, margin)
+        assert box == bounding_box(occ, margin)
+        assert [(b.start, b.stop) for b in box] == list(zip(lo.tolist(), hi.tolist()))
+        assert sub.shape == tuple((hi - lo).tolist()) and sub.voxel_size == grid.voxel_size
+        # a voxel's centre is the same point in both grids
+        np.testing.assert_allclose(sub.centers()[0, 0, 0], grid.centers()[tuple(lo)])
+    assert grid.crop(np.zeros(grid.shape, bool)) == (None, None)
+    with pytest.raises(InputError, match="occupied"):
+        grid.crop(np.zeros((2, 2, 2), bool))
