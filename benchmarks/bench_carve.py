@@ -3,7 +3,9 @@
 Sections (all by default; pick with --only):
   speed      gating + carving + marching cubes of a paper-scale per-spot stack
              (60 spots x 4400 detectors x ~900 bins of 8 ps) at 128^3 and 256^3, warm,
-             with file loading reported separately; thick-ray (footprint) carving time
+             with file loading reported separately: first the default reconstruction
+             (what `shadowcarve carve STACK --out MESH` runs: gating, carving, fragments
+             and trimming, smoothed mesh), then each carving mode alone; thick-ray (footprint) carving time
              over thin-ray carving time; peak memory of the `carve` command.
   multiplex  IoU to the per-spot carving for K = 60, 30, 15, 8, 4, 2, 1 measurements,
              time of flight against intensity only.
@@ -15,6 +17,7 @@ Writes benchmarks/results/carve.json. Usage:
 """
 
 import argparse
+import json
 import os
 import sys
 import tempfile
@@ -23,7 +26,8 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import run_cli_measured, table, write_json  # noqa: E402
+from _common import (RESULTS, Tee, load_average, machine, run_cli_measured,  # noqa: E402
+                     table, write_json)
 
 
 def _scene(fill=0.8):
@@ -49,6 +53,7 @@ def speed(folder, quick):
     from shadowcarve import read_stack
     from shadowcarve.carve import carve_stack
     from shadowcarve.mesh import volume_mesh
+    from shadowcarve.pipeline import reconstruct
     geometry, mesh = _scene()
     path, _ = _synth(folder, "speed", geometry, mesh, photons=1000.0, dark=0.002)
     size = os.path.getsize(path) / 2**20
@@ -56,29 +61,42 @@ def speed(folder, quick):
     configs = [(res, mode, None) for res in ((128,) if quick else (128, 256))
                for mode in ("exact", "robust")]
     configs += [(128, "robust", 1.0)] + ([] if quick else [(256, "robust", 1.0)])
+    # the default first: reconstruct() with no options, what `shadowcarve carve STACK
+    # --out MESH --resolution R` runs (auto mode and footprint, fragments, trimming,
+    # smoothing)
+    configs = [(res, "default", "auto") for res in ((128,) if quick else (128, 256))] + configs
     for res, mode, footprint in configs:
         best = None
         for _ in range(2 if quick else 3):       # the first run also loads the JIT cache
             t = time.perf_counter()
             stack = read_stack(path)
             t_load = time.perf_counter() - t
-            rays, carving, tm = carve_stack(stack, resolution=res, mode=mode,
-                                            footprint=footprint)
-            t = time.perf_counter()
-            volume_mesh(carving.solid(), carving.grid.origin, carving.grid.voxel_size)
-            t_mesh = time.perf_counter() - t
-            total = tm["gating"] + tm["carving"] + t_mesh
+            if mode == "default":
+                rec = reconstruct(stack, resolution=res)
+                tm = dict(rec.timings)
+                t_mesh = tm.pop("mesh")
+                label = f"default ({rec.settings['mode']})"
+                fp = "auto: " + ("-" if rec.settings["footprint_m"] is None else "thick")
+            else:
+                rays, carving, tm = carve_stack(stack, resolution=res, mode=mode,
+                                                footprint=footprint)
+                t = time.perf_counter()
+                volume_mesh(carving.solid(), carving.grid.origin, carving.grid.voxel_size)
+                t_mesh = time.perf_counter() - t
+                label, fp = mode, "-" if footprint is None else footprint
+            total = sum(tm.values()) + t_mesh
             if best is None or total < best["total_s"]:
-                best = {"resolution": res, "mode": mode,
-                        "footprint": "-" if footprint is None else footprint,
+                best = {"resolution": res, "mode": label, "footprint": fp,
                         "load_s": round(t_load, 3),
                         "gating_s": round(tm["gating"], 3),
                         "carving_s": round(tm["carving"], 3),
+                        "cleanup_s": round(tm.get("cleanup", 0.0), 3),
                         "mesh_s": round(t_mesh, 3), "total_s": round(total, 3),
-                        "target_s": "-" if footprint else (2.0 if res == 128 else 6.0)}
+                        "target_s": (2.0 if res == 128 else "-") if mode == "default" else
+                        "-" if footprint else (2.0 if res == 128 else 6.0)}
         rows.append(best)
     table(rows, ["resolution", "mode", "footprint", "load_s", "gating_s", "carving_s",
-                 "mesh_s", "total_s", "target_s"])
+                 "cleanup_s", "mesh_s", "total_s", "target_s"])
     thick = _thick_over_thin(rows)
     print()
     table(thick, ["resolution", "thin_carving_s", "thick_carving_s", "ratio", "target_ratio"])
@@ -99,7 +117,7 @@ def _thick_over_thin(rows):
     resolution (issue #12: at most 2)."""
     out = []
     for thick in rows:
-        if thick["footprint"] == "-":
+        if thick["footprint"] == "-" or thick["mode"].startswith("default"):
             continue
         thin = next(r for r in rows if r["footprint"] == "-" and r["mode"] == thick["mode"]
                     and r["resolution"] == thick["resolution"])
@@ -181,12 +199,21 @@ def main():
     ap.add_argument("--quick", action="store_true", help="fewer configurations (~1 minute)")
     ap.add_argument("--only", nargs="+", choices=sorted(SECTIONS), default=list(SECTIONS))
     args = ap.parse_args()
-    out = {"quick": args.quick}
-    with tempfile.TemporaryDirectory() as folder:
-        for name in args.only:
-            print(f"\n== {name} ==")
-            out[name] = SECTIONS[name](folder, args.quick)
     name = "carve_quick" if args.quick else "carve"
+    out = {"quick": args.quick}
+    partial = set(args.only) != set(SECTIONS)
+    previous = os.path.join(RESULTS, name + ".json")
+    if partial and os.path.exists(previous):     # keep the sections not run this time
+        with open(previous) as fh:
+            out.update({k: v for k, v in json.load(fh).items() if k in SECTIONS})
+    text = name + ("_" + "_".join(args.only) if partial else "")
+    with Tee(os.path.join(RESULTS, text + ".txt")), tempfile.TemporaryDirectory() as folder:
+        print(f"bench_carve.py {' '.join(sys.argv[1:])}; machine: {machine()}; load average "
+              f"before {load_average()}")
+        for section in args.only:
+            print(f"\n== {section} ==")
+            out[section] = SECTIONS[section](folder, args.quick)
+        print(f"\nload average after {load_average()}")
     print("\nwrote", write_json(name, out))
 
 

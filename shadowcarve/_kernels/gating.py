@@ -9,7 +9,7 @@ import math
 import numba
 import numpy as np
 
-from .pulses import irf_window, window_mass
+from .pulses import edge_mass, irf_window, window_mass
 
 #: Clusters of up to this many rays are enumerated exactly (binary visibilities).
 MAX_ENUMERATE = 12
@@ -186,6 +186,29 @@ def enumerate_cluster(members, H, la, lb, n, d, llr_out, vis_out):
         vis_out[members[r]] = float((best_code >> r) & 1)
 
 
+@numba.njit(cache=True, inline="always")
+def alone_evidence(counts, s, a, b, A, tau, d, irf, t0, bw):
+    """(evidence, visibility) of a ray alone in its gate, bins ``a:b`` of detector s:
+    the Poisson log-likelihood ratio of lit (dark ``d`` + ``A`` times the response) to
+    shadowed (``d``), and the clipped least-squares visibility (NaN without mass)."""
+    ev = 0.0
+    num = 0.0
+    den = 0.0
+    lo = edge_mass(tau, irf, t0, bw, a)
+    for i in range(a, b):
+        up = edge_mass(tau, irf, t0, bw, i + 1)
+        h = up - lo                 # window_mass(tau, irf, t0, bw, i, i + 1)
+        lo = up
+        lam1 = d + A * h
+        nn = float(counts[s, i])
+        ev += -(lam1 - d)
+        if nn > 0:
+            ev += nn * math.log(lam1 / d)
+        num += nn - d
+        den += A * h
+    return ev, (min(max(num / den, 0.0), 1.0) if den > 0 else np.nan)
+
+
 @numba.njit(parallel=True, cache=True)
 def gate_evidence(counts, taus, amps, dark, irf, g, t0, bw, llr, vis, isolated):
     """Evidence and visibility of every ray of one measurement (see module docstring)."""
@@ -193,6 +216,12 @@ def gate_evidence(counts, taus, amps, dark, irf, g, t0, bw, llr, vis, isolated):
     m = taus.shape[0]
     for s in numba.prange(S):
         d = max(dark[s], D_FLOOR)
+        if m == 1:              # one spot per measurement: no clusters to find
+            a, b = irf_window(taus[0, s], irf, g, t0, bw, nb)
+            llr[0, s], vis[0, s] = alone_evidence(counts, s, a, max(a, b), amps[0, s],
+                                                  taus[0, s], d, irf, t0, bw)
+            isolated[0, s] = True
+            continue
         order = np.argsort(taus[:, s])
         ga = np.empty(m, np.int64)
         gb = np.empty(m, np.int64)
@@ -214,23 +243,8 @@ def gate_evidence(counts, taus, amps, dark, irf, g, t0, bw, llr, vis, isolated):
             c = members.shape[0]
             if c == 1:
                 j = members[0]
-                a, b = ga[j], gb[j]
-                A = amps[j, s]
-                tau = taus[j, s]
-                ev = 0.0
-                num = 0.0
-                den = 0.0
-                for i in range(a, b):
-                    h = window_mass(tau, irf, t0, bw, i, i + 1)
-                    lam1 = d + A * h
-                    nn = float(counts[s, i])
-                    ev += -(lam1 - d)
-                    if nn > 0:
-                        ev += nn * math.log(lam1 / d)
-                    num += nn - d
-                    den += A * h
-                llr[j, s] = ev
-                vis[j, s] = min(max(num / den, 0.0), 1.0) if den > 0 else np.nan
+                llr[j, s], vis[j, s] = alone_evidence(counts, s, ga[j], gb[j], amps[j, s],
+                                                      taus[j, s], d, irf, t0, bw)
                 isolated[j, s] = True
                 continue
             # several rays share bins: bounded Poisson fit with profile likelihoods

@@ -94,12 +94,18 @@ def irf_window(tau, irf, g, t0, bw, nb):
 
 
 @numba.njit(cache=True)
-def window_mass(tau, irf, t0, bw, a, b):
-    """Response mass of a pulse at ``tau`` over bins ``a:b`` (one bin: ``b = a + 1``)."""
+def edge_mass(tau, irf, t0, bw, i):
+    """Response mass of a pulse at ``tau`` before the edge ``t0 + i bw`` of bin ``i``."""
     if irf.shape[0] == 1:
-        sigma = irf[0]
-        return phi((t0 + b * bw - tau) / sigma) - phi((t0 + a * bw - tau) / sigma)
-    return irf_cdf(t0 + b * bw - tau, irf) - irf_cdf(t0 + a * bw - tau, irf)
+        return phi((t0 + i * bw - tau) / irf[0])
+    return irf_cdf(t0 + i * bw - tau, irf)
+
+
+@numba.njit(cache=True)
+def window_mass(tau, irf, t0, bw, a, b):
+    """Response mass of a pulse at ``tau`` over bins ``a:b`` (one bin: ``b = a + 1``):
+    ``edge_mass(b) - edge_mass(a)``, so that bin by bin the edges can be reused."""
+    return edge_mass(tau, irf, t0, bw, b) - edge_mass(tau, irf, t0, bw, a)
 
 
 @numba.njit(parallel=True, cache=True)
