@@ -934,13 +934,15 @@ def auto_smoothness(model, scale=0.6, lo=1.0, hi=6.0):
     return float(np.clip(scale * np.sqrt(max(photons, 0.0)), lo, hi))
 
 
-def _gate_and_carve(stack, grid, alpha, options, timings):
-    """Gating and the carving that starts the fit (times added to ``timings``)."""
-    t = time.perf_counter()
-    rays = gate_stack(stack, alpha=alpha, gate_sigmas=options["gate_sigmas"],
-                      min_evidence=options["min_evidence"], reference=options["reference"],
-                      progress=options["progress"])
-    timings["gating"] = timings.get("gating", 0.0) + time.perf_counter() - t
+def _gate_and_carve(stack, grid, alpha, options, timings, rays=None):
+    """Gating (unless ``rays`` are given) and the carving that starts the fit (times added
+    to ``timings``)."""
+    if rays is None:
+        t = time.perf_counter()
+        rays = gate_stack(stack, alpha=alpha, gate_sigmas=options["gate_sigmas"],
+                          min_evidence=options["min_evidence"],
+                          reference=options["reference"], progress=options["progress"])
+        timings["gating"] = timings.get("gating", 0.0) + time.perf_counter() - t
     t = time.perf_counter()
     carving = carve(rays, grid, mode=options["mode"], footprint=options["footprint"],
                     **options["carve_options"])
@@ -988,7 +990,7 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
                      smoothness=None, sparsity=0.0, iterations=60, init_depth=1.5,
                      max_depth=5.0, fit_alpha=None, window_sigmas=3.0, radius=0.4,
                      mode="auto", footprint="auto", gate_sigmas=3.0, min_evidence=3.0,
-                     progress=False, margin=CROP_MARGIN, **carve_options):
+                     progress=False, margin=CROP_MARGIN, rays=None, **carve_options):
     """Gate, carve and fit the occupancy to the whole transient: the main job, as one call.
 
     Parameters
@@ -1022,6 +1024,10 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         Voxels: the fits are free inside the carving's bounding box grown by this many
         (:func:`crop_box`, ``CROP_MARGIN``), every other voxel empty; None (or an empty
         carving): every voxel is free (slower).
+    rays : ShadowRays, optional
+        This stack gated with these ``alpha``, ``gate_sigmas``, ``min_evidence`` and
+        ``reference`` (e.g. by the carving that decided a fit is needed): the first gating
+        is skipped (it would give the same rays).
 
     Returns
     -------
@@ -1044,7 +1050,10 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     fit_options = {"smoothness": smoothness, "sparsity": sparsity, "iterations": iterations,
                    "init_depth": float(init_depth), "max_depth": max_depth, "margin": margin}
     timings = {}
-    rays, carving = _gate_and_carve(stack, grid, alpha, options, timings)
+    if rays is not None and rays.state.shape != (stack.n_spots, stack.n_detectors):
+        raise InputError("rays", f"expected the rays of this stack, ({stack.n_spots}, "
+                                 f"{stack.n_detectors}) segments, found {rays.state.shape}")
+    rays, carving = _gate_and_carve(stack, grid, alpha, options, timings, rays)
     t = time.perf_counter()
     model = transient_model(stack, grid, rays.alpha, dark=rays.dark, reference=reference,
                             window_sigmas=window_sigmas, radius=radius)

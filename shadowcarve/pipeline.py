@@ -194,6 +194,8 @@ def _run_auto(stack, *, resolution, volume, tof, progress, **options):
     if not tof or unsure <= AUTO_LIKELIHOOD_FRACTION:
         return replace(out, settings={"method": "carve", **out.settings})
     opts = {k: v for k, v in options.items() if k in METHODS["likelihood"].options}
+    if options.get("ambient") is None:   # the fit's own first gating: the same rays
+        opts["rays"] = out.rays
     fit = _run_likelihood(stack, resolution=resolution, volume=volume, tof=tof,
                           progress=progress, **opts)
     timings = {f"carve {k}": v for k, v in out.timings.items()}

@@ -203,6 +203,30 @@ def test_multiplexed_noisy_fit_beats_gating(torus_setup, stack_from_visibility):
     assert ours["iou"] >= theirs["iou"] - 0.08    # a coarse grid: a little bloat
 
 
+def test_given_rays_skip_the_first_gating_and_change_nothing(torus_setup,
+                                                             stack_from_visibility,
+                                                             monkeypatch):
+    """The rays of the carving that asked for the fit (what method 'auto' passes on): the
+    same fit as gating again, with one gating pass less."""
+    import shadowcarve.likelihood as lik
+    from shadowcarve.gating import gate_stack
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=alpha_for_photons(geometry, 30.0), dark=0.002,
+                                  seed=6)
+    calls = []
+    monkeypatch.setattr(lik, "gate_stack", lambda *a, **k: calls.append(1) or
+                        gate_stack(*a, **k))
+    rays, carving, fit, _ = likelihood_stack(stack, resolution=16, iterations=8)
+    passes_again = len(calls)
+    rays2, carving2, fit2, _ = likelihood_stack(stack, resolution=16, iterations=8,
+                                                rays=gate_stack(stack))
+    assert passes_again == 2 and len(calls) == 3      # alpha recalibrated: gated again
+    np.testing.assert_array_equal(rays.state, rays2.state)
+    np.testing.assert_array_equal(carving.occupied, carving2.occupied)
+    np.testing.assert_array_equal(fit.probability, fit2.probability)
+
+
 def test_reference_capture_sets_the_gains(torus_setup, stack_from_visibility):
     """With an empty-scene capture of different brightness, the model's unoccluded counts
     are the reference's (alpha is then the exposure ratio)."""
@@ -216,7 +240,8 @@ def test_reference_capture_sets_the_gains(torus_setup, stack_from_visibility):
     np.testing.assert_allclose(mu, model.counts, rtol=1e-3, atol=1e-6 * mu.max())
 
 
-def test_bad_inputs(torus_setup, stack_from_visibility):
+def test_bad_inputs(torus_setup, stack_from_visibility, tiny_geometry,
+                    sphere_visibility_tiny):
     geometry, _, vis = torus_setup
     stack = stack_from_visibility(geometry, vis, alpha=100.0)
     grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 8)
@@ -231,6 +256,9 @@ def test_bad_inputs(torus_setup, stack_from_visibility):
         model.crop([0, 0, 0], [9, 1, 1])
     with pytest.raises(InputError, match="^margin: "):
         likelihood_stack(stack, resolution=8, margin=-1)
+    with pytest.raises(InputError, match="^rays: "):
+        likelihood_stack(stack, resolution=8, rays=ShadowRays.from_visibility(
+            tiny_geometry, sphere_visibility_tiny))        # another stack's rays
     with pytest.raises(InputError, match="^x: "):
         model.depths(np.zeros(3))
 
