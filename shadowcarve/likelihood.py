@@ -935,8 +935,11 @@ def auto_smoothness(model, scale=0.6, lo=1.0, hi=6.0):
 
 
 def _gate_and_carve(stack, grid, alpha, options, timings, rays=None):
-    """Gating (unless ``rays`` are given) and the carving that starts the fit (times added
-    to ``timings``)."""
+    """Gating (unless ``rays`` are given) and the carving that starts the fit, and
+    ``timings`` with their seconds added."""
+    if rays is not None and rays.state.shape != (stack.n_spots, stack.n_detectors):
+        raise InputError("rays", f"expected the rays of this stack, ({stack.n_spots}, "
+                                 f"{stack.n_detectors}) segments, found {rays.state.shape}")
     if rays is None:
         t = time.perf_counter()
         rays = gate_stack(stack, alpha=alpha, gate_sigmas=options["gate_sigmas"],
@@ -947,7 +950,7 @@ def _gate_and_carve(stack, grid, alpha, options, timings, rays=None):
     carving = carve(rays, grid, mode=options["mode"], footprint=options["footprint"],
                     **options["carve_options"])
     timings["carving"] = timings.get("carving", 0.0) + time.perf_counter() - t
-    return rays, carving
+    return rays, carving, timings
 
 
 def _crop_of(carving, margin):
@@ -969,21 +972,23 @@ def _calibrate(stack, grid, model, carving, fit_options, options, timings):
     alpha = alpha_given_transmittance(model, _binary_transmittance(model, pre.depth),
                                       pre.alpha)
     timings["alpha"] = time.perf_counter() - t
-    rays, carving = _gate_and_carve(stack, grid, alpha, options, timings)
+    rays, carving, _ = _gate_and_carve(stack, grid, alpha, options, timings)
     rays = replace(rays, alpha_source="maximum likelihood")
     return replace(model, alpha=alpha), rays, carving, [model.alpha, pre.alpha, alpha]
 
 
-def _check_job(stack, init_depth, max_depth, margin, mode):
-    """The carving's mode, once the fit's options are checked."""
+def _check_job(stack, init_depth, max_depth, margin, mode, volume, resolution):
+    """The carving's mode and the grid, once the fit's options are checked."""
     if not (np.isfinite(init_depth) and 0 <= init_depth <= max_depth):
         raise InputError("init_depth", f"expected a number in [0, max_depth = "
                          f"{max_depth}], found {init_depth}")
     if margin is not None and (int(margin) != margin or margin < 0):
         raise InputError("margin", f"expected an integer >= 0 or None, found {margin}")
+    grid = grid_for_volume(*(default_volume(stack.geometry) if volume is None else volume),
+                           resolution)
     if mode == "auto":
-        return "robust" if is_photon_counts(stack) else "exact"
-    return mode
+        return ("robust" if is_photon_counts(stack) else "exact"), grid
+    return mode, grid
 
 
 def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=None,
@@ -1025,9 +1030,8 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         (:func:`crop_box`, ``CROP_MARGIN``), every other voxel empty; None (or an empty
         carving): every voxel is free (slower).
     rays : ShadowRays, optional
-        This stack gated with these ``alpha``, ``gate_sigmas``, ``min_evidence`` and
-        ``reference`` (e.g. by the carving that decided a fit is needed): the first gating
-        is skipped (it would give the same rays).
+        This stack gated with these ``alpha``, ``gate_sigmas``, ``min_evidence``,
+        ``reference`` (e.g. by a carving): the first gating is skipped (same rays).
 
     Returns
     -------
@@ -1041,19 +1045,13 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         Seconds: gating, carving, model (precomputation), alpha (calibration, when
         fitted; gating and carving include their second pass), fit (when fitted).
     """
-    mode = _check_job(stack, init_depth, max_depth, margin, mode)
-    grid = grid_for_volume(*(default_volume(stack.geometry) if volume is None else volume),
-                           resolution)
+    mode, grid = _check_job(stack, init_depth, max_depth, margin, mode, volume, resolution)
     options = {"gate_sigmas": gate_sigmas, "min_evidence": min_evidence,
                "reference": reference, "progress": progress, "mode": mode,
                "footprint": footprint, "carve_options": carve_options}
     fit_options = {"smoothness": smoothness, "sparsity": sparsity, "iterations": iterations,
                    "init_depth": float(init_depth), "max_depth": max_depth, "margin": margin}
-    timings = {}
-    if rays is not None and rays.state.shape != (stack.n_spots, stack.n_detectors):
-        raise InputError("rays", f"expected the rays of this stack, ({stack.n_spots}, "
-                                 f"{stack.n_detectors}) segments, found {rays.state.shape}")
-    rays, carving = _gate_and_carve(stack, grid, alpha, options, timings, rays)
+    rays, carving, timings = _gate_and_carve(stack, grid, alpha, options, {}, rays)
     t = time.perf_counter()
     model = transient_model(stack, grid, rays.alpha, dark=rays.dark, reference=reference,
                             window_sigmas=window_sigmas, radius=radius)
