@@ -5,8 +5,9 @@ Sections (all by default; pick with --only):
              (60 spots x 4400 detectors x ~900 bins of 8 ps) at 128^3 and 256^3, warm,
              with file loading reported separately: first the default reconstruction
              (what `shadowcarve carve STACK --out MESH` runs: gating, carving, fragments
-             and trimming, smoothed mesh), then each carving mode alone; thick-ray (footprint) carving time
-             over thin-ray carving time; peak memory of the `carve` command.
+             and trimming, smoothed mesh), then each carving mode alone; thick-ray
+             (footprint) carving time over thin-ray carving time; peak memory of the
+             `carve` command.
   multiplex  IoU to the per-spot carving for K = 60, 30, 15, 8, 4, 2, 1 measurements,
              time of flight against intensity only.
   noise      robust carving under Poisson noise: recall of the voxels inside the object

@@ -298,7 +298,7 @@ def fill_cavities(occupied):
     such voxels enclosed by occupied ones would give the mesh an inner shell.
     """
     occupied = np.asarray(occupied, bool)
-    box = bounding_box(occupied)   # beyond the box grown by one: outside, as the margin
+    box = bounding_box(occupied)   # grown by one voxel: all beyond it is outside
     filled = occupied.copy()
     if box is None:
         return filled

@@ -22,7 +22,8 @@ import numpy as np
 from ._kernels import ray_voxels, segment_lists
 from .errors import InputError, as_array
 
-__all__ = ["Grid", "grid_for_volume", "bounding_box", "ray_voxels", "segment_voxel_lists", "as_segments"]
+__all__ = ["Grid", "grid_for_volume", "bounding_box", "ray_voxels", "segment_voxel_lists",
+           "as_segments"]
 
 #: Most voxels a grid may have: flat indices are int64.
 MAX_VOXELS = 2**63 - 1
