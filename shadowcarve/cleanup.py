@@ -40,7 +40,8 @@ from ._kernels import first_two_labels, nearest_unblocked, pin_runs
 from .errors import InputError
 from .voxels import bounding_box
 
-__all__ = ["component_support", "remove_unsupported", "fill_cavities", "pinned_voxels",
+__all__ = ["component_support", "remove_unsupported", "fill_cavities", "blocked_rays",
+           "pinned_voxels",
            "inner_solid", "midway_solid", "trim_unconstrained", "UNCONSTRAINED"]
 
 #: what :func:`trim_unconstrained` keeps of the space no ray constrains
@@ -96,6 +97,29 @@ def component_support(occupied, grid, starts, ends):
     support = np.bincount(first[alone], minlength=n + 1).astype(np.int64)
     support[0] = 0
     return labels, support
+
+
+def blocked_rays(occupied, grid, starts, ends):
+    """(N,) bool: which segments cross an ``occupied`` voxel (the segment-voxel rule of
+    :mod:`shadowcarve.voxels`).
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+    grid : Grid
+    starts, ends : (N, 3) float
+        Segments (spot, detector point), metres.
+    """
+    occupied, starts, ends = _rays(occupied, grid, starts, ends)
+    box, sub_grid = grid.crop(occupied)    # the same segments, a smaller grid
+    if box is None:
+        return np.zeros(len(starts), bool)
+    first = np.empty(len(starts), np.int64)
+    second = np.empty(len(starts), np.int64)
+    first_two_labels(starts, ends, occupied[box].astype(np.int32).ravel(),
+                     np.asarray(sub_grid.origin, float), float(grid.voxel_size),
+                     *sub_grid.shape, first, second)
+    return first > 0
 
 
 def pinned_voxels(occupied, grid, starts, ends):

@@ -24,7 +24,7 @@ from ._kernels import n_chunks
 from .backproject import backproject_stack
 from .carve import (carve, carve_stack, default_volume, ray_spacing, write_evidence,
                     write_voxel_grid)
-from .cleanup import fill_cavities, remove_unsupported, trim_unconstrained
+from .cleanup import blocked_rays, fill_cavities, remove_unsupported, trim_unconstrained
 from .errors import InputError
 from .gating import ShadowRays
 from .io import atomic_path, read_any, read_irf
@@ -147,10 +147,12 @@ def _run_carve(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPP
 
 
 def _cleaned(occupied, rays, grid, min_support, settings, timings,
-                       unconstrained):
-    """``occupied`` less the components that explain no shadow (``min_support`` rays) and
-    less the space no ray constrains (``unconstrained``, see
-    :func:`shadowcarve.cleanup.trim_unconstrained`)."""
+                       unconstrained, fitted=False):
+    """``occupied`` less the components that explain no shadow (``min_support`` of gating's
+    shadowed rays) and less the space no ray constrains (``unconstrained``, see
+    :func:`shadowcarve.cleanup.trim_unconstrained`): given gating's shadowed rays, or, for
+    a ``fitted`` occupancy, the rays it blocks (its own decisions; where many rays are
+    unsure, gating's shadowed rays leave out parts of the object)."""
     if not min_support and unconstrained == "hull":
         return occupied
     t = time.perf_counter()
@@ -160,6 +162,11 @@ def _cleaned(occupied, rays, grid, min_support, settings, timings,
         occupied, info = remove_unsupported(occupied, grid, starts, ends, min_support,
                                             MIN_SUPPORT_FRACTION)
         settings["removed_fragments"] = info["removed"]
+    if fitted and unconstrained != "hull":
+        ll, ss = (i.ravel() for i in np.indices(rays.state.shape))
+        starts, ends = rays.laser_points[ll], rays.detector_points[ss]
+        blocked = blocked_rays(occupied, grid, starts, ends)
+        starts, ends = starts[blocked], ends[blocked]
     occupied, info = trim_unconstrained(occupied, grid, starts, ends, unconstrained)
     settings["unconstrained"] = unconstrained
     settings["trimmed_voxels"] = info["removed_voxels"]
@@ -179,7 +186,7 @@ def _run_likelihood(stack, *, resolution, volume, tof, progress, min_support=MIN
                 "min_support": int(min_support), "alpha": round(fit.alpha, 6),
                 "smoothness": round(float(fit.params.get("smoothness", 0.0)), 3)}
     occupied = _cleaned(fit.occupied, rays, fit.grid, min_support, settings,
-                                  timings, unconstrained)
+                                  timings, unconstrained, fitted=True)
     field = np.where(occupied, fit.mesh_field(), np.minimum(fit.probability, 0.0))
     return MethodOutput(grid=fit.grid, field=field, level=0.5, occupied=occupied,
                         unobserved=carving.unobserved, result=fit, rays=rays,

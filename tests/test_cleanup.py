@@ -116,6 +116,23 @@ def test_pinned_voxels_follow_the_rule_ray_by_ray():
     np.testing.assert_array_equal(labels > 0, occ)
 
 
+def test_blocked_rays_are_the_segments_that_cross_an_occupied_voxel():
+    from shadowcarve.cleanup import blocked_rays
+    from shadowcarve.voxels import segment_voxel_lists
+    rng = np.random.default_rng(8)
+    grid = Grid(origin=[-1.0, 0.5, 0.0], voxel_size=0.5, shape=(16, 12, 10))
+    occ = rng.random(grid.shape) < 0.002
+    occ[4:7, 3:6, 2:5] = True
+    starts = rng.uniform([-3, -1, -2], [9, 8, 7], (2000, 3))
+    ends = rng.uniform([-3, -1, -2], [9, 8, 7], (2000, 3))
+    offsets, index, _, _ = segment_voxel_lists(starts, ends, grid)
+    flat = occ.ravel()
+    expected = np.array([flat[index[a:b]].any() for a, b in zip(offsets[:-1], offsets[1:])])
+    assert 100 < expected.sum() < 1900
+    np.testing.assert_array_equal(blocked_rays(occ, grid, starts, ends), expected)
+    assert not blocked_rays(np.zeros(grid.shape, bool), grid, starts, ends).any()
+
+
 def test_inner_solid_is_the_convex_hull_of_the_pinned_cubes():
     rng = np.random.default_rng(5)
     occ = np.zeros((20, 20, 20), bool)

@@ -68,6 +68,24 @@ def test_default_pipeline_trims_the_flares_and_keeps_the_objects(pair_stack):
     assert len(rec.mesh.split(only_watertight=False)) == 2
 
 
+def test_a_fit_is_trimmed_given_the_rays_it_blocks(tmp_path):
+    """Three photons per segment, 4 measurements: gating leaves a quarter of the rays
+    unsure. The fit is trimmed given the rays it blocks itself, so the parts whose rays
+    gating could not call shadowed stay (given gating's shadowed rays alone, 7 % of the
+    truth the fit holds was cut here)."""
+    from data_synth import grouped_patterns
+    g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(40, 28)).geometry()
+    mesh = place_in_volume(make_scene("mannequin"), g.volume_min, g.volume_max)
+    synthesize(mesh, g, str(tmp_path / "s.npz"), patterns=grouped_patterns(24, 4),
+               photons=3.0, dark=0.002, progress=False, seed=3)
+    stack = read_stack(tmp_path / "s.npz")
+    rec = reconstruct(stack, "likelihood", resolution=48)
+    hull = reconstruct(stack, "likelihood", resolution=48, unconstrained="hull")
+    truth = grid_occupancy(mesh, rec.grid)
+    assert (rec.rays.state == 0).mean() > 0.2 and rec.settings["trimmed_voxels"] > 0
+    assert (rec.occupied & truth).sum() >= 0.97 * (hull.occupied & truth).sum()
+
+
 def test_auto_mode_is_decided_from_the_data(small_geometry, sphere_mesh, tmp_path):
     """Poisson counts stored as float32 are counts; noiseless float stacks are not; weak
     decisions make carving robust, sure ones exact."""
