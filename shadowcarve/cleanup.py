@@ -67,6 +67,17 @@ def _rays(occupied, grid, starts, ends):
     return occupied, starts, ends
 
 
+def _first_two_labels(labels, grid, starts, ends):
+    """(N,) int64 twice: the first two distinct labels > 0 each segment crosses (-1
+    where there are fewer)."""
+    first = np.empty(len(starts), np.int64)
+    second = np.empty(len(starts), np.int64)
+    first_two_labels(starts, ends, np.ascontiguousarray(labels).ravel(),
+                     np.asarray(grid.origin, float), float(grid.voxel_size), *grid.shape,
+                     first, second)
+    return first, second
+
+
 def component_support(occupied, grid, starts, ends):
     """Label the occupied components and count the rays that cross exactly one of them.
 
@@ -88,11 +99,7 @@ def component_support(occupied, grid, starts, ends):
     occupied, starts, ends = _rays(occupied, grid, starts, ends)
     labels, n = ndimage.label(occupied)      # face-connected: what marching cubes joins
     labels = labels.astype(np.int32)
-    first = np.empty(len(starts), np.int64)
-    second = np.empty(len(starts), np.int64)
-    nx, ny, nz = grid.shape
-    first_two_labels(starts, ends, labels.ravel(), np.asarray(grid.origin, float),
-                float(grid.voxel_size), nx, ny, nz, first, second)
+    first, second = _first_two_labels(labels, grid, starts, ends)
     alone = (first > 0) & (second < 0)
     support = np.bincount(first[alone], minlength=n + 1).astype(np.int64)
     support[0] = 0
@@ -114,12 +121,7 @@ def blocked_rays(occupied, grid, starts, ends):
     box, sub_grid = grid.crop(occupied)    # the same segments, a smaller grid
     if box is None:
         return np.zeros(len(starts), bool)
-    first = np.empty(len(starts), np.int64)
-    second = np.empty(len(starts), np.int64)
-    first_two_labels(starts, ends, occupied[box].astype(np.int32).ravel(),
-                     np.asarray(sub_grid.origin, float), float(grid.voxel_size),
-                     *sub_grid.shape, first, second)
-    return first > 0
+    return _first_two_labels(occupied[box].astype(np.int32), sub_grid, starts, ends)[0] > 0
 
 
 def pinned_voxels(occupied, grid, starts, ends):
