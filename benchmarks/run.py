@@ -1,6 +1,6 @@
 """shadowcarve benchmarks: one entry point for what each method costs and what it gets.
 
-Sections (default: pareto noise scaling skips tradeoff defaults):
+Sections (default: pareto noise scaling skips tradeoff defaults unseen):
   pareto       run time against error (Chamfer-L1, F-score, IoU to the ground truth and
                to the exact visual hull) of the default command, carving (thin and thick
                rays) and backprojection, ToF and intensity only, over resolution, number
@@ -21,6 +21,10 @@ Sections (default: pareto noise scaling skips tradeoff defaults):
                fragment removal, smoothing, unconstrained space) on scenes it was not tuned on: a multi-part
                figure, a blob, a thin ring, two objects, at 80 x 55 and 40 x 28 detectors
                (bench_defaults.py).
+  unseen       the default command on eight shapes built with trimesh (capsule, cone,
+               two overlapping spheres, an open shell, a turned box, an L, a tilted torus,
+               three objects), each with another capture (detectors, K, photons), beside
+               the two other priors of unconstrained space (bench_unseen.py).
   stack        size, write, gating and read-all time of the demo stack in each storage
                codec (.npz uncompressed / deflate, .h5 none, gzip, lzf, zstd, Blosc2
                LZ4 / Zstd) and chunk width (bench_stack.py); not run by default.
@@ -55,7 +59,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
-NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults")
+NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults", "unseen")
 EXTRA = ("stack",)  # sections of this process that run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
@@ -76,6 +80,7 @@ def _module(name):
                                     "skips": "bench_skips",
                                     "tradeoff": "bench_tradeoff",
                                     "defaults": "bench_defaults",
+                                    "unseen": "bench_unseen",
                                     "stack": "bench_stack"}[name])
 
 

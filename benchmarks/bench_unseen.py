@@ -1,0 +1,117 @@
+"""The default command on shapes no default was tuned on, with other captures.
+
+Eight shapes are built here with trimesh: a tilted capsule, a cone on its side, a
+"snowman" of two overlapping spheres, an open hemispherical shell (not watertight), a box
+turned about two axes, an L of two overlapping bars, a tilted torus and three separate
+small objects. Each gets its own capture, cycling through detector grids (80 x 55 to
+40 x 28), measurements K (per spot to 4) and photon counts (1000 to 30), is synthesised
+(seeds from the sweep) and reconstructed at 128^3 through
+:func:`shadowcarve.pipeline.reconstruct` exactly as ``shadowcarve carve STACK --out MESH``
+does (the ``default`` row), then with ``unconstrained='inner'`` and ``'hull'``, the other
+two choices of what is kept of the space no ray constrains. Scores as in
+``bench_defaults`` (Chamfer-L1, Hausdorff in mm and over the object's size, F@10mm, IoU,
+mesh components against objects in the ground truth's occupancy).
+"""
+
+import os
+import tempfile
+import time
+
+import numpy as np
+
+import _common as C
+from bench_defaults import _objects, _score
+
+#: (detectors along y, z), measurements K (None: one spot each), photons.
+CAPTURES = (((80, 55), None, 1000.0), ((40, 28), None, 30.0), ((64, 44), 12, 40.0),
+            ((56, 36), 4, 300.0))
+SHAPES = ("capsule", "cone", "snowman", "shell", "turned box", "ell", "tilted torus",
+          "three")
+
+
+def make_shape(name):
+    """One of :data:`SHAPES` as a trimesh mesh (units; placed in the volume later)."""
+    import trimesh
+    from trimesh.transformations import rotation_matrix as rot
+    c = trimesh.creation
+    if name == "capsule":
+        return c.capsule(height=0.6, radius=0.15).apply_transform(rot(0.7, [1, 0.3, 0]))
+    if name == "cone":
+        return c.cone(0.3, 0.7).apply_transform(rot(np.pi / 2, [0, 1, 0]) @ rot(0.3, [0, 0, 1]))
+    if name == "snowman":
+        return trimesh.util.concatenate([c.icosphere(3, 0.25),
+                                         c.icosphere(3, 0.17).apply_translation((0, 0, 0.33))])
+    if name == "shell":     # the half of a sphere facing the illumination wall, open
+        m = c.icosphere(3, 0.3)
+        m.update_faces(m.triangles_center[:, 0] > 0)
+        m.remove_unreferenced_vertices()
+        return m
+    if name == "turned box":
+        return c.box((0.3, 0.5, 0.4)).apply_transform(rot(0.5, [0, 0, 1]) @ rot(0.35, [0, 1, 0]))
+    if name == "ell":
+        return trimesh.util.concatenate([c.box((0.15, 0.5, 0.15)), c.box((0.15, 0.15, 0.6))
+                                         .apply_translation((0, -0.175, 0.22))])
+    if name == "tilted torus":
+        return c.torus(0.3, 0.08).apply_transform(rot(0.9, [0, 1, 0.2]))
+    if name == "three":
+        return trimesh.util.concatenate([
+            c.box((0.15,) * 3).apply_translation((0, -0.35, 0.2)),
+            c.icosphere(2, 0.1).apply_translation((0.05, 0.0, -0.2)),
+            c.cylinder(0.07, 0.3).apply_translation((-0.05, 0.35, 0.0))])
+    raise ValueError(f"shape: expected one of {', '.join(SHAPES)}, found {name!r}")
+
+
+def shape_task(shape, detectors, measurements, photons, resolution, n_samples, seed):
+    """The default and the two other priors on one shape's stack (a run_sweep task)."""
+    from data_synth import TwoWallSetup, grouped_patterns, place_in_volume, synthesize
+    from shadowcarve.io import read_stack
+    from shadowcarve.metrics import grid_occupancy
+    from shadowcarve.pipeline import reconstruct
+    g = TwoWallSetup(detector_grid=tuple(detectors)).geometry()
+    gt = place_in_volume(make_shape(shape), g.volume_min, g.volume_max)
+    size = float(np.linalg.norm(gt.extents))
+    patterns = None if measurements is None else grouped_patterns(g.n_spots, measurements)
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        path = os.path.join(folder, "s.npz")
+        synthesize(gt, g, path, patterns=patterns, photons=photons, dark=0.002,
+                   seed=int(seed) % 2**31,
+                   progress=False)
+        with read_stack(path) as stack:
+            for keep in (None, "inner", "hull"):
+                opts = {} if keep is None else {"unconstrained": keep}
+                t = time.perf_counter()
+                rec = reconstruct(stack, resolution=resolution, **opts)
+                wall = time.perf_counter() - t
+                truth = grid_occupancy(gt, rec.grid)
+                rows.append(dict(_score(rec, gt, truth, size, n_samples),
+                                 setting="default" if keep is None else f"--unconstrained {keep}",
+                                 method=rec.settings.get("method"), wall_s=round(wall, 2)))
+    return {"shape": shape, "detectors": f"{detectors[0]}x{detectors[1]}",
+            "measurements": "per spot" if measurements is None else measurements,
+            "photons": photons, "objects": _objects(truth), "size_m": round(size, 3),
+            "watertight": bool(gt.is_watertight), "rows": rows}
+
+
+def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
+    """The section of benchmarks/run.py (``--only unseen``)."""
+    shapes = SHAPES[:2] if quick else SHAPES
+    resolution = 48 if quick else 128
+    tasks = [dict(shape=s, detectors=((20, 14) if quick else CAPTURES[i % 4][0]),
+                  measurements=CAPTURES[i % 4][1], photons=CAPTURES[i % 4][2],
+                  resolution=resolution, n_samples=20_000 if quick else 100_000)
+             for i, s in enumerate(shapes)]
+    results = C.sweep(shape_task, tasks, scheduler=scheduler, progress=progress)
+    table = []
+    for r in results:
+        for row in r["rows"]:
+            table.append(dict(shape=r["shape"], capture=f"{r['detectors']}, K "
+                              f"{r['measurements']}, {r['photons']:g} ph", **row,
+                              objects=r["objects"]))
+    print(f"\nshapes not tuned on, {resolution}^3 (default: `shadowcarve carve STACK --out "
+          "MESH` as is):")
+    C.table(table, ["shape", "capture", "setting", "method", "chamfer_mm", "hausdorff_mm",
+                    "hausdorff_rel", "fscore_10mm", "iou", "components", "objects",
+                    "wall_s"])
+    return {"description": __doc__, "resolution": resolution, "captures": CAPTURES,
+            "results": results}
