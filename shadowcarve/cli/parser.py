@@ -30,10 +30,8 @@ def _command(sub, name, func, help, description):
 
 _OUTPUTS = (
     ("--out", dict(required=True, metavar="MESH"), "output mesh (.ply .obj .stl .glb .off)"),
-    ("--voxels", dict(metavar="OUT.ply"), "also write the occupied voxels as an Open3D "
-     "VoxelGrid (PLY)"),
-    ("--no-tof", dict(action="store_true"), "intensity only: integrate each transient over "
-     "time (baseline)"),
+    ("--voxels", dict(metavar="OUT.ply"), "also write the occupied voxels (Open3D VoxelGrid)"),
+    ("--no-tof", dict(action="store_true"), "intensity only: sum each transient over time"),
     ("--alpha", dict(type=float), "radiance scale alpha (photons m^2); default: estimated"))
 
 _GRID = (
@@ -91,7 +89,9 @@ _CARVE = (  # flag, argparse keywords, help
      "that fewer than RAYS shadowed rays cross alone (default 3, 0 keeps everything)"),
     ("--unconstrained", dict(choices=("midway", "inner", "hull"), default="midway"), "space "
      "no ray can carve (umbra flares): midway (default) between the tightest solid the "
-     "shadowed rays pin down and the visual hull; inner: that solid; hull: keep it all"),
+     "shadowed rays pin down and the visual hull; inner: that solid, better for flat faces "
+     "towards the walls (boxes, plates, furniture) and worse for round objects; hull: keep "
+     "it all. The data cannot tell which fits (docs/carving.md)"),
     ("--miss-prob", dict(type=float, default=0.01), "robust: probability floor that a ray "
      "decided lit is shadowed"),
     ("--false-alarm", dict(type=float, default=0.85), "robust: probability that a ray through "
