@@ -152,7 +152,9 @@ def _cleaned(occupied, rays, grid, min_support, settings, timings,
     shadowed rays) and less the space no ray constrains (``unconstrained``, see
     :func:`shadowcarve.cleanup.trim_unconstrained`): given gating's shadowed rays, or, for
     a ``fitted`` occupancy, the rays it blocks (its own decisions; where many rays are
-    unsure, gating's shadowed rays leave out parts of the object)."""
+    unsure, gating's shadowed rays leave out parts of the object) less those gating calls
+    surely lit (:func:`sure_lit`: voxels of the fit that block them do not make them
+    shadows; taken as shadows, they grew the inner solid back over the flares)."""
     if not min_support and unconstrained == "hull":
         return occupied
     t = time.perf_counter()
@@ -165,7 +167,8 @@ def _cleaned(occupied, rays, grid, min_support, settings, timings,
     if fitted and unconstrained != "hull":
         ll, ss = (i.ravel() for i in np.indices(rays.state.shape))
         starts, ends = rays.laser_points[ll], rays.detector_points[ss]
-        blocked = blocked_rays(occupied, grid, starts, ends)
+        # rays gating calls surely lit are lit, whatever the fit's voxels block
+        blocked = blocked_rays(occupied, grid, starts, ends) & ~sure_lit(rays).ravel()
         starts, ends = starts[blocked], ends[blocked]
     occupied, info = trim_unconstrained(occupied, grid, starts, ends, unconstrained)
     settings["unconstrained"] = unconstrained
@@ -209,6 +212,12 @@ def _run_auto(stack, *, resolution, volume, tof, progress, **options):
     return replace(fit, timings={**timings, **fit.timings},
                    settings={"method": f"likelihood ({100 * unsure:.1f} % of the rays unsure)",
                              **fit.settings})
+
+
+def sure_lit(rays, miss_prob=0.01):
+    """(L, S) bool: the rays gating calls lit with at least a sure ray's evidence,
+    ``log(1/miss_prob - 1)`` nats (see :func:`shadowcarve.carve.auto_mode`)."""
+    return (rays.state > 0) & (rays.evidence >= np.log(1.0 / miss_prob - 1.0))
 
 
 def unsure_fraction(rays, miss_prob=0.01):

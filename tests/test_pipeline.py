@@ -86,6 +86,23 @@ def test_a_fit_is_trimmed_given_the_rays_it_blocks(tmp_path):
     assert (rec.occupied & truth).sum() >= 0.97 * (hull.occupied & truth).sum()
 
 
+def test_a_fit_is_trimmed_as_far_as_the_carving_on_sure_rays(pair_stack):
+    """1000 photons per segment, one spot each: every ray is sure. A fit's voxels may block
+    rays gating calls surely lit (the fit is free where the carving's rays are unsure or
+    at the hull's boundary); those rays are not taken as the fit's shadows, so its flares
+    are trimmed like the carving's: the farthest occupied voxel from the truth at most
+    about half the hull's (taken as shadows, they grew the inner solid back over the
+    flares here)."""
+    path, mesh = pair_stack
+    fit = reconstruct_file(str(path), "likelihood", resolution=64)
+    hull = reconstruct_file(str(path), "likelihood", resolution=64, unconstrained="hull")
+    truth = grid_occupancy(mesh, fit.grid)
+    to_truth = ndimage.distance_transform_edt(~truth)
+    assert to_truth[hull.occupied].max() > 6
+    assert to_truth[fit.occupied].max() <= 0.5 * to_truth[hull.occupied].max() + 2
+    assert (fit.occupied & truth).sum() >= 0.97 * (hull.occupied & truth).sum()
+
+
 def test_auto_mode_is_decided_from_the_data(small_geometry, sphere_mesh, tmp_path):
     """Poisson counts stored as float32 are counts; noiseless float stacks are not; weak
     decisions make carving robust, sure ones exact."""
