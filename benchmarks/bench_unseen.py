@@ -61,8 +61,15 @@ def make_shape(name):
     raise ValueError(f"shape: expected one of {', '.join(SHAPES)}, found {name!r}")
 
 
-def shape_task(shape, detectors, measurements, photons, resolution, n_samples, seed):
-    """The default and the two other priors on one shape's stack (a run_sweep task)."""
+#: the other two priors of unconstrained space, as :func:`shape_task` runs them
+PRIORS = (("default", {}), ("--unconstrained inner", {"unconstrained": "inner"}),
+          ("--unconstrained hull", {"unconstrained": "hull"}))
+
+
+def shape_task(shape, detectors, measurements, photons, resolution, n_samples, seed,
+               runs=None):
+    """The default and the two other priors on one shape's stack (a run_sweep task);
+    ``runs``: (setting, resolution, reconstruct options) instead."""
     from data_synth import TwoWallSetup, grouped_patterns, place_in_volume, synthesize
     from shadowcarve.io import read_stack
     from shadowcarve.metrics import grid_occupancy
@@ -71,6 +78,7 @@ def shape_task(shape, detectors, measurements, photons, resolution, n_samples, s
     gt = place_in_volume(make_shape(shape), g.volume_min, g.volume_max)
     size = float(np.linalg.norm(gt.extents))
     patterns = None if measurements is None else grouped_patterns(g.n_spots, measurements)
+    runs = runs or [(name, resolution, opts) for name, opts in PRIORS]
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         path = os.path.join(folder, "s.npz")
@@ -78,15 +86,15 @@ def shape_task(shape, detectors, measurements, photons, resolution, n_samples, s
                    seed=int(seed) % 2**31,
                    progress=False)
         with read_stack(path) as stack:
-            for keep in (None, "inner", "hull"):
-                opts = {} if keep is None else {"unconstrained": keep}
+            for name, res, opts in runs:
                 t = time.perf_counter()
-                rec = reconstruct(stack, resolution=resolution, **opts)
+                rec = reconstruct(stack, resolution=res, **opts)
                 wall = time.perf_counter() - t
                 truth = grid_occupancy(gt, rec.grid)
-                rows.append(dict(_score(rec, gt, truth, size, n_samples),
-                                 setting="default" if keep is None else f"--unconstrained {keep}",
-                                 method=rec.settings.get("method"), wall_s=round(wall, 2)))
+                rows.append(dict(_score(rec, gt, truth, size, n_samples), setting=name,
+                                 resolution=res, method=rec.settings.get("method"),
+                                 trim_grid=rec.settings.get("trim_grid"),
+                                 wall_s=round(wall, 2)))
     return {"shape": shape, "detectors": f"{detectors[0]}x{detectors[1]}",
             "measurements": "per spot" if measurements is None else measurements,
             "photons": photons, "objects": _objects(truth), "size_m": round(size, 3),
@@ -115,3 +123,41 @@ def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
                     "wall_s"])
     return {"description": __doc__, "resolution": resolution, "captures": CAPTURES,
             "results": results}
+
+
+#: resolutions of :func:`run_grids` (full run); the trim on the fine grid itself is run
+#: beside the default where the default trims a coarse copy
+GRIDS = (96, 128, 192, 256)
+
+
+def run_grids(quick=False, scheduler="sync", out=None, scene=None, progress=True):
+    """The section ``--only grids``: the default command at 96^3 to 256^3 on the six
+    shapes of :data:`SHAPES` that carving reconstructs (the open shell and the three
+    objects go to the minutes-long fit), each with its capture of :func:`run`; beside it
+    at 192^3 and 256^3, ``trim_side=None``: the space no ray constrains trimmed on the
+    fine grid itself, as before the trim worked on a copy of at most 128 voxels a side."""
+    from shadowcarve.cleanup import TRIM_SIDE
+    grids = (32, 48) if quick else GRIDS
+    side = 40 if quick else TRIM_SIDE
+    tasks = []
+    for i, s in enumerate(SHAPES):
+        if s in ("shell", "three") or (quick and i >= 2):
+            continue
+        runs = [("default", r, {}) for r in grids] + [
+            ("trim on the fine grid", r, {"trim_side": None}) for r in grids if r > side]
+        if quick:
+            runs = [(n, r, dict(o, trim_side=side)) if n == "default" else (n, r, o)
+                    for n, r, o in runs]
+        tasks.append(dict(shape=s, detectors=((20, 14) if quick else CAPTURES[i % 4][0]),
+                          measurements=CAPTURES[i % 4][1], photons=CAPTURES[i % 4][2],
+                          resolution=None, n_samples=20_000 if quick else 100_000,
+                          runs=runs))
+    results = C.sweep(shape_task, tasks, scheduler=scheduler, progress=progress)
+    table = [dict(shape=r["shape"], capture=f"{r['detectors']}, K {r['measurements']}, "
+                  f"{r['photons']:g} ph", **row) for r in results for row in r["rows"]]
+    print(f"\nthe default across grids (trimmed on at most {side} voxels a side) against "
+          "trimming on the fine grid:")
+    C.table(table, ["shape", "capture", "resolution", "setting", "trim_grid", "chamfer_mm",
+                    "hausdorff_rel", "fscore_10mm", "iou", "components", "wall_s"])
+    return {"description": run_grids.__doc__, "grids": grids, "trim_side": side,
+            "captures": CAPTURES, "results": results}

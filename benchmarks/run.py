@@ -1,6 +1,6 @@
 """shadowcarve benchmarks: one entry point for what each method costs and what it gets.
 
-Sections (default: pareto noise scaling skips tradeoff defaults unseen):
+Sections (default: pareto noise scaling skips tradeoff defaults unseen grids):
   pareto       run time against error (Chamfer-L1, F-score, IoU to the ground truth and
                to the exact visual hull) of the default command, carving (thin and thick
                rays) and backprojection, ToF and intensity only, over resolution, number
@@ -25,6 +25,9 @@ Sections (default: pareto noise scaling skips tradeoff defaults unseen):
                two overlapping spheres, an open shell, a turned box, an L, a tilted torus,
                three objects), each with another capture (detectors, K, photons), beside
                the two other priors of unconstrained space (bench_unseen.py).
+  grids        the default command at 96^3 to 256^3 on six of those shapes, against
+               trimming unconstrained space on the fine grid itself (bench_unseen.py
+               run_grids).
   stack        size, write, gating and read-all time of the demo stack in each storage
                codec (.npz uncompressed / deflate, .h5 none, gzip, lzf, zstd, Blosc2
                LZ4 / Zstd) and chunk width (bench_stack.py); not run by default.
@@ -59,7 +62,7 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
-NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults", "unseen")
+NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults", "unseen", "grids")
 EXTRA = ("stack",)  # sections of this process that run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
@@ -76,6 +79,9 @@ def _module(name):
     if name == "noise":
         from types import SimpleNamespace
         return SimpleNamespace(run=importlib.import_module("bench_pareto").run_noise)
+    if name == "grids":
+        from types import SimpleNamespace
+        return SimpleNamespace(run=importlib.import_module("bench_unseen").run_grids)
     return importlib.import_module({"pareto": "bench_pareto", "scaling": "bench_scaling",
                                     "skips": "bench_skips",
                                     "tradeoff": "bench_tradeoff",

@@ -30,6 +30,13 @@ to the inner solid than to the hull's outside, which halves the worst case of ei
 guess. A short run is at most ``sqrt(8 R)`` voxels,
 R the component's largest inscribed radius in voxels: the chord a ray grazing a ball of
 that radius one voxel deep makes.
+
+These rules count in voxels, and the rays do not multiply with the grid: on a grid finer
+than :data:`TRIM_SIDE` voxels a side the pins cover the band more sparsely and the result
+drifts towards the inner solid (blob at 256^3: Chamfer-L1 18.4 mm against 7.8 mm at
+128^3). :func:`trim_unconstrained` therefore works on a copy of at most ``TRIM_SIDE``
+voxels a side (a coarse voxel is occupied when a fine voxel whose centre it holds is) and
+keeps the fine voxels whose coarse voxel it keeps.
 """
 
 import numpy as np
@@ -38,11 +45,12 @@ from scipy.spatial import ConvexHull, QhullError
 
 from ._kernels import first_two_labels, nearest_unblocked, pin_runs
 from .errors import InputError
-from .voxels import bounding_box
+from .voxels import Grid, bounding_box
 
 __all__ = ["component_support", "remove_unsupported", "fill_cavities", "blocked_rays",
            "pinned_voxels",
-           "inner_solid", "midway_solid", "trim_unconstrained", "UNCONSTRAINED"]
+           "inner_solid", "midway_solid", "coarse_copy", "trim_unconstrained",
+           "UNCONSTRAINED", "TRIM_SIDE"]
 
 #: what :func:`trim_unconstrained` keeps of the space no ray constrains
 UNCONSTRAINED = ("midway", "inner", "hull")
@@ -53,6 +61,10 @@ MAX_GROWTH = 8
 #: ... when at least this many shadowed rays are unblocked (fewer are taken for wrong
 #: decisions, as with fragments)
 GROW_MIN_RAYS = 3
+
+#: voxels a side of the grid :func:`trim_unconstrained` works on (finer grids: a coarse
+#: copy, see the module docstring); the defaults were measured at 128^3
+TRIM_SIDE = 128
 
 
 def _rays(occupied, grid, starts, ends):
@@ -212,7 +224,41 @@ def _to_outside(occupied):
     return ndimage.distance_transform_edt(np.pad(occupied, 1))[1:-1, 1:-1, 1:-1]
 
 
-def trim_unconstrained(occupied, grid, starts, ends, keep="midway"):
+def coarse_copy(occupied, grid, side):
+    """``occupied`` on a grid of at most ``side`` voxels a side over the same volume.
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+    grid : Grid
+    side : int
+        Voxels along the longest side of the coarse grid (>= 1).
+
+    Returns
+    -------
+    coarse : (mx, my, mz) bool
+        A coarse voxel is occupied when a fine voxel whose centre it holds is.
+    coarse_grid : Grid
+        Same origin, voxel ``grid.voxel_size * max(grid.shape) / side`` metres.
+    cells : tuple of three (nx,), (ny,), (nz,) int
+        The coarse index holding each fine index, per axis: ``coarse[np.ix_(*cells)]``
+        is the coarse occupancy on the fine grid.
+    """
+    occupied = np.asarray(occupied, bool)
+    side = int(side)
+    if side < 1:
+        raise InputError("side", f"expected voxels >= 1, found {side}")
+    size = grid.voxel_size * max(grid.shape) / side
+    cells = tuple(np.minimum(np.floor((np.arange(n) + 0.5) * grid.voxel_size / size)
+                             .astype(np.int64), side - 1) for n in grid.shape)
+    coarse = occupied
+    for axis, c in enumerate(cells):      # the fine indices of a coarse one are a run
+        coarse = np.logical_or.reduceat(coarse, np.flatnonzero(np.r_[True, np.diff(c) > 0]),
+                                        axis=axis)
+    return coarse, Grid(grid.origin, size, coarse.shape), cells
+
+
+def trim_unconstrained(occupied, grid, starts, ends, keep="midway", side=TRIM_SIDE):
     """``occupied`` less the space the shadowed rays leave unconstrained (module docstring).
 
     Parameters
@@ -225,20 +271,31 @@ def trim_unconstrained(occupied, grid, starts, ends, keep="midway"):
     keep : {'midway', 'inner', 'hull'}
         midway: the voxels nearer to the inner solid than to the outside of ``occupied``;
         inner: the inner solid; hull: everything (no trimming).
+    side : int or None
+        On a grid with more voxels a side, trim a coarse copy of this many
+        (:func:`coarse_copy`) and keep the fine voxels whose coarse voxel is kept; None:
+        trim on ``grid`` itself.
 
     Returns
     -------
     kept : (nx, ny, nz) bool
     info : dict
         ``pinned`` (voxels the rays pin), ``grown`` (times the inner solid grew to block
-        rays), ``unblocked`` (shadowed rays it still does not block), ``removed_voxels``.
+        rays), ``unblocked`` (shadowed rays it still does not block), ``removed_voxels``,
+        ``trim_shape`` (the shape of the grid it was trimmed on).
     """
     if keep not in UNCONSTRAINED:
         raise InputError("unconstrained", f"expected one of {', '.join(UNCONSTRAINED)}, "
                                           f"found {keep!r}")
     occupied, starts, ends = _rays(occupied, grid, starts, ends)
     if keep == "hull" or not occupied.any():
-        return occupied, {"pinned": 0, "grown": 0, "unblocked": 0, "removed_voxels": 0}
+        return occupied, {"pinned": 0, "grown": 0, "unblocked": 0, "removed_voxels": 0,
+                          "trim_shape": grid.shape}
+    if side is not None and max(grid.shape) > int(side):
+        coarse, coarse_grid, cells = coarse_copy(occupied, grid, side)
+        kept, info = trim_unconstrained(coarse, coarse_grid, starts, ends, keep, None)
+        kept = occupied & kept[np.ix_(*cells)]
+        return kept, dict(info, removed_voxels=int(occupied.sum() - kept.sum()))
     box, sub_grid = grid.crop(occupied)    # the same rays, a smaller grid
     sub = occupied[box]
     pinned, labels = pinned_voxels(sub, sub_grid, starts, ends)
@@ -266,7 +323,8 @@ def trim_unconstrained(occupied, grid, starts, ends, keep="midway"):
     kept = np.zeros_like(occupied)
     kept[box] = kept_sub
     return kept, {"pinned": n_pinned, "grown": grown, "unblocked": int(len(missed)),
-                  "removed_voxels": int(occupied.sum() - kept.sum())}
+                  "removed_voxels": int(occupied.sum() - kept.sum()),
+                  "trim_shape": grid.shape}
 
 
 def remove_unsupported(occupied, grid, starts, ends, min_rays=3, min_fraction=0.0):

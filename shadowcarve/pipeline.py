@@ -24,7 +24,8 @@ from ._kernels import n_chunks
 from .backproject import backproject_stack
 from .carve import (carve, carve_stack, default_volume, ray_spacing, write_evidence,
                     write_voxel_grid)
-from .cleanup import blocked_rays, fill_cavities, remove_unsupported, trim_unconstrained
+from .cleanup import (TRIM_SIDE, blocked_rays, fill_cavities, remove_unsupported,
+                      trim_unconstrained)
 from .errors import InputError
 from .gating import ShadowRays
 from .io import atomic_path, read_any, read_irf
@@ -133,28 +134,37 @@ class Method:
     bytes_per_voxel: int = 96
 
 
+def _check_trim_side(trim_side):
+    if trim_side is not None and not (isinstance(trim_side, (int, np.integer))
+                                      and trim_side >= 1):
+        raise InputError("trim_side", f"expected voxels a side >= 1 or None, found "
+                                      f"{trim_side!r}")
+
+
 def _run_carve(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
-               unconstrained="midway", **options):
+               unconstrained="midway", trim_side=TRIM_SIDE, **options):
+    _check_trim_side(trim_side)
     rays, carving, timings = carve_stack(stack, resolution=resolution, volume=volume,
                                          tof=tof, progress=progress, **options)
     settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
                 "min_support": int(min_support)}
     occupied = _cleaned(carving.occupied, rays, carving.grid, min_support,
-                                  settings, timings, unconstrained)
+                        settings, timings, unconstrained, trim_side=trim_side)
     return MethodOutput(grid=carving.grid, field=fill_cavities(occupied), level=0.5,
                         occupied=occupied, unobserved=carving.unobserved, result=carving,
                         rays=rays, timings=timings, settings=settings)
 
 
 def _cleaned(occupied, rays, grid, min_support, settings, timings,
-                       unconstrained, fitted=False):
+             unconstrained, fitted=False, trim_side=TRIM_SIDE):
     """``occupied`` less the components that explain no shadow (``min_support`` of gating's
     shadowed rays) and less the space no ray constrains (``unconstrained``, see
     :func:`shadowcarve.cleanup.trim_unconstrained`): given gating's shadowed rays, or, for
     a ``fitted`` occupancy, the rays it blocks (its own decisions; where many rays are
     unsure, gating's shadowed rays leave out parts of the object) less those gating calls
     surely lit (:func:`sure_lit`: voxels of the fit that block them do not make them
-    shadows; taken as shadows, they grew the inner solid back over the flares)."""
+    shadows; taken as shadows, they grew the inner solid back over the flares). The trim
+    works on a grid of at most ``trim_side`` voxels a side (None: ``grid``)."""
     if not min_support and unconstrained == "hull":
         return occupied
     t = time.perf_counter()
@@ -170,15 +180,19 @@ def _cleaned(occupied, rays, grid, min_support, settings, timings,
         # rays gating calls surely lit are lit, whatever the fit's voxels block
         blocked = blocked_rays(occupied, grid, starts, ends) & ~sure_lit(rays).ravel()
         starts, ends = starts[blocked], ends[blocked]
-    occupied, info = trim_unconstrained(occupied, grid, starts, ends, unconstrained)
+    occupied, info = trim_unconstrained(occupied, grid, starts, ends, unconstrained,
+                                        trim_side)
     settings["unconstrained"] = unconstrained
+    if unconstrained != "hull":
+        settings["trim_grid"] = "x".join(str(n) for n in info["trim_shape"])
     settings["trimmed_voxels"] = info["removed_voxels"]
     timings["cleanup"] = time.perf_counter() - t
     return occupied
 
 
 def _run_likelihood(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
-                    unconstrained="midway", **options):
+                    unconstrained="midway", trim_side=TRIM_SIDE, **options):
+    _check_trim_side(trim_side)
     if not tof:
         raise InputError("tof", "the likelihood method fits the transients themselves: it "
                                 "needs time of flight")
@@ -189,7 +203,7 @@ def _run_likelihood(stack, *, resolution, volume, tof, progress, min_support=MIN
                 "min_support": int(min_support), "alpha": round(fit.alpha, 6),
                 "smoothness": round(float(fit.params.get("smoothness", 0.0)), 3)}
     occupied = _cleaned(fit.occupied, rays, fit.grid, min_support, settings,
-                                  timings, unconstrained, fitted=True)
+                        timings, unconstrained, fitted=True, trim_side=trim_side)
     field = np.where(occupied, fit.mesh_field(), np.minimum(fit.probability, 0.0))
     return MethodOutput(grid=fit.grid, field=field, level=0.5, occupied=occupied,
                         unobserved=carving.unobserved, result=fit, rays=rays,
@@ -243,7 +257,7 @@ METHODS = {
     "carve": Method("carve", _run_carve,
                     ("mode", "alpha", "gate_sigmas", "min_evidence", "reference",
                      "lit_radius", "miss_prob", "false_alarm", "prior", "threshold",
-                     "footprint", "min_support", "unconstrained", "ambient"),
+                     "footprint", "min_support", "unconstrained", "trim_side", "ambient"),
                     "ToF-gated shadow rays carve the visual hull (exact or robust)"),
     "backproject": Method("backproject", _run_backproject,
                           ("alpha", "threshold", "solver", "iterations"),
@@ -251,7 +265,7 @@ METHODS = {
     "likelihood": Method("likelihood", _run_likelihood,
                          ("alpha", "reference", "smoothness", "sparsity", "iterations",
                           "mode", "footprint", "gate_sigmas", "min_evidence", "min_support",
-                          "unconstrained"),
+                          "unconstrained", "trim_side"),
                          "occupancy fitted to the whole transient (Poisson likelihood)"),
 }
 #: the default: carving, or the likelihood fit where gating leaves rays unsure

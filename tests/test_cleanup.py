@@ -248,6 +248,40 @@ def test_the_inner_solid_of_a_box_facing_the_walls_is_the_box(convex_hulls):
     assert _extent(inner, truth) <= 4.0 < _extent(hull, truth) / 4
 
 
+def _twice(occ):
+    return np.repeat(np.repeat(np.repeat(occ, 2, 0), 2, 1), 2, 2)
+
+
+@pytest.mark.parametrize("keep", ["midway", "inner"])
+def test_a_finer_grid_is_trimmed_as_its_coarse_copy(convex_hulls, keep):
+    """The hull on a grid of half the voxel size: trimmed at side 64 it is the 64^3
+    trim, voxel for voxel (the rules count in voxels, the rays do not multiply)."""
+    grid, hull, _, starts, ends = convex_hulls["sphere"]
+    fine_grid = Grid(grid.origin, grid.voxel_size / 2, tuple(2 * n for n in grid.shape))
+    kept, info = trim_unconstrained(_twice(hull), fine_grid, starts, ends, keep,
+                                    side=max(grid.shape))
+    coarse, coarse_info = trim_unconstrained(hull, grid, starts, ends, keep, side=None)
+    assert coarse_info["removed_voxels"] > 1000
+    np.testing.assert_array_equal(kept, _twice(coarse))
+    assert info["trim_shape"] == grid.shape and info["removed_voxels"] == \
+        8 * coarse_info["removed_voxels"]
+
+
+def test_coarse_copy_holds_each_fine_centre_in_its_coarse_voxel():
+    from shadowcarve.cleanup import coarse_copy
+    rng = np.random.default_rng(3)
+    occ = rng.random((30, 21, 17)) < 0.02
+    grid = Grid(np.array([-1.0, 0.5, 2.0]), 0.01, occ.shape)
+    coarse, coarse_grid, cells = coarse_copy(occ, grid, 13)
+    assert max(coarse.shape) == 13 and coarse_grid.voxel_size == pytest.approx(0.3 / 13)
+    expected = np.zeros(coarse.shape, bool)     # brute force: locate every fine centre
+    centres = grid.origin + (np.argwhere(occ) + 0.5) * grid.voxel_size
+    index = np.floor((centres - coarse_grid.origin) / coarse_grid.voxel_size).astype(int)
+    expected[tuple(index.T)] = True
+    np.testing.assert_array_equal(coarse, expected)
+    np.testing.assert_array_equal(coarse[np.ix_(*cells)] >= occ, True)
+
+
 def test_hull_keeps_everything_and_bad_keep_is_named(two_blobs):
     grid, occ = two_blobs
     starts, ends = (np.array(x) for x in zip(_ray_along_x(1, 1)))
@@ -270,3 +304,4 @@ def test_fill_cavities_on_the_box_equals_labelling_the_whole_grid():
             space[0], space[-1], space[:, 0], space[:, -1], space[:, :, 0], space[:, :, -1])]))
         reference = ~np.isin(space, border[border > 0])
         np.testing.assert_array_equal(fill_cavities(occ), reference)
+

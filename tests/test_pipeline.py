@@ -146,6 +146,24 @@ def test_reconstruct_names_bad_options(noiseless_stack_path):
         reconstruct(stack, "carve", solver="bp")
     with pytest.raises(InputError, match="^smooth"):
         reconstruct(stack, "carve", smooth=float("nan"))
+    with pytest.raises(InputError, match="^trim_side: expected voxels a side >= 1"):
+        reconstruct(stack, "carve", trim_side=0)
+
+
+def test_a_grid_finer_than_trim_side_is_trimmed_on_a_coarse_copy(pair_stack):
+    """The pipeline trims a 64^3 carving on a 32^3 copy: what it keeps is the carving less
+    the coarse voxels that trim_unconstrained removes from the copy."""
+    from shadowcarve.cleanup import coarse_copy, trim_unconstrained
+    path, _ = pair_stack
+    hull = reconstruct_file(str(path), resolution=64, unconstrained="hull", mesh=False)
+    rec = reconstruct_file(str(path), resolution=64, trim_side=32, mesh=False)
+    coarse, coarse_grid, cells = coarse_copy(hull.occupied, hull.grid, 32)
+    ll, ss = np.nonzero(hull.rays.state < 0)
+    kept, _ = trim_unconstrained(coarse, coarse_grid, hull.rays.laser_points[ll],
+                                 hull.rays.detector_points[ss], side=None)
+    assert rec.settings["trim_grid"] == "x".join(map(str, coarse.shape))
+    assert max(coarse.shape) == 32 and hull.occupied.sum() > rec.occupied.sum() > 0
+    np.testing.assert_array_equal(rec.occupied, hull.occupied & kept[np.ix_(*cells)])
 
 
 def test_auto_method_fits_the_likelihood_only_where_rays_are_unsure(small_geometry,
