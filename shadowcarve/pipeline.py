@@ -146,6 +146,11 @@ def _run_carve(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPP
     _check_trim_side(trim_side)
     rays, carving, timings = carve_stack(stack, resolution=resolution, volume=volume,
                                          tof=tof, progress=progress, **options)
+    return _carve_output(rays, carving, timings, min_support, unconstrained, trim_side)
+
+
+def _carve_output(rays, carving, timings, min_support, unconstrained, trim_side):
+    """The carve method's output: the carving cleaned (:func:`_cleaned`)."""
     settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
                 "min_support": int(min_support)}
     occupied = _cleaned(carving.occupied, rays, carving.grid, min_support,
@@ -185,6 +190,7 @@ def _cleaned(occupied, rays, grid, min_support, settings, timings,
     settings["unconstrained"] = unconstrained
     if unconstrained != "hull":
         settings["trim_grid"] = "x".join(str(n) for n in info["trim_shape"])
+        settings["pinned_voxels"] = info["pinned"]
     settings["trimmed_voxels"] = info["removed_voxels"]
     timings["cleanup"] = time.perf_counter() - t
     return occupied
@@ -210,19 +216,24 @@ def _run_likelihood(stack, *, resolution, volume, tof, progress, min_support=MIN
                         timings=timings, settings=settings)
 
 
-def _run_auto(stack, *, resolution, volume, tof, progress, **options):
-    """Carving; the likelihood fit instead where gating leaves rays unsure."""
-    out = _run_carve(stack, resolution=resolution, volume=volume, tof=tof,
-                     progress=progress, **options)
-    unsure = unsure_fraction(out.rays)
+def _run_auto(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
+              unconstrained="midway", trim_side=TRIM_SIDE, **options):
+    """Carving; the likelihood fit instead where gating leaves rays unsure (the carving
+    is then not cleaned: the fit starts from its own)."""
+    _check_trim_side(trim_side)
+    rays, carving, timings = carve_stack(stack, resolution=resolution, volume=volume,
+                                         tof=tof, progress=progress, **options)
+    unsure = unsure_fraction(rays)
     if not tof or unsure <= AUTO_LIKELIHOOD_FRACTION:
+        out = _carve_output(rays, carving, timings, min_support, unconstrained, trim_side)
         return replace(out, settings={"method": "carve", **out.settings})
     opts = {k: v for k, v in options.items() if k in METHODS["likelihood"].options}
+    opts.update(min_support=min_support, unconstrained=unconstrained, trim_side=trim_side)
     if options.get("ambient") is None:   # the fit's own first gating: the same rays
-        opts["rays"] = out.rays
+        opts["rays"] = rays
     fit = _run_likelihood(stack, resolution=resolution, volume=volume, tof=tof,
                           progress=progress, **opts)
-    timings = {f"carve {k}": v for k, v in out.timings.items()}
+    timings = {f"carve {k}": v for k, v in timings.items()}
     return replace(fit, timings={**timings, **fit.timings},
                    settings={"method": f"likelihood ({100 * unsure:.1f} % of the rays unsure)",
                              **fit.settings})
@@ -544,6 +555,11 @@ def _notes(out, geometry):
         notes.append(f"voxels ({grid.voxel_size * 1e3:.2g} mm) are finer than the rays "
                      f"(about {fan * 1e3:.2g} mm apart mid-way): expect holes and unobserved "
                      f"voxels; use footprint (thick rays) or a lower resolution")
+    if out.settings.get("pinned_voxels") == 0 and out.occupied.any():
+        notes.append("no shadowed ray grazes the occupied voxels in a short run, so nothing "
+                     "bounds the space no ray constrains and all of it is kept: the mesh is "
+                     "the visual hull, flares included (more laser spots, or a volume that "
+                     "ends nearer the object, bound them)")
     return tuple(notes)
 
 

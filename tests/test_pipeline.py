@@ -175,3 +175,24 @@ def test_auto_method_fits_the_likelihood_only_where_rays_are_unsure(small_geomet
                    progress=False)
         rec = reconstruct(read_stack(path), resolution=16, mesh=False)
         assert rec.settings["method"].startswith(method)
+
+
+def test_when_no_ray_pins_the_hull_is_kept_and_the_notes_say_so(tmp_path):
+    """Three overlapping parts (two bars and a ball) with 5 x 3 spots and 25 x 15
+    detectors at 64^3: every shadowed ray crosses the hull in a long run (its flares reach
+    the volume's edge), so nothing is pinned, the trim keeps all of the hull, and the
+    reconstruction's notes say why."""
+    import trimesh
+    c = trimesh.creation
+    parts = trimesh.util.concatenate([c.box((0.3, 0.1, 0.1)), c.box((0.1, 0.3, 0.1)),
+                                      c.icosphere(2, 0.08).apply_translation((0.1,) * 3)])
+    g = TwoWallSetup(laser_grid=(5, 3), detector_grid=(25, 15)).geometry()
+    path = tmp_path / "parts.npz"
+    synthesize(place_in_volume(parts, g.volume_min, g.volume_max), g, str(path),
+               noiseless=True, progress=False)
+    rec = reconstruct_file(str(path), resolution=64, mesh=False)
+    hull = reconstruct_file(str(path), resolution=64, unconstrained="hull", mesh=False)
+    assert rec.settings["pinned_voxels"] == 0 and rec.settings["trimmed_voxels"] == 0
+    np.testing.assert_array_equal(rec.occupied, hull.occupied)
+    assert any(n.startswith("no shadowed ray grazes") for n in rec.notes)
+    assert not any(n.startswith("no shadowed ray grazes") for n in hull.notes)
