@@ -16,6 +16,7 @@ from scipy.special import ndtr
 
 from shadowcarve.geometry import IRF_TAIL, irf_sigma, path_times, radiance_weights
 from shadowcarve.io import StackWriter, atomic_path, ground_truth_paths
+from shadowcarve.metrics import segments_blocked
 from shadowcarve.pileup import pileup_histogram
 
 __all__ = ["segment_visibility", "time_window", "fwhm_to_sigma", "expected_transient",
@@ -41,24 +42,7 @@ def segment_visibility(mesh, laser_points, detector_points, block_rays=2_000_000
     visible : (L, S) bool
         True where the segment is lit (no intersection strictly between its ends).
     """
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-    lp = np.asarray(laser_points, dtype=np.float64)
-    dp = np.asarray(detector_points, dtype=np.float64)
-    L, S = len(lp), len(dp)
-    visible = np.empty((L, S), dtype=bool)
-    per = max(1, block_rays // max(S, 1))
-    for i in range(0, L, per):
-        lpi = lp[i:i + per]
-        origin = np.repeat(lpi, S, axis=0)
-        direction = (dp[None, :, :] - lpi[:, None, :]).reshape(-1, 3)
-        rays = o3d.core.Tensor(np.hstack([origin, direction]).astype(np.float32))
-        hit = scene.test_occlusions(rays, tnear=0.0, tfar=1.0).numpy()
-        visible[i:i + per] = ~hit.reshape(len(lpi), S)
-    return visible
+    return ~segments_blocked(mesh, laser_points, detector_points, block_rays)
 
 
 def time_window(times, bin_width, irf_fwhm, margin_bins=2, response=None):

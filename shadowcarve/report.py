@@ -19,13 +19,18 @@ from .errors import InputError
 from .figures import mesh_figure, volume_figure
 from .io import atomic_path, ground_truth_paths, read_any, read_irf, write_json
 from .mesh import read_mesh, write_mesh
-from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, surface_metrics,
-                      volume_metrics)
-from .pipeline import check_outputs, exact_hull, reconstruct
+from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, segments_blocked,
+                      surface_metrics, volume_metrics)
+from .pipeline import check_outputs, exact_hull, reconstruct, sure_lit
 from .report_html import write_html
 
 __all__ = ["METHODS", "compare", "report_reconstructions", "score", "load_ground_truth",
-           "table_cells", "table_lines", "report_notes"]
+           "table_cells", "table_lines", "report_notes", "truth_agreement"]
+
+#: a ground truth that blocks fewer of gating's shadowed rays than this, or more of its
+#: lit rays, is reported as not casting the stack's shadows (see :func:`truth_agreement`)
+TRUTH_MIN_SHADOWED = 0.85
+TRUTH_MAX_LIT = 0.08
 
 #: (name, kind, time of flight)
 METHODS = (("carve-tof", "carve", True), ("carve-intensity", "carve", False),
@@ -74,6 +79,33 @@ def _hull_footprint(recs):
         if "footprint_m" in rec.settings:
             return rec.settings["footprint_m"]
     return None
+
+
+def truth_agreement(rays, mesh):
+    """How well a ground truth casts a stack's shadows: the share of gating's shadowed rays
+    and of the rays it surely lit (:func:`shadowcarve.pipeline.sure_lit`) that the mesh
+    blocks (:func:`shadowcarve.metrics.segments_blocked`, exact ray casting).
+
+    Parameters
+    ----------
+    rays : ShadowRays
+        Gating's decisions (``state`` (L, S): +1 lit, -1 shadowed, 0 unknown).
+    mesh : trimesh.Trimesh
+        The ground truth, metres.
+
+    Returns
+    -------
+    agreement : dict
+        ``shadowed_blocked`` and ``lit_blocked`` (fractions, None where gating decided no
+        such ray). A truth in the stack's frame blocks nearly every shadowed ray and few
+        lit ones (0.96-1.0 and 0-0.03 on nine stacks, 5 to 1000 photons, K per spot to
+        1); one in another frame, or another object, does not (the un-placed mesh given
+        to synth: 0.60 of the shadowed rays, or 0.11 of the lit ones).
+    """
+    blocked = segments_blocked(mesh, rays.laser_points, rays.detector_points)
+    shadowed, lit = rays.state < 0, sure_lit(rays)
+    return {"shadowed_blocked": float(blocked[shadowed].mean()) if shadowed.any() else None,
+            "lit_blocked": float(blocked[lit].mean()) if lit.any() else None}
 
 
 def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_samples=100_000,
@@ -133,6 +165,9 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
               "one_spot_per_measurement": bool(np.all(stack.patterns.sum(axis=1) == 1))}
     if hull is not None:
         report["exact_hull_iou_to_truth"] = volume_metrics(hull, truth)["iou"]
+    rays = next((r.rays for r in recs.values() if r.rays is not None), None)
+    if rays is not None:
+        report["truth_agreement"] = truth_agreement(rays, gt)
     meshes = {name: rec.mesh for name, rec in recs.items()}
     report["figures"] = [
         _plot_volumes({n: r.occupied for n, r in recs.items()}, truth, hull, grid, report_dir),
@@ -288,6 +323,17 @@ def report_notes(report):
              "samples within 10 mm (fraction). IoU, precision and recall on voxel centres; "
              "IoU to exact hull = IoU to the visual hull of the true visibility on the same "
              "grid. Time: seconds of reconstruction (meshing and scoring aside)."]
+    agree = report.get("truth_agreement") or {}
+    shadowed, lit = agree.get("shadowed_blocked"), agree.get("lit_blocked")
+    if shadowed is not None and lit is not None:
+        notes.append(f"The ground-truth mesh blocks {100 * shadowed:.1f} % of the rays "
+                     f"gating shadowed and {100 * lit:.1f} % of those it surely lit.")
+        if shadowed < TRUTH_MIN_SHADOWED or lit > TRUTH_MAX_LIT:
+            notes.append("So the ground truth does not cast this stack's shadows, and the "
+                         "scores compare the reconstructions with a shape that did not "
+                         "make them: is it in the stack's frame, in metres? (synth scales "
+                         "and places the mesh it is given, and writes the placed one as "
+                         "NAME.gt.ply.)")
     if "exact_hull_iou_to_truth" in report:
         notes.append(f"The exact visual hull of the true visibility reaches IoU "
                      f"{report['exact_hull_iou_to_truth']:.3f} with the ground truth on "

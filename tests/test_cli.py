@@ -144,6 +144,20 @@ def test_compare_writes_report_and_figures(tmp_path, small_stack, capsys):
     for name in ("report.md", "volumes.png", "meshes.png"):
         assert (rep / name).stat().st_size > 1000
     assert "Chamfer-L1" in capsys.readouterr().out
+    # the true sphere casts the stack's shadows; one moved aside by 1.5 diameters does not
+    agree = report["truth_agreement"]
+    assert agree["shadowed_blocked"] >= 0.95 and agree["lit_blocked"] <= 0.03
+    assert "does not cast" not in (rep / "report.md").read_text()
+    import trimesh
+    moved = trimesh.load(gt)
+    moved.apply_translation((0.0, 1.5 * moved.extents[1], 0.0))
+    moved.export(tmp_path / "moved.ply")
+    assert main(["compare", str(small_stack), "--gt", str(tmp_path / "moved.ply"),
+                 "--report", str(tmp_path / "rep2"), "--resolution", "16", "--samples",
+                 "3000", "--quiet"]) == 0
+    report = json.loads((tmp_path / "rep2" / "report.json").read_text())
+    assert report["truth_agreement"]["shadowed_blocked"] < 0.5
+    assert "does not cast this stack's shadows" in (tmp_path / "rep2" / "report.md").read_text()
     assert main(["compare", str(small_stack), "--gt", str(tmp_path / "none.ply"), "--report",
                  str(rep)]) == 2
     (tmp_path / "bad.ply").write_text("not a mesh")
