@@ -14,9 +14,9 @@ number of laser cycles per histogram is given.
 import numpy as np
 from scipy.special import ndtr
 
-from shadowcarve.geometry import IRF_TAIL, irf_sigma, path_times, radiance_weights
+from shadowcarve.geometry import (IRF_TAIL, irf_sigma, path_times, radiance_weights,
+                                  segments_blocked)
 from shadowcarve.io import StackWriter, atomic_path, ground_truth_paths
-from shadowcarve.metrics import segments_blocked
 from shadowcarve.pileup import pileup_histogram
 
 __all__ = ["segment_visibility", "time_window", "fwhm_to_sigma", "expected_transient",

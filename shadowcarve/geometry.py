@@ -17,7 +17,7 @@ from .errors import InputError, as_array, as_points
 
 __all__ = ["SPEED_OF_LIGHT", "IRF_TAIL", "Geometry", "path_times", "segment_lengths",
            "radiance_weights", "irf_sigma", "RADIANCE_MODELS", "wall_grid", "two_wall_geometry",
-           "check_timing", "MAX_BINS"]
+           "check_timing", "MAX_BINS", "segments_blocked"]
 
 #: The most time bins a window, an IRF or a start time may span (bin indices stay exact
 #: integers and per-bin arrays stay allocatable).
@@ -312,3 +312,41 @@ def check_timing(bin_width, t0, irf_fwhm, n_bins=1):
 def irf_sigma(irf_fwhm):
     """Standard deviation of the Gaussian IRF with FWHM ``irf_fwhm`` (seconds)."""
     return irf_fwhm / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+
+
+def segments_blocked(mesh, laser_points, detector_points, block_rays=2_000_000):
+    """Which segments ``l -> s`` a mesh blocks, by exact ray casting (Open3D
+    ``RaycastingScene.test_occlusions``): any intersection strictly between the ends.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Metres; need not be watertight or consistently oriented.
+    laser_points : (L, 3) float
+    detector_points : (S, 3) float
+        Metres.
+    block_rays : int
+        Segments cast at once (bounds memory).
+
+    Returns
+    -------
+    blocked : (L, S) bool
+    """
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    lp = np.asarray(laser_points, dtype=np.float64)
+    dp = np.asarray(detector_points, dtype=np.float64)
+    L, S = len(lp), len(dp)
+    blocked = np.empty((L, S), dtype=bool)
+    per = max(1, block_rays // max(S, 1))
+    for i in range(0, L, per):
+        lpi = lp[i:i + per]
+        origin = np.repeat(lpi, S, axis=0)
+        direction = (dp[None, :, :] - lpi[:, None, :]).reshape(-1, 3)
+        rays = o3d.core.Tensor(np.hstack([origin, direction]).astype(np.float32))
+        blocked[i:i + per] = scene.test_occlusions(rays, tnear=0.0, tfar=1.0).numpy() \
+            .reshape(len(lpi), S)
+    return blocked

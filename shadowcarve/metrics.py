@@ -43,7 +43,7 @@ from scipy.spatial import cKDTree
 from .errors import InputError, as_points
 from .voxels import Grid
 
-__all__ = ["segments_blocked", "sample_surface", "surface_distances", "surface_metrics", "winding_numbers",
+__all__ = ["sample_surface", "surface_distances", "surface_metrics", "winding_numbers",
            "mesh_occupancy", "grid_occupancy", "inside_voxels", "volume_metrics",
            "explain_hausdorff", "DEFAULT_TAUS"]
 
@@ -430,44 +430,6 @@ def inside_voxels(mesh, grid):
             for dz in (0, 1):
                 full &= occ[dx:dx + nx, dy:dy + ny, dz:dz + nz]
     return full
-
-
-def segments_blocked(mesh, laser_points, detector_points, block_rays=2_000_000):
-    """Which segments ``l -> s`` a mesh blocks, by exact ray casting (Open3D
-    ``RaycastingScene.test_occlusions``): any intersection strictly between the ends.
-
-    Parameters
-    ----------
-    mesh : trimesh.Trimesh
-        Metres; need not be watertight or consistently oriented.
-    laser_points : (L, 3) float
-    detector_points : (S, 3) float
-        Metres.
-    block_rays : int
-        Segments cast at once (bounds memory).
-
-    Returns
-    -------
-    blocked : (L, S) bool
-    """
-    import open3d as o3d
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
-    lp = np.asarray(laser_points, dtype=np.float64)
-    dp = np.asarray(detector_points, dtype=np.float64)
-    L, S = len(lp), len(dp)
-    blocked = np.empty((L, S), dtype=bool)
-    per = max(1, block_rays // max(S, 1))
-    for i in range(0, L, per):
-        lpi = lp[i:i + per]
-        origin = np.repeat(lpi, S, axis=0)
-        direction = (dp[None, :, :] - lpi[:, None, :]).reshape(-1, 3)
-        rays = o3d.core.Tensor(np.hstack([origin, direction]).astype(np.float32))
-        blocked[i:i + per] = scene.test_occlusions(rays, tnear=0.0, tfar=1.0).numpy() \
-            .reshape(len(lpi), S)
-    return blocked
 
 
 def volume_metrics(occupied, truth):

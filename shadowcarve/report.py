@@ -19,8 +19,9 @@ from .errors import InputError
 from .figures import mesh_figure, volume_figure
 from .io import atomic_path, ground_truth_paths, read_any, read_irf, write_json
 from .mesh import read_mesh, write_mesh
-from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, segments_blocked,
-                      surface_metrics, volume_metrics)
+from .geometry import segments_blocked
+from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, surface_metrics,
+                      volume_metrics)
 from .pipeline import check_outputs, exact_hull, reconstruct, sure_lit
 from .report_html import write_html
 
@@ -84,7 +85,7 @@ def _hull_footprint(recs):
 def truth_agreement(rays, mesh):
     """How well a ground truth casts a stack's shadows: the share of gating's shadowed rays
     and of the rays it surely lit (:func:`shadowcarve.pipeline.sure_lit`) that the mesh
-    blocks (:func:`shadowcarve.metrics.segments_blocked`, exact ray casting).
+    blocks (:func:`shadowcarve.geometry.segments_blocked`, exact ray casting).
 
     Parameters
     ----------

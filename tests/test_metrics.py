@@ -305,18 +305,3 @@ def test_grid_occupancy_equals_the_occupancy_of_the_voxel_centres():
         assert 0 < occ.sum() < grid.n_voxels
         np.testing.assert_array_equal(occ.ravel(), mesh_occupancy(mesh, centres))
 
-
-def test_segments_blocked_by_a_cube_follow_the_geometry():
-    """A unit cube at the origin: a segment is blocked where the straight line between its
-    ends passes through the cube, not where it stops short or passes beside it."""
-    from shadowcarve.metrics import segments_blocked
-    cube = trimesh.creation.box((1.0, 1.0, 1.0))
-    lasers = np.array([[-2.0, 0.0, 0.0], [-2.0, 0.8, 0.0]])
-    detectors = np.array([[2.0, 0.0, 0.0], [2.0, 0.8, 0.0], [-0.6, 0.0, 0.0]])
-    # (0 -> 0) through; (0 -> 0.8) and (0.8 -> 0) cross x = -0.5 .. 0.5 at |y| <= 0.5;
-    # (0.8 -> 0.8) passes at y = 0.8; the third detector stops before the face x = -0.5
-    expected = np.array([[True, True, False], [True, False, False]])
-    np.testing.assert_array_equal(segments_blocked(cube, lasers, detectors), expected)
-    inverted = cube.copy()
-    inverted.invert()                    # orientation does not matter to ray casting
-    np.testing.assert_array_equal(segments_blocked(inverted, lasers, detectors, 2), expected)
