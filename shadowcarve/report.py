@@ -17,9 +17,9 @@ from tqdm import tqdm
 
 from .errors import InputError
 from .figures import mesh_figure, volume_figure
+from .geometry import segments_blocked
 from .io import atomic_path, ground_truth_paths, read_any, read_irf, write_json
 from .mesh import read_mesh, write_mesh
-from .geometry import segments_blocked
 from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, surface_metrics,
                       volume_metrics)
 from .pipeline import check_outputs, exact_hull, reconstruct, sure_lit
