@@ -1,6 +1,6 @@
 """shadowcarve benchmarks: one entry point for what each method costs and what it gets.
 
-Sections (default: pareto noise scaling skips tradeoff defaults unseen grids):
+Sections (default: pareto noise scaling skips tradeoff defaults unseen grids twins):
   pareto       run time against error (Chamfer-L1, F-score, IoU to the ground truth and
                to the exact visual hull) of the default command, carving (thin and thick
                rays) and backprojection, ToF and intensity only, over resolution, number
@@ -28,6 +28,9 @@ Sections (default: pareto noise scaling skips tradeoff defaults unseen grids):
   grids        the default command at 96^3 to 256^3 on six of those shapes, against
                trimming unconstrained space on the fine grid itself (bench_unseen.py
                run_grids).
+  twins        pairs of objects that give the same stack (a ball and its zone, a coin
+               and the coin with a lens) or nearly (a ball and a coin): the three priors
+               of unconstrained space on each (bench_twins.py).
   stack        size, write, gating and read-all time of the demo stack in each storage
                codec (.npz uncompressed / deflate, .h5 none, gzip, lzf, zstd, Blosc2
                LZ4 / Zstd) and chunk width (bench_stack.py); not run by default.
@@ -62,7 +65,8 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
-NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults", "unseen", "grids")
+NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults", "unseen", "grids",
+       "twins")
 EXTRA = ("stack",)  # sections of this process that run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
@@ -87,6 +91,7 @@ def _module(name):
                                     "tradeoff": "bench_tradeoff",
                                     "defaults": "bench_defaults",
                                     "unseen": "bench_unseen",
+                                    "twins": "bench_twins",
                                     "stack": "bench_stack"}[name])
 
 

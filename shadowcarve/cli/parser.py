@@ -89,9 +89,9 @@ _CARVE = (  # flag, argparse keywords, help
      "that fewer than RAYS shadowed rays cross alone (default 3, 0 keeps everything)"),
     ("--unconstrained", dict(choices=("midway", "inner", "hull"), default="midway"), "space "
      "no ray can carve (umbra flares): midway (default) between the tightest solid the "
-     "shadowed rays pin down and the visual hull; inner: that solid, better for flat faces "
-     "towards the walls (boxes, plates, furniture) and worse for round objects; hull: keep "
-     "it all. The data cannot tell which fits (docs/carving.md)"),
+     "shadowed rays pin down and the visual hull; inner: that solid, better where the object "
+     "ends at edges the rays graze (boxes, plates facing the walls), worse for round ones; "
+     "hull: keep it all. Objects that differ only there give the same stack (docs/carving.md)"),
     ("--miss-prob", dict(type=float, default=0.01), "robust: probability floor that a ray "
      "decided lit is shadowed"),
     ("--false-alarm", dict(type=float, default=0.85), "robust: probability that a ray through "
