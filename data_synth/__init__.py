@@ -3,7 +3,8 @@
 A separate package from the reconstruction code (``shadowcarve`` never imports it): it
 builds scenes (:mod:`data_synth.scenes`), two-wall capture setups and laser patterns
 (:mod:`data_synth.setups`), and renders transient stacks by exact ray casting with
-Poisson photon statistics (:mod:`data_synth.render`).
+Poisson photon statistics (:mod:`data_synth.render`). :mod:`data_synth.twins` builds
+pairs of objects that block the same segments, and so give the same stack.
 """
 
 from .render import (alpha_for_photons, expected_transient, ground_truth_paths,

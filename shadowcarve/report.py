@@ -142,10 +142,9 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
     os.makedirs(report_dir, exist_ok=True)
     grid = next(iter(recs.values())).grid
     truth = grid_occupancy(gt, grid)
-    vis_path = ground_truth_paths(stack_path)["visibility"]
+    visibility, source = _true_visibility(stack, stack_path, gt)
     footprint = _hull_footprint(recs)
-    hull = exact_hull(stack.geometry, _load_visibility(vis_path), grid, footprint) \
-        if os.path.isfile(vis_path) else None
+    hull = exact_hull(stack.geometry, visibility, grid, footprint)
     rows = []
     for name, rec in tqdm(recs.items(), desc="scoring", disable=not progress, leave=False):
         row = dict(method=name, **score(rec, gt, truth, hull, n_samples, taus))
@@ -164,8 +163,8 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
               f"{footprint[1] * 1e3:.3g} mm at the detector)",
               "conventions": CONVENTIONS,
               "one_spot_per_measurement": bool(np.all(stack.patterns.sum(axis=1) == 1))}
-    if hull is not None:
-        report["exact_hull_iou_to_truth"] = volume_metrics(hull, truth)["iou"]
+    report["exact_hull_iou_to_truth"] = volume_metrics(hull, truth)["iou"]
+    report["true_visibility"] = source
     rays = next((r.rays for r in recs.values() if r.rays is not None), None)
     if rays is not None:
         report["truth_agreement"] = truth_agreement(rays, gt)
@@ -199,6 +198,21 @@ def _check_report_paths(stack_path, gt_path, report_dir, labels):
     check_outputs({"stack_path": stack_path, "gt_path": gt_path,
                    "true visibility": vis_path if os.path.isfile(vis_path) else None},
                   {f"report file {n}": (os.path.join(report_dir, n), None) for n in names})
+
+
+def _true_visibility(stack, stack_path, gt):
+    """(L, S) bool, True where the segment is lit: the ``.visibility.npy`` beside the
+    stack, else the ground-truth mesh's own (exact ray casting); and which it was."""
+    path = ground_truth_paths(stack_path)["visibility"]
+    g = stack.geometry
+    if os.path.isfile(path):
+        visibility = _load_visibility(path)
+        if visibility.shape != (g.n_spots, g.n_detectors):
+            raise InputError("visibility", f"'{path}': expected shape ({g.n_spots}, "
+                                           f"{g.n_detectors}), found {visibility.shape}")
+        return visibility.astype(bool), f"file {os.path.basename(path)}"
+    return ~segments_blocked(gt, g.laser_points, g.detector_points), \
+        "ray cast from the ground-truth mesh"
 
 
 def _load_visibility(path):
@@ -336,7 +350,8 @@ def report_notes(report):
                          "and places the mesh it is given, and writes the placed one as "
                          "NAME.gt.ply.)")
     if "exact_hull_iou_to_truth" in report:
-        notes.append(f"The exact visual hull of the true visibility reaches IoU "
+        source = report.get("true_visibility", "")
+        notes.append(f"The exact visual hull of the true visibility ({source}) reaches IoU "
                      f"{report['exact_hull_iou_to_truth']:.3f} with the ground truth on "
                      f"this grid: the best any carving of these rays can do without a shape "
                      f"prior (the default trims the space no ray constrains).")
