@@ -23,7 +23,11 @@ also crosses a one-voxel dilation of them in one run, so the run is not a remnan
 rim that thick lit rays cut away) has its blocker in that run. The convex hull of these
 pinned voxels, per connected component and within the hull, is the *inner* solid: the
 tightest one the rays pin down. It is grown until it blocks the shadowed rays again: a ray
-that passes it by more than a voxel pins the voxel of its path nearest to it. Between the
+that passes it by more than a voxel pins the voxel of its path nearest to it. A round of
+growth takes the nearer pins only (within :data:`GROW_STEP` times their median distance):
+a ray whose nearest voxel lies far out in a flare (its rim cut away by thick lit rays) is
+often blocked once the nearer pins have grown the solid, and one far pin would otherwise
+stretch the convex hull into a wedge to the volume's edge. Between the
 inner solid and the visual hull the truth can lie anywhere (a flat plate facing the walls
 fills neither flare, a sphere fills part of both); ``midway`` keeps the hull voxels nearer
 to the inner solid than to the hull's outside, which halves the worst case of either
@@ -61,6 +65,10 @@ MAX_GROWTH = 8
 #: ... when at least this many shadowed rays are unblocked (fewer are taken for wrong
 #: decisions, as with fragments)
 GROW_MIN_RAYS = 3
+
+#: a growth takes the pins of unblocked rays at most this many times the median distance
+#: (and at least 2 voxels) from the inner solid; the farther ones wait for the next round
+GROW_STEP = 3.0
 
 #: voxels a side of the grid :func:`trim_unconstrained` works on (finer grids: a coarse
 #: copy, see the module docstring); the defaults were measured at 128^3
@@ -319,7 +327,8 @@ def trim_unconstrained(occupied, grid, starts, ends, keep="midway", side=TRIM_SI
         missed = missed[missed >= 0]
         if len(missed) < GROW_MIN_RAYS or grown == MAX_GROWTH:
             break
-        pinned.ravel()[missed] = True
+        far = to_inner.ravel()[missed]
+        pinned.ravel()[missed[far <= max(2.0, GROW_STEP * np.median(far))]] = True
     kept = np.zeros_like(occupied)
     kept[box] = kept_sub
     return kept, {"pinned": n_pinned, "grown": grown, "unblocked": int(len(missed)),

@@ -305,3 +305,40 @@ def test_fill_cavities_on_the_box_equals_labelling_the_whole_grid():
         reference = ~np.isin(space, border[border > 0])
         np.testing.assert_array_equal(fill_cavities(occ), reference)
 
+
+
+def test_a_far_pin_does_not_stretch_the_inner_solid_into_a_wedge(monkeypatch):
+    """A lumpy blob with 20 x 14 detectors: thick lit rays cut its rims, and a few shadowed
+    rays then find their nearest hull voxel far out in a flare. Grown in rounds of the
+    nearer pins, those rays are blocked without it, and midway keeps less than half the
+    flares (as on the convex objects above); taking every pin at once stretched the
+    convex hull nearly to the flare's tip."""
+    import trimesh
+    from data_synth import TwoWallSetup, place_in_volume, segment_visibility
+
+    from shadowcarve import cleanup
+    from shadowcarve.carve import auto_footprint
+    from shadowcarve.metrics import grid_occupancy
+    from shadowcarve.pipeline import exact_hull
+    from shadowcarve.voxels import grid_for_volume
+    ball = trimesh.creation.icosphere(4, 1.0)
+    x, y, z = ball.vertices.T
+    lumps = 1 + 0.25 * np.sin(3 * x + 1) * np.cos(2 * y) + 0.15 * np.sin(5 * z)
+    g = TwoWallSetup(detector_grid=(20, 14)).geometry()
+    blob = place_in_volume(trimesh.Trimesh(ball.vertices * lumps[:, None], ball.faces),
+                           g.volume_min, g.volume_max)
+    grid = grid_for_volume(g.volume_min, g.volume_max, 64)
+    vis = segment_visibility(blob, g.laser_points, g.detector_points)
+    ll, ss = np.nonzero(~vis)
+    starts, ends = g.laser_points[ll], g.detector_points[ss]
+    footprint = auto_footprint(g.laser_points, g.detector_points, grid.voxel_size)
+    hull, _ = remove_unsupported(exact_hull(g, vis, grid, footprint), grid, starts, ends,
+                                 3, 0.002)
+    truth = grid_occupancy(blob, grid)
+    midway, info = trim_unconstrained(hull, grid, starts, ends)
+    assert info["grown"] >= 1 and info["unblocked"] == 0
+    assert _extent(hull, truth) > 15
+    assert _extent(midway, truth) <= 0.5 * _extent(hull, truth) + 2.0
+    monkeypatch.setattr(cleanup, "GROW_STEP", np.inf)
+    wedge, _ = trim_unconstrained(hull, grid, starts, ends)
+    assert _extent(wedge, truth) > 0.75 * _extent(hull, truth)
