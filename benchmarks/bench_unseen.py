@@ -58,8 +58,20 @@ def make_shape(name):
             c.box((0.15,) * 3).apply_translation((0, -0.35, 0.2)),
             c.icosphere(2, 0.1).apply_translation((0.05, 0.0, -0.2)),
             c.cylinder(0.07, 0.3).apply_translation((-0.05, 0.35, 0.0))])
-    raise ValueError(f"shape: expected one of {', '.join(SHAPES)}, found {name!r}")
+    if name == "lumpy blob":    # a ball with bumps and hollows of a few per cent
+        ball = c.icosphere(4, 1.0)
+        x, y, z = ball.vertices.T
+        lumps = 1 + 0.25 * np.sin(3 * x + 1) * np.cos(2 * y) + 0.15 * np.sin(5 * z)
+        return trimesh.Trimesh(ball.vertices * lumps[:, None], ball.faces)
+    raise ValueError(f"shape: expected one of {', '.join(SHAPES + SPARSE_SHAPES)}, found "
+                     f"{name!r}")
 
+
+#: the shapes and captures of :func:`run_sparse`: (detectors along y, z), measurements
+#: K (None: one spot each), photons
+SPARSE_SHAPES = ("capsule", "cone", "snowman", "turned box", "ell", "tilted torus",
+                 "lumpy blob")
+SPARSE = (((30, 20), None, 20.0), ((20, 14), None, 300.0))
 
 #: the other two priors of unconstrained space, as :func:`shape_task` runs them
 PRIORS = (("default", {}), ("--unconstrained inner", {"unconstrained": "inner"}),
@@ -161,3 +173,28 @@ def run_grids(quick=False, scheduler="sync", out=None, scene=None, progress=True
                     "hausdorff_rel", "fscore_10mm", "iou", "components", "wall_s"])
     return {"description": run_grids.__doc__, "grids": grids, "trim_side": side,
             "captures": CAPTURES, "results": results}
+
+
+def run_sparse(quick=False, scheduler="sync", out=None, scene=None, progress=True):
+    """The section ``--only sparse``: the default command and the two other priors on
+    the shapes of :data:`SPARSE_SHAPES` (those of :data:`SHAPES` that carving
+    reconstructs, and a lumpy blob) with sparse detector grids (:data:`SPARSE`: 30 x 20
+    at 20 photons, 20 x 14 at 300, one spot at a time), at 128^3. There the thick rays
+    are as wide as half the detectors' spacing, 17-25 mm at the detector wall, and cut
+    the objects' rims."""
+    shapes = SPARSE_SHAPES[-2:] if quick else SPARSE_SHAPES
+    resolution = 48 if quick else 128
+    tasks = [dict(shape=s, detectors=d, measurements=k, photons=p, resolution=resolution,
+                  n_samples=20_000 if quick else 100_000)
+             for s in shapes for d, k, p in (SPARSE[1:] if quick else SPARSE)]
+    results = C.sweep(shape_task, tasks, scheduler=scheduler, progress=progress)
+    table = [dict(shape=r["shape"], capture=f"{r['detectors']}, K {r['measurements']}, "
+                  f"{r['photons']:g} ph", **row, objects=r["objects"])
+             for r in results for row in r["rows"]]
+    print(f"\nsparse detector grids, {resolution}^3 (default: `shadowcarve carve STACK "
+          "--out MESH` as is):")
+    C.table(table, ["shape", "capture", "setting", "method", "chamfer_mm", "hausdorff_mm",
+                    "hausdorff_rel", "fscore_10mm", "iou", "components", "objects",
+                    "wall_s"])
+    return {"description": run_sparse.__doc__, "resolution": resolution,
+            "captures": SPARSE, "results": results}

@@ -1,6 +1,7 @@
 """shadowcarve benchmarks: one entry point for what each method costs and what it gets.
 
-Sections (default: pareto noise scaling skips tradeoff defaults unseen grids twins):
+Sections (default: pareto noise scaling skips tradeoff defaults unseen grids sparse
+twins):
   pareto       run time against error (Chamfer-L1, F-score, IoU to the ground truth and
                to the exact visual hull) of the default command, carving (thin and thick
                rays) and backprojection, ToF and intensity only, over resolution, number
@@ -28,6 +29,9 @@ Sections (default: pareto noise scaling skips tradeoff defaults unseen grids twi
   grids        the default command at 96^3 to 256^3 on six of those shapes, against
                trimming unconstrained space on the fine grid itself (bench_unseen.py
                run_grids).
+  sparse       the default command and the other two priors on seven shapes with sparse
+               detector grids (30 x 20, 20 x 14), where thick rays cut the rims
+               (bench_unseen.py run_sparse).
   twins        pairs of objects that give the same stack (a ball and its zone, a coin
                and the coin with a lens) or nearly (a ball and a coin): the three priors
                of unconstrained space on each (bench_twins.py).
@@ -66,7 +70,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
 NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults", "unseen", "grids",
-       "twins")
+       "sparse", "twins")
 EXTRA = ("stack",)  # sections of this process that run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
@@ -83,9 +87,10 @@ def _module(name):
     if name == "noise":
         from types import SimpleNamespace
         return SimpleNamespace(run=importlib.import_module("bench_pareto").run_noise)
-    if name == "grids":
+    if name in ("grids", "sparse"):
         from types import SimpleNamespace
-        return SimpleNamespace(run=importlib.import_module("bench_unseen").run_grids)
+        return SimpleNamespace(run=getattr(importlib.import_module("bench_unseen"),
+                                           f"run_{name}"))
     return importlib.import_module({"pareto": "bench_pareto", "scaling": "bench_scaling",
                                     "skips": "bench_skips",
                                     "tradeoff": "bench_tradeoff",

@@ -541,6 +541,11 @@ def check_volume(volume):
     return v[:3], v[3:]
 
 
+#: :func:`_notes` suggests a coarser grid where the voxel is finer than this share of the
+#: thick rays' mid-way radius (30 x 20 detectors at 128^3: 0.73; 40 x 28: 0.98)
+RIM_CUT_RATIO = 0.8
+
+
 def _notes(out, geometry):
     """Warnings worth a user's attention: sparse rays, alpha from a weak estimate."""
     notes, grid = [], out.grid
@@ -555,6 +560,16 @@ def _notes(out, geometry):
         notes.append(f"voxels ({grid.voxel_size * 1e3:.2g} mm) are finer than the rays "
                      f"(about {fan * 1e3:.2g} mm apart mid-way): expect holes and unobserved "
                      f"voxels; use footprint (thick rays) or a lower resolution")
+    radii = out.settings.get("footprint_m")
+    if radii is not None and out.rays is not None and \
+            grid.voxel_size < RIM_CUT_RATIO * 0.5 * (radii[0] + radii[1]):
+        mid = 0.5 * (radii[0] + radii[1])
+        coarser = int(max(grid.shape) * grid.voxel_size / mid)
+        notes.append(f"the thick rays are {2e3 * mid:.2g} mm wide mid-way, "
+                     f"{2 * mid / grid.voxel_size:.1f} voxels: they cut the object's rims, and "
+                     f"the rays that lose their blocker pin and keep flares instead; with "
+                     f"detectors this sparse a coarser grid did better (docs/carving.md, "
+                     f"sparse detector grids): try resolution {coarser}")
     if out.settings.get("pinned_voxels") == 0 and out.occupied.any():
         notes.append("no shadowed ray grazes the occupied voxels in a short run, so nothing "
                      "bounds the space no ray constrains and all of it is kept: the mesh is "

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from data_synth import TwoWallSetup, place_in_volume, synthesize
+from data_synth import TwoWallSetup, place_in_volume, segment_visibility, synthesize
 from data_synth.scenes import make_scene
 from shadowcarve.carve import carve_stack
 from shadowcarve.errors import InputError
@@ -196,3 +196,21 @@ def test_when_no_ray_pins_the_hull_is_kept_and_the_notes_say_so(tmp_path):
     np.testing.assert_array_equal(rec.occupied, hull.occupied)
     assert any(n.startswith("no shadowed ray grazes") for n in rec.notes)
     assert not any(n.startswith("no shadowed ray grazes") for n in hull.notes)
+
+
+def test_thick_rays_wider_than_the_voxels_bring_a_note_with_a_coarser_grid(stack_from_visibility):
+    """12 x 8 detectors 1 m x 0.7 m wide: 1/11 m apart along y, so thick rays end 45 mm
+    in radius at the detector wall and are 45 mm wide mid-way; on 64 voxels over 0.8 m
+    (12.5 mm) the note suggests the grid whose voxel is that mid-way radius, 0.8 / 0.0227
+    -> 35. At 24^3 (33 mm voxels) it does not."""
+    g = TwoWallSetup(laser_grid=(4, 3), detector_grid=(12, 8)).geometry()
+    vis = segment_visibility(place_in_volume(make_scene("sphere"), g.volume_min,
+                                             g.volume_max, fill=0.4),
+                             g.laser_points, g.detector_points)
+    stack = stack_from_visibility(g, vis, alpha=1000.0)
+    pitch = 1.0 / 11
+    note = [n for n in reconstruct(stack, resolution=64).notes if "thick rays are" in n]
+    assert len(note) == 1
+    assert f"{1e3 * 0.5 * pitch:.2g} mm wide mid-way" in note[0]
+    assert note[0].endswith(f"try resolution {int(0.8 / (0.25 * pitch))}")
+    assert not any("thick rays are" in n for n in reconstruct(stack, resolution=24).notes)
