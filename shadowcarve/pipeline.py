@@ -542,8 +542,11 @@ def check_volume(volume):
 
 
 #: :func:`_notes` suggests a coarser grid where the voxel is finer than this share of the
-#: thick rays' mid-way radius (30 x 20 detectors at 128^3: 0.73; 40 x 28: 0.98)
+#: thick rays' mid-way radius (30 x 20 detectors at 128^3: 0.73; 40 x 28: 0.98): the grid
+#: whose voxel is that radius, at most SPARSE_RESOLUTION (measured best of 40-128 on 30 x 20
+#: to 20 x 14 detectors, docs/carving.md)
 RIM_CUT_RATIO = 0.8
+SPARSE_RESOLUTION = 64
 
 
 def _notes(out, geometry):
@@ -564,7 +567,7 @@ def _notes(out, geometry):
     if radii is not None and out.rays is not None and \
             grid.voxel_size < RIM_CUT_RATIO * 0.5 * (radii[0] + radii[1]):
         mid = 0.5 * (radii[0] + radii[1])
-        coarser = int(max(grid.shape) * grid.voxel_size / mid)
+        coarser = min(SPARSE_RESOLUTION, int(max(grid.shape) * grid.voxel_size / mid))
         notes.append(f"the thick rays are {2e3 * mid:.2g} mm wide mid-way, "
                      f"{2 * mid / grid.voxel_size:.1f} voxels: they cut the object's rims, and "
                      f"the rays that lose their blocker pin and keep flares instead; with "

@@ -202,7 +202,7 @@ def test_thick_rays_wider_than_the_voxels_bring_a_note_with_a_coarser_grid(stack
     """12 x 8 detectors 1 m x 0.7 m wide: 1/11 m apart along y, so thick rays end 45 mm
     in radius at the detector wall and are 45 mm wide mid-way; on 64 voxels over 0.8 m
     (12.5 mm) the note suggests the grid whose voxel is that mid-way radius, 0.8 / 0.0227
-    -> 35. At 24^3 (33 mm voxels) it does not."""
+    -> 35 (at most 64). At 24^3 (33 mm voxels) it does not."""
     g = TwoWallSetup(laser_grid=(4, 3), detector_grid=(12, 8)).geometry()
     vis = segment_visibility(place_in_volume(make_scene("sphere"), g.volume_min,
                                              g.volume_max, fill=0.4),
@@ -212,5 +212,5 @@ def test_thick_rays_wider_than_the_voxels_bring_a_note_with_a_coarser_grid(stack
     note = [n for n in reconstruct(stack, resolution=64).notes if "thick rays are" in n]
     assert len(note) == 1
     assert f"{1e3 * 0.5 * pitch:.2g} mm wide mid-way" in note[0]
-    assert note[0].endswith(f"try resolution {int(0.8 / (0.25 * pitch))}")
+    assert note[0].endswith(f"try resolution {min(64, int(0.8 / (0.25 * pitch)))}")
     assert not any("thick rays are" in n for n in reconstruct(stack, resolution=24).notes)
