@@ -82,7 +82,7 @@ def _hull_footprint(recs):
     return None
 
 
-def truth_agreement(rays, mesh):
+def truth_agreement(rays, mesh, blocked=None):
     """How well a ground truth casts a stack's shadows: the share of gating's shadowed rays
     and of the rays it surely lit (:func:`shadowcarve.pipeline.sure_lit`) that the mesh
     blocks (:func:`shadowcarve.geometry.segments_blocked`, exact ray casting).
@@ -93,6 +93,8 @@ def truth_agreement(rays, mesh):
         Gating's decisions (``state`` (L, S): +1 lit, -1 shadowed, 0 unknown).
     mesh : trimesh.Trimesh
         The ground truth, metres.
+    blocked : (L, S) bool, optional
+        The segments ``mesh`` blocks, when already cast for these rays' points.
 
     Returns
     -------
@@ -103,7 +105,8 @@ def truth_agreement(rays, mesh):
         1); one in another frame, or another object, does not (the un-placed mesh given
         to synth: 0.60 of the shadowed rays, or 0.11 of the lit ones).
     """
-    blocked = segments_blocked(mesh, rays.laser_points, rays.detector_points)
+    if blocked is None or np.shape(blocked) != rays.state.shape:
+        blocked = segments_blocked(mesh, rays.laser_points, rays.detector_points)
     shadowed, lit = rays.state < 0, sure_lit(rays)
     return {"shadowed_blocked": float(blocked[shadowed].mean()) if shadowed.any() else None,
             "lit_blocked": float(blocked[lit].mean()) if lit.any() else None}
@@ -142,7 +145,9 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
     os.makedirs(report_dir, exist_ok=True)
     grid = next(iter(recs.values())).grid
     truth = grid_occupancy(gt, grid)
-    visibility, source = _true_visibility(stack, stack_path, gt)
+    g = stack.geometry
+    blocked = segments_blocked(gt, g.laser_points, g.detector_points)
+    visibility, source = _true_visibility(stack, stack_path, blocked)
     footprint = _hull_footprint(recs)
     hull = exact_hull(stack.geometry, visibility, grid, footprint)
     rows = []
@@ -167,7 +172,7 @@ def report_reconstructions(recs, stack, stack_path, gt_path, report_dir, n_sampl
     report["true_visibility"] = source
     rays = next((r.rays for r in recs.values() if r.rays is not None), None)
     if rays is not None:
-        report["truth_agreement"] = truth_agreement(rays, gt)
+        report["truth_agreement"] = truth_agreement(rays, gt, blocked)
     meshes = {name: rec.mesh for name, rec in recs.items()}
     report["figures"] = [
         _plot_volumes({n: r.occupied for n, r in recs.items()}, truth, hull, grid, report_dir),
@@ -200,9 +205,10 @@ def _check_report_paths(stack_path, gt_path, report_dir, labels):
                   {f"report file {n}": (os.path.join(report_dir, n), None) for n in names})
 
 
-def _true_visibility(stack, stack_path, gt):
+def _true_visibility(stack, stack_path, blocked):
     """(L, S) bool, True where the segment is lit: the ``.visibility.npy`` beside the
-    stack, else the ground-truth mesh's own (exact ray casting); and which it was."""
+    stack, else the ground-truth mesh's own (``~blocked``, its segments blocked by exact
+    ray casting); and which it was."""
     path = ground_truth_paths(stack_path)["visibility"]
     g = stack.geometry
     if os.path.isfile(path):
@@ -211,8 +217,7 @@ def _true_visibility(stack, stack_path, gt):
             raise InputError("visibility", f"'{path}': expected shape ({g.n_spots}, "
                                            f"{g.n_detectors}), found {visibility.shape}")
         return visibility.astype(bool), f"file {os.path.basename(path)}"
-    return ~segments_blocked(gt, g.laser_points, g.detector_points), \
-        "ray cast from the ground-truth mesh"
+    return ~blocked, "ray cast from the ground-truth mesh"
 
 
 def _load_visibility(path):
