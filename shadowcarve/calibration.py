@@ -29,7 +29,11 @@ Estimates
    (photons at least ``MIN_PULSE_Z`` standard deviations), Gauss-Newton in the spot
    positions, the offsets eliminated by their Schur complement; rays more than 5 robust
    standard deviations off are dropped. Steps 3 and 4 run twice, the second time from
-   the first model's predictions.
+   the first model's predictions. Where several spots are on at once a detector has only
+   a handful of clear pulses, and offsets fitted together with the spots absorb the
+   spots' errors (a capture without skew then gets offsets of tens of picoseconds and
+   spots further off than written): the first model has either the offsets or the
+   spots, whichever has the lower Bayesian information criterion; the second has both.
 
 A common shift of every spot along the wall partly trades against the offsets (both
 change every arrival); the offsets are not constrained beyond their zero mean, and a
@@ -784,7 +788,7 @@ def _predict(fit, geometry, basis, l, s):
     return _times_and_slopes(geometry, fit["points"], l, s, basis)[0] + fit["level"][s]
 
 
-def _robust_fit(data, geometry, basis, parts, spot_free, rounds=3):
+def _robust_fit(data, geometry, basis, parts, spot_free, rounds=3, start=None):
     """:func:`_fit_model` dropping observations over 5 robust standard deviations off:
     the fit, the inliers (bool over ``data``) and the robust scale of the normalised
     residuals."""
@@ -792,7 +796,7 @@ def _robust_fit(data, geometry, basis, parts, spot_free, rounds=3):
     fit = None
     for _ in range(rounds):
         fit = _fit_model(_subset(data, keep), geometry, basis, parts, spot_free,
-                         start=None if fit is None else fit["points"])
+                         start=start if fit is None else fit["points"])
         rn = (data["t"] - _predict(fit, geometry, basis, data["l"], data["s"])) * \
             np.sqrt(data["w"])
         scale = 1.4826 * float(np.median(np.abs(rn[keep]))) if keep.any() else 1.0
@@ -966,14 +970,27 @@ def _decide(data, full, parts, spot_free, mode, stack, basis, fwhm):
     return tuple(applied), gains
 
 
-def _model_pass(obs, sel, stack, basis, mode, excluded):
-    """The observations, the parts they determine and the full model fitted to them;
-    None with fewer than 10 clear pulses."""
+def _model_pass(obs, sel, stack, basis, mode, excluded, one_of=False, start=None):
+    """The observations, the parts they determine and the full model fitted to them
+    (Gauss-Newton from spots ``start``, default the written); with ``one_of`` either
+    the offsets or the spots, whichever explains the arrivals better (the lower Bayesian
+    information criterion, chi-square plus parameters times the log of the
+    observations); None with fewer than 10 clear pulses."""
     if np.count_nonzero(sel) < 10:
         return None
     data = _observations(obs, sel, stack.bin_width)
     parts, spot_free = _estimable(data, stack, excluded, mode)
-    fit, keep, scale = _robust_fit(data, stack.geometry, basis, parts, spot_free)
+    if one_of and "offsets" in parts and "spots" in parts:
+        fits = [(p, _robust_fit(data, stack.geometry, basis, p, spot_free, start=start))
+                for p in ([q for q in parts if q != "spots"],
+                          [q for q in parts if q != "offsets"])]
+        # each observation the robust fit dropped counts as one 5 standard deviations off
+        n = len(data["t"])
+        parts, (fit, keep, scale) = min(fits, key=lambda f: f[1][0]["chi2"] + 25.0 * (
+            n - f[1][1].sum()) + f[1][0]["p"] * np.log(max(n, 2)))
+        return {"data": data, "parts": parts, "spot_free": spot_free, "fit": fit,
+                "keep": keep, "scale": scale}
+    fit, keep, scale = _robust_fit(data, stack.geometry, basis, parts, spot_free, start=start)
     return {"data": data, "parts": parts, "spot_free": spot_free, "fit": fit, "keep": keep,
             "scale": scale}
 
@@ -1038,13 +1055,17 @@ def _calibrate(stack, mode, response, progress, known, start):
     obs, stats = _fit_arrivals(counts, times + delay0 + det0[None, :] + spot0[:, None],
                                pulse, bound, progress)
     dead, hot = _dead_and_hot(stack, stats, obs, weights, known)
+    multiplexed = stack.patterns.sum(axis=1).max() > 1
+    # spots on together: a handful of clear pulses per detector, and offsets per detector
+    # fitted with the spots absorb the spots' errors: the first model has the offsets or
+    # the spots, whichever explains the arrivals better
     first = _model_pass(obs, _clear(obs, pulse, bound, known | dead | hot), stack, basis,
-                        mode, known | dead | hot)
+                        mode, known | dead | hot, one_of=multiplexed)
     if first is None:
         return _histogram_only(stack, mode, known, dead, hot, delay0, z0, searched, pulse,
                                start)
     final = first
-    if stack.patterns.sum(axis=1).max() > 1:   # clusters: again from the model's arrivals
+    if multiplexed:              # clusters: again from the model's arrivals
         f = first["fit"]
         pred = _times_and_slopes(stack.geometry, f["points"], *_all_segments(stack),
                                  basis)[0]
@@ -1056,7 +1077,7 @@ def _calibrate(stack, mode, response, progress, known, start):
         obs, stats = _fit_arrivals(counts, pred, pulse, bound, progress)
         dead, hot = _dead_and_hot(stack, stats, obs, weights, known)
         final = _model_pass(obs, _clear(obs, pulse, bound, known | dead | hot), stack,
-                            basis, mode, known | dead | hot) or first
+                            basis, mode, known | dead | hot, start=f["points"]) or first
     return _finish(stack, mode, final, obs, known, dead, hot, basis, pulse, searched, start)
 
 

@@ -99,6 +99,24 @@ def test_spot_positions_are_recovered_within_2_mm(tmp_path, shape, detectors, la
     assert np.nanstd(after) < 0.2 * np.nanstd(before)
 
 
+@pytest.mark.parametrize("shape, error", [("capsule", 0.01), ("union", 0.025)])
+def test_spots_on_together_are_moved_towards_their_places_not_offsets(tmp_path, shape,
+                                                                      error):
+    # several spots per measurement: a detector has a handful of clear pulses, and
+    # offsets fitted with the spots used to absorb the spots' errors (tens of ps of
+    # offsets on a stack without skew, the spots further off than written)
+    stack, flaws = _stack(tmp_path, shape, (30, 20),
+                          lambda g: Flaws.random(g, 9, spot_error_rms=error),
+                          lasers=(8, 5), measurements=4, photons=30.0)
+    cal = calibrate_stack(stack)
+    assert "offsets" not in cal.applied and "spots" in cal.applied
+    written = np.linalg.norm(flaws.laser_points - stack.geometry.laser_points, axis=1)
+    err = np.linalg.norm(cal.laser_points - flaws.laser_points, axis=1)
+    assert np.sqrt(np.mean(err ** 2)) < 0.7 * np.sqrt(np.mean(written ** 2))
+    # no spot is placed further off than the flaw could put it
+    assert err.max() < 4 * error
+
+
 @pytest.mark.parametrize("shape, detectors, measurements", [
     ("union", (24, 16), None), ("torus", (24, 16), 4)])
 def test_dead_and_hot_points_are_found(tmp_path, shape, detectors, measurements):
