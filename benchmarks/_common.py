@@ -185,6 +185,71 @@ class Tee:
         os.replace(self.path + ".tmp", self.path)
 
 
+TIMING_NOTE = ("Times are wall-clock seconds measured serially (scheduler 'sync') unless "
+               "the scheduler says otherwise; the machine may have been shared with other "
+               "work while they were taken: see load_before / load_after (1, 5, 15-minute "
+               "load averages; a load above the number of cores means the timings are "
+               "inflated and noisy, parallel numba kernels most).")
+
+
+def section_parser(description, epilog=None):
+    """The options every section takes (``--quick``, ``--scheduler``, ``--scene``,
+    ``--out``, ``--quiet``), for ``benchmarks/run.py`` and each script run alone."""
+    import argparse
+    ap = argparse.ArgumentParser(description=description, epilog=epilog,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true",
+                    help="small configurations: about a minute in all")
+    ap.add_argument("--scheduler", default="sync",
+                    help="run_sweep scheduler: sync (default: honest timings), threads, "
+                         "processes, local, or a Dask scheduler address")
+    ap.add_argument("--scene", default="mannequin",
+                    help="scene of pareto/scaling/skips: box, sphere, torus, mannequin or "
+                         "a mesh file (tradeoff always uses the box)")
+    ap.add_argument("--out", default=RESULTS, help="folder of the results "
+                                                   "(default benchmarks/results)")
+    ap.add_argument("--quiet", action="store_true",
+                    help="no progress bars (they go to stderr, not into the .txt tables)")
+    return ap
+
+
+def run_section(name, run, args, command):
+    """Run one section: ``run(quick, scheduler, out, scene, progress)`` with its output
+    copied to ``OUT/NAME[_quick].txt`` and its payload, with the machine, the load
+    before and after and the command, written to ``OUT/NAME[_quick].json``."""
+    import warnings
+    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
+    os.makedirs(args.out, exist_ok=True)
+    suffix = "_quick" if args.quick else ""
+    t = time.perf_counter()
+    load_before = load_average()
+    with Tee(os.path.join(args.out, name + suffix + ".txt")):
+        print(f"== {name}{' (quick)' if args.quick else ''}: {command}")
+        print(f"machine: {machine()}")
+        print(f"scheduler {args.scheduler!r}; load average before {load_before}")
+        if args.scheduler != "sync":
+            print("note: tasks ran in parallel, so their timings interfere")
+        warm_up()
+        payload = run(quick=args.quick, scheduler=args.scheduler, out=args.out,
+                      scene=args.scene, progress=not args.quiet)
+        seconds = time.perf_counter() - t
+        load_after = load_average()
+        print(f"\nsection time {seconds:.1f} s; load average after {load_after}")
+        print(TIMING_NOTE)
+    payload = dict(payload, section=name, quick=args.quick, scheduler=args.scheduler,
+                   command=command, section_seconds=round(seconds, 1),
+                   load_before=load_before, load_after=load_after,
+                   timing_note=TIMING_NOTE)
+    print("wrote", write_json(name + suffix, payload, args.out), flush=True)
+
+
+def section_main(name, run, script):
+    """A section's script run alone: the options of ``benchmarks/run.py`` (without
+    ``--only``), the same output files."""
+    args = section_parser(f"the {name} section of benchmarks/run.py").parse_args()
+    run_section(name, run, args, " ".join(["python", f"benchmarks/{script}"] + sys.argv[1:]))
+
+
 _SCENES = {}
 
 

@@ -31,12 +31,15 @@ SETTINGS = {"footprint": (None, 1.0), "mode": ("exact", "robust"), "min_support"
             "smooth": (0.0, 1.0), "unconstrained": ("midway", "inner", "hull")}
 
 
-def _objects(truth):
+def count_objects(truth):
+    """Connected parts (26-neighbourhood) of a boolean voxel grid."""
     from scipy import ndimage
     return int(ndimage.label(truth, structure=np.ones((3, 3, 3), bool))[1])
 
 
-def _score(rec, gt, truth, size, n_samples):
+def score_row(rec, gt, truth, size, n_samples):
+    """One reconstruction's table row against the ground truth ``gt`` (its voxels
+    ``truth``, its size ``size`` metres): seconds, IoU, Chamfer, Hausdorff, F-score."""
     from shadowcarve.metrics import surface_metrics, volume_metrics
     row = {"seconds": round(sum(v for k, v in rec.timings.items()), 3),
            "iou": round(volume_metrics(rec.occupied, truth)["iou"], 4)}
@@ -74,22 +77,22 @@ def stack_task(scene, detectors, resolution, photons, n_samples, seed=0):
             rec = reconstruct(stack, resolution=resolution)     # `shadowcarve carve` as is
             wall = time.perf_counter() - t
             truth = grid_occupancy(gt, rec.grid)
-            rows.append(dict(_score(rec, gt, truth, size, n_samples), setting="default",
+            rows.append(dict(score_row(rec, gt, truth, size, n_samples), setting="default",
                              wall_s=round(wall, 2), **_printable(rec.settings)))
             vis = np.load(ground_truth_paths(path)["visibility"])
             hull = exact_hull(stack.geometry, vis, rec.grid, rec.settings["footprint_m"])
             hull_rec = replace(rec, occupied=hull, field=fill_cavities(hull), timings={},
                                mesh=volume_mesh(fill_cavities(hull), rec.grid.origin,
                                                 rec.grid.voxel_size, smooth=1.0))
-            rows.append(dict(_score(hull_rec, gt, truth, size, n_samples),
+            rows.append(dict(score_row(hull_rec, gt, truth, size, n_samples),
                              setting="exact hull (bound)"))
             for values in itertools.product(*SETTINGS.values()):
                 opts = dict(zip(SETTINGS, values))
                 rec = reconstruct(stack, resolution=resolution, **opts)
-                rows.append(dict(_score(rec, gt, truth, size, n_samples),
+                rows.append(dict(score_row(rec, gt, truth, size, n_samples),
                                  setting=_label(opts), **_printable(opts)))
     return {"scene": scene, "detectors": f"{detectors[0]}x{detectors[1]}",
-            "objects": _objects(truth), "size_m": round(size, 3), "rows": rows}
+            "objects": count_objects(truth), "size_m": round(size, 3), "rows": rows}
 
 
 def _label(opts):

@@ -296,9 +296,8 @@ def run_noise(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin",
 
 
 def main():
-    """Run this section alone, through the one entry point (same options)."""
-    import run as entry
-    entry.main(["--only", "pareto", *sys.argv[1:]])
+    """Run this section alone (the options of benchmarks/run.py, the same files)."""
+    C.section_main("pareto", run, "bench_pareto.py")
 
 
 if __name__ == "__main__":

@@ -426,9 +426,8 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin", progres
 
 
 def main():
-    """Run this section alone, through the one entry point (same options)."""
-    import run as entry
-    entry.main(["--only", "skips", *sys.argv[1:]])
+    """Run this section alone (the options of benchmarks/run.py, the same files)."""
+    C.section_main("skips", run, "bench_skips.py")
 
 
 if __name__ == "__main__":

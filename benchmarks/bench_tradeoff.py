@@ -282,9 +282,8 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, only=("fig2", "fig3"),
 
 
 def main():
-    """Run this section alone, through the one entry point (same options)."""
-    import run as entry
-    entry.main(["--only", "tradeoff", *sys.argv[1:]])
+    """Run this section alone (the options of benchmarks/run.py, the same files)."""
+    C.section_main("tradeoff", run, "bench_tradeoff.py")
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 import _common as C
-from bench_defaults import _objects, _score
+from bench_defaults import count_objects, score_row
 
 #: (detectors along y, z), measurements K (None: one spot each), photons.
 CAPTURES = (((80, 55), None, 1000.0), ((40, 28), None, 30.0), ((64, 44), 12, 40.0),
@@ -103,13 +103,13 @@ def shape_task(shape, detectors, measurements, photons, resolution, n_samples, s
                 rec = reconstruct(stack, resolution=res, **opts)
                 wall = time.perf_counter() - t
                 truth = grid_occupancy(gt, rec.grid)
-                rows.append(dict(_score(rec, gt, truth, size, n_samples), setting=name,
+                rows.append(dict(score_row(rec, gt, truth, size, n_samples), setting=name,
                                  resolution=res, method=rec.settings.get("method"),
                                  trim_grid=rec.settings.get("trim_grid"),
                                  wall_s=round(wall, 2)))
     return {"shape": shape, "detectors": f"{detectors[0]}x{detectors[1]}",
             "measurements": "per spot" if measurements is None else measurements,
-            "photons": photons, "objects": _objects(truth), "size_m": round(size, 3),
+            "photons": photons, "objects": count_objects(truth), "size_m": round(size, 3),
             "watertight": bool(gt.is_watertight), "rows": rows}
 
 

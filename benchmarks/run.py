@@ -73,7 +73,6 @@ Usage:
   python benchmarks/run.py --only stack --quick
 """
 
-import argparse
 import os
 import subprocess
 import sys
@@ -87,13 +86,6 @@ NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults", "unseen", 
 EXTRA = ("stack", "import", "sensitivity", "speed")  # sections run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
-
-TIMING_NOTE = ("Times are wall-clock seconds measured serially (scheduler 'sync') unless "
-               "the scheduler says otherwise; the machine may have been shared with other "
-               "work while they were taken: see load_before / load_after (1, 5, 15-minute "
-               "load averages; a load above the number of cores means the timings are "
-               "inflated and noisy, parallel numba kernels most).")
-
 
 def _module(name):
     import importlib
@@ -118,31 +110,12 @@ def _module(name):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(
-        description=__doc__.splitlines()[0],
-        epilog=__doc__.split("\n", 1)[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true",
-                    help="small configurations: about a minute in all")
+    ap = C.section_parser(__doc__.splitlines()[0], __doc__.split("\n", 1)[1])
     ap.add_argument("--only", nargs="+", choices=list(NEW) + list(EXTRA) + list(OLD),
                     default=list(NEW), metavar="SECTION",
                     help=f"sections to run: {' '.join(NEW)} (default) and "
                          f"{' '.join(EXTRA + tuple(OLD))}")
-    ap.add_argument("--scheduler", default="sync",
-                    help="run_sweep scheduler: sync (default: honest timings), threads, "
-                         "processes, local, or a Dask scheduler address")
-    ap.add_argument("--scene", default="mannequin",
-                    help="scene of pareto/scaling/skips: box, sphere, torus, mannequin or "
-                         "a mesh file (tradeoff always uses the box)")
-    ap.add_argument("--out", default=C.RESULTS, help="folder of the results "
-                                                     "(default benchmarks/results)")
-    ap.add_argument("--quiet", action="store_true",
-                    help="no progress bars (they go to stderr, not into the .txt tables)")
     args = ap.parse_args(argv)
-    import warnings
-    warnings.filterwarnings("ignore", message="The TBB threading layer requires")
-    os.makedirs(args.out, exist_ok=True)
-    suffix = "_quick" if args.quick else ""
     command = " ".join(["python", "benchmarks/run.py"] + (argv if argv is not None
                                                           else sys.argv[1:]))
     m = C.machine()
@@ -151,33 +124,13 @@ def main(argv=None):
           f"{C.load_average()}")
     start = time.perf_counter()
     for name in args.only:
-        t = time.perf_counter()
-        load_before = C.load_average()
         if name in OLD:
             script = os.path.join(os.path.dirname(os.path.abspath(__file__)), OLD[name])
             print(f"\n== {name} ({OLD[name]}, its own JSON) ==", flush=True)
             subprocess.run([sys.executable, script] + (["--quick"] if args.quick else []),
                            check=True)
             continue
-        with C.Tee(os.path.join(args.out, name + suffix + ".txt")):
-            print(f"== {name}{' (quick)' if args.quick else ''}: {command}")
-            print(f"machine: {C.machine()}")
-            print(f"scheduler {args.scheduler!r}; load average before {load_before}")
-            if args.scheduler != "sync":
-                print("note: tasks ran in parallel, so their timings interfere")
-            C.warm_up()
-            payload = _module(name).run(quick=args.quick, scheduler=args.scheduler,
-                                        out=args.out, scene=args.scene,
-                                        progress=not args.quiet)
-            seconds = time.perf_counter() - t
-            load_after = C.load_average()
-            print(f"\nsection time {seconds:.1f} s; load average after {load_after}")
-            print(TIMING_NOTE)
-        payload = dict(payload, section=name, quick=args.quick, scheduler=args.scheduler,
-                       command=command, section_seconds=round(seconds, 1),
-                       load_before=load_before, load_after=load_after,
-                       timing_note=TIMING_NOTE)
-        print("wrote", C.write_json(name + suffix, payload, args.out), flush=True)
+        C.run_section(name, _module(name).run, args, command)
     print(f"\nall sections: {time.perf_counter() - start:.1f} s; load average "
           f"{C.load_average()}")
 

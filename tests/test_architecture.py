@@ -123,3 +123,23 @@ def test_the_methods_options_are_their_signatures():
     method = next(a for a in carve_parser._actions if a.dest == "method")
     assert list(method.choices) == sorted(n for n, m in METHODS.items()
                                           if m.command == "carve")
+
+
+def test_the_benchmarks_import_only_the_shared_helpers_and_public_names():
+    # run.py runs the sections; a section's script alone goes through _common, never
+    # back through run.py; no script takes another's private names
+    folder = os.path.join(os.path.dirname(PACKAGE), "benchmarks")
+    found = []
+    for name in sorted(os.listdir(folder)):
+        if not name.endswith(".py"):
+            continue
+        with open(os.path.join(folder, name)) as fh:
+            tree = ast.parse(fh.read())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                found += [(name, a.name) for a in node.names if a.name == "run"]
+            elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith(
+                    ("bench_", "run")):
+                found += [(name, f"{node.module}.{a.name}") for a in node.names
+                          if node.module == "run" or a.name.startswith("_")]
+    assert found == []
