@@ -605,8 +605,8 @@ def _fit_arrivals(counts, pred, pulse, bound, progress):
 def _clear(obs, pulse, bound, excluded):
     """Observations with a clear pulse: fitted, photons over MIN_PULSE_Z standard
     deviations, arrival better than the response's sigma and not at its bound, and no
-    other pulse of the transient within MIN_GAP FWHM (closer ones are fitted together
-    but their arrivals came out biased: -11 ps within half a FWHM at 30 photons)."""
+    other pulse of the transient within MIN_GAP FWHM (closer ones are fitted together,
+    but the arrivals of pulses that close are biased towards each other)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         z = obs["amp"] / obs["sig_a"]
     return (np.isin(obs["flag"], (1, 2)) & (z >= MIN_PULSE_Z)

@@ -37,8 +37,8 @@ that radius one voxel deep makes.
 
 These rules count in voxels, and the rays do not multiply with the grid: on a grid finer
 than :data:`TRIM_SIDE` voxels a side the pins cover the band more sparsely and the result
-drifts towards the inner solid (blob at 256^3: Chamfer-L1 18.4 mm against 7.8 mm at
-128^3). :func:`trim_unconstrained` therefore works on a copy of at most ``TRIM_SIDE``
+drifts towards the inner solid (measured in ``benchmarks/run.py --only grids``).
+:func:`trim_unconstrained` therefore works on a copy of at most ``TRIM_SIDE``
 voxels a side (a coarse voxel is occupied when a fine voxel whose centre it holds is) and
 keeps the fine voxels whose coarse voxel it keeps.
 """
@@ -71,7 +71,7 @@ GROW_MIN_RAYS = 3
 GROW_STEP = 3.0
 
 #: voxels a side of the grid :func:`trim_unconstrained` works on (finer grids: a coarse
-#: copy, see the module docstring); the defaults were measured at 128^3
+#: copy, see the module docstring); the rules' constants hold at this size
 TRIM_SIDE = 128
 
 

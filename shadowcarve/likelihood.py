@@ -522,8 +522,8 @@ def transient_model(stack, grid, alpha, dark=None, reference=None, window_sigmas
         radius at the voxel centre, so a ray that clips a voxel's corner does not see it
         (0.5 is the inscribed ball, the carving's lit radius; the default 0.4 keeps the
         voxels whose centre lies just inside the surface from being emptied by a lit ray
-        passing just outside it: GT recall 0.94 -> 0.97 at K = 1, 300 photons, with IoU
-        and Chamfer better too); 0: the length of the segment inside the cube.
+        passing just outside it; docs/likelihood.md has its measurements); 0: the length
+        of the segment inside the cube.
 
     Returns
     -------

@@ -444,9 +444,9 @@ def check_volume(volume):
 
 
 #: :func:`_notes` suggests a coarser grid where the voxel is finer than this share of the
-#: thick rays' mid-way radius (30 x 20 detectors at 128^3: 0.73; 40 x 28: 0.98): the grid
-#: whose voxel is that radius, at most SPARSE_RESOLUTION (measured best of 40-128 on 30 x 20
-#: to 20 x 14 detectors, docs/carving.md)
+#: thick rays' mid-way radius: the grid whose voxel is that radius, at most
+#: SPARSE_RESOLUTION (the best of the grids measured on sparse detector grids,
+#: docs/carving.md)
 RIM_CUT_RATIO = 0.8
 SPARSE_RESOLUTION = 64
 
