@@ -1,7 +1,7 @@
 """shadowcarve benchmarks: one entry point for what each method costs and what it gets.
 
 Sections (default: pareto noise scaling skips tradeoff defaults unseen grids sparse
-twins calibration):
+twins calibration lowlight):
   pareto       run time against error (Chamfer-L1, F-score, IoU to the ground truth and
                to the exact visual hull) of the default command, carving (thin and thick
                rays) and backprojection, ToF and intensity only, over resolution, number
@@ -39,6 +39,9 @@ twins calibration):
                spots off their written positions, dead and hot points, a measured
                response): the default command before and after the self-calibration,
                three scenes, per spot and K = 4 (bench_calibration.py).
+  lowlight     photons per ray from 300 down to 1, per spot and K = 4, three scenes:
+               the plain command, --method carve and --method likelihood, Chamfer, GT
+               recall and time, with a plot of error against photons (bench_lowlight.py).
   speed        compare (the plain command) against the sum of its rows' own
                reconstructions and the default carve (bench_speed.py); not run by
                default.
@@ -82,7 +85,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
 NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults", "unseen", "grids",
-       "sparse", "twins", "calibration")
+       "sparse", "twins", "calibration", "lowlight")
 EXTRA = ("stack", "import", "sensitivity", "speed")  # sections run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
@@ -103,6 +106,7 @@ def _module(name):
                                     "unseen": "bench_unseen",
                                     "twins": "bench_twins",
                                     "calibration": "bench_calibration",
+                                    "lowlight": "bench_lowlight",
                                     "stack": "bench_stack",
                                     "import": "bench_import",
                                     "sensitivity": "bench_sensitivity",
