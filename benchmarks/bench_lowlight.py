@@ -22,7 +22,6 @@ import os
 import tempfile
 import time
 
-
 import _common as C
 from bench_calibration import make_scene
 
