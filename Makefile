@@ -15,7 +15,7 @@ demo: $(STAMP)
 	$(VENV)/bin/shadowcarve demo --out out/demo
 
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -q
+	$(VENV)/bin/python -m pytest -q --durations=15
 
 test-tal: $(TAL_STAMP)
 	SHADOWCARVE_REQUIRE_TAL=1 PYTHONPATH="$(CURDIR)" $(TAL_VENV)/bin/python -m pytest -q \
