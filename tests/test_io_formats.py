@@ -26,3 +26,34 @@ def test_read_points_reads_npy_and_text_and_names_the_parameter(tmp_path):
     np.save(tmp_path / "bad.npy", np.zeros((2, 2)))
     with pytest.raises(InputError, match=r"\(N, 3\)"):
         read_points(tmp_path / "bad.npy", "wall_points")
+
+
+def test_a_registered_format_is_detected_read_and_described(tmp_path, monkeypatch,
+                                                            noiseless_stack_path):
+    # formats.py keeps no list of formats: one registered here is used everywhere
+    from shadowcarve.io import describe, detect_format, read_any, read_stack, registry
+
+    def claims(path, h5):
+        with open(path, "rb") as fh:
+            return fh.read(4) == b"TOY1"
+
+    def read(path, verify, options):            # the file names a stack file
+        with open(path) as fh:
+            return read_stack(fh.read()[4:], verify=verify)
+
+    toy = registry.Format(name="toy", family="toy", label="a toy format", noun="toy file",
+                          extensions=(".toy",), claims=claims, read=read,
+                          header=lambda path: ["  toy header"])
+    monkeypatch.setitem(registry._REGISTRY, "toy", toy)
+    path = tmp_path / "a.toy"
+    path.write_text("TOY1" + str(noiseless_stack_path))
+    assert detect_format(path) == "toy"
+    with read_any(path) as stack, read_stack(noiseless_stack_path) as direct:
+        np.testing.assert_array_equal(stack.measurement(3), direct.measurement(3))
+    lines = describe(str(path))
+    assert lines[0].startswith(f"{path}: a toy format") and "  toy header" in lines
+    with pytest.raises(InputError, match=r"\.toy \(toy file\)"):
+        detect_format(tmp_path / "x.bin")
+    (tmp_path / "b.toy").write_text("TOY2")
+    with pytest.raises(InputError, match="not a file of format toy"):
+        detect_format(tmp_path / "b.toy")

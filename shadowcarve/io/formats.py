@@ -1,30 +1,30 @@
 """Any input format: detection, reading, conversion and the summary ``shadowcarve info``
 prints.
 
-Formats: shadowcarve stacks (``.npz`` / ``.h5``, :mod:`.stackfile`), tal captures
+The formats are those of :mod:`.registry`, which each format module fills when it is
+imported: shadowcarve stacks (``.npz`` / ``.h5``, :mod:`.stackfile`), tal captures
 (:mod:`.tal`) and the first paper's ``.mat`` (:mod:`.mat`, import only).
 """
 
 import functools
 import os
-import zipfile
 
 import numpy as np
 
 from ..errors import InputError
-from ._hdf5_checks import open_h5, read_small
+from . import mat, stackfile, tal  # noqa: F401 - each registers its formats
+from ._hdf5_checks import open_h5
 from .codecs import codec_text
 from .files import not_a_file
-from .mat import mat_header, mat_version, read_mat
+from .registry import H5_EXTENSIONS, family, formats, get
 from .stack import FORMAT, NativeOrder, TransientStack, pattern_kind
-from .stackfile import H5_EXTENSIONS, read_stack, stack_format_of, write_stack
-from .tal import read_tal, tal_header, write_tal
+from .stackfile import stack_format_of
 
 __all__ = ["FORMATS", "detect_format", "read_any", "convert", "describe", "read_points",
            "opens_paths", "import_options"]
 
-#: What :func:`detect_format` returns.
-FORMATS = ("stack-npz", "stack-h5", "tal", "mat")
+#: What :func:`detect_format` returns: the registered formats.
+FORMATS = tuple(f.name for f in formats())
 
 
 def detect_format(path):
@@ -36,7 +36,8 @@ def detect_format(path):
 
     Returns
     -------
-    fmt : {'stack-npz', 'stack-h5', 'tal', 'mat'}
+    fmt : str
+        One of :data:`FORMATS` (``'stack-npz'``, ``'stack-h5'``, ``'tal'``, ``'mat'``).
 
     Raises
     ------
@@ -47,50 +48,40 @@ def detect_format(path):
     ext = os.path.splitext(path)[1].lower()
     if os.path.isdir(path) or (os.path.exists(path) and not os.path.isfile(path)):
         raise InputError(f"input file '{path}': {not_a_file(path)}")
-    if ext not in (".npz", ".mat") + H5_EXTENSIONS:
-        raise InputError(f"input file '{path}': unknown extension {ext!r}; expected .npz, "
-                         f".h5 or .hdf5 (stack or tal capture) or .mat")
+    candidates = [f for f in formats() if ext in f.extensions]
+    if not candidates:
+        raise InputError(f"input file '{path}': unknown extension {ext!r}; expected "
+                         f"{_extensions_text()}")
     if not os.path.isfile(path):
         raise InputError(f"input file '{path}': {not_a_file(path)}")
-    if ext == ".npz":
-        if not zipfile.is_zipfile(path):
-            raise InputError(f"input file '{path}': not a zip (.npz) file, so not a "
-                             f"shadowcarve stack")
-        return "stack-npz"
-    if ext == ".mat":
-        if mat_version(path) is None:
-            raise InputError(f"input file '{path}': no MATLAB 5.0 / 7.3 MAT-file header; "
-                             f"not a MATLAB .mat file")
-        return "mat"
-    if ext in H5_EXTENSIONS:
-        import h5py  # lazy: only HDF5 files need it
-        with open_h5(path, "input file") as f:
-            try:
-                fmt = f.attrs.get("format")
-            except (OSError, ValueError, TypeError) as err:
-                raise InputError(f"input file '{path}': attribute 'format' unreadable "
-                                 f"({err})") from None
-            if fmt is None and "format" in f and isinstance(f["format"], h5py.Dataset):
-                fmt = read_small(f["format"], "format", path)
-            if isinstance(fmt, bytes):
-                fmt = fmt.decode(errors="backslashreplace")
-            if fmt is not None:
-                if str(fmt) != FORMAT:
-                    raise InputError(f"input file '{path}': field 'format' is {fmt!r}, "
-                                     f"expected {FORMAT!r}")
-                return "stack-h5"
-            if "H" in f and "H_format" in f:
-                return "tal"
-            keys = sorted(f.keys())
-            if "data" in f and "cameraGridPositions" in f:
-                raise InputError(f"input file '{path}': a Z-NLOS (HDF5_ZNLOS) dataset; "
-                                 f"convert it to HDF5_TAL with y-tal first "
-                                 f"(tal.io.read_capture, then tal.io.write_capture)")
-            raise InputError(f"input file '{path}': HDF5 with neither a shadowcarve stack "
-                             f"(no 'format' = {FORMAT!r}) nor a tal capture (no 'H' and "
-                             f"'H_format'); found {keys[:8]}")
-    raise InputError(f"input file '{path}': unknown extension {ext!r}; expected .npz, .h5 "
-                     f"or .hdf5 (stack or tal capture) or .mat")
+    if ext not in H5_EXTENSIONS:
+        for fmt in candidates:
+            if fmt.claims(path, None):
+                return fmt.name
+        raise InputError(f"input file '{path}': not a file of format "
+                         f"{' or '.join(f.name for f in candidates)}")
+    with open_h5(path, "input file") as f:
+        for fmt in candidates:
+            if fmt.claims(path, f):
+                return fmt.name
+        keys = sorted(f.keys())
+        if "data" in f and "cameraGridPositions" in f:
+            raise InputError(f"input file '{path}': a Z-NLOS (HDF5_ZNLOS) dataset; "
+                             f"convert it to HDF5_TAL with y-tal first "
+                             f"(tal.io.read_capture, then tal.io.write_capture)")
+        raise InputError(f"input file '{path}': HDF5 with neither a shadowcarve stack "
+                         f"(no 'format' = {FORMAT!r}) nor a tal capture (no 'H' and "
+                         f"'H_format'); found {keys[:8]}")
+
+
+def _extensions_text():
+    """The registered extensions and what each holds: ``'.npz (shadowcarve stack), .h5 or
+    .hdf5 (shadowcarve stack or tal capture), .mat (MATLAB .mat)'``."""
+    groups = {}
+    for f in formats():
+        groups.setdefault(" or ".join(f.extensions), []).append(f.noun)
+    return ", ".join(f"{ext} ({' or '.join(dict.fromkeys(nouns))})"
+                     for ext, nouns in groups.items())
 
 
 def read_any(path, fmt=None, verify=True, **options):
@@ -136,53 +127,44 @@ def opens_paths(func):
 
 
 def _read_kind(path, kind, verify, options):
-    """:func:`read_any` of a known format."""
-    fmt = kind
+    """:func:`read_any` of a known format (a :data:`FORMATS` name or a family)."""
+    found = family(kind)
+    fmt = found[0] if len(found) == 1 else next(
+        (f for f in found if os.path.splitext(str(path))[1].lower() in f.extensions),
+        found[0])
     options = {k: v for k, v in options.items() if v is not None}
-    if kind.startswith("stack"):
-        given = sorted(k for k, v in options.items() if v is not None)
-        if given:
-            raise InputError(f"options {given}: a shadowcarve stack holds these itself; "
-                             f"they apply to tal and .mat inputs only")
-        return read_stack(path, verify=verify)
-    if kind == "tal":
-        return read_tal(path, **options)
-    if kind == "mat":
-        options.pop("align", None)
-        return read_mat(path, **options)
-    raise InputError("fmt", f"expected one of stack, tal, mat, found {fmt!r}")
+    if not fmt.options and options:
+        raise InputError(f"options {sorted(options)}: a shadowcarve stack holds these "
+                         f"itself; they apply to tal and .mat inputs only")
+    return fmt.read(path, verify, {k: v for k, v in options.items() if k in fmt.options})
 
 
 def _output_format(kind, dst, to_fmt, dtype):
-    """The output format of :func:`convert` (``'stack'`` or ``'tal'``), checked."""
+    """The family :func:`convert` writes (``'stack'`` or ``'tal'``), checked."""
     ext = os.path.splitext(dst)[1].lower()
     if to_fmt is None:
-        if ext == ".npz":
-            to_fmt = "stack"
-        elif ext == ".mat":
-            to_fmt = "mat"
-        elif ext in H5_EXTENSIONS:
-            if kind.startswith("stack"):
-                raise InputError("to_fmt", f"output '{dst}': an HDF5 file can be a "
-                                 f"shadowcarve stack or a tal capture; say which: "
-                                 f"'stack' or 'tal'")
-            to_fmt = "stack"
-        else:
-            raise InputError(f"output '{dst}': unknown extension {ext!r}; expected .npz, "
-                             f".h5 or .hdf5")
-    if to_fmt == "mat":
-        raise InputError(f"output '{dst}': the first paper's .mat is read only (import); "
-                         f"write a .npz/.h5 stack or a tal capture")
-    if to_fmt == "tal" and ext not in H5_EXTENSIONS:
-        raise InputError(f"output '{dst}': a tal capture is HDF5; expected a .h5 or .hdf5 "
-                         f"file name, found {ext!r}")
+        families = list(dict.fromkeys(f.family for f in formats() if ext in f.extensions))
+        if not families:
+            raise InputError(f"output '{dst}': unknown extension {ext!r}; expected "
+                             f"{_extensions_text()}")
+        if len(families) > 1 and kind.startswith("stack"):
+            raise InputError("to_fmt", f"output '{dst}': an HDF5 file can be a "
+                             f"shadowcarve stack or a tal capture; say which: "
+                             f"'stack' or 'tal'")
+        to_fmt = "stack" if "stack" in families else families[0]
+    writers = [f for f in family(to_fmt, "to_fmt") if f.write is not None]
+    if not writers:
+        raise InputError(f"output '{dst}': {family(to_fmt)[0].noun} is read only "
+                         f"(import); write a .npz/.h5 stack or a tal capture")
     if to_fmt == "stack":
         stack_format_of(dst)
-    if to_fmt not in ("stack", "tal"):
-        raise InputError("to_fmt", f"expected stack or tal, found {to_fmt!r}")
-    if to_fmt == "stack" and dtype is not None:
-        raise InputError("dtype", "applies to tal output only")
-    return to_fmt
+    elif ext not in writers[0].extensions:
+        raise InputError(f"output '{dst}': a {writers[0].noun} is "
+                         f"{' or '.join(writers[0].extensions)}; found {ext!r}")
+    if dtype is not None and not writers[0].write_dtype:
+        takers = ", ".join(f.noun for f in formats() if f.write_dtype)
+        raise InputError("dtype", f"applies to {takers} output only")
+    return writers[0].family
 
 
 def convert(src, dst, from_fmt=None, to_fmt=None, compression=None, dtype=None,
@@ -221,25 +203,15 @@ def convert(src, dst, from_fmt=None, to_fmt=None, compression=None, dtype=None,
     if from_fmt == "stack":
         stack_format_of(src)
     to_fmt = _output_format(kind, dst, to_fmt, dtype)
+    out = next(f for f in family(to_fmt) if f.write is not None)
     with read_any(src, None if from_fmt is None else kind, **options) as stack:
-        if to_fmt == "tal":
-            write_tal(stack, dst, dtype=dtype, progress=progress,
-                      compression=None if compression == "none" else compression)
-        else:
-            write_stack(stack, dst, compression=compression, progress=progress)
+        out.write(stack, dst, compression, dtype, progress)
         info = {"from": kind, "to": to_fmt, "K": stack.n_measurements, "L": stack.n_spots,
                 "S": stack.n_detectors, "T": stack.n_bins, "dtype": str(stack.transients.dtype)}
-    names = {"stack-npz": "shadowcarve stack", "stack-h5": "shadowcarve stack",
-             "stack": "shadowcarve stack", "tal": "tal capture", "mat": "MATLAB .mat"}
-    info["summary"] = (f"read {src} ({names[kind]}): K = {info['K']} measurements, L = "
-                       f"{info['L']} spots, S = {info['S']} detectors, T = {info['T']} bins, "
-                       f"{info['dtype']}; wrote {dst} ({names[to_fmt]})")
+    info["summary"] = (f"read {src} ({family(kind)[0].noun}): K = {info['K']} measurements, "
+                       f"L = {info['L']} spots, S = {info['S']} detectors, T = {info['T']} "
+                       f"bins, {info['dtype']}; wrote {dst} ({out.noun})")
     return info
-
-
-_LABELS = {"stack-npz": "shadowcarve stack (.npz)", "stack-h5": "shadowcarve stack (HDF5)",
-           "tal": "tal capture (y-tal HDF5_TAL), shown as the stack it converts to",
-           "mat": "the first paper's MATLAB .mat, shown as the stack it converts to"}
 
 
 def _pattern_text(patterns):
@@ -338,7 +310,8 @@ def import_options(fmt, irf_fwhm=None, laser_origin=None, camera_origin=None, al
     """
     given = {"irf_fwhm": irf_fwhm, "laser_origin": laser_origin,
              "camera_origin": camera_origin, "align": align}
-    if fmt.startswith("stack"):
+    takes = family(fmt)[0].options
+    if not takes:
         for name, value in given.items():
             if value is not None:
                 raise InputError(name, "a shadowcarve stack holds this itself; the option "
@@ -346,11 +319,13 @@ def import_options(fmt, irf_fwhm=None, laser_origin=None, camera_origin=None, al
         return {}
     if irf_fwhm is not None and not (np.isfinite(irf_fwhm) and irf_fwhm > 0):
         raise InputError("irf_fwhm", f"expected seconds > 0, found {irf_fwhm}")
-    opts = {k: given[k] for k in ("irf_fwhm", "laser_origin", "camera_origin")}
-    if fmt == "tal":
+    for name, value in given.items():
+        if value is not None and name not in takes:
+            users = [f.noun for f in formats() if name in f.options]
+            raise InputError(name, f"applies to {' and '.join(users)} input only")
+    opts = {k: given[k] for k in takes}
+    if "align" in takes:
         opts["align"] = align or ("nearest" if info else None)
-    elif align is not None:
-        raise InputError("align", "applies to tal input only")
     return opts
 
 
@@ -372,16 +347,14 @@ def describe(path, verify=True, **import_options):
         The format and size, a tal or ``.mat`` file's own fields, then the stack it
         reads as: sizes, times (seconds shown as ps / ns), geometry (metres).
     """
-    fmt = detect_format(path)
+    fmt = get(detect_format(path))
     size = os.path.getsize(path)
-    lines = [f"{path}: {_LABELS[fmt]}, {size / 2**20:.1f} MiB"]
-    if fmt == "tal":
-        lines += tal_header(path)
-    elif fmt == "mat":
-        lines += mat_header(path)
-    with read_any(path, fmt, verify=verify, **import_options) as stack:
+    lines = [f"{path}: {fmt.label}, {size / 2**20:.1f} MiB"]
+    if fmt.header is not None:
+        lines += fmt.header(path)
+    with read_any(path, fmt.name, verify=verify, **import_options) as stack:
         lines += _stack_lines(stack)
-        if fmt.startswith("stack"):
+        if fmt.family == "stack":
             lines.append(f"  storage      {_storage_text(stack.transients)}")
     return lines
 

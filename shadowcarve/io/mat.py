@@ -16,6 +16,7 @@ from ..errors import InputError
 from ..geometry import SPEED_OF_LIGHT, Geometry
 from ._hdf5_checks import open_h5, read_small
 from .files import not_a_file
+from .registry import Format, register
 from .stack import SENSOR_FIELDS, TransientStack, sensor_from_fields
 
 __all__ = ["read_mat", "mat_header", "mat_version", "MAT_FIELDS"]
@@ -229,3 +230,23 @@ def _mat_sensor(data, bin_width, path):
         return sensor_from_fields(fields, bin_width)
     except InputError as err:
         raise InputError(f"mat file '{path}': {err}") from None
+
+
+# ---------------------------------------------------------------------------------------
+# in the registry of input formats (read only)
+
+def _claims(path, h5):
+    if mat_version(path) is None:
+        raise InputError(f"input file '{path}': no MATLAB 5.0 / 7.3 MAT-file header; not "
+                         f"a MATLAB .mat file")
+    return True
+
+
+def _read(path, verify, options):
+    return read_mat(path, **options)
+
+
+register(Format(name="mat", family="mat",
+                label="the first paper's MATLAB .mat, shown as the stack it converts to",
+                noun="MATLAB .mat", extensions=(".mat",), claims=_claims, read=_read,
+                options=("irf_fwhm", "laser_origin", "camera_origin"), header=mat_header))

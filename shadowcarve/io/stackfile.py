@@ -10,18 +10,19 @@ import os
 import numpy as np
 
 from ..errors import InputError, as_positive_scalar
+from ._hdf5_checks import read_small
 from .codecs import CHUNK_BINS, check_compression
 from .files import begin, discard, finish, not_a_file
 from .hdf5 import H5Sink, read_h5
 from .npz import NpzSink, read_npz
-from .stack import check_patterns, header_fields, sensor_fields
+from .registry import H5_EXTENSIONS, Format, register
+from .stack import FORMAT, check_patterns, header_fields, sensor_fields
 
 __all__ = ["StackWriter", "read_stack", "write_stack", "stack_format_of",
            "ground_truth_paths", "NPZ_EXTENSIONS", "H5_EXTENSIONS"]
 
 #: File name extensions of the two stack formats (lower case).
 NPZ_EXTENSIONS = (".npz",)
-H5_EXTENSIONS = (".h5", ".hdf5")
 
 
 def ground_truth_paths(stack_path):
@@ -232,3 +233,51 @@ def read_stack(path, mmap=True, verify=True):
     if not os.path.isfile(path):
         raise InputError(f"stack file '{path}': {not_a_file(path)}")
     return read_npz(path, mmap, verify) if kind == "npz" else read_h5(path)
+
+
+# ---------------------------------------------------------------------------------------
+# the two stack formats in the registry of input formats
+
+def _claims_npz(path, h5):
+    import zipfile
+    if not zipfile.is_zipfile(path):
+        raise InputError(f"input file '{path}': not a zip (.npz) file, so not a "
+                         f"shadowcarve stack")
+    return True
+
+
+def _claims_h5(path, f):
+    """An HDF5 file whose ``format`` (attribute, or dataset) is this format's name; one
+    that names another format is refused."""
+    import h5py  # lazy: only HDF5 files need it
+    try:
+        fmt = f.attrs.get("format")
+    except (OSError, ValueError, TypeError) as err:
+        raise InputError(f"input file '{path}': attribute 'format' unreadable "
+                         f"({err})") from None
+    if fmt is None and "format" in f and isinstance(f["format"], h5py.Dataset):
+        fmt = read_small(f["format"], "format", path)
+    if isinstance(fmt, bytes):
+        fmt = fmt.decode(errors="backslashreplace")
+    if fmt is None:
+        return False
+    if str(fmt) != FORMAT:
+        raise InputError(f"input file '{path}': field 'format' is {fmt!r}, expected "
+                         f"{FORMAT!r}")
+    return True
+
+
+def _read(path, verify, options):
+    return read_stack(path, verify=verify)
+
+
+def _write(stack, path, compression, dtype, progress):
+    write_stack(stack, path, compression=compression, progress=progress)
+
+
+register(Format(name="stack-npz", family="stack", label="shadowcarve stack (.npz)",
+                noun="shadowcarve stack", extensions=(".npz",), claims=_claims_npz,
+                read=_read, write=_write))
+register(Format(name="stack-h5", family="stack", label="shadowcarve stack (HDF5)",
+                noun="shadowcarve stack", extensions=H5_EXTENSIONS, claims=_claims_h5,
+                read=_read, write=_write))

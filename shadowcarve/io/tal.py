@@ -25,6 +25,7 @@ from ._tal_layout import (decode_extras, layout_of, narrow, scene_section, secti
                           tal_volume)
 from ._tal_transients import TalTransients, outside_windows_zero, write_h
 from .files import atomic_path, not_a_file
+from .registry import H5_EXTENSIONS, Format, register
 from .stack import FORMAT, TransientStack, pattern_kind, sensor_from_fields
 
 __all__ = ["read_tal", "write_tal", "tal_header", "H_FORMATS", "GRID_FORMATS", "TAL_KEYS",
@@ -499,3 +500,26 @@ def write_tal(stack, path, dtype=None, compression=None, progress=None):
                              compression=compression, chunks=True if compression else None)
         write_h(stack, H, fmt, h_tail, offsets, T_out, h_dtype, progress)
         write_tal_fields(f, fmt, values, absent=set(lay.get("absent", [])))
+
+
+# ---------------------------------------------------------------------------------------
+# in the registry of input formats
+
+def _claims(path, f):
+    return "H" in f and "H_format" in f
+
+
+def _read(path, verify, options):
+    return read_tal(path, **options)
+
+
+def _write(stack, path, compression, dtype, progress):
+    write_tal(stack, path, dtype=dtype, progress=progress,
+              compression=None if compression == "none" else compression)
+
+
+register(Format(name="tal", family="tal",
+                label="tal capture (y-tal HDF5_TAL), shown as the stack it converts to",
+                noun="tal capture", extensions=H5_EXTENSIONS, claims=_claims, read=_read,
+                options=("irf_fwhm", "laser_origin", "camera_origin", "align"),
+                header=tal_header, write=_write, write_dtype=True))
