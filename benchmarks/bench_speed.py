@@ -65,6 +65,55 @@ def compare_task(label, detectors, measurements, photons, resolution, n_samples,
             "compare_to_carve": round(wall / carve, 2)}
 
 
+#: carve of several stacks: (stacks, detectors, resolution) and the schedulers timed
+BATCH = (6, (30, 20), 64)
+QUICK_BATCH = (3, (16, 12), 32)
+BATCH_SCHEDULERS = ("sync", "threads", "local")
+
+
+def batch_rows(n_stacks, detectors, resolution):
+    """``shadowcarve carve S1 ... Sn --out FOLDER --scheduler X`` (the library call it
+    makes) for each of :data:`BATCH_SCHEDULERS` (``local``: a Dask LocalCluster of two
+    worker processes), against the sum of the one-stack commands; the meshes compared
+    vertex for vertex."""
+    import numpy as np
+    import trimesh
+    from data_synth import TwoWallSetup, load_scene, place_in_volume, synthesize
+    from shadowcarve.batch import reconstruct_files
+    from shadowcarve.pipeline import reconstruct_file
+    g = TwoWallSetup(detector_grid=tuple(detectors)).geometry()
+    scenes = ("figure", "blob", "torus", "sphere", "box", "mannequin")
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        paths = []
+        for n in range(n_stacks):
+            gt = place_in_volume(load_scene(scenes[n % len(scenes)]), g.volume_min,
+                                 g.volume_max)
+            paths.append(os.path.join(folder, f"s{n}.h5"))
+            synthesize(gt, g, paths[-1], photons=300.0, dark=0.002, seed=n, progress=False,
+                       compression="lz4", write_ground_truth=False)
+        t = time.perf_counter()
+        alone = [reconstruct_file(p, resolution=resolution, progress=False).mesh
+                 for p in paths]
+        rows.append({"run": f"{n_stacks} x shadowcarve carve STACK", "seconds":
+                     round(time.perf_counter() - t, 2), "same_meshes": True})
+        for scheduler in BATCH_SCHEDULERS:
+            out = os.path.join(folder, scheduler)
+            os.mkdir(out)
+            t = time.perf_counter()
+            got = reconstruct_files(paths, out, scheduler=scheduler, n_workers=2,
+                                    resolution=resolution, progress=False)
+            seconds = time.perf_counter() - t
+            same = all(r["mesh"] and np.array_equal(
+                trimesh.load(r["mesh"], process=False).vertices.astype(np.float32),
+                m.vertices.astype(np.float32)) for r, m in zip(got, alone))
+            rows.append({"run": f"shadowcarve carve {n_stacks} stacks --scheduler "
+                                f"{scheduler}" + (" (2 workers)" if scheduler == "local"
+                                                   else ""),
+                         "seconds": round(seconds, 2), "same_meshes": bool(same)})
+    return rows
+
+
 def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
     """The section of benchmarks/run.py (``--only speed``)."""
     cases = QUICK if quick else CASES
@@ -76,5 +125,11 @@ def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
           f"(target: compare at most {TARGET} x rows) and the default carve:")
     C.table(rows, ["stack", "resolution", "rows", "first_row", "compare_s", "rows_s",
                    "ratio", "carve_s", "carve_method", "compare_to_carve"])
-    return {"description": __doc__, "target": TARGET, "compare": rows,
+    n, detectors, resolution = QUICK_BATCH if quick else BATCH
+    batch = batch_rows(n, detectors, resolution)
+    print(f"\ncarve of {n} stacks ({detectors[0]} x {detectors[1]} detectors, per spot, "
+          f"300 photons, {resolution}^3) in one command, each scheduler, against the "
+          f"one-stack commands one after another (meshes compared vertex for vertex):")
+    C.table(batch, ["run", "seconds", "same_meshes"])
+    return {"description": __doc__, "target": TARGET, "compare": rows, "batch": batch,
             "passed": sum(r["ratio"] <= TARGET for r in rows), "checked": len(rows)}

@@ -14,7 +14,8 @@ The pipeline, one module or subpackage per stage (``docs/architecture.md``):
 - reconstruction methods: :mod:`~shadowcarve.carve` (the visual hull of the rays, exact or
   robust), :mod:`~shadowcarve.backproject` (the shadow operator ``A`` and ``f = A^T I_s``);
 - :mod:`~shadowcarve.pipeline`: :func:`reconstruct` (stack -> method -> field -> mesh), the
-  one function the commands, ``compare`` and the benchmarks call;
+  one function the commands, ``compare`` and the benchmarks call; :mod:`~shadowcarve.batch`:
+  many stacks in one call (:func:`reconstruct_files`, on Dask);
 - :mod:`~shadowcarve.mesh`: marching cubes and mesh export;
 - :mod:`~shadowcarve.metrics`: Chamfer, Hausdorff, F-score, IoU, ground-truth occupancy;
 - :mod:`~shadowcarve.report`: ``compare``, tables and figures;
@@ -44,6 +45,7 @@ _EXPORTS = {
     "carve_stack": "carve",
     "backproject_stack": "backproject", "shadow_operator": "operator",
     "reconstruct": "pipeline", "exact_hull": "pipeline", "Reconstruction": "pipeline",
+    "reconstruct_files": "batch",
     "METHODS": "pipeline",
     "volume_mesh": "mesh", "write_mesh": "mesh",
     "surface_metrics": "metrics", "volume_metrics": "metrics", "grid_occupancy": "metrics",

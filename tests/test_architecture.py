@@ -43,7 +43,8 @@ def test_the_cli_is_small():
     folder = os.path.join(PACKAGE, "cli")
     lines = sum(len(open(os.path.join(folder, n)).readlines())
                 for n in os.listdir(folder) if n.endswith(".py"))
-    assert lines <= 580        # nine commands, the parser (did you mean), flag names
+    # nine commands, the parser (did you mean), flag names; carve of several stacks
+    assert lines <= 600
 
 
 def test_the_library_and_its_cli_never_import_the_synthesizer():

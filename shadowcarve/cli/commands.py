@@ -23,10 +23,8 @@ def _import_args(args):
 def _reconstruct_command(args, method, outputs, options):
     """Shared by carve and backproject: check every output first, reconstruct, write."""
     check_outputs({"stack": args.stack, "reference": options.get("reference")}, outputs)
-    rec = reconstruct_file(args.stack, method, resolution=args.resolution,
-                           volume=check_volume(args.volume), tof=not args.no_tof,
-                           smooth=args.smooth, progress=not args.quiet, response=args.irf,
-                           verify=not args.no_verify, calibrate=args.calibrate, **options)
+    rec = reconstruct_file(args.stack, method, progress=not args.quiet, **_run_options(args),
+                           **options)
     print("\n".join(summary(rec)))
     print("".join(f"note: {flags_in(note, args.subparser)}\n" for note in rec.notes), end="",
           file=sys.stderr)
@@ -44,14 +42,36 @@ def _reconstruct_command(args, method, outputs, options):
     return 0
 
 
+def _run_options(args):
+    return dict(resolution=args.resolution, volume=check_volume(args.volume),
+                tof=not args.no_tof, smooth=args.smooth, response=args.irf,
+                verify=not args.no_verify, calibrate=args.calibrate)
+
+
 def _method_options(args):
     return {k: getattr(args, k) for k in METHODS[args.method].options if hasattr(args, k)}
 
 
 def carve(args):
     options = _method_options(args)
+    if len(args.stack) > 1:
+        return _carve_many(args, options)
+    args.stack = args.stack[0]
     outputs = {"mesh_path": args.out, "voxels_path": args.voxels, "evidence_path": args.evidence}
     return _reconstruct_command(args, args.method, outputs, options)
+
+
+def _carve_many(args, options):
+    from ..batch import reconstruct_files
+    for flag in (f for f in ("voxels", "evidence") if getattr(args, f)):
+        raise InputError(flag, "with several stacks only their meshes are written")
+    rows = reconstruct_files(args.stack, args.out, args.method, scheduler=args.scheduler,
+                             progress=not args.quiet, **_run_options(args), **options)
+    for row in rows:
+        print(f"{row['stack']}: " + (f"wrote {row['mesh']}" if row["mesh"] else
+                                     flags_in(row["error"], args.subparser)))
+    print(f"wrote {os.path.join(args.out, 'carve.json')}")
+    return 0 if all(r["mesh"] for r in rows) else 1
 
 
 def backproject(args):

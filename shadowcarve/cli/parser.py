@@ -67,7 +67,7 @@ def _command(sub, name, func, help, description):
 
 _OUTPUTS = (
     (("-o", "--out"), dict(required=True, metavar="MESH"), "output mesh (.ply .obj .stl .glb "
-     ".off)"),
+     ".off); carve of several stacks: an existing folder"),
     ("--voxels", dict(metavar="OUT.ply"), "also write the occupied voxels (Open3D VoxelGrid)"),
     ("--no-tof", dict(action="store_true"), "intensity only: sum each transient over time"),
     ("--alpha", dict(type=float), "radiance scale alpha (photons m^2); default: estimated"))
@@ -91,10 +91,15 @@ _GRID = (
     (("-q", "--quiet"), dict(action="store_true"), "no progress bars"), _CALIBRATE)
 
 
-def _add_reconstruction_args(p, out=True):
-    """STACK, the outputs and gating options (with ``out``), grid and smoothing."""
-    p.add_argument("stack", metavar="STACK", help="stack (.npz, .h5), tal capture or .mat")
-    _add_table(p, (_OUTPUTS if out else ()) + _GRID)
+def _add_reconstruction_args(p, out=True, many=False):
+    """STACK (``many``: one or more), the outputs and gating options (with ``out``), grid
+    and smoothing."""
+    p.add_argument("stack", metavar="STACK", nargs="+" if many else None, help="stack "
+                   "(.npz, .h5), tal capture or .mat" + ("; several: --out is a folder, a "
+                   "NAME.ply each and carve.json" if many else ""))
+    _add_table(p, (_OUTPUTS if out else ()) + _GRID + (("--scheduler", dict(
+        default="sync"), "several stacks: sync (one after another, default), threads, "
+        "processes, local (a Dask LocalCluster) or a Dask scheduler's address"),) * many)
 
 
 def footprint(value):
@@ -243,7 +248,7 @@ def _reconstruction_commands(sub):
     p = _command(sub, "carve", commands.carve, "carve a voxel grid and mesh (main job)",
                  "Gate each segment l -> s into a lit / shadowed / unknown ray (time of "
                  "flight), carve the rays' visual hull and write a watertight mesh (metres).")
-    _add_reconstruction_args(p)
+    _add_reconstruction_args(p, many=True)
     _add_table(p, (_FOOTPRINT,) + _CARVE)
     p = _command(sub, "backproject", commands.backproject, "backprojection and a mesh",
                  "Backproject the shadow transient I_s = alpha I0_hat - I, normalised per "
