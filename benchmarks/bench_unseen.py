@@ -104,7 +104,8 @@ def shape_task(shape, detectors, measurements, photons, resolution, n_samples, s
                 wall = time.perf_counter() - t
                 truth = grid_occupancy(gt, rec.grid)
                 rows.append(dict(score_row(rec, gt, truth, size, n_samples), setting=name,
-                                 resolution=res, method=rec.settings.get("method"),
+                                 resolution=max(rec.grid.shape),
+                                 method=rec.settings.get("method"),
                                  trim_grid=rec.settings.get("trim_grid"),
                                  wall_s=round(wall, 2)))
     return {"shape": shape, "detectors": f"{detectors[0]}x{detectors[1]}",
@@ -179,21 +180,25 @@ def run_sparse(quick=False, scheduler="sync", out=None, scene=None, progress=Tru
     """The section ``--only sparse``: the default command and the two other priors on
     the shapes of :data:`SPARSE_SHAPES` (those of :data:`SHAPES` that carving
     reconstructs, and a lumpy blob) with sparse detector grids (:data:`SPARSE`: 30 x 20
-    at 20 photons, 20 x 14 at 300, one spot at a time), at 128^3. There the thick rays
-    are as wide as half the detectors' spacing, 17-25 mm at the detector wall, and cut
-    the objects' rims."""
+    at 20 photons, 20 x 14 at 300, one spot at a time), on the grid the default chooses
+    (:func:`shadowcarve.pipeline.auto_resolution`: 64^3 or coarser there) and, beside it,
+    at 128^3. There the thick rays are as wide as half the detectors' spacing, 17-25 mm
+    at the detector wall, and cut the objects' rims on the finer grid."""
     shapes = SPARSE_SHAPES[-2:] if quick else SPARSE_SHAPES
-    resolution = 48 if quick else 128
+    resolution = 48 if quick else None
+    runs = None if quick else [(name, None, opts) for name, opts in PRIORS] + \
+        [("default at 128^3", 128, {})]
     tasks = [dict(shape=s, detectors=d, measurements=k, photons=p, resolution=resolution,
-                  n_samples=20_000 if quick else 100_000)
+                  n_samples=20_000 if quick else 100_000, runs=runs)
              for s in shapes for d, k, p in (SPARSE[1:] if quick else SPARSE)]
     results = C.sweep(shape_task, tasks, scheduler=scheduler, progress=progress)
     table = [dict(shape=r["shape"], capture=f"{r['detectors']}, K {r['measurements']}, "
                   f"{r['photons']:g} ph", **row, objects=r["objects"])
              for r in results for row in r["rows"]]
-    print(f"\nsparse detector grids, {resolution}^3 (default: `shadowcarve carve STACK "
-          "--out MESH` as is):")
-    C.table(table, ["shape", "capture", "setting", "method", "chamfer_mm", "hausdorff_mm",
+    print(f"\nsparse detector grids, {resolution or 'the default'} grid (default: "
+          "`shadowcarve carve STACK --out MESH` as is), and the default at 128^3:")
+    C.table(table, ["shape", "capture", "setting", "resolution", "method", "chamfer_mm",
+                    "hausdorff_mm",
                     "hausdorff_rel", "fscore_10mm", "iou", "components", "objects",
                     "wall_s"])
     return {"description": run_sparse.__doc__, "resolution": resolution,

@@ -31,7 +31,7 @@ from .backproject import run as run_backproject
 from .calibration import (Calibration, apply_calibration, calibrate_stack, residuals,
                           summary_lines)
 from .carve import run as run_carve, write_evidence, write_voxel_grid
-from .carving import carve
+from .carving import AUTO_FOOTPRINT_RATIO, carve
 from .cleanup import fill_cavities, remove_unsupported
 from .consistency import check_consistency
 from .errors import InputError
@@ -47,7 +47,7 @@ from .voxels import bounding_box, default_volume, grid_for_volume, ray_spacing, 
 __all__ = ["Method", "MethodOutput", "Reconstruction", "METHODS", "reconstruct",
            "exact_hull", "write_reconstruction", "check_outputs", "check_volume", "summary",
            "reconstruct_file", "check_memory", "empty_cause", "calibrated", "calibrate_file",
-           "photon_line"]
+           "photon_line", "auto_resolution", "DEFAULT_RESOLUTION"]
 
 #: smoothing before marching cubes (voxels) when none is given
 DEFAULT_SMOOTH = {"auto": 1.0, "carve": 1.0, "likelihood": 1.0, "backproject": 0.0}
@@ -131,7 +131,7 @@ METHODS = {
 
 
 @opens_paths
-def reconstruct(stack, method="auto", *, resolution=128, volume=None, tof=True,
+def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
                 smooth=None, mesh=True, progress=None, calibrate="auto", **options):
     """Calibrate a stack, reconstruct it with one method and mesh the result.
 
@@ -140,8 +140,9 @@ def reconstruct(stack, method="auto", *, resolution=128, volume=None, tof=True,
     stack : TransientStack
     method : str
         A key of :data:`METHODS`.
-    resolution : int
-        Voxels along the longest side of the volume.
+    resolution : int, optional
+        Voxels along the longest side of the volume; default :func:`auto_resolution`
+        (:data:`DEFAULT_RESOLUTION`, coarser on sparse detector grids; a note says so).
     volume : ((3,) float, (3,) float), optional
         ``(volume_min, volume_max)`` in metres; default
         :func:`shadowcarve.voxels.default_volume`.
@@ -177,17 +178,17 @@ def reconstruct(stack, method="auto", *, resolution=128, volume=None, tof=True,
     smooth = DEFAULT_SMOOTH.get(method, 0.0) if smooth is None else smooth
     if not (np.isfinite(smooth) and smooth >= 0):
         raise InputError("smooth", f"expected voxels >= 0, found {smooth}")
+    resolution, chosen = _resolution(stack, spec, resolution, volume, options)
     grid = check_memory(stack, spec, resolution, volume)
     if smooth > max(grid.shape):
         raise InputError("smooth", f"expected voxels <= {max(grid.shape)} (the grid's "
                                    f"longest side), found {smooth}")
-    checks = check_consistency(stack)             # data that its geometry cannot explain
+    given, checks = (stack, dict(options)), check_consistency(stack)   # unexplained data
     t = time.perf_counter()
     calibration, fixed, options = calibrated(stack, calibrate, options, progress)
     seconds = time.perf_counter() - t
     if fixed is not stack:                        # judged again as the calibration left it
-        checks = check_consistency(fixed)
-    stack = fixed
+        checks, stack = check_consistency(fixed), fixed
     with progress_bar(total=2, desc=f"{method}: reconstruct, mesh", unit="stage",
                       show=progress, leave=False) as stages:
         out = spec.run(stack, resolution=resolution, volume=volume, tof=tof,
@@ -200,11 +201,37 @@ def reconstruct(stack, method="auto", *, resolution=128, volume=None, tof=True,
     fields.update(timings=timings, settings=dict(
         out.settings, smooth=float(smooth),
         calibration=", ".join(calibration.applied) or "none"))
+    if chosen and mesh and surface is None:        # too few rays for the chosen grid
+        return _on_default_grid(given, method, resolution, calibration, volume=volume,
+                                tof=tof, smooth=smooth, progress=progress)
     empty = empty_cause(out, stack.geometry) if mesh and surface is None else None
     return Reconstruction(method=method, mesh=surface, calibration=calibration,
-                          notes=tuple(checks) + _notes(out, stack.geometry)
-                          + tuple(_edge_note(out)) + tuple(calibration.notes),
+                          notes=tuple(checks) + ((chosen,) if chosen else ())
+                          + _notes(out, stack.geometry) + tuple(_edge_note(out))
+                          + tuple(calibration.notes),
                           empty=empty, **fields)
+
+
+def _resolution(stack, spec, resolution, volume, options):
+    """The grid side :func:`reconstruct` uses and the note of a choice (None: given, or
+    the default): :func:`auto_resolution` where the method's rays may be thick."""
+    if resolution is not None:
+        return resolution, None
+    if "footprint" in spec.options and options.get("footprint", "auto") == "auto":
+        return auto_resolution(stack.geometry, volume)
+    return DEFAULT_RESOLUTION, None
+
+
+def _on_default_grid(given, method, resolution, calibration, **kwargs):
+    """:func:`reconstruct` on :data:`DEFAULT_RESOLUTION` (the calibration reused) where
+    the grid :func:`auto_resolution` chose left nothing to mesh; a note says so."""
+    stack, options = given
+    rec = reconstruct(stack, method, resolution=DEFAULT_RESOLUTION, calibrate=calibration,
+                      **kwargs, **options)
+    note = (f"resolution {DEFAULT_RESOLUTION}: on the {resolution} voxels a side chosen for "
+            f"the sparse detector grid nothing was left to mesh (too few rays)")
+    return replace(rec, notes=(note,) + tuple(n for n in rec.notes
+                                              if "a coarser grid did better" not in n))
 
 
 def _surface(out, smooth, timings):
@@ -443,12 +470,52 @@ def check_volume(volume):
     return v[:3], v[3:]
 
 
-#: :func:`_notes` suggests a coarser grid where the voxel is finer than this share of the
-#: thick rays' mid-way radius: the grid whose voxel is that radius, at most
-#: SPARSE_RESOLUTION (the best of the grids measured on sparse detector grids,
-#: docs/carving.md)
+#: voxels along the volume's longest side where the detector grid does not call for fewer
+DEFAULT_RESOLUTION = 128
+#: where the voxel of :data:`DEFAULT_RESOLUTION` (or the one given, in :func:`_notes`) is
+#: finer than this share of the thick rays' mid-way radius, the grid whose voxel is that
+#: radius, at most SPARSE_RESOLUTION, is used (the best of the grids measured on sparse
+#: detector grids, docs/carving.md)
 RIM_CUT_RATIO = 0.8
 SPARSE_RESOLUTION = 64
+
+
+def auto_resolution(geometry, volume=None):
+    """The grid :func:`reconstruct` uses when none is given, and why, for a note.
+
+    :data:`DEFAULT_RESOLUTION` voxels along the volume's longest side; where the detector
+    points are so sparse that the thick rays (``footprint='auto'``) are wider mid-way than
+    the voxels by more than ``1 / RIM_CUT_RATIO``, they cut the object's rims, and the
+    grid whose voxel is their mid-way radius (at most :data:`SPARSE_RESOLUTION`) does
+    better.
+
+    Parameters
+    ----------
+    geometry : Geometry
+    volume : ((3,) float, (3,) float), optional
+        Metres; default :func:`shadowcarve.voxels.default_volume`.
+
+    Returns
+    -------
+    resolution : int
+    note : str or None
+        Why a coarser grid was chosen (None: the default).
+    """
+    vmin, vmax = default_volume(geometry) if volume is None else volume
+    side = float(np.max(np.asarray(vmax, float) - np.asarray(vmin, float)))
+    voxel = side / DEFAULT_RESOLUTION
+    spot, det = ray_spacing(geometry)
+    if not (np.isfinite(det) and np.isfinite(side)) or voxel >= AUTO_FOOTPRINT_RATIO * \
+            0.5 * min(spot, det):                 # thin rays at the default grid
+        return DEFAULT_RESOLUTION, None
+    mid = 0.25 * det          # thick rays: 0 at the spot, half a detector spacing at the wall
+    if voxel >= RIM_CUT_RATIO * mid:
+        return DEFAULT_RESOLUTION, None
+    n = max(min(SPARSE_RESOLUTION, int(side / mid)), 1)
+    return n, (f"resolution {n}, not {DEFAULT_RESOLUTION}: the detector points are "
+               f"{det * 1e3:.3g} mm apart, so the thick rays are {2e3 * mid:.2g} mm wide "
+               f"mid-way and would cut the object's rims on the finer grid (docs/carving.md, "
+               f"sparse detector grids); give `resolution` to choose")
 
 
 def _notes(out, geometry):

@@ -314,7 +314,7 @@ def read_true_visibility(stack_path, geometry):
     return vis.astype(bool)
 
 
-def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samples=100_000,
+def compare(stack_path, gt_path, report_dir, resolution=None, volume=None, n_samples=100_000,
             taus=None, progress=None, footprint="auto", solver="bp", smooth=None,
             mode="auto", methods=None, response=None, verify=True, calibrate="auto",
             method="auto", options=None):
@@ -335,7 +335,9 @@ def compare(stack_path, gt_path, report_dir, resolution=128, volume=None, n_samp
         Ground-truth mesh (any format trimesh reads), metres.
     report_dir : str
         Created if missing.
-    resolution : int
+    resolution : int, optional
+        Default: the first row's (:func:`shadowcarve.pipeline.auto_resolution` where it
+        carves), every row on that grid.
     volume : ((3,), (3,)), optional
         Metres.
     n_samples : int
@@ -392,13 +394,13 @@ def _row_runner(stack, resolution, volume, progress, smooth, options, solver):
     """``run(method, tof)``: one row's reconstruction, with the options its method takes."""
     extra = {} if smooth is None else {"smooth": smooth}
 
-    def run(method, tof):
+    def run(method, tof, grid_side=None):
         if method == "backproject":          # carving's --threshold is not backprojection's
             own = {"solver": solver, "alpha": options.get("alpha")}
         else:
             own = {k: v for k, v in options.items() if k in PIPELINE_METHODS[method].options}
-        return reconstruct(stack, method, resolution=resolution, volume=volume, tof=tof,
-                           progress=progress, calibrate="none", **extra, **own)
+        return reconstruct(stack, method, resolution=grid_side or resolution, volume=volume,
+                           tof=tof, progress=progress, calibrate="none", **extra, **own)
     return run
 
 
@@ -407,17 +409,21 @@ def _rows(run, method, methods, progress):
     :data:`METHODS` (or ``methods`` alone). Returns the reconstructions by label and the
     label of the command's row (None with ``methods``)."""
     if methods is not None:
-        return {name: run(kind, tof) for name, kind, tof in
-                progress_bar(methods, desc="compare", show=progress)}, None
+        recs, side = {}, None
+        for name, kind, tof in progress_bar(methods, desc="compare", show=progress):
+            recs[name] = run(kind, tof, side)
+            side = side or max(recs[name].grid.shape)       # every row on the first's grid
+        return recs, None
     with progress_bar(total=len(METHODS), desc="compare", show=progress) as bar:
         first = run(method, True)
+        side = max(first.grid.shape)                 # every row on the command's grid
         bar.update()
         used = str(first.settings.get("method", method)).split()[0]
         label = "likelihood" if used == "likelihood" else f"{used}-tof"
         recs = {label: first}
         for name, kind, tof in METHODS:
             if name not in recs:
-                recs[name] = run(kind, tof)
+                recs[name] = run(kind, tof, side)
                 bar.update()
     return recs, label
 

@@ -286,3 +286,54 @@ def test_the_summary_reports_the_photon_level(small_geometry, sphere_mesh, tmp_p
     assert f"{rec.rays.alpha * w.mean():.3g} expected photons" in line
     assert f"brightest {rec.rays.alpha * w.max():.3g}" in line
     assert any("limited by the light" in n for n in rec.notes)
+
+
+@pytest.mark.parametrize("detectors, expected", [((80, 55), 128), ((40, 28), 128),
+                                                 ((30, 20), 64), ((20, 14), None)])
+def test_the_default_grid_is_coarser_only_where_thick_rays_would_cut_rims(detectors,
+                                                                          expected):
+    from shadowcarve.pipeline import RIM_CUT_RATIO, SPARSE_RESOLUTION, auto_resolution
+    from shadowcarve.voxels import default_volume, ray_spacing
+    g = TwoWallSetup(detector_grid=detectors).geometry()
+    n, note = auto_resolution(g)
+    lo, hi = default_volume(g)
+    side = float(np.max(hi - lo))
+    mid = 0.25 * ray_spacing(g)[1]        # thick rays' radius mid-way: half of half a spacing
+    if side / 128 >= RIM_CUT_RATIO * mid:
+        assert (n, note) == (128, None)
+    else:                                 # the voxel of the chosen grid is that radius
+        assert n == min(SPARSE_RESOLUTION, int(side / mid)) and "resolution" in note
+    if expected is not None:
+        assert n == expected
+
+
+def test_the_plain_command_on_a_sparse_grid_uses_and_names_the_coarser_grid(tmp_path):
+    from shadowcarve.pipeline import reconstruct
+    g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(30, 20)).geometry()
+    mesh = place_in_volume(make_scene("torus"), g.volume_min, g.volume_max)
+    path = str(tmp_path / "torus.npz")
+    synthesize(mesh, g, path, photons=300.0, dark=0.002, seed=3, progress=False)
+    with read_stack(path) as stack:
+        rec = reconstruct(stack, method="carve", progress=False)
+        given = reconstruct(stack, method="carve", resolution=128, progress=False)
+        thin = reconstruct(stack, method="carve", footprint=None, progress=False)
+    assert max(rec.grid.shape) == 64 and rec.notes[0].startswith("resolution 64, not 128")
+    assert max(given.grid.shape) == 128 and not any("not 128" in n for n in given.notes)
+    assert max(thin.grid.shape) == 128                 # thin rays: no rims to cut
+
+
+def test_a_chosen_grid_that_leaves_nothing_falls_back_to_the_default(tmp_path):
+    # 4 x 3 spots and 24 x 16 detectors: on 64^3 every fragment explains too few shadows
+    g = TwoWallSetup(laser_grid=(4, 3), detector_grid=(24, 16)).geometry()
+    from shadowcarve.pipeline import reconstruct
+    mesh = place_in_volume(make_scene("mannequin"), g.volume_min, g.volume_max)
+    path = str(tmp_path / "sparse.npz")
+    synthesize(mesh, g, path, photons=1000.0, dark=0.002, seed=0, progress=False)
+    with read_stack(path) as stack:
+        coarse = reconstruct(stack, method="carve", resolution=64, progress=False)
+        rec = reconstruct(stack, method="carve", progress=False)
+        fine = reconstruct(stack, method="carve", resolution=128, progress=False)
+    assert coarse.mesh is None                         # the chosen grid alone: nothing
+    assert max(rec.grid.shape) == 128 and rec.notes[0].startswith("resolution 128")
+    np.testing.assert_array_equal(rec.occupied, fine.occupied)
+    assert not any("a coarser grid did better" in n for n in rec.notes)

@@ -78,8 +78,8 @@ _CALIBRATE = ("--calibrate", dict(choices=("auto", "none", "time", "full"), defa
               "offsets; full: also the spot positions; none: as written")
 
 _GRID = (
-    (("-r", "--resolution"), dict(type=int, default=128, metavar="N"), "voxels along the "
-     "longest side of the volume (default 128)"),
+    (("-r", "--resolution"), dict(type=int, metavar="N"), "voxels along the longest side "
+     "of the volume (default 128, fewer on sparse detector grids: the command says so)"),
     ("--volume", dict(type=float, nargs=6, metavar=VOLUME), "box to reconstruct, metres "
      "(default: the stack's volume_min/max, else the space between the walls)"),
     ("--smooth", dict(type=float, metavar="VOXELS"), "Gaussian smoothing (sigma, voxels) "
