@@ -201,10 +201,10 @@ def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
     fields.update(timings=timings, settings=dict(
         out.settings, smooth=float(smooth),
         calibration=", ".join(calibration.applied) or "none"))
-    if chosen and mesh and surface is None:        # too few rays for the chosen grid
+    empty = empty_cause(out, stack.geometry) if mesh and surface is None else None
+    if chosen and empty and empty[0] in ("resolution", "min_support"):   # the grid's fault
         return _on_default_grid(given, method, resolution, calibration, volume=volume,
                                 tof=tof, smooth=smooth, progress=progress)
-    empty = empty_cause(out, stack.geometry) if mesh and surface is None else None
     return Reconstruction(method=method, mesh=surface, calibration=calibration,
                           notes=tuple(checks) + ((chosen,) if chosen else ())
                           + _notes(out, stack.geometry) + tuple(_edge_note(out))
@@ -224,7 +224,9 @@ def _resolution(stack, spec, resolution, volume, options):
 
 def _on_default_grid(given, method, resolution, calibration, **kwargs):
     """:func:`reconstruct` on :data:`DEFAULT_RESOLUTION` (the calibration reused) where
-    the grid :func:`auto_resolution` chose left nothing to mesh; a note says so."""
+    the grid :func:`auto_resolution` chose left nothing to mesh because of its voxels
+    (too coarse, or fragments too small to explain a shadow; not where no ray is
+    shadowed or the volume misses the object); a note says so."""
     stack, options = given
     rec = reconstruct(stack, method, resolution=DEFAULT_RESOLUTION, calibrate=calibration,
                       **kwargs, **options)

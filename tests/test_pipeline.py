@@ -333,7 +333,11 @@ def test_a_chosen_grid_that_leaves_nothing_falls_back_to_the_default(tmp_path):
         coarse = reconstruct(stack, method="carve", resolution=64, progress=False)
         rec = reconstruct(stack, method="carve", progress=False)
         fine = reconstruct(stack, method="carve", resolution=128, progress=False)
+        hopeless = reconstruct(stack, method="carve", min_evidence=1e9, progress=False)
     assert coarse.mesh is None                         # the chosen grid alone: nothing
     assert max(rec.grid.shape) == 128 and rec.notes[0].startswith("resolution 128")
     np.testing.assert_array_equal(rec.occupied, fine.occupied)
     assert not any("a coarser grid did better" in n for n in rec.notes)
+    # no ray shadowed: not the grid's fault, so not run again on the finer grid
+    assert hopeless.mesh is None and max(hopeless.grid.shape) == 64
+    assert hopeless.empty[0] is None and "shadowed ray" in hopeless.empty[1]
