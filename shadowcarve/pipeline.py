@@ -31,7 +31,7 @@ from .backproject import run as run_backproject
 from .calibration import (Calibration, apply_calibration, calibrate_stack, residuals,
                           summary_lines)
 from .carve import run as run_carve, write_evidence, write_voxel_grid
-from .carving import AUTO_FOOTPRINT_RATIO, carve
+from .carving import auto_footprint, carve
 from .cleanup import fill_cavities, remove_unsupported
 from .consistency import check_consistency
 from .errors import InputError
@@ -506,18 +506,24 @@ def auto_resolution(geometry, volume=None):
     vmin, vmax = default_volume(geometry) if volume is None else volume
     side = float(np.max(np.asarray(vmax, float) - np.asarray(vmin, float)))
     voxel = side / DEFAULT_RESOLUTION
-    spot, det = ray_spacing(geometry)
-    if not (np.isfinite(det) and np.isfinite(side)) or voxel >= AUTO_FOOTPRINT_RATIO * \
-            0.5 * min(spot, det):                 # thin rays at the default grid
-        return DEFAULT_RESOLUTION, None
+    if not np.isfinite(side) or auto_footprint(geometry.laser_points,
+                                               geometry.detector_points, voxel) is None:
+        return DEFAULT_RESOLUTION, None           # thin rays on the default grid
+    det = ray_spacing(geometry)[1]
     mid = 0.25 * det          # thick rays: 0 at the spot, half a detector spacing at the wall
     if voxel >= RIM_CUT_RATIO * mid:
         return DEFAULT_RESOLUTION, None
-    n = max(min(SPARSE_RESOLUTION, int(side / mid)), 1)
+    n = _sparse_side(side, mid)
     return n, (f"resolution {n}, not {DEFAULT_RESOLUTION}: the detector points are "
                f"{det * 1e3:.3g} mm apart, so the thick rays are {2e3 * mid:.2g} mm wide "
                f"mid-way and would cut the object's rims on the finer grid (docs/carving.md, "
                f"sparse detector grids); give `resolution` to choose")
+
+
+def _sparse_side(side, mid):
+    """Voxels a side of the grid whose voxel is the thick rays' mid-way radius ``mid``
+    (metres; ``side`` the volume's longest side), at most :data:`SPARSE_RESOLUTION`."""
+    return max(min(SPARSE_RESOLUTION, int(side / mid)), 1)
 
 
 def _notes(out, geometry):
@@ -539,7 +545,7 @@ def _notes(out, geometry):
     if radii is not None and out.rays is not None and \
             grid.voxel_size < RIM_CUT_RATIO * 0.5 * (radii[0] + radii[1]):
         mid = 0.5 * (radii[0] + radii[1])
-        coarser = min(SPARSE_RESOLUTION, int(max(grid.shape) * grid.voxel_size / mid))
+        coarser = _sparse_side(max(grid.shape) * grid.voxel_size, mid)
         notes.append(f"the thick rays are {2e3 * mid:.2g} mm wide mid-way, "
                      f"{2 * mid / grid.voxel_size:.1f} voxels: they cut the object's rims, and "
                      f"the rays that lose their blocker pin and keep flares instead; with "

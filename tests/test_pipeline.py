@@ -307,12 +307,18 @@ def test_the_default_grid_is_coarser_only_where_thick_rays_would_cut_rims(detect
         assert n == expected
 
 
+def _sparse_stack(folder, scene, lasers, detectors, photons, seed):
+    """The path of a per-spot stack of a data_synth scene, dark 0.002."""
+    g = TwoWallSetup(laser_grid=lasers, detector_grid=detectors).geometry()
+    mesh = place_in_volume(make_scene(scene), g.volume_min, g.volume_max)
+    path = str(folder / f"{scene}.npz")
+    synthesize(mesh, g, path, photons=photons, dark=0.002, seed=seed, progress=False)
+    return path
+
+
 def test_the_plain_command_on_a_sparse_grid_uses_and_names_the_coarser_grid(tmp_path):
     from shadowcarve.pipeline import reconstruct
-    g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(30, 20)).geometry()
-    mesh = place_in_volume(make_scene("torus"), g.volume_min, g.volume_max)
-    path = str(tmp_path / "torus.npz")
-    synthesize(mesh, g, path, photons=300.0, dark=0.002, seed=3, progress=False)
+    path = _sparse_stack(tmp_path, "torus", (6, 4), (30, 20), photons=300.0, seed=3)
     with read_stack(path) as stack:
         rec = reconstruct(stack, method="carve", progress=False)
         given = reconstruct(stack, method="carve", resolution=128, progress=False)
@@ -324,11 +330,8 @@ def test_the_plain_command_on_a_sparse_grid_uses_and_names_the_coarser_grid(tmp_
 
 def test_a_chosen_grid_that_leaves_nothing_falls_back_to_the_default(tmp_path):
     # 4 x 3 spots and 24 x 16 detectors: on 64^3 every fragment explains too few shadows
-    g = TwoWallSetup(laser_grid=(4, 3), detector_grid=(24, 16)).geometry()
     from shadowcarve.pipeline import reconstruct
-    mesh = place_in_volume(make_scene("mannequin"), g.volume_min, g.volume_max)
-    path = str(tmp_path / "sparse.npz")
-    synthesize(mesh, g, path, photons=1000.0, dark=0.002, seed=0, progress=False)
+    path = _sparse_stack(tmp_path, "mannequin", (4, 3), (24, 16), photons=1000.0, seed=0)
     with read_stack(path) as stack:
         coarse = reconstruct(stack, method="carve", resolution=64, progress=False)
         rec = reconstruct(stack, method="carve", progress=False)
