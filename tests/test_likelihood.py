@@ -1,7 +1,5 @@
 """The transient likelihood: gradient, forward model against the synthesizer, fits."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -11,8 +9,8 @@ from data_synth.scenes import make_scene
 from shadowcarve.carve import carve
 from shadowcarve.errors import InputError
 from shadowcarve.gating import ShadowRays
-from shadowcarve.likelihood import (decided_exactly, fit_occupancy, likelihood_stack,
-                                    objective, transient_model, tv_prior)
+from shadowcarve.likelihood import (PoissonWorkspace, decided_exactly, fit_occupancy,
+                                    likelihood_stack, objective, transient_model, tv_prior)
 from shadowcarve.metrics import grid_occupancy, volume_metrics
 from shadowcarve.voxels import grid_for_volume
 
@@ -208,7 +206,7 @@ def test_given_rays_skip_the_first_gating_and_change_nothing(torus_setup,
                                                              monkeypatch):
     """The rays of the carving that asked for the fit (what method 'auto' passes on): the
     same fit as gating again, with one gating pass less."""
-    import shadowcarve.likelihood as lik
+    import shadowcarve.likelihood.job as lik
     from shadowcarve.gating import gate_stack
     geometry, _, vis = torus_setup
     stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
@@ -329,14 +327,17 @@ def test_cropped_objective_is_the_whole_grids(torus_setup, stack_from_visibility
                                rtol=1e-12)
     # the stored path matrix gives the traversal's numbers (and is not stored when it
     # would not fit)
-    assert not replace(sub).store_paths(max_bytes=0)
-    assert sub.store_paths()
-    assert objective(sub, xs, 140.0, 2.0, 0.3)[0] == pytest.approx(value_c, rel=1e-13)
-    # the next evaluation recomputes only the transients whose rays changed: the same
-    # numbers as a fresh model's
+    assert sub.with_paths(max_bytes=0).paths is None
+    sub = sub.with_paths()
+    assert sub.paths is not None
+    workspace = PoissonWorkspace()
+    assert objective(sub, xs, 140.0, 2.0, 0.3, workspace)[0] == pytest.approx(value_c,
+                                                                            rel=1e-13)
+    # the next evaluation with the workspace recomputes only the transients whose rays
+    # changed: the same numbers as an evaluation without it
     xs[:40] = 0.0
-    again = objective(sub, xs, 140.0, 2.0, 0.3)
-    fresh = objective(replace(sub), xs, 140.0, 2.0, 0.3)
+    again = objective(sub, xs, 140.0, 2.0, 0.3, workspace)
+    fresh = objective(sub, xs, 140.0, 2.0, 0.3)
     assert again[0] == fresh[0] and again[2] == fresh[2]
     np.testing.assert_array_equal(again[1], fresh[1])
 

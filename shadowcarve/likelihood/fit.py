@@ -1,0 +1,458 @@
+"""The fit: occupancy that explains every read bin, under a total-variation prior.
+
+:func:`fit_occupancy` minimises the Poisson deviance of a :class:`TransientModel` plus the
+priors (:func:`objective`, exact gradient) with SciPy's L-BFGS-B, alternating with the
+maximum-likelihood alpha (:func:`alpha_given_transmittance`); :func:`carving_fit` scores an
+occupancy as it is. The model and the fit are described in :mod:`shadowcarve.likelihood`.
+"""
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import Bounds, minimize
+
+from .._kernels import alpha_slope, tv_terms
+from ..cleanup import fill_cavities
+from ..errors import InputError
+from ..progress import progress_bar
+from .model import PoissonWorkspace
+
+__all__ = ["LikelihoodFit", "fit_occupancy", "objective", "tv_prior",
+           "alpha_given_transmittance", "crop_box", "binary_transmittance", "carving_fit",
+           "occupancy_deviance", "CROP_MARGIN"]
+
+_TV_EPS = 0.05
+
+#: Voxels the crop box of the fit extends beyond the start's occupied voxels on each side
+#: (:func:`crop_box`): a voxel more than the fit over the whole grid grows its occupied
+#: voxels beyond the carving's box near the object (docs/likelihood.md, "Crop"). Fog the
+#: whole-grid fit grows far from the object, which no margin short of the grid would
+#: hold, the cropped fit leaves empty.
+CROP_MARGIN = 3
+
+
+
+def tv_prior(p, weight, eps=_TV_EPS, empty_faces=None):
+    """Smoothed total variation ``weight * sum (sqrt(dp^2 + eps^2) - eps)`` over the
+    6-neighbour pairs of a volume, and its gradient.
+
+    Parameters
+    ----------
+    p : (nx, ny, nz) float
+    weight : float
+    eps : float
+    empty_faces : (2, 3) bool, optional
+        Lower and upper faces of the volume beyond which lies a layer of voxels with
+        p = 0 (a crop inside a larger grid, :attr:`TransientModel.empty_faces`): their
+        pairs with the face's voxels count too, so the value is that of the larger
+        volume (its other pairs, between empty voxels, add 0). Default: none.
+
+    Returns
+    -------
+    value : float
+    grad : (nx, ny, nz) float
+    """
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    if p.ndim != 3:
+        raise InputError("p", f"expected a volume (nx, ny, nz), found shape {p.shape}")
+    faces = np.zeros((2, 3), bool) if empty_faces is None else np.asarray(empty_faces,
+                                                                            bool)
+    if faces.shape != (2, 3):
+        raise InputError("empty_faces", f"expected shape (2, 3), found {faces.shape}")
+    grad = np.empty_like(p)
+    if weight == 0:
+        grad[...] = 0.0
+        return 0.0, grad
+    value = tv_terms(p, float(eps), faces[0], faces[1], grad)
+    grad *= weight
+    return weight * float(value), grad
+
+
+@dataclass(frozen=True, eq=False)
+class LikelihoodFit:
+    """What :func:`fit_occupancy` found: occupancy, alpha and the per-ray residuals.
+
+    Attributes
+    ----------
+    grid : Grid
+        The voxels (as the carving's).
+    probability : (nx, ny, nz) float
+        Occupancy probability ``p = 1 - exp(-x)``.
+    depth : (nx, ny, nz) float
+        Optical depth per voxel length x (``sigma = depth / voxel_size``, 1/m).
+    occupied : (nx, ny, nz) bool
+        ``probability >= 0.5``.
+    alpha : float
+        Radiance scale (fitted or given).
+    ray_residual : (L, S) float
+        Matched-filter z-score of each segment's pulse, combined over the measurements
+        it is on in (``sum z / sqrt(n)``); NaN for segments never on or missing the grid.
+    transient_deviance : (K, S) float
+        Poisson deviance of each transient over its read bins.
+    read_bins : (K, S) int
+        Read bins of each transient (the deviance's degrees of freedom, about).
+    objective : float
+        Final value: deviance / 2 + priors.
+    iterations : int
+    params : dict
+        The settings used and the optimiser's message.
+    """
+
+    grid: object
+    probability: np.ndarray
+    depth: np.ndarray
+    occupied: np.ndarray
+    alpha: float
+    ray_residual: np.ndarray
+    transient_deviance: np.ndarray
+    read_bins: np.ndarray
+    objective: float
+    iterations: int
+    params: dict = field(default_factory=dict)
+
+    def solid(self):
+        """(nx, ny, nz) bool: occupied voxels with enclosed cavities filled."""
+        return fill_cavities(self.occupied)
+
+    def mesh_field(self):
+        """(nx, ny, nz) float: the probability with enclosed cavities set to 1; its 0.5
+        level set (:func:`shadowcarve.mesh.volume_mesh`) is the result's surface."""
+        return np.where(self.solid() & ~self.occupied, 1.0, self.probability)
+
+
+def objective(model, x, alpha, smoothness=3.0, sparsity=0.0, workspace=None):
+    """The fit's objective and its exact gradient.
+
+    Parameters
+    ----------
+    model : TransientModel
+        The whole model, or a crop (:meth:`TransientModel.crop`): then the value and the
+        gradient are the whole model's at x embedded in the parent grid with 0 elsewhere.
+    x : (n_voxels,) float
+        Optical depth per voxel length, >= 0.
+    alpha : float
+    smoothness, sparsity : float
+        See :func:`fit_occupancy`.
+    workspace : PoissonWorkspace, optional
+        An optimiser's scratch for repeated calls on ``model``
+        (:meth:`TransientModel.poisson`); the numbers are the same without it.
+
+    Returns
+    -------
+    value : float
+        Poisson deviance / 2 over the read bins + smoothness * TV(p) + sparsity * sum p.
+    grad_x : (n_voxels,) float
+    grad_log_alpha : float
+        Derivative with respect to log alpha (the data term alone).
+    """
+    x = np.asarray(x, np.float64).ravel()
+    trans = np.exp(-model.depths(x))
+    terms = model.poisson(trans, alpha, mu=False, workspace=workspace)
+    value = 0.5 * float(terms["deviance"].sum())
+    grad = model.spread(-terms["grad_t"] * trans)
+    decay = np.exp(-x)
+    p = (1.0 - decay).reshape(model.grid.shape)
+    tv, g_tv = tv_prior(p, smoothness, empty_faces=model.empty_faces)
+    value += tv + sparsity * float(p.sum())
+    grad += (g_tv.ravel() + sparsity) * decay
+    return value, grad, terms["grad_log_alpha"]
+
+
+def alpha_given_transmittance(model, transmittance, alpha, steps=30):
+    """Maximum-likelihood alpha for fixed per-ray transmittances: the root of the NLL's
+    derivative with respect to log alpha (one root: the NLL is convex in alpha),
+    bracketed, then found by Newton's method in log alpha safeguarded by bisection.
+
+    The expected counts are ``dark + alpha * rates`` with the rates per unit alpha
+    (:meth:`TransientModel.unit_rates`) computed once, so each step is one pass over the
+    read bins, not a Poisson evaluation.
+
+    Parameters
+    ----------
+    model : TransientModel
+    transmittance : (R,) float
+    alpha : float
+        Start.
+    steps : int
+        Precision: the root to within the bracket's width (log 1.5) / 2**steps (30 give
+        4e-10 relative, as many bisection steps would; Newton needs about 5).
+
+    Returns
+    -------
+    alpha : float
+    """
+    rates = model.unit_rates(transmittance)
+
+    def slope(y):
+        return alpha_slope(model.bin_offsets, model.counts, rates, model.dark,
+                           float(np.exp(y)))
+
+    lo = hi = float(np.log(alpha))
+    at_lo = at_hi = slope(lo)
+    step = np.log(1.5) if at_lo[0] < 0 else -np.log(1.5)   # the NLL falls towards larger
+    for _ in range(20):                                     # alpha if g < 0: bracket
+        hi = lo + step
+        at_hi = slope(hi)
+        if (at_hi[0] < 0) != (at_lo[0] < 0):
+            break
+        lo, at_lo = hi, at_hi
+    else:
+        return float(np.exp(hi))
+    (a, ga), (b, gb) = sorted(((lo, at_lo), (hi, at_hi)))     # g(a) < 0 < g(b)
+    tol = (b - a) / 2.0 ** int(steps)
+    y, (gy, dg) = (a, ga) if abs(ga[0]) < abs(gb[0]) else (b, gb)   # Newton from the
+    for _ in range(int(steps) + 1):                                  # end nearer the root
+        newton = y - gy / dg if dg > 0 else np.nan
+        if abs(newton - y) <= tol:
+            return float(np.exp(newton))
+        nxt = newton if a < newton < b else 0.5 * (a + b)
+        if b - a <= tol:
+            return float(np.exp(nxt))
+        y = nxt
+        gy, dg = slope(y)
+        if gy < 0:
+            a = y
+        else:
+            b = y
+    return float(np.exp(y))
+
+
+def crop_box(occupied, margin=CROP_MARGIN):
+    """The voxels a fit started from ``occupied`` leaves free: the bounding box of
+    ``binary_dilation(occupied, margin)`` (the occupied voxels' box grown by ``margin``
+    voxels on each side), inside the grid.
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+    margin : int
+        Voxels, >= 0.
+
+    Returns
+    -------
+    box : ((3,) int, (3,) int) or None
+        ``lo, hi``: the voxels ``lo:hi``; None when nothing is occupied.
+    """
+    occ = np.asarray(occupied, bool)
+    if occ.ndim != 3:
+        raise InputError("occupied", f"expected a volume (nx, ny, nz), found shape "
+                         f"{occ.shape}")
+    if int(margin) != margin or margin < 0:
+        raise InputError("margin", f"expected an integer >= 0, found {margin}")
+    if not occ.any():
+        return None
+    lo = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[0]
+                   for a in range(3)])
+    hi = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[-1]
+                   for a in range(3)]) + 1
+    return np.maximum(lo - int(margin), 0), np.minimum(hi + int(margin), occ.shape)
+
+
+def binary_transmittance(model, x):
+    """(R,) float: rays lit (1) or blocked (0) by the volume x: what alpha is fitted on. The object is
+    opaque; the partial transmittances of the rays that graze a soft surface would bias
+    alpha up, most at a few photons per ray."""
+    return (model.depths(x) < np.log(2.0)).astype(np.float64)
+
+
+def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state):
+    """One L-BFGS-B run over x in [0, max_depth] at fixed alpha (a tqdm bar of its
+    iterations when ``state['progress']``)."""
+    def fun(z):
+        value, grad, _ = objective(model, z, alpha, smoothness, sparsity,
+                                   state["workspace"])
+        state["evaluations"] += 1
+        return value, grad
+
+    # Bounds, not a list of n pairs: SciPy converts the list to arrays and back (seconds
+    # at a million voxels); the bounds are the same
+    with progress_bar(total=int(iterations), desc="likelihood fit", unit="iteration", leave=False,
+              show=state.get("progress")) as bar:
+        return minimize(fun, x, jac=True, method="L-BFGS-B",
+                        bounds=Bounds(0.0, float(max_depth)),
+                        callback=lambda _: bar.update(),
+                        options={"maxiter": int(iterations), "maxcor": 10, "ftol": 1e-10,
+                                 "gtol": 1e-8})
+
+
+def _residuals(model, fit_model, x, alpha, shape_ls):
+    """Per-segment z-scores and per-transient deviances of a fitted volume x (on
+    ``fit_model``, the model or its crop: the same read bins, so the crop's expected
+    counts give every segment of ``model`` its z-score, the rays outside the crop lit)."""
+    op = model.operator
+    terms = fit_model.poisson(np.exp(-fit_model.depths(x)), alpha)
+    z = model.ray_zscores(terms["mu"])
+    L, S = shape_ls
+    zsum = np.zeros((L, S))
+    n = np.zeros((L, S))
+    np.add.at(zsum, (op.ray_l, op.ray_s), z)
+    np.add.at(n, (op.ray_l, op.ray_s), 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        resid = np.where(n > 0, zsum / np.sqrt(n), np.nan)
+    K = op.n_measurements
+    return (resid, terms["deviance"].reshape(K, S),
+            np.diff(model.bin_offsets).reshape(K, S), terms)
+
+
+def _fit_rounds(model, x, alpha, smoothness, sparsity, iterations, fit_alpha, alpha_rounds,
+                max_depth, progress=False):
+    """The alternation of :func:`fit_occupancy` on one model: (x, alpha, last L-BFGS-B
+    result, iterations, alpha history, evaluations)."""
+    state = {"evaluations": 0, "progress": progress, "workspace": PoissonWorkspace()}
+    nit, history = 0, [alpha]
+    for r in range(1 + (int(alpha_rounds) if fit_alpha else 0)):
+        if fit_alpha:   # maximum-likelihood alpha given the current transmittances
+            alpha = alpha_given_transmittance(model, binary_transmittance(model, x), alpha)
+            history.append(alpha)
+        res = _lbfgsb(model, x, alpha, float(smoothness), float(sparsity),
+                      iterations if r == 0 else max(1, iterations // 4), max_depth, state)
+        x, nit = res.x, nit + int(res.nit)
+    return x, alpha, res, nit, history, state["evaluations"]
+
+
+def _check_fit_options(smoothness, sparsity, max_depth, iterations):
+    for name, value in (("smoothness", smoothness), ("sparsity", sparsity)):
+        if not (np.isfinite(value) and value >= 0):
+            raise InputError(name, f"expected a number >= 0, found {value}")
+    if not (np.isfinite(max_depth) and max_depth > 0):
+        raise InputError("max_depth", f"expected a number > 0, found {max_depth}")
+    if int(iterations) != iterations or iterations < 0:
+        raise InputError("iterations", f"expected an integer >= 0, found {iterations}")
+
+
+def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
+                  fit_alpha=False, alpha_rounds=1, max_depth=5.0, n_spots=None, crop=None,
+                  progress=False):
+    """Fit the optical depth of every voxel to the stack (see the module notes).
+
+    Parameters
+    ----------
+    model : TransientModel
+    x0 : (nx, ny, nz) float, optional
+        Start (optical depth per voxel length; default 0: all empty).
+    smoothness : float
+        Weight of the total-variation prior on p, nats per unit jump across a face.
+    sparsity : float
+        Weight of ``sum p``, nats per occupied voxel.
+    iterations : int
+        L-BFGS-B iterations at most (of the first round; later rounds half as many).
+    fit_alpha : bool
+        Refit alpha: before the fit and ``alpha_rounds`` times after it, the
+        maximum-likelihood alpha given the current rays, each lit (T > 0.5) or blocked
+        (:func:`alpha_given_transmittance`), each time followed by a fit of x from where
+        it was (later rounds: a quarter of the iterations). (A joint fit is degenerate: a
+        larger alpha with a thin fog along every ray explains the data as well.) False:
+        keep ``model.alpha``.
+    alpha_rounds : int
+    max_depth : float
+        Upper bound of x (p <= 1 - exp(-max_depth)).
+    n_spots : int, optional
+        L, for the shape of the per-segment residuals (default: the largest spot index
+        of the rays + 1).
+    crop : ((3,) int, (3,) int), optional
+        Free voxels ``lo:hi`` (:func:`crop_box` of the start); every other voxel is fixed
+        at x = 0 (empty; x0 there is ignored). The fit runs on
+        :meth:`TransientModel.crop`, whose objective and gradient are the whole model's
+        at x = 0 outside the box, over fewer voxels and rays; the result is on the whole
+        grid, with every segment's residual. Default: every voxel is free.
+    progress : bool or None
+        A bar of the L-BFGS-B iterations (None: on a terminal only).
+
+    Returns
+    -------
+    fit : LikelihoodFit
+    """
+    _check_fit_options(smoothness, sparsity, max_depth, iterations)
+    grid = model.grid
+    n = grid.n_voxels
+    x = np.zeros(n) if x0 is None else np.clip(np.asarray(x0, float).ravel(), 0, max_depth)
+    if x.size != n:
+        raise InputError("x0", f"expected {n} voxels, found {x.size}")
+    if crop is None:
+        fit_model, xs = model, x
+    else:
+        fit_model = model.crop(*crop)
+        box = tuple(slice(a, b) for a, b in zip(*fit_model.box))
+        xs = x.reshape(grid.shape)[box].ravel()
+    fit_model = fit_model.with_paths()
+    xs, alpha, res, nit, history, evaluations = _fit_rounds(
+        fit_model, xs, model.alpha, smoothness, sparsity, iterations, fit_alpha,
+        alpha_rounds, max_depth, progress)
+    if crop is None:
+        x = xs
+    else:
+        x = np.zeros(grid.shape)
+        x[box] = xs.reshape(fit_model.grid.shape)
+    op = model.operator
+    L = int(op.ray_l.max()) + 1 if n_spots is None and len(op.ray_l) else int(n_spots or 1)
+    resid, dev, nbins, _ = _residuals(model, fit_model, xs, alpha, (L, op.n_detectors))
+    prob = (1.0 - np.exp(-x)).reshape(grid.shape)
+    params = {"smoothness": float(smoothness), "sparsity": float(sparsity),
+              "max_depth": float(max_depth), "fit_alpha": bool(fit_alpha),
+              "alpha_history": history,
+              "window_sigmas": model.window_sigmas, "evaluations": evaluations,
+              "message": str(res.message), "read_bins": int(len(model.counts)),
+              "rays": model.n_rays, "free_voxels": fit_model.grid.n_voxels,
+              "free_rays": fit_model.n_rays, "stored_paths": fit_model.paths is not None,
+              "crop": None if crop is None else np.asarray(fit_model.box).tolist()}
+    return LikelihoodFit(grid=grid, probability=prob, depth=x.reshape(grid.shape),
+                         occupied=prob >= 0.5, alpha=alpha, ray_residual=resid,
+                         transient_deviance=dev, read_bins=nbins, objective=float(res.fun),
+                         iterations=nit, params=params)
+
+
+def carving_fit(model, occupied, max_depth=5.0, n_spots=None):
+    """A :class:`LikelihoodFit` of the occupancy ``occupied`` itself: optical depth
+    ``max_depth`` in its voxels, 0 elsewhere; the residuals and deviances are those of
+    its rays, each lit or blocked.
+
+    Parameters
+    ----------
+    model : TransientModel
+    occupied : (nx, ny, nz) bool
+    max_depth : float
+    n_spots : int, optional
+        L (see :func:`fit_occupancy`).
+
+    Returns
+    -------
+    fit : LikelihoodFit
+        ``iterations`` 0; ``params['message']`` says the fit was not run.
+    """
+    occupied = np.asarray(occupied, bool)
+    if occupied.shape != model.grid.shape:
+        raise InputError("occupied", f"expected shape {model.grid.shape}, found "
+                         f"{occupied.shape}")
+    x = np.where(occupied, float(max_depth), 0.0)
+    op = model.operator
+    L = int(op.ray_l.max()) + 1 if n_spots is None and len(op.ray_l) else int(n_spots or 1)
+    resid, dev, nbins, _ = _residuals(model, model, x, model.alpha, (L, op.n_detectors))
+    value = 0.5 * float(dev.sum())
+    params = {"smoothness": 0.0, "sparsity": 0.0, "max_depth": float(max_depth),
+              "fit_alpha": False, "alpha_history": [model.alpha],
+              "window_sigmas": model.window_sigmas, "evaluations": 0,
+              "message": "not fitted: noiseless stack with every ray decided (its "
+                         "likelihood ranks no consistent occupancy above the carving)",
+              "read_bins": int(len(model.counts)), "rays": model.n_rays}
+    return LikelihoodFit(grid=model.grid, probability=(1.0 - np.exp(-x)),
+                         depth=x, occupied=occupied.copy(), alpha=model.alpha,
+                         ray_residual=resid, transient_deviance=dev, read_bins=nbins,
+                         objective=value, iterations=0, params=params)
+
+
+def occupancy_deviance(model, occupied, max_depth=5.0):
+    """The Poisson deviance of the model's read bins given an opaque occupancy: depth
+    ``max_depth`` in the voxels ``occupied``, 0 elsewhere (the data term of
+    :func:`objective`, times 2, with no prior); lower explains the counts better.
+
+    Parameters
+    ----------
+    model : TransientModel
+    occupied : (nx, ny, nz) bool
+    max_depth : float
+
+    Returns
+    -------
+    deviance : float
+    """
+    return float(carving_fit(model, occupied, max_depth).transient_deviance.sum())

@@ -1,0 +1,245 @@
+"""The whole job: gate, carve, calibrate alpha and fit, and the likelihood method's run.
+
+:func:`likelihood_stack` is the main call (the carving starts the fit, alpha is calibrated
+by maximum likelihood, gating and carving run again with it, then the fit); :func:`run`
+is the method of :data:`shadowcarve.pipeline.METHODS` (the fit cleaned with the rays it
+blocks).
+"""
+
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from ..carving import carve
+from ..cleanup import TRIM_SIDE
+from ..errors import InputError
+from ..gating import gate_stack, is_photon_counts
+from ..io import atomic_path, opens_paths
+from ..method import (MIN_SUPPORT, MethodOutput, check_trim_side, clean_occupancy,
+                      passes_options_to)
+from ..voxels import default_volume, grid_for_volume
+from .fit import (CROP_MARGIN, alpha_given_transmittance, binary_transmittance,
+                  carving_fit, crop_box, fit_occupancy)
+from .model import transient_model
+
+__all__ = ["likelihood_stack", "auto_smoothness", "decided_exactly", "write_fit", "run"]
+
+
+
+def auto_smoothness(model, scale=0.6, lo=1.0, hi=6.0):
+    """The default TV weight: ``scale * sqrt(photons)`` clipped to ``[lo, hi]`` nats per
+    face, with ``photons = alpha * mean(unit_amps)`` the mean expected photons of an
+    unoccluded ray. The data's evidence grows with the photons; a fixed weight either
+    erodes the object at a few photons per ray or lets wrong lit rays drill at hundreds
+    (docs/likelihood.md, "Defaults and why")."""
+    photons = model.alpha * float(np.mean(model.unit_amps)) if model.n_rays else 0.0
+    return float(np.clip(scale * np.sqrt(max(photons, 0.0)), lo, hi))
+
+
+def _gate_and_carve(stack, grid, alpha, options, timings, rays=None):
+    """Gating (unless ``rays`` are given) and the carving that starts the fit, and
+    ``timings`` with their seconds added."""
+    if rays is not None and rays.state.shape != (stack.n_spots, stack.n_detectors):
+        raise InputError("rays", f"expected the rays of this stack, ({stack.n_spots}, "
+                                 f"{stack.n_detectors}) segments, found {rays.state.shape}")
+    if rays is None:
+        t = time.perf_counter()
+        rays = gate_stack(stack, alpha=alpha, gate_sigmas=options["gate_sigmas"],
+                          min_evidence=options["min_evidence"],
+                          reference=options["reference"], progress=options["progress"])
+        timings["gating"] = timings.get("gating", 0.0) + time.perf_counter() - t
+    t = time.perf_counter()
+    carving = carve(rays, grid, mode=options["mode"], footprint=options["footprint"],
+                    **options["carve_options"])
+    timings["carving"] = timings.get("carving", 0.0) + time.perf_counter() - t
+    return rays, carving, timings
+
+
+def _crop_of(carving, margin):
+    """The fit's free voxels given its start (None: all of them)."""
+    return None if margin is None else crop_box(carving.occupied, margin)
+
+
+def _calibrate(stack, grid, model, carving, fit_options, options, timings):
+    """alpha by maximum likelihood: given the carving's transmittances, then after a
+    short fit; then gating and carving again with it (their decisions depend on it)."""
+    t = time.perf_counter()
+    x0 = np.where(carving.occupied, fit_options["init_depth"], 0.0)
+    pre = fit_occupancy(model, x0, smoothness=fit_options["smoothness"],
+                        sparsity=fit_options["sparsity"],
+                        iterations=max(1, fit_options["iterations"] // 4), fit_alpha=True,
+                        alpha_rounds=0, max_depth=fit_options["max_depth"],
+                        crop=_crop_of(carving, fit_options["margin"]),
+                        progress=options["progress"])
+    alpha = alpha_given_transmittance(model, binary_transmittance(model, pre.depth),
+                                      pre.alpha)
+    timings["alpha"] = time.perf_counter() - t
+    rays, carving, _ = _gate_and_carve(stack, grid, alpha, options, timings)
+    rays = replace(rays, alpha_source="maximum likelihood")
+    return replace(model, alpha=alpha), rays, carving, [model.alpha, pre.alpha, alpha]
+
+
+def _check_job(stack, init_depth, max_depth, margin, mode, volume, resolution):
+    """The carving's mode and the grid, once the fit's options are checked."""
+    if not (np.isfinite(init_depth) and 0 <= init_depth <= max_depth):
+        raise InputError("init_depth", f"expected a number in [0, max_depth = "
+                         f"{max_depth}], found {init_depth}")
+    if margin is not None and (int(margin) != margin or margin < 0):
+        raise InputError("margin", f"expected an integer >= 0 or None, found {margin}")
+    grid = grid_for_volume(*(default_volume(stack.geometry) if volume is None else volume),
+                           resolution)
+    if mode == "auto":
+        return ("robust" if is_photon_counts(stack) else "exact"), grid
+    return mode, grid
+
+
+@passes_options_to(carve)
+@opens_paths
+def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=None,
+                     smoothness=None, sparsity=0.0, iterations=60, init_depth=1.5,
+                     max_depth=5.0, fit_alpha=None, window_sigmas=3.0, radius=0.4,
+                     mode="auto", footprint="auto", gate_sigmas=3.0, min_evidence=3.0,
+                     progress=False, margin=CROP_MARGIN, rays=None, **carve_options):
+    """Gate, carve and fit the occupancy to the whole transient: the main job, as one call.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    resolution, volume
+        The grid, as for :func:`shadowcarve.carve.carve_stack` (voxels along the longest
+        side; ``(volume_min, volume_max)`` in metres, default the stack's).
+    alpha : float, optional
+        Radiance scale; default: estimated (see ``fit_alpha``).
+    reference : TransientStack, optional
+        Empty-scene capture (see :func:`shadowcarve.gating.gate_stack`).
+    smoothness : float, optional
+        See :func:`fit_occupancy`. Default :func:`auto_smoothness` of the photons of an
+        unoccluded ray (with the calibrated alpha).
+    sparsity, iterations, max_depth
+        See :func:`fit_occupancy`.
+    init_depth : float
+        Start x of the voxels the carving calls occupied (0 elsewhere).
+    fit_alpha : bool, optional
+        Calibrate alpha (default: when it is not given; gating's estimate is biased
+        under multiplexing and at a few photons per ray, see docs/likelihood.md): the
+        maximum-likelihood alpha given the carving's rays, a fit of a quarter of
+        ``iterations``, the same given its rays; gating and carving again, the fit.
+    window_sigmas, radius : float
+        See :func:`transient_model`.
+    mode, footprint, gate_sigmas, min_evidence, **carve_options
+        The carving that starts the fit (:func:`shadowcarve.carve.carve_stack`).
+    progress : bool or None
+    margin : int, optional
+        Voxels: the fits are free inside the carving's bounding box grown by this many
+        (:func:`crop_box`, ``CROP_MARGIN``), every other voxel empty; None (or an empty
+        carving): every voxel is free (slower).
+    rays : ShadowRays, optional
+        This stack gated with these ``alpha``, ``gate_sigmas``, ``min_evidence``,
+        ``reference`` (e.g. by a carving): the first gating is skipped (same rays).
+
+    Returns
+    -------
+    rays : ShadowRays
+    carving : Carving
+        The start.
+    fit : LikelihoodFit
+        The carving itself (:func:`carving_fit`, not fitted) when the stack is noiseless
+        and gating decided every ray (:func:`decided_exactly`).
+    timings : dict
+        Seconds: gating, carving, model (precomputation), alpha (calibration, when
+        fitted; gating and carving include their second pass), fit (when fitted).
+    """
+    mode, grid = _check_job(stack, init_depth, max_depth, margin, mode, volume, resolution)
+    options = {"gate_sigmas": gate_sigmas, "min_evidence": min_evidence,
+               "reference": reference, "progress": progress, "mode": mode,
+               "footprint": footprint, "carve_options": carve_options}
+    fit_options = {"smoothness": smoothness, "sparsity": sparsity, "iterations": iterations,
+                   "init_depth": float(init_depth), "max_depth": max_depth, "margin": margin}
+    rays, carving, timings = _gate_and_carve(stack, grid, alpha, options, {}, rays)
+    t = time.perf_counter()
+    model = transient_model(stack, grid, rays.alpha, dark=rays.dark, reference=reference,
+                            window_sigmas=window_sigmas, radius=radius)
+    timings["model"], history = time.perf_counter() - t, [model.alpha]
+    if decided_exactly(stack, rays):     # nothing to fit: the carving (see there)
+        return rays, carving, carving_fit(model, carving.occupied, max_depth,
+                                          stack.n_spots), timings
+    fit_options["smoothness"] = auto_smoothness(model) if smoothness is None else smoothness
+    if alpha is None if fit_alpha is None else fit_alpha:
+        model, rays, carving, history = _calibrate(stack, grid, model, carving, fit_options,
+                                                   options, timings)
+    smoothness = auto_smoothness(model) if smoothness is None else smoothness
+    t = time.perf_counter()
+    fit = fit_occupancy(model, np.where(carving.occupied, float(init_depth), 0.0),
+                        smoothness=smoothness, sparsity=sparsity, iterations=iterations,
+                        max_depth=max_depth, n_spots=stack.n_spots,
+                        crop=_crop_of(carving, margin), progress=progress)
+    timings["fit"] = time.perf_counter() - t
+    return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), timings
+
+
+def decided_exactly(stack, rays):
+    """Whether gating decided every ray of a noiseless stack: expected counts
+    (:func:`shadowcarve.gating.is_photon_counts` is False) and no ray unknown.
+
+    Then every decision is right (there is no noise to get one wrong) and the carving is
+    the largest occupancy consistent with them all; the likelihood holds nothing more,
+    only its own discretisation (a ray's path as chords through balls at voxel centres),
+    and fitting it anyway moves the result away from the truth (lower IoU to the truth
+    and to the exact hull, with or without the TV prior; ``benchmarks/bench_likelihood.py``).
+    So :func:`likelihood_stack` returns the carving there (:func:`carving_fit`).
+    """
+    return not is_photon_counts(stack) and not np.any(rays.state[rays.considered] == 0)
+
+
+def write_fit(fit, rays, path, calibration=None):
+    """Write a fit's fields and per-ray residuals to ``.npz``, atomically.
+
+    Fields: ``probability``, ``depth`` (nx, ny, nz) float32; ``occupied`` bool; ``origin``
+    (3,), ``voxel_size`` (metres); ``ray_residual`` (L, S) float32 (z-scores: segments the
+    fit explains badly have |z| > 4); ``transient_deviance`` (K, S); ``ray_state`` (L, S)
+    int8 (gating's decisions that started the fit); ``alpha``; with a ``calibration`` its
+    ``calibration_*`` arrays (:meth:`shadowcarve.calibration.Calibration.as_arrays`).
+    """
+    if not str(path).lower().endswith(".npz"):
+        raise InputError("evidence_path", f"expected a .npz file name, found '{path}'")
+    data = dict(probability=fit.probability.astype(np.float32),
+                depth=fit.depth.astype(np.float32), occupied=fit.occupied,
+                origin=fit.grid.origin, voxel_size=fit.grid.voxel_size,
+                ray_residual=fit.ray_residual.astype(np.float32),
+                transient_deviance=fit.transient_deviance, ray_state=rays.state,
+                alpha=fit.alpha)
+    if calibration is not None:
+        data.update(calibration.as_arrays())
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **data)
+
+
+@passes_options_to(likelihood_stack)
+def run(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
+        unconstrained="midway", trim_side=TRIM_SIDE, **options):
+    """The likelihood method (:data:`shadowcarve.pipeline.METHODS`):
+    :func:`likelihood_stack` (its options), the fit cleaned with the rays it blocks
+    (:func:`shadowcarve.method.clean_occupancy`).
+
+    Returns
+    -------
+    output : MethodOutput
+    """
+    check_trim_side(trim_side)
+    if not tof:
+        raise InputError("tof", "the likelihood method fits the transients themselves: it "
+                                "needs time of flight")
+    rays, carving, fit, timings = likelihood_stack(stack, resolution=resolution,
+                                                   volume=volume, progress=progress,
+                                                   **options)
+    settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
+                "min_support": int(min_support), "alpha": round(fit.alpha, 6),
+                "smoothness": round(float(fit.params.get("smoothness", 0.0)), 3)}
+    occupied = clean_occupancy(fit.occupied, rays, fit.grid, min_support, settings,
+                               timings, unconstrained, fitted=True, trim_side=trim_side)
+    field = np.where(occupied, fit.mesh_field(), np.minimum(fit.probability, 0.0))
+    return MethodOutput(grid=fit.grid, field=field, level=0.5, occupied=occupied,
+                        unobserved=carving.unobserved, result=fit, rays=rays,
+                        timings=timings, settings=settings)
