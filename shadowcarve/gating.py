@@ -39,8 +39,9 @@ ray j is the *profile* log-likelihood ratio ``min_{v: v_j=0} F(v) - min_{v: v_j=
 with ``F`` the Poisson negative log-likelihood of the cluster's bins. Up to 12 rays the
 other visibilities range over {0, 1} (an opaque object; exact enumeration in Gray-code
 order); in larger clusters they are relaxed to [0, 1] (bounded fit by coordinate-wise
-Newton steps, re-fitting the rays whose gates overlap ray j's), which can only lower the
-evidence. When the data cannot tell ray j's visibility apart from its neighbours', both
+Newton steps, re-fitting the rays whose gates overlap ray j's; where the fit of the whole
+cluster holds v_j at 0 or 1, that side's minimum is the whole fit's, and only the other
+side is re-fitted), which can only lower the evidence. When the data cannot tell ray j's visibility apart from its neighbours', both
 minima are equal and the evidence is zero: such rays are **unknown** and never carve. A ray is lit when its
 evidence exceeds ``min_evidence`` (nats), shadowed below ``-min_evidence``, else
 unknown; the evidence of a segment seen in several measurements is summed.

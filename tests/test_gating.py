@@ -204,3 +204,63 @@ def test_mixture_alpha_is_unbiased_at_two_photons():
     assert mixture_alpha(n, b, m, 4.0) == pytest.approx(2.0, rel=0.04)
     top = n - b > 0.5 * 2.0 * m
     assert (n - b)[top].sum() / m[top].sum() > 2.2
+
+
+def test_evidence_in_a_large_cluster_is_the_profile_likelihood_ratio(stack_from_visibility):
+    """All spots on at once, more pulses overlapping than are enumerated: each ray's
+    evidence is min_{v_j = 0} F - min_{v_j = 1} F over visibilities relaxed to [0, 1],
+    F the Poisson NLL of the cluster's gated bins; reference: SciPy's bounded L-BFGS-B
+    over every ray of the cluster (gating re-fits only the rays overlapping ray j's gate:
+    within a tenth of a nat here)."""
+    from scipy.optimize import minimize
+
+    from data_synth import TwoWallSetup, expected_transient
+    from shadowcarve import path_times, radiance_weights
+    geometry = TwoWallSetup(laser_grid=(5, 4), detector_grid=(3, 2)).geometry()
+    L, S = geometry.n_spots, geometry.n_detectors
+    vis = np.random.default_rng(3).random((L, S)) < 0.7
+    alpha, dark = 2e2, 0.01
+    stack = stack_from_visibility(geometry, vis, patterns=np.ones((1, L), np.uint8),
+                                  alpha=alpha, dark=dark, seed=4)
+    rays = gate_stack(stack, alpha=alpha, ambient=np.full((1, S), dark))
+    times, w = path_times(geometry), alpha * radiance_weights(geometry)
+    sigma = irf_sigma(stack.irf_fwhm)
+    checked = 0
+    for s in range(S):
+        lo = np.floor((times[:, s] - 3 * sigma - stack.t0) / stack.bin_width).astype(int)
+        hi = np.floor((times[:, s] + 3 * sigma - stack.t0) / stack.bin_width).astype(int) + 1
+        order = np.argsort(lo)
+        if np.any(lo[order][1:] >= np.maximum.accumulate(hi[order])[:-1]):
+            continue                      # not one cluster: its rays are not all coupled
+        a, b = lo.min(), hi.max()
+        H = np.zeros((L, b - a))
+        for j in range(L):
+            pulse = expected_transient([[times[j, s]]], [[w[j, s]]], stack.t0,
+                                       stack.bin_width, stack.n_bins, stack.irf_fwhm)[0]
+            H[j, lo[j] - a:hi[j] - a] = pulse[lo[j]:hi[j]]
+        n = stack.measurement(0)[s, a:b].astype(float)
+
+        def nll(v):
+            lam = dark + v @ H
+            return np.sum(lam - n * np.log(lam)), H @ (1.0 - n / lam)
+
+        def profile(j, value):
+            free = np.arange(L) != j
+            best = np.inf
+            for start in (np.ones(L - 1), np.zeros(L - 1) + 0.5):
+                def f(x):
+                    v = np.empty(L)
+                    v[free], v[j] = x, value
+                    val, grad = nll(v)
+                    return val, grad[free]
+                res = minimize(f, start, jac=True, method="L-BFGS-B",
+                               bounds=[(0.0, 1.0)] * (L - 1),
+                               options={"ftol": 1e-15, "gtol": 1e-10, "maxiter": 5000})
+                best = min(best, res.fun)
+            return best
+
+        for j in range(L):
+            ref = profile(j, 0.0) - profile(j, 1.0)
+            assert rays.evidence[j, s] == pytest.approx(ref, abs=0.15 + 1e-3 * abs(ref))
+            checked += 1
+    assert checked >= 2 * L                # at least two detectors with one cluster of 20

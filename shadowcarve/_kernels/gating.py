@@ -307,6 +307,9 @@ def gate_evidence(counts, taus, amps, dark, irf, g, t0, bw, llr, vis, isolated):
                     bhi = max(bhi, lb[near[r2]])
                 f = np.empty(2)
                 for hyp in range(2):
+                    if vglob[j] == hyp:   # the global fit holds j there: its own minimum
+                        f[hyp] = poisson_nll(n, lamglob, blo, bhi)
+                        continue
                     v2 = vglob.copy()
                     lam2 = lamglob.copy()
                     for i in range(la[j], lb[j]):
