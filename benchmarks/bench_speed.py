@@ -12,6 +12,10 @@ in this process after a warm-up (numba compiled), wall clock:
   would cost at least;
 - ``carve``: :func:`shadowcarve.pipeline.reconstruct` as ``shadowcarve carve`` runs it.
 
+Then the multiplexed capture (:func:`multiplex_rows`): the plain command on the same scene
+captured one spot at a time and with all 60 spots on at once (K = 1), at paper scale
+(80 x 55 detectors, 128^3).
+
 The target: ``compare`` at most 1.1 x ``rows``. Stacks: the figure scene between the
 walls (data_synth), 10 x 6 spots, dark 0.002; per spot at 300 photons on 30 x 20 and
 40 x 28 detectors, and K = 4 at 30 photons (the default fits the likelihood there).
@@ -63,6 +67,60 @@ def compare_task(label, detectors, measurements, photons, resolution, n_samples,
             "ratio": round(wall / (rows + calibration), 3), "carve_s": round(carve, 2),
             "carve_method": rec.settings.get("method"),
             "compare_to_carve": round(wall / carve, 2)}
+
+
+#: the multiplexed capture against the per-spot one: (detectors, resolution); the quick
+#: run on a smaller grid
+MULTIPLEX = ((80, 55), 128)
+QUICK_MULTIPLEX = ((40, 28), 64)
+#: the targets: the plain command and its gating on the K = 1 capture at most this many
+#: times the per-spot capture's, the likelihood fit at most this many seconds
+MULTIPLEX_RATIO = 2.0
+FIT_SECONDS = 10.0
+
+
+def multiplex_rows(detectors, resolution, n_samples, seed=3):
+    """The plain command (``shadowcarve carve STACK --out MESH``: the library call it
+    makes) on the figure scene captured one spot at a time and with all 60 spots on at
+    once (K = 1), 300 photons, dark 0.002, the same run: wall time, its gating (every
+    gating pass it makes), the likelihood fit where the default fits, and the scores."""
+    import trimesh
+
+    from data_synth import TwoWallSetup, grouped_patterns, load_scene, place_in_volume, \
+        synthesize
+    from shadowcarve.io import read_any
+    from shadowcarve.metrics import grid_occupancy, surface_metrics, volume_metrics
+    from shadowcarve.pipeline import reconstruct
+    g = TwoWallSetup(detector_grid=tuple(detectors)).geometry()
+    gt = place_in_volume(load_scene("figure"), g.volume_min, g.volume_max)
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for label, K in (("per spot", None), ("K = 1", 1)):
+            path = os.path.join(folder, f"s{K}.h5")
+            patterns = None if K is None else grouped_patterns(g.n_spots, K)
+            synthesize(gt, g, path, patterns=patterns, photons=300.0, dark=0.002,
+                       seed=seed, progress=False)
+            with read_any(path) as stack:
+                t = time.perf_counter()
+                rec = reconstruct(stack, resolution=resolution, progress=False)
+                wall = time.perf_counter() - t
+            truth = grid_occupancy(trimesh.load(path[:-3] + ".gt.ply"), rec.grid)
+            m = surface_metrics(rec.mesh, gt, n_samples=n_samples)
+            tm = rec.timings
+            rows.append({"capture": f"{detectors[0]} x {detectors[1]}, {label}",
+                         "method": str(rec.settings.get("method")).split(" ")[0],
+                         "wall_s": round(wall, 2),
+                         "gating_s": round(sum(v for k, v in tm.items() if "gating" in k), 2),
+                         "alpha_s": round(tm.get("alpha", 0.0), 2),
+                         "fit_s": round(tm.get("fit", 0.0), 2),
+                         "chamfer_mm": round(1e3 * m["chamfer_l1"], 2),
+                         "iou": round(volume_metrics(rec.occupied, truth)["iou"], 4),
+                         "recall": round(volume_metrics(rec.occupied, truth)["recall"], 4)})
+    base = rows[0]
+    for r in rows:
+        r["wall_ratio"] = round(r["wall_s"] / base["wall_s"], 2)
+        r["gating_ratio"] = round(r["gating_s"] / base["gating_s"], 2)
+    return rows
 
 
 #: carve of several stacks: (stacks, detectors, resolution) and the schedulers timed
@@ -131,5 +189,15 @@ def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
           f"300 photons, {resolution}^3) in one command, each scheduler, against the "
           f"one-stack commands one after another (meshes compared vertex for vertex):")
     C.table(batch, ["run", "seconds", "same_meshes"])
+    detectors, resolution = QUICK_MULTIPLEX if quick else MULTIPLEX
+    multiplex = multiplex_rows(detectors, resolution, n_samples)
+    print(f"\nthe plain command on one scene captured one spot at a time and with all "
+          f"spots on (K = 1), 300 photons, {resolution}^3, the same run (targets: K = 1 at "
+          f"most {MULTIPLEX_RATIO:g} x the per-spot wall time and gating, the fit at most "
+          f"{FIT_SECONDS:g} s; gating_s sums every gating pass):")
+    C.table(multiplex, ["capture", "method", "wall_s", "wall_ratio", "gating_s",
+                        "gating_ratio", "alpha_s", "fit_s", "chamfer_mm", "iou", "recall"])
     return {"description": __doc__, "target": TARGET, "compare": rows, "batch": batch,
+            "multiplex": multiplex, "multiplex_targets": {"ratio": MULTIPLEX_RATIO,
+                                                          "fit_s": FIT_SECONDS},
             "passed": sum(r["ratio"] <= TARGET for r in rows), "checked": len(rows)}

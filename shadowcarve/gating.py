@@ -36,12 +36,16 @@ cluster the evidence is the exact Poisson log-likelihood ratio of the gated coun
 ``LLR = sum_i n_i log(lambda1_i / lambda0_i) - (lambda1_i - lambda0_i)`` (lit vs
 shadowed). For a cluster of several rays (multiplexing) the counts mix; the evidence of
 ray j is the *profile* log-likelihood ratio ``min_{v: v_j=0} F(v) - min_{v: v_j=1} F(v)``
-with ``F`` the Poisson negative log-likelihood of the cluster's bins. Up to 12 rays the
-other visibilities range over {0, 1} (an opaque object; exact enumeration in Gray-code
-order); in larger clusters they are relaxed to [0, 1] (bounded fit by coordinate-wise
-Newton steps, re-fitting the rays whose gates overlap ray j's; where the fit of the whole
-cluster holds v_j at 0 or 1, that side's minimum is the whole fit's, and only the other
-side is re-fitted), which can only lower the evidence. When the data cannot tell ray j's visibility apart from its neighbours', both
+with ``F`` the Poisson negative log-likelihood of the cluster's bins, over binary
+visibilities (an opaque object). Up to 12 rays every pattern is enumerated (Gray-code
+order). In larger clusters (all spots on at once) a local search finds the minimum: from
+every ray lit, single flips, then swaps of two pulses within about two standard deviations
+of each other (a pulse moved to its neighbour), each evaluated only where a bound without
+logarithms allows it to lower ``F``; ray j's other side is searched again from there with
+v_j flipped, over the rays within about four standard deviations of it (those further
+away hold the rest, which can only raise the evidence); where that finds a lower ``F``
+than the cluster's, it becomes the cluster's and the profiles near the change are taken
+again. When the data cannot tell ray j's visibility apart from its neighbours', both
 minima are equal and the evidence is zero: such rays are **unknown** and never carve. A ray is lit when its
 evidence exceeds ``min_evidence`` (nats), shadowed below ``-min_evidence``, else
 unknown; the evidence of a segment seen in several measurements is summed.

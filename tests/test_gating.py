@@ -206,61 +206,56 @@ def test_mixture_alpha_is_unbiased_at_two_photons():
     assert (n - b)[top].sum() / m[top].sum() > 2.2
 
 
-def test_evidence_in_a_large_cluster_is_the_profile_likelihood_ratio(stack_from_visibility):
-    """All spots on at once, more pulses overlapping than are enumerated: each ray's
-    evidence is min_{v_j = 0} F - min_{v_j = 1} F over visibilities relaxed to [0, 1],
-    F the Poisson NLL of the cluster's gated bins; reference: SciPy's bounded L-BFGS-B
-    over every ray of the cluster (gating re-fits only the rays overlapping ray j's gate:
-    within a tenth of a nat here)."""
-    from scipy.optimize import minimize
-
+def test_evidence_in_a_large_cluster_is_the_binary_profile_likelihood_ratio(
+        stack_from_visibility):
+    """All 16 spots on at once, more pulses overlapping than are enumerated: each ray's
+    evidence is min_{v_j = 0} F - min_{v_j = 1} F over binary visibilities, F the Poisson
+    NLL of the cluster's gated bins, and its visibility is that of the cluster's minimum;
+    reference: every one of the 2^16 visibility patterns evaluated. The search for ray j's
+    other side holds the rays more than about four standard deviations from it, which can
+    only make the evidence larger: here exact wherever it is below 20 nats (where
+    decisions and weights are made), at most 5 % larger above."""
     from data_synth import TwoWallSetup, expected_transient
     from shadowcarve import path_times, radiance_weights
-    geometry = TwoWallSetup(laser_grid=(5, 4), detector_grid=(3, 2)).geometry()
+    from shadowcarve._kernels import MAX_ENUMERATE
+    geometry = TwoWallSetup(laser_grid=(4, 4), detector_grid=(3, 2)).geometry()
     L, S = geometry.n_spots, geometry.n_detectors
-    vis = np.random.default_rng(3).random((L, S)) < 0.7
-    alpha, dark = 2e2, 0.01
-    stack = stack_from_visibility(geometry, vis, patterns=np.ones((1, L), np.uint8),
-                                  alpha=alpha, dark=dark, seed=4)
-    rays = gate_stack(stack, alpha=alpha, ambient=np.full((1, S), dark))
-    times, w = path_times(geometry), alpha * radiance_weights(geometry)
-    sigma = irf_sigma(stack.irf_fwhm)
+    assert L > MAX_ENUMERATE
     checked = 0
-    for s in range(S):
-        lo = np.floor((times[:, s] - 3 * sigma - stack.t0) / stack.bin_width).astype(int)
-        hi = np.floor((times[:, s] + 3 * sigma - stack.t0) / stack.bin_width).astype(int) + 1
-        order = np.argsort(lo)
-        if np.any(lo[order][1:] >= np.maximum.accumulate(hi[order])[:-1]):
-            continue                      # not one cluster: its rays are not all coupled
-        a, b = lo.min(), hi.max()
-        H = np.zeros((L, b - a))
-        for j in range(L):
-            pulse = expected_transient([[times[j, s]]], [[w[j, s]]], stack.t0,
-                                       stack.bin_width, stack.n_bins, stack.irf_fwhm)[0]
-            H[j, lo[j] - a:hi[j] - a] = pulse[lo[j]:hi[j]]
-        n = stack.measurement(0)[s, a:b].astype(float)
-
-        def nll(v):
-            lam = dark + v @ H
-            return np.sum(lam - n * np.log(lam)), H @ (1.0 - n / lam)
-
-        def profile(j, value):
-            free = np.arange(L) != j
-            best = np.inf
-            for start in (np.ones(L - 1), np.zeros(L - 1) + 0.5):
-                def f(x):
-                    v = np.empty(L)
-                    v[free], v[j] = x, value
-                    val, grad = nll(v)
-                    return val, grad[free]
-                res = minimize(f, start, jac=True, method="L-BFGS-B",
-                               bounds=[(0.0, 1.0)] * (L - 1),
-                               options={"ftol": 1e-15, "gtol": 1e-10, "maxiter": 5000})
-                best = min(best, res.fun)
-            return best
-
-        for j in range(L):
-            ref = profile(j, 0.0) - profile(j, 1.0)
-            assert rays.evidence[j, s] == pytest.approx(ref, abs=0.15 + 1e-3 * abs(ref))
+    for seed in (3, 5, 9):
+        vis = np.random.default_rng(seed).random((L, S)) < 0.7
+        alpha, dark = 2e2, 0.01
+        stack = stack_from_visibility(geometry, vis, patterns=np.ones((1, L), np.uint8),
+                                      alpha=alpha, dark=dark, seed=seed + 1)
+        rays = gate_stack(stack, alpha=alpha, ambient=np.full((1, S), dark),
+                          min_evidence=1e-9)
+        times, w = path_times(geometry), alpha * radiance_weights(geometry)
+        sigma = irf_sigma(stack.irf_fwhm)
+        codes = (np.arange(2 ** L)[:, None] >> np.arange(L)) & 1     # every pattern
+        for s in range(S):
+            lo = np.floor((times[:, s] - 3 * sigma - stack.t0) / stack.bin_width).astype(int)
+            hi = np.floor((times[:, s] + 3 * sigma - stack.t0) / stack.bin_width).astype(int) + 1
+            order = np.argsort(lo)
+            if np.any(lo[order][1:] >= np.maximum.accumulate(hi[order])[:-1]):
+                continue                      # not one cluster
+            a, b = lo.min(), hi.max()
+            H = np.zeros((L, b - a))
+            for j in range(L):
+                pulse = expected_transient([[times[j, s]]], [[w[j, s]]], stack.t0,
+                                           stack.bin_width, stack.n_bins, stack.irf_fwhm)[0]
+                H[j, lo[j] - a:hi[j] - a] = pulse[lo[j]:hi[j]]
+            n = stack.measurement(0)[s, a:b].astype(float)
+            lam = dark + codes @ H
+            F = np.sum(lam - n * np.log(lam), axis=1)
+            for j in range(L):
+                on = codes[:, j] == 1
+                ref = F[~on].min() - F[on].min()
+                got = rays.evidence[j, s]
+                if abs(ref) < 20.0:
+                    assert got == pytest.approx(ref, abs=1e-6)
+                else:
+                    assert np.sign(got) == np.sign(ref)
+                    assert abs(ref) - 1e-6 <= abs(got) <= 1.05 * abs(ref)
+            np.testing.assert_array_equal(rays.visibility[:, s], codes[np.argmin(F)])
             checked += 1
-    assert checked >= 2 * L                # at least two detectors with one cluster of 20
+    assert checked >= 4                    # detectors whose 16 pulses form one cluster

@@ -20,8 +20,8 @@ nothing here checks its inputs.
 from .calibration import (MAX_CLUSTER, arrival_slopes, fit_pulses, lag_histograms,
                           near_profiles)
 from .carving import count_thick, count_thin
-from .gating import (D_FLOOR, MAX_ENUMERATE, coord_newton, enumerate_cluster, fit_visibilities,
-                     gate_evidence, gate_stats, poisson_nll, poisson_term)
+from .gating import (D_FLOOR, MAX_ENUMERATE, binary_cluster, binary_descent, change_delta,
+                     enumerate_cluster, gate_evidence, gate_stats, poisson_term)
 from .likelihood import (add_pulses, alpha_slope, fill_pulses, gather_windows, path_depths,
                          path_matrix, path_spread, poisson_terms, pulses_on_bins,
                          ray_depths, ray_zscores, saturated_terms, spread_depths,
@@ -37,9 +37,9 @@ __all__ = ["MAX_CLUSTER", "arrival_slopes", "fit_pulses", "lag_histograms", "nea
            "add_pulses", "alpha_slope", "fill_pulses", "gather_windows", "path_depths",
            "path_matrix", "path_spread", "poisson_terms", "pulses_on_bins", "ray_depths",
            "ray_zscores", "saturated_terms", "spread_depths", "transient_flags", "tv_terms",
-           "unit_rates", "window_layout", "count_thick", "count_thin", "D_FLOOR", "MAX_ENUMERATE", "coord_newton",
-           "enumerate_cluster", "fit_visibilities", "gate_evidence", "gate_stats",
-           "poisson_nll", "poisson_term", "TAIL", "irf_cdf", "irf_extent", "irf_quantile",
+           "unit_rates", "window_layout", "count_thick", "count_thin", "D_FLOOR", "MAX_ENUMERATE", "binary_cluster",
+           "binary_descent", "change_delta", "enumerate_cluster", "gate_evidence", "gate_stats",
+           "poisson_term", "TAIL", "irf_cdf", "irf_extent", "irf_quantile",
            "irf_window", "phi", "pulses_adjoint",
            "pulses_forward", "window_mass", "RAYS_PER_CHUNK", "axis_setup",
            "center_distance2", "chunk_range", "clip_box", "clip_to_box", "dda_scratch",

@@ -74,66 +74,6 @@ def gate_stats(counts, taus, weights, irf, g, t0, bw, out_sum, out_n, gate_sum, 
 
 
 @numba.njit(cache=True)
-def poisson_nll(n, lam, lo, hi):
-    f = 0.0
-    for i in range(lo, hi):
-        f += lam[i]
-        if n[i] > 0:
-            f -= n[i] * math.log(lam[i])
-    return f
-
-
-@numba.njit(cache=True)
-def coord_newton(j, v, H, ga, gb, n, lam, fixed):
-    """Minimise the Poisson NLL over v_j in [0, 1] with the others fixed; updates lam."""
-    if fixed[j]:
-        return 0.0
-    old = v[j]
-    x = old
-    for _ in range(3):
-        d1 = 0.0
-        d2 = 0.0
-        for i in range(ga[j], gb[j]):
-            h = H[j, i]
-            if h == 0.0:
-                continue
-            ratio = n[i] / lam[i]
-            d1 += h * (1.0 - ratio)
-            d2 += h * h * ratio / lam[i]
-        if d2 <= 0.0:
-            new = 0.0 if d1 > 0.0 else 1.0
-        else:
-            new = x - d1 / d2
-            if new < 0.0:
-                new = 0.0
-            elif new > 1.0:
-                new = 1.0
-        if new != x:
-            for i in range(ga[j], gb[j]):
-                lam[i] += H[j, i] * (new - x)
-                if lam[i] < D_FLOOR:
-                    lam[i] = D_FLOOR
-        if abs(new - x) < 1e-9:
-            x = new
-            break
-        x = new
-    v[j] = x
-    return abs(x - old)
-
-
-@numba.njit(cache=True)
-def fit_visibilities(v, H, ga, gb, n, lam, fixed, members, max_sweeps, tol):
-    for _ in range(max_sweeps):
-        change = 0.0
-        for q in range(members.shape[0]):
-            c = coord_newton(members[q], v, H, ga, gb, n, lam, fixed)
-            if c > change:
-                change = c
-        if change < tol:
-            break
-
-
-@numba.njit(cache=True)
 def poisson_term(lam, n):
     if n > 0:
         return lam - n * math.log(lam)
@@ -184,6 +124,204 @@ def enumerate_cluster(members, H, la, lb, n, d, llr_out, vis_out):
     for r in range(c):
         llr_out[members[r]] = best0[r] - best1[r]
         vis_out[members[r]] = float((best_code >> r) & 1)
+
+
+@numba.njit(cache=True, inline="always")
+def change_delta(j, sj, j2, s2, H, la, lb, n, lam, loglam, invlam, d, exact):
+    """Change of the Poisson NLL when ray j's pulse is added with sign ``sj`` and ray
+    j2's with sign ``s2`` (``s2 = 0``: j alone), or, with ``exact`` False, a lower bound
+    of it without logarithms: per bin, with ``x = dlam / lam > -1``,
+    ``log(1 + x) <= x - x^2 / 2`` for x <= 0 and ``<= x - x^2 / (2 (1 + x))`` for x > 0."""
+    lo = la[j]
+    hi = lb[j]
+    if s2 != 0.0:
+        lo = min(lo, la[j2])
+        hi = max(hi, lb[j2])
+    df = 0.0
+    for i in range(lo, hi):
+        dl = sj * H[j, i]
+        if s2 != 0.0:
+            dl += s2 * H[j2, i]
+        if dl == 0.0:
+            continue
+        if exact:
+            new = max(lam[i] + dl, d)
+            df += new - lam[i]
+            if n[i] > 0:
+                df -= n[i] * (math.log(new) - loglam[i])
+        else:
+            df += dl
+            if n[i] > 0:
+                x = dl * invlam[i]
+                q = 0.5 * x * x if x <= 0.0 else 0.5 * x * x / (1.0 + x)
+                df -= n[i] * (x - q)
+    return df
+
+
+@numba.njit(cache=True, inline="always")
+def apply_flip(j, v, H, la, lb, lam, loglam, invlam, d):
+    """Flip v_j and update the bins' expected counts, their logarithms and inverses."""
+    sign = 1.0 - 2.0 * v[j]
+    for i in range(la[j], lb[j]):
+        h = H[j, i]
+        if h == 0.0:
+            continue
+        lam[i] = max(lam[i] + sign * h, d)
+        loglam[i] = math.log(lam[i])
+        invlam[i] = 1.0 / lam[i]
+    v[j] = 1.0 - v[j]
+
+
+@numba.njit(cache=True)
+def binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, rays, fixed, max_sweeps):
+    """Local search over binary visibilities of ``rays`` (not ``fixed``): single flips
+    until none lowers F, then swaps of two rays of opposite visibility whose pulses lie
+    within about two standard deviations (a pulse moved to its neighbour; pulses further
+    apart are told apart by single flips), until neither lowers it. A move is evaluated
+    exactly only where a lower bound of its change (:func:`change_delta`) is negative.
+    Returns the change of F."""
+    total = 0.0
+    k = rays.shape[0]
+    for _ in range(max_sweeps):
+        moved = False
+        for q in range(k):
+            j = rays[q]
+            if fixed[j]:
+                continue
+            sj = 1.0 - 2.0 * v[j]
+            if change_delta(j, sj, j, 0.0, H, la, lb, n, lam, loglam, invlam, d,
+                            False) >= 0.0:
+                continue
+            df = change_delta(j, sj, j, 0.0, H, la, lb, n, lam, loglam, invlam, d, True)
+            if df < -1e-10:
+                apply_flip(j, v, H, la, lb, lam, loglam, invlam, d)
+                total += df
+                moved = True
+        if moved:
+            continue
+        for q in range(k):
+            j = rays[q]
+            if fixed[j]:
+                continue
+            for q2 in range(q + 1, k):
+                j2 = rays[q2]
+                if fixed[j2] or v[j2] == v[j]:
+                    continue
+                ov = min(lb[j], lb[j2]) - max(la[j], la[j2])
+                if 3 * ov < 2 * max(lb[j] - la[j], lb[j2] - la[j2]):
+                    continue
+                sj = 1.0 - 2.0 * v[j]
+                if change_delta(j, sj, j2, -sj, H, la, lb, n, lam, loglam, invlam, d,
+                                False) >= 0.0:
+                    continue
+                df = change_delta(j, sj, j2, -sj, H, la, lb, n, lam, loglam, invlam, d,
+                                  True)
+                if df < -1e-10:
+                    apply_flip(j, v, H, la, lb, lam, loglam, invlam, d)
+                    apply_flip(j2, v, H, la, lb, lam, loglam, invlam, d)
+                    total += df
+                    moved = True
+        if not moved:
+            break
+    return total
+
+
+@numba.njit(cache=True)
+def binary_cluster(members, H, la, lb, n, d, llr_out, vis_out):
+    """Binary profile likelihoods of a large cluster by local search (see
+    :func:`enumerate_cluster` for the exact rule on small ones).
+
+    The cluster's minimum over binary visibilities is searched from all rays lit by
+    single flips and swaps (:func:`binary_descent`); ray j's other side is the minimum
+    with v_j flipped and the rays within about four standard deviations of it searched
+    again (each gate spans six: three either side of its pulse). Where that
+    finds a lower F than the cluster's, it becomes the cluster's (searched again from
+    there), and the profiles of the rays near the change are taken again (a few passes
+    at most)."""
+    c = members.shape[0]
+    m = H.shape[0]
+    width = n.shape[0]
+    v = np.zeros(m)
+    lam = np.full(width, d)
+    reach = 0
+    for r in range(c):
+        j = members[r]
+        v[j] = 1.0
+        reach = max(reach, lb[j] - la[j])
+        for i in range(la[j], lb[j]):
+            lam[i] += H[j, i]
+    loglam = np.log(lam)
+    invlam = 1.0 / lam
+    fixed = np.zeros(m, np.bool_)
+    binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, members, fixed, 200)
+    near = np.empty(c, np.int64)
+    v2 = v.copy()
+    lam2 = lam.copy()
+    loglam2 = loglam.copy()
+    invlam2 = invlam.copy()
+    v_old = v.copy()
+    stale = np.ones(c, np.bool_)
+    for sweep in range(4):
+        changed = False
+        for r in range(c):
+            if not stale[r]:
+                continue
+            stale[r] = False
+            j = members[r]
+            nn_ = 0
+            blo = width
+            bhi = 0
+            for r2 in range(c):
+                j2 = members[r2]
+                # pulses within about four standard deviations of j's: those further
+                # away hold too little of their mass in j's gate to stand in for it
+                ov = min(lb[j], lb[j2]) - max(la[j], la[j2])
+                if 3 * ov >= max(lb[j] - la[j], lb[j2] - la[j2]):
+                    near[nn_] = j2
+                    nn_ += 1
+                    v2[j2] = v[j2]
+                    blo = min(blo, la[j2])
+                    bhi = max(bhi, lb[j2])
+            for i in range(blo, bhi):   # the near rays' bins: all the search touches
+                lam2[i] = lam[i]
+                loglam2[i] = loglam[i]
+                invlam2[i] = invlam[i]
+            df = change_delta(j, 1.0 - 2.0 * v2[j], j, 0.0, H, la, lb, n, lam2, loglam2,
+                              invlam2, d, True)
+            apply_flip(j, v2, H, la, lb, lam2, loglam2, invlam2, d)
+            fixed[j] = True
+            df += binary_descent(v2, H, la, lb, n, lam2, loglam2, invlam2, d, near[:nn_],
+                                 fixed, 50)
+            fixed[j] = False
+            # df = F(other side) - F(cluster's minimum)
+            llr_out[j] = df if v[j] == 1.0 else -df
+            if df < -1e-9 and sweep < 3:
+                for r2 in range(c):
+                    v_old[members[r2]] = v[members[r2]]
+                for r2 in range(nn_):
+                    v[near[r2]] = v2[near[r2]]
+                for i in range(blo, bhi):
+                    lam[i] = lam2[i]
+                    loglam[i] = loglam2[i]
+                    invlam[i] = invlam2[i]
+                binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, members, fixed, 200)
+                lo_c = width
+                hi_c = 0
+                for r2 in range(c):
+                    j2 = members[r2]
+                    if v[j2] != v_old[j2]:
+                        lo_c = min(lo_c, la[j2])
+                        hi_c = max(hi_c, lb[j2])
+                # profiles that may have used the old states: near rays of near rays
+                for r2 in range(c):
+                    j2 = members[r2]
+                    if la[j2] < hi_c + 2 * reach and lb[j2] > lo_c - 2 * reach:
+                        stale[r2] = True
+                changed = True
+        if not changed:
+            break
+    for r in range(c):
+        vis_out[members[r]] = v[members[r]]
 
 
 @numba.njit(cache=True, inline="always")
@@ -261,9 +399,12 @@ def gate_evidence(counts, taus, amps, dark, irf, g, t0, bw, llr, vis, isolated):
                 j = members[r]
                 la[j] = ga[j] - lo
                 lb[j] = gb[j] - lo
+                tau = taus[j, s]
+                e0 = edge_mass(tau, irf, t0, bw, ga[j])
                 for i in range(ga[j], gb[j]):
-                    tau = taus[j, s]
-                    H[j, i - lo] = amps[j, s] * window_mass(tau, irf, t0, bw, i, i + 1)
+                    e1 = edge_mass(tau, irf, t0, bw, i + 1)
+                    H[j, i - lo] = amps[j, s] * (e1 - e0)
+                    e0 = e1
             n = np.empty(width)
             for i in range(width):
                 n[i] = float(counts[s, lo + i])
@@ -272,53 +413,6 @@ def gate_evidence(counts, taus, amps, dark, irf, g, t0, bw, llr, vis, isolated):
                 for r in range(c):
                     isolated[members[r], s] = False
                 continue
-            fixed = np.zeros(m, np.bool_)
-            v = np.zeros(m)
+            binary_cluster(members, H, la, lb, n, d, llr[:, s], vis[:, s])
             for r in range(c):
-                v[members[r]] = 1.0
-            lam = np.full(width, d)
-            for r in range(c):
-                j = members[r]
-                for i in range(la[j], lb[j]):
-                    lam[i] += H[j, i]
-            fit_visibilities(v, H, la, lb, n, lam, fixed, members, 100, 1e-5)
-            for r in range(c):
-                j = members[r]
-                vis[j, s] = v[j]
-                isolated[j, s] = False
-            vglob = v.copy()
-            lamglob = lam.copy()
-            # profiles: the rays whose gates overlap j's gate are re-fitted
-            for r in range(c):
-                j = members[r]
-                near = np.empty(c, np.int64)
-                nn_ = 0
-                for r2 in range(c):
-                    j2 = members[r2]
-                    if lb[j2] > la[j] and la[j2] < lb[j]:
-                        near[nn_] = j2
-                        nn_ += 1
-                near = near[:nn_]
-                # bins that the near rays touch: elsewhere both hypotheses give the same lam
-                blo = width
-                bhi = 0
-                for r2 in range(nn_):
-                    blo = min(blo, la[near[r2]])
-                    bhi = max(bhi, lb[near[r2]])
-                f = np.empty(2)
-                for hyp in range(2):
-                    if vglob[j] == hyp:   # the global fit holds j there: its own minimum
-                        f[hyp] = poisson_nll(n, lamglob, blo, bhi)
-                        continue
-                    v2 = vglob.copy()
-                    lam2 = lamglob.copy()
-                    for i in range(la[j], lb[j]):
-                        lam2[i] += H[j, i] * (hyp - v2[j])
-                        if lam2[i] < D_FLOOR:
-                            lam2[i] = D_FLOOR
-                    v2[j] = float(hyp)
-                    fixed[j] = True
-                    fit_visibilities(v2, H, la, lb, n, lam2, fixed, near, 20, 1e-4)
-                    fixed[j] = False
-                    f[hyp] = poisson_nll(n, lam2, blo, bhi)
-                llr[j, s] = f[0] - f[1]
+                isolated[members[r], s] = False
