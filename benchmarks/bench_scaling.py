@@ -25,6 +25,7 @@ Usage (or through benchmarks/run.py): python benchmarks/bench_scaling.py [--quic
 import os
 import sys
 import tempfile
+import time
 
 import numpy as np
 
@@ -215,6 +216,85 @@ def run(quick=False, scheduler="sync", out=C.RESULTS, scene="mannequin", progres
                         "gate_s": "gate_stack of a per-spot Poisson stack",
                         "bp_s": "backproject_stack at 64^3",
                         "*_peak_mib": "tracemalloc peak of the call"}}
+
+
+#: detector grids of :func:`run_spad` (a SPAD array's 256 x 256 last) and of its quick run
+SPAD_GRIDS = ((40, 28), (80, 55), (256, 256))
+QUICK_SPAD_GRIDS = ((20, 14), (40, 28))
+
+
+def spad_estimate(geometry, n_bins, resolution=128):
+    """Bytes the plain carve of a per-spot stack holds at once, estimated before it is
+    synthesised, beside the interpreter and its libraries (about 300 MiB): one
+    measurement's read block (uint16, and its gates' bookkeeping), the per-segment arrays
+    of calibration, gating and carving (arrival fits, evidence, decisions, segment ends:
+    about 280 bytes a segment, as measured at 256 x 256) and the grid's accumulators and
+    volumes (about 48 bytes a voxel)."""
+    S, L = geometry.n_detectors, geometry.n_spots
+    return int(S * n_bins * 2 * 2 + L * S * 280 + 48 * resolution ** 3)
+
+
+def spad_task(detectors, photons, folder, seed=3):
+    """One row of :func:`run_spad`: synthesise a per-spot stack of the figure scene,
+    then the plain command in a child process (wall time and peak resident memory)."""
+    from data_synth import TwoWallSetup, load_scene, place_in_volume, synthesize
+    from data_synth.render import time_window
+    from shadowcarve import path_times
+    from shadowcarve.memory import available_bytes, format_bytes
+    g = TwoWallSetup(detector_grid=tuple(detectors)).geometry()
+    _, n_bins = time_window(path_times(g), 8e-12, 128e-12)   # synthesize's defaults
+    estimate = spad_estimate(g, n_bins)
+    stack_bytes = g.n_spots * g.n_detectors * n_bins * 2
+    print(f"  {detectors[0]} x {detectors[1]}: {g.n_spots * g.n_detectors:,} rays, stack "
+          f"{format_bytes(stack_bytes)} (uint16), carve estimated to hold "
+          f"{format_bytes(estimate)}; available {format_bytes(available_bytes())}",
+          flush=True)
+    if estimate > 0.8 * available_bytes():
+        return {"detectors": f"{detectors[0]}x{detectors[1]}", "skipped": "memory"}
+    gt = place_in_volume(load_scene("figure"), g.volume_min, g.volume_max)
+    path = os.path.join(folder, f"s{detectors[0]}x{detectors[1]}.h5")
+    t = time.perf_counter()
+    synthesize(gt, g, path, photons=photons, dark=0.002, seed=seed, progress=False)
+    synth_s = time.perf_counter() - t
+    wall, peak, out = C.run_cli_measured(["carve", path, "--out", path[:-3] + ".ply",
+                                          "--quiet"])
+    os.remove(path)
+    rays = g.n_spots * g.n_detectors
+    line = [x for x in out.splitlines() if x.startswith("time:")][-1]
+    stages = {k: float(v) for k, v in
+              (part.strip().rsplit(" ", 2)[:2] for part in line[5:].split(","))}
+    work = sum(stages.values())
+    return {"detectors": f"{detectors[0]}x{detectors[1]}", "rays": rays,
+            "stack_mib": round(stack_bytes / 2**20, 1),
+            "estimate_mib": round(estimate / 2**20, 1), "synth_s": round(synth_s, 1),
+            "wall_s": round(wall, 2), "command_s": round(work, 2),
+            "peak_mib": round(peak, 1), "us_per_ray": round(1e6 * work / rays, 2),
+            **{f"{k}_s": v for k, v in stages.items()}}
+
+
+def run_spad(quick=False, scheduler="sync", out=C.RESULTS, scene=None, progress=False):
+    """The section ``--only spad``: the plain command (``shadowcarve carve STACK --out
+    MESH``, in a child process) on per-spot stacks of 60 spots, 300 photons, from the
+    paper's 80 x 55 detectors to a SPAD array's 256 x 256 (3.9 million rays, a 6.6 GiB
+    stack): memory estimated before each stack is made (:func:`spad_estimate`), wall
+    time (interpreter start included) and peak resident memory measured, and the
+    exponent of time against rays."""
+    grids = QUICK_SPAD_GRIDS if quick else SPAD_GRIDS
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for d in grids:
+            rows.append(spad_task(d, 300.0, folder))
+    done = [r for r in rows if "skipped" not in r]
+    print("\nthe plain command on per-spot stacks, 60 spots, 300 photons (a child process: "
+          "wall_s with its start and imports, command_s the stages it reports; peak = "
+          "resident memory, interpreter and file pages read included):")
+    C.table(rows, ["detectors", "rays", "stack_mib", "estimate_mib", "synth_s", "wall_s",
+                   "command_s", "load_s", "calibration_s", "gating_s", "carving_s",
+                   "cleanup_s", "mesh_s", "peak_mib", "us_per_ray"])
+    fits = _fits(done, "rays", ["command_s", "calibration_s", "gating_s", "carving_s",
+                                "peak_mib"]) if len(done) > 1 else {}
+    print(f"exponents against rays (log-log least squares): {fits}")
+    return {"description": run_spad.__doc__, "rows": rows, "exponents": fits}
 
 
 def main():

@@ -45,6 +45,9 @@ twins calibration lowlight):
   speed        compare (the plain command) against the sum of its rows' own
                reconstructions and the default carve (bench_speed.py); not run by
                default.
+  spad         the plain command from 40 x 28 detectors to a SPAD array's 256 x 256
+               (3.9 million rays): memory estimated first, time and peak memory
+               (bench_scaling.py run_spad); not run by default.
   stack        size, write, gating and read-all time of the demo stack in each storage
                codec (.npz uncompressed / deflate, .h5 none, gzip, lzf, zstd, Blosc2
                LZ4 / Zstd) and chunk width (bench_stack.py); not run by default.
@@ -86,7 +89,7 @@ import _common as C  # noqa: E402
 
 NEW = ("pareto", "noise", "scaling", "skips", "tradeoff", "defaults", "unseen", "grids",
        "sparse", "twins", "calibration", "lowlight")
-EXTRA = ("stack", "import", "sensitivity", "speed")  # sections run only when asked for
+EXTRA = ("stack", "import", "sensitivity", "speed", "spad")  # sections run only when asked for
 OLD = {"carve": "bench_carve.py", "backproject": "bench_backproject.py",
        "synth": "bench_synth.py"}
 
@@ -95,6 +98,9 @@ def _module(name):
     if name == "noise":
         from types import SimpleNamespace
         return SimpleNamespace(run=importlib.import_module("bench_pareto").run_noise)
+    if name == "spad":
+        from types import SimpleNamespace
+        return SimpleNamespace(run=importlib.import_module("bench_scaling").run_spad)
     if name in ("grids", "sparse"):
         from types import SimpleNamespace
         return SimpleNamespace(run=getattr(importlib.import_module("bench_unseen"),
