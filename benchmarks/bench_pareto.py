@@ -151,6 +151,7 @@ def plot(rows, path, title):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FormatStrFormatter, LogLocator, NullFormatter
     style = {"default": ("k", "*", True), "carve": ("tab:purple", "D", True),
              "likelihood": ("tab:red", "P", True),
              "carve-tof": ("tab:blue", "o", True), "carve-int": ("tab:blue", "o", False),
@@ -175,6 +176,11 @@ def plot(rows, path, title):
             ax.annotate(_label(rows[i], rows[i]["axis"]), vals[i], fontsize=6,
                         xytext=(3, 3), textcoords="offset points")
         ax.set_xscale("log")
+        # ticks at 1, 2, 5 times the decades, as plain numbers (matplotlib's minor labels
+        # run together over a decade or two)
+        ax.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        ax.xaxis.set_major_formatter(FormatStrFormatter("%g"))
+        ax.xaxis.set_minor_formatter(NullFormatter())
         if key == "chamfer_mm":     # intensity-only backprojection errs by 100+ mm
             ax.set_yscale("log")
         ax.set_xlabel("time: reconstruction + mesh (s)")
