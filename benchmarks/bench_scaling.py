@@ -240,6 +240,7 @@ def spad_task(detectors, photons, folder, seed=3):
     from data_synth import TwoWallSetup, load_scene, place_in_volume, synthesize
     from data_synth.render import time_window
     from shadowcarve import path_times
+    from shadowcarve.io import DEFAULT_COMPRESSION
     from shadowcarve.memory import available_bytes, format_bytes
     g = TwoWallSetup(detector_grid=tuple(detectors)).geometry()
     _, n_bins = time_window(path_times(g), 8e-12, 128e-12)   # synthesize's defaults
@@ -254,8 +255,10 @@ def spad_task(detectors, photons, folder, seed=3):
     gt = place_in_volume(load_scene("figure"), g.volume_min, g.volume_max)
     path = os.path.join(folder, f"s{detectors[0]}x{detectors[1]}.h5")
     t = time.perf_counter()
-    synthesize(gt, g, path, photons=photons, dark=0.002, seed=seed, progress=False)
+    synthesize(gt, g, path, photons=photons, dark=0.002, seed=seed, progress=False,
+               compression=DEFAULT_COMPRESSION)      # as `shadowcarve synth` writes it
     synth_s = time.perf_counter() - t
+    file_bytes = os.path.getsize(path)
     wall, peak, out = C.run_cli_measured(["carve", path, "--out", path[:-3] + ".ply",
                                           "--quiet"])
     os.remove(path)
@@ -266,6 +269,7 @@ def spad_task(detectors, photons, folder, seed=3):
     work = sum(stages.values())
     return {"detectors": f"{detectors[0]}x{detectors[1]}", "rays": rays,
             "stack_mib": round(stack_bytes / 2**20, 1),
+            "file_mib": round(file_bytes / 2**20, 1),
             "estimate_mib": round(estimate / 2**20, 1), "synth_s": round(synth_s, 1),
             "wall_s": round(wall, 2), "command_s": round(work, 2),
             "peak_mib": round(peak, 1), "us_per_ray": round(1e6 * work / rays, 2),
@@ -275,8 +279,9 @@ def spad_task(detectors, photons, folder, seed=3):
 def run_spad(quick=False, scheduler="sync", out=C.RESULTS, scene=None, progress=False):
     """The section ``--only spad``: the plain command (``shadowcarve carve STACK --out
     MESH``, in a child process) on per-spot stacks of 60 spots, 300 photons, from the
-    paper's 80 x 55 detectors to a SPAD array's 256 x 256 (3.9 million rays, a 6.6 GiB
-    stack): memory estimated before each stack is made (:func:`spad_estimate`), wall
+    paper's 80 x 55 detectors to a SPAD array's 256 x 256 (3.9 million rays, 6.6 GiB of
+    counts; the file as ``shadowcarve synth`` writes it, HDF5 with the default codec):
+    memory estimated before each stack is made (:func:`spad_estimate`), wall
     time (interpreter start included) and peak resident memory measured, and the
     exponent of time against rays."""
     grids = QUICK_SPAD_GRIDS if quick else SPAD_GRIDS
@@ -288,7 +293,8 @@ def run_spad(quick=False, scheduler="sync", out=C.RESULTS, scene=None, progress=
     print("\nthe plain command on per-spot stacks, 60 spots, 300 photons (a child process: "
           "wall_s with its start and imports, command_s the stages it reports; peak = "
           "resident memory, interpreter and file pages read included):")
-    C.table(rows, ["detectors", "rays", "stack_mib", "estimate_mib", "synth_s", "wall_s",
+    C.table(rows, ["detectors", "rays", "stack_mib", "file_mib", "estimate_mib", "synth_s",
+                   "wall_s",
                    "command_s", "load_s", "calibration_s", "gating_s", "carving_s",
                    "cleanup_s", "mesh_s", "peak_mib", "us_per_ray"])
     fits = _fits(done, "rays", ["command_s", "calibration_s", "gating_s", "carving_s",
