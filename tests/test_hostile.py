@@ -451,6 +451,14 @@ def _wait_for_temp(folder, proc, timeout=120):
     raise AssertionError("no temporary file appeared")
 
 
+def _default_signals():
+    """In the child before it starts: a test run started in the background inherits
+    SIGINT and SIGQUIT ignored (and a command rightly keeps ignoring them); the test is of
+    a command that gets them."""
+    for sig in (signal.SIGINT, signal.SIGQUIT):
+        signal.signal(sig, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT,
                                  signal.SIGUSR1, signal.SIGUSR2, signal.SIGINT,
                                  signal.SIGKILL])
@@ -461,7 +469,8 @@ def test_signals_leave_no_temporaries_and_keep_the_old_files(tmp_path, sig):
         old[name] = digest(tmp_path / name)
     argv = PYTHON + ["synth", "--out", str(tmp_path / "a.npz"), "--quiet", "--bin-width",
                      "1e-12", "--laser-grid", "6", "4", "--detector-grid", "40", "30"]
-    proc = subprocess.Popen(argv, env=ENV, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(argv, env=ENV, cwd=ROOT, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_signals)
     _wait_for_temp(tmp_path, proc)
     proc.send_signal(sig)
     err = proc.communicate(timeout=60)[1]
