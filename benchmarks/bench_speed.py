@@ -106,6 +106,7 @@ def multiplex_rows(detectors, resolution, n_samples, seed=3):
                 wall = time.perf_counter() - t
             truth = grid_occupancy(trimesh.load(path[:-3] + ".gt.ply"), rec.grid)
             m = surface_metrics(rec.mesh, gt, n_samples=n_samples)
+            vm = volume_metrics(rec.occupied, truth)
             tm = rec.timings
             rows.append({"capture": f"{detectors[0]} x {detectors[1]}, {label}",
                          "method": str(rec.settings.get("method")).split(" ")[0],
@@ -114,8 +115,7 @@ def multiplex_rows(detectors, resolution, n_samples, seed=3):
                          "alpha_s": round(tm.get("alpha", 0.0), 2),
                          "fit_s": round(tm.get("fit", 0.0), 2),
                          "chamfer_mm": round(1e3 * m["chamfer_l1"], 2),
-                         "iou": round(volume_metrics(rec.occupied, truth)["iou"], 4),
-                         "recall": round(volume_metrics(rec.occupied, truth)["recall"], 4)})
+                         "iou": round(vm["iou"], 4), "recall": round(vm["recall"], 4)})
     base = rows[0]
     for r in rows:
         r["wall_ratio"] = round(r["wall_s"] / base["wall_s"], 2)

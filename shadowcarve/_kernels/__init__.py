@@ -21,7 +21,7 @@ from .calibration import (MAX_CLUSTER, arrival_slopes, fit_pulses, lag_histogram
                           near_profiles)
 from .carving import count_thick, count_thin
 from .gating import (D_FLOOR, MAX_ENUMERATE, binary_cluster, binary_descent, change_delta,
-                     enumerate_cluster, gate_evidence, gate_stats, poisson_term)
+                     enumerate_cluster, gates_within, other_side, gate_evidence, gate_stats, poisson_term)
 from .likelihood import (add_pulses, alpha_slope, fill_pulses, gather_windows, path_depths,
                          path_matrix, path_spread, poisson_terms, pulses_on_bins,
                          ray_depths, ray_zscores, saturated_terms, spread_depths,
@@ -38,7 +38,7 @@ __all__ = ["MAX_CLUSTER", "arrival_slopes", "fit_pulses", "lag_histograms", "nea
            "path_matrix", "path_spread", "poisson_terms", "pulses_on_bins", "ray_depths",
            "ray_zscores", "saturated_terms", "spread_depths", "transient_flags", "tv_terms",
            "unit_rates", "window_layout", "count_thick", "count_thin", "D_FLOOR", "MAX_ENUMERATE", "binary_cluster",
-           "binary_descent", "change_delta", "enumerate_cluster", "gate_evidence", "gate_stats",
+           "binary_descent", "change_delta", "enumerate_cluster", "gates_within", "other_side", "gate_evidence", "gate_stats",
            "poisson_term", "TAIL", "irf_cdf", "irf_extent", "irf_quantile",
            "irf_window", "phi", "pulses_adjoint",
            "pulses_forward", "window_mass", "RAYS_PER_CHUNK", "axis_setup",

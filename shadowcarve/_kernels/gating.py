@@ -172,6 +172,15 @@ def apply_flip(j, v, H, la, lb, lam, loglam, invlam, d):
     v[j] = 1.0 - v[j]
 
 
+@numba.njit(cache=True, inline="always")
+def gates_within(j, j2, la, lb, thirds):
+    """Whether the gates of rays j and j2 share at least ``thirds`` thirds of the longer
+    one: gates span six standard deviations (three either side of the pulse), so 2: the
+    pulses lie within about two standard deviations, 1: within about four."""
+    ov = min(lb[j], lb[j2]) - max(la[j], la[j2])
+    return 3 * ov >= thirds * max(lb[j] - la[j], lb[j2] - la[j2])
+
+
 @numba.njit(cache=True)
 def binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, rays, fixed, max_sweeps):
     """Local search over binary visibilities of ``rays`` (not ``fixed``): single flips
@@ -205,10 +214,7 @@ def binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, rays, fixed, max_swe
                 continue
             for q2 in range(q + 1, k):
                 j2 = rays[q2]
-                if fixed[j2] or v[j2] == v[j]:
-                    continue
-                ov = min(lb[j], lb[j2]) - max(la[j], la[j2])
-                if 3 * ov < 2 * max(lb[j] - la[j], lb[j2] - la[j2]):
+                if fixed[j2] or v[j2] == v[j] or not gates_within(j, j2, la, lb, 2):
                     continue
                 sj = 1.0 - 2.0 * v[j]
                 if change_delta(j, sj, j2, -sj, H, la, lb, n, lam, loglam, invlam, d,
@@ -226,18 +232,49 @@ def binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, rays, fixed, max_swe
     return total
 
 
+@numba.njit(cache=True, inline="always")
+def other_side(j, members, v, H, la, lb, n, lam, loglam, invlam, d, fixed, near, v2, lam2,
+               loglam2, invlam2):
+    """F of ray j's other side less the cluster's minimum F (v, lam, ...): v_j flipped
+    and the rays within about four standard deviations of it searched again, in the
+    scratch ``v2``, ``lam2``, ``loglam2``, ``invlam2`` (only those rays' entries and
+    bins are set). Returns the change, the near rays' count (in ``near``) and their
+    bins ``blo:bhi``."""
+    nn_ = 0
+    blo = n.shape[0]
+    bhi = 0
+    for r2 in range(members.shape[0]):
+        j2 = members[r2]
+        # pulses further away hold too little of their mass in j's gate to stand in for it
+        if gates_within(j, j2, la, lb, 1):
+            near[nn_] = j2
+            nn_ += 1
+            v2[j2] = v[j2]
+            blo = min(blo, la[j2])
+            bhi = max(bhi, lb[j2])
+    for i in range(blo, bhi):   # the near rays' bins: all the search touches
+        lam2[i] = lam[i]
+        loglam2[i] = loglam[i]
+        invlam2[i] = invlam[i]
+    df = change_delta(j, 1.0 - 2.0 * v2[j], j, 0.0, H, la, lb, n, lam2, loglam2, invlam2, d,
+                      True)
+    apply_flip(j, v2, H, la, lb, lam2, loglam2, invlam2, d)
+    fixed[j] = True
+    df += binary_descent(v2, H, la, lb, n, lam2, loglam2, invlam2, d, near[:nn_], fixed, 50)
+    fixed[j] = False
+    return df, nn_, blo, bhi
+
+
 @numba.njit(cache=True)
 def binary_cluster(members, H, la, lb, n, d, llr_out, vis_out):
     """Binary profile likelihoods of a large cluster by local search (see
     :func:`enumerate_cluster` for the exact rule on small ones).
 
     The cluster's minimum over binary visibilities is searched from all rays lit by
-    single flips and swaps (:func:`binary_descent`); ray j's other side is the minimum
-    with v_j flipped and the rays within about four standard deviations of it searched
-    again (each gate spans six: three either side of its pulse). Where that
-    finds a lower F than the cluster's, it becomes the cluster's (searched again from
-    there), and the profiles of the rays near the change are taken again (a few passes
-    at most)."""
+    single flips and swaps (:func:`binary_descent`); ray j's other side by
+    :func:`other_side`. Where that finds a lower F than the cluster's, it becomes the
+    cluster's (searched again from there), and the profiles of the rays near the change
+    are taken again (a few passes at most)."""
     c = members.shape[0]
     m = H.shape[0]
     width = n.shape[0]
@@ -255,10 +292,7 @@ def binary_cluster(members, H, la, lb, n, d, llr_out, vis_out):
     fixed = np.zeros(m, np.bool_)
     binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, members, fixed, 200)
     near = np.empty(c, np.int64)
-    v2 = v.copy()
-    lam2 = lam.copy()
-    loglam2 = loglam.copy()
-    invlam2 = invlam.copy()
+    v2, lam2, loglam2, invlam2 = v.copy(), lam.copy(), loglam.copy(), invlam.copy()
     v_old = v.copy()
     stale = np.ones(c, np.bool_)
     for sweep in range(4):
@@ -268,56 +302,32 @@ def binary_cluster(members, H, la, lb, n, d, llr_out, vis_out):
                 continue
             stale[r] = False
             j = members[r]
-            nn_ = 0
-            blo = width
-            bhi = 0
+            df, nn_, blo, bhi = other_side(j, members, v, H, la, lb, n, lam, loglam, invlam,
+                                           d, fixed, near, v2, lam2, loglam2, invlam2)
+            llr_out[j] = df if v[j] == 1.0 else -df
+            if not (df < -1e-9 and sweep < 3):
+                continue
+            # the other side is lower: it becomes the cluster's minimum
+            v_old[:] = v
+            for r2 in range(nn_):
+                v[near[r2]] = v2[near[r2]]
+            lam[blo:bhi] = lam2[blo:bhi]
+            loglam[blo:bhi] = loglam2[blo:bhi]
+            invlam[blo:bhi] = invlam2[blo:bhi]
+            binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, members, fixed, 200)
+            lo_c = width
+            hi_c = 0
             for r2 in range(c):
                 j2 = members[r2]
-                # pulses within about four standard deviations of j's: those further
-                # away hold too little of their mass in j's gate to stand in for it
-                ov = min(lb[j], lb[j2]) - max(la[j], la[j2])
-                if 3 * ov >= max(lb[j] - la[j], lb[j2] - la[j2]):
-                    near[nn_] = j2
-                    nn_ += 1
-                    v2[j2] = v[j2]
-                    blo = min(blo, la[j2])
-                    bhi = max(bhi, lb[j2])
-            for i in range(blo, bhi):   # the near rays' bins: all the search touches
-                lam2[i] = lam[i]
-                loglam2[i] = loglam[i]
-                invlam2[i] = invlam[i]
-            df = change_delta(j, 1.0 - 2.0 * v2[j], j, 0.0, H, la, lb, n, lam2, loglam2,
-                              invlam2, d, True)
-            apply_flip(j, v2, H, la, lb, lam2, loglam2, invlam2, d)
-            fixed[j] = True
-            df += binary_descent(v2, H, la, lb, n, lam2, loglam2, invlam2, d, near[:nn_],
-                                 fixed, 50)
-            fixed[j] = False
-            # df = F(other side) - F(cluster's minimum)
-            llr_out[j] = df if v[j] == 1.0 else -df
-            if df < -1e-9 and sweep < 3:
-                for r2 in range(c):
-                    v_old[members[r2]] = v[members[r2]]
-                for r2 in range(nn_):
-                    v[near[r2]] = v2[near[r2]]
-                for i in range(blo, bhi):
-                    lam[i] = lam2[i]
-                    loglam[i] = loglam2[i]
-                    invlam[i] = invlam2[i]
-                binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, members, fixed, 200)
-                lo_c = width
-                hi_c = 0
-                for r2 in range(c):
-                    j2 = members[r2]
-                    if v[j2] != v_old[j2]:
-                        lo_c = min(lo_c, la[j2])
-                        hi_c = max(hi_c, lb[j2])
-                # profiles that may have used the old states: near rays of near rays
-                for r2 in range(c):
-                    j2 = members[r2]
-                    if la[j2] < hi_c + 2 * reach and lb[j2] > lo_c - 2 * reach:
-                        stale[r2] = True
-                changed = True
+                if v[j2] != v_old[j2]:
+                    lo_c = min(lo_c, la[j2])
+                    hi_c = max(hi_c, lb[j2])
+            # profiles that may have used the old states: near rays of near rays
+            for r2 in range(c):
+                j2 = members[r2]
+                if la[j2] < hi_c + 2 * reach and lb[j2] > lo_c - 2 * reach:
+                    stale[r2] = True
+            changed = True
         if not changed:
             break
     for r in range(c):
