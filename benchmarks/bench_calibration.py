@@ -4,9 +4,9 @@ self-calibration (shadowcarve.calibration), on stacks written with known flaws.
 Three of our own scenes (data_synth's figure of overlapping parts, a union of a box, a
 bar and a ball built with trimesh, data_synth's blob; placed with place_in_volume),
 40 x 28 detectors, 10 x 6 spots, dark 0.002 per bin, two captures: one spot per
-measurement (K = 60) at 300 photons per mean segment, reconstructed at 128^3, and
-K = 4 at 30 photons, reconstructed at 64^3 (there the default fits the likelihood,
-about 75 s a stack at 128^3). Each flaw (data_synth.flaws) is rendered into the stack:
+measurement (K = 60) at 300 photons per mean segment, reconstructed at 128^3,
+K = 4 at 30 photons and K = 1 (every spot on at once) at 300 photons, reconstructed at
+64^3 (there the default fits the likelihood, about 75 s a stack at 128^3). Each flaw (data_synth.flaws) is rendered into the stack:
 sync delays of 100, 200, 500 ps and 2 ns (the written t0 is late by them),
 per-detector skews of 60 ps rms, spots 1 and 2.5 cm (rms) off their written positions,
 2 % dead and 2 % hot detector points. Each stack is reconstructed exactly as
@@ -37,7 +37,7 @@ import _common as C
 
 SCENES = ("figure", "union", "blob")
 #: (label, measurements K or None for one spot each, photons, resolution)
-CAPTURES = (("per spot", None, 300.0, 128), ("K = 4", 4, 30.0, 64))
+CAPTURES = (("per spot", None, 300.0, 128), ("K = 4", 4, 30.0, 64), ("K = 1", 1, 300.0, 64))
 #: (label, data_synth.flaws.Flaws.random keywords)
 FLAWS = (("calibrated", {}), ("sync delay 100 ps", {"sync_delay": 100e-12}),
          ("sync delay 200 ps", {"sync_delay": 200e-12}),

@@ -34,6 +34,9 @@ Estimates
    spots' errors (a capture without skew then gets offsets of tens of picoseconds and
    spots further off than written): the first model has either the offsets or the
    spots, whichever has the lower Bayesian information criterion; the second has both.
+5. Where too few pulses stand alone for offsets (every spot on at once): each detector
+   point's shift fitted to its whole transients, binary visibilities profiled out
+   (:func:`_transient_shifts`); the spots are not estimated.
 
 A common shift of every spot along the wall partly trades against the offsets (both
 change every arrival); the offsets are not constrained beyond their zero mean, and a
@@ -61,10 +64,9 @@ timing is off by more than the response's FWHM and not corrected, or erratic (th
 arrivals scatter over ``ERRATIC_SCALE`` times their uncertainty). Their rays become
 unknown (the stack field ``bad_detectors``, with those the file already lists).
 
-It cannot work without lit rays (an empty capture gives no pulse), where every
-measurement has so many spots on that pulses overlap in clusters of more than
-:data:`~shadowcarve._kernels.MAX_CLUSTER` (the delay is still estimated), or for a
-delay beyond the window (no pulse left inside it).
+It cannot work without lit rays (an empty capture gives no pulse) or for a delay beyond
+the window (no pulse left inside it); where every pulse overlaps, the spots stay as
+written.
 """
 
 import math
@@ -78,7 +80,7 @@ from scipy.stats import chi2
 from threadpoolctl import ThreadpoolController
 
 from ._kernels import (MAX_CLUSTER, arrival_slopes, fit_pulses, lag_histograms, n_chunks,
-                       near_profiles)
+                       near_profiles, shift_scan, shift_terms)
 from .errors import InputError
 from .geometry import SPEED_OF_LIGHT, path_times, radiance_weights
 from .io.stack import bad_detector_mask
@@ -163,6 +165,9 @@ class Calibration:
         Seconds: each segment's fitted arrival in the written frame (NaN where none).
     notes : tuple of str
     seconds : float
+    fitted_to : str
+        ``'pulses'``: the arrivals of clear pulses; ``'transients'``: whole transients
+        (every pulse overlapping; ``rays`` counts the rays found lit there).
     """
 
     mode: str
@@ -190,6 +195,7 @@ class Calibration:
     notes: tuple = ()
     seconds: float = 0.0
     bin_width: float = 0.0
+    fitted_to: str = "pulses"
 
     @property
     def changes_stack(self):
@@ -222,7 +228,8 @@ class Calibration:
                 "excluded": int(self.excluded.sum()),
                 "log_likelihood_gain_nats": self.log_likelihood_gain,
                 "gains_nats": dict(self.gains), "chi2_reduced": self.chi2_reduced,
-                "rays": self.rays, "search_s": list(self.search),
+                "rays": self.rays, "fitted_to": self.fitted_to,
+                "search_s": list(self.search),
                 "notes": list(self.notes), "seconds": round(self.seconds, 3)}
 
     def as_arrays(self):
@@ -850,11 +857,10 @@ def _neighbour_median(values, nb):
             return np.nanmedian(v, axis=1)
 
 
-def _dead_and_hot(stack, stats, obs, weights, known):
-    """(S,) bool dead and hot detector points (see the module notes)."""
-    S = stack.n_detectors
-    nb = _neighbours(stack.geometry)
-    out_sum, out_n = stats["out_sum"].sum(axis=0), stats["out_n"].sum(axis=0)
+def _hot(out_sum, out_n, known, nb):
+    """(S,) bool hot points from their counts ``out_sum`` in ``out_n`` bins away from
+    the pulses (a dark rate over HOT_FACTOR times their neighbours' median, by a clear
+    Poisson margin), and the median dark rate per bin."""
     with np.errstate(invalid="ignore", divide="ignore"):
         rate = np.where(out_n > 0, out_sum / out_n, np.nan)
     good = ~known & np.isfinite(rate)
@@ -863,8 +869,16 @@ def _dead_and_hot(stack, stats, obs, weights, known):
     base = np.where(np.isfinite(base), base, ref)
     base = np.maximum(base, 1.0 / max(float(out_n.max()), 1.0))
     expect = HOT_FACTOR * base * out_n
-    hot = good & (rate > HOT_FACTOR * base) & \
-        (out_sum > expect + 5.0 * np.sqrt(expect) + 10.0)
+    return good & (rate > HOT_FACTOR * base) & \
+        (out_sum > expect + 5.0 * np.sqrt(expect) + 10.0), ref
+
+
+def _dead_and_hot(stack, stats, obs, weights, known):
+    """(S,) bool dead and hot detector points (see the module notes)."""
+    S = stack.n_detectors
+    nb = _neighbours(stack.geometry)
+    out_sum, out_n = stats["out_sum"].sum(axis=0), stats["out_n"].sum(axis=0)
+    hot, ref = _hot(out_sum, out_n, known, nb)
     total = stats["total"].sum(axis=0)
     dark_expect = ref * stats["bins"].sum(axis=0)
     if np.median(dark_expect) >= DEAD_MIN_DARK:
@@ -1062,6 +1076,10 @@ def _calibrate(stack, mode, response, progress, known, start):
     first = _model_pass(obs, _clear(obs, pulse, bound, known | dead | hot), stack, basis,
                         mode, known | dead | hot, one_of=multiplexed)
     if first is None:
+        if multiplexed:          # every pulse in a large cluster: whole transients
+            return _whole_transients(counts, times + delay0, weights, pulse, stack, mode,
+                                     known, dead, hot, delay0, z0, searched, progress,
+                                     start)
         return _histogram_only(stack, mode, known, dead, hot, delay0, z0, searched, pulse,
                                start)
     final = first
@@ -1078,6 +1096,10 @@ def _calibrate(stack, mode, response, progress, known, start):
         dead, hot = _dead_and_hot(stack, stats, obs, weights, known)
         final = _model_pass(obs, _clear(obs, pulse, bound, known | dead | hot), stack,
                             basis, mode, known | dead | hot, start=f["points"]) or first
+        if "offsets" not in final["parts"]:     # too few pulses alone: whole transients
+            return _whole_transients(counts, times + delay0, weights, pulse, stack, mode,
+                                     known, dead, hot, delay0, z0, searched, progress,
+                                     start)
     return _finish(stack, mode, final, obs, known, dead, hot, basis, pulse, searched, start)
 
 
@@ -1192,6 +1214,194 @@ def _histogram_only(stack, mode, known, dead, hot, delay, z, searched, pulse, st
         f"the pulses of the spots on at once overlap in clusters of more than "
         f"{MAX_CLUSTER}: only the delay was estimated (from the lag histogram)",), start,
         searched, dead, hot, delay, sigma, ("delay",) if apply else ())
+
+
+# ---------------------------------------------------------------------------------------
+# 5. where every pulse overlaps: one shift per detector point from its whole transients
+
+#: FWHM: where every pulse overlaps, each detector point's shift is searched within +-
+#: this of the delay's arrivals
+SHIFT_SEARCH = 2.0
+#: sweeps of the visibility search at each shift of the scan; Newton steps after it
+SCAN_SWEEPS = 5
+SHIFT_ITERATIONS = 6
+
+
+def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
+    """Each detector point's time shift fitted to its whole transients.
+
+    The model of a transient: pulses at ``taus`` (L, S) seconds plus the point's shift,
+    of ``alpha`` photons per unit of the radiance ``weights`` (L, S) where the ray is
+    lit, on the point's dark level; binary visibilities profiled out. ``alpha`` is one
+    for the whole stack (the median of each point's own estimate at no shift): a
+    point's own would trade against its visibilities (more rays called shadowed, a
+    brighter rest), and with them its shift. The shift: over a grid of shifts a standard
+    deviation of the response apart within +- ``SHIFT_SEARCH`` FWHM
+    (:func:`~shadowcarve._kernels.shift_scan`), then Newton steps with the visibilities
+    searched again at each (:func:`~shadowcarve._kernels.shift_terms`).
+
+    Returns
+    -------
+    shift, sigma : (S,) float
+        Seconds; sigma from the shift's Fisher information (visibilities held), NaN
+        where not estimated: ``excluded``, no signal, the best shift at the search's
+        edge, or a likelihood no better than at no shift.
+    gain : (S,) float
+        Nats: the log-likelihood at the shift against none (0 where not estimated).
+    lit : (S,) int
+        Rays found lit.
+    edge : (S,) bool
+        Points whose best shift lies at the search's edge (timing off by more than it).
+    out_sum, out_n : (S,) float
+        Counts and bins away from every pulse (beyond the search), for the dark rates.
+    """
+    stack = counts.stack
+    K, S = stack.n_measurements, stack.n_detectors
+    step = pulse.sigma
+    n = int(math.ceil(SHIFT_SEARCH * pulse.fwhm / step))
+    grid = np.arange(-n, n + 1) * step
+    t0, bw, T = stack.t0, stack.bin_width, stack.n_bins
+    rows = np.arange(S)
+    per = []                          # (k, taus, w, lo, up, dark) of each measurement
+    out_sum, out_n = np.zeros(S), np.zeros(S)     # counts and bins away from the pulses
+    for k, block in _measurements(counts, progress, "calibration: transients"):
+        on = stack.spots_on(k)
+        tk, wk = np.ascontiguousarray(taus[on]), np.ascontiguousarray(weights[on])
+        lo = np.clip(np.floor((tk.min(axis=0) + pulse.lo + grid[0] - t0) / bw), 0, T)
+        up = np.clip(np.floor((tk.max(axis=0) + pulse.hi + grid[-1] - t0) / bw) + 1, 0, T)
+        lo, up = lo.astype(np.int64), up.astype(np.int64)
+        cs = np.zeros((S, T + 1))
+        np.cumsum(block, axis=1, out=cs[:, 1:])
+        rest = T - (up - lo)
+        out = cs[:, -1] - cs[rows, up] + cs[rows, lo]
+        out_sum, out_n = out_sum + out, out_n + rest
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dark = np.where(rest > 0, out / rest, 0.0)
+        up[excluded] = lo[excluded]
+        per.append((k, tk, wk, lo, up, dark))
+    block_of = {}
+
+    def scan(shifts, amp, fit_amp, vis, nll):
+        for (k, tk, wk, lo, up, dark), v in zip(per, vis):
+            shift_scan(_one(counts, k, block_of), tk, wk, tk.shape[0], dark, pulse.table,
+                       pulse.lo, pulse.hi, t0, bw, shifts, lo, up, amp[k], fit_amp, v, nll,
+                       SCAN_SWEEPS)
+
+    def terms(shift, vis, search):
+        grad, info, f = np.zeros(S), np.zeros(S), np.zeros(S)
+        for (k, tk, wk, lo, up, dark), v in zip(per, vis):
+            shift_terms(_one(counts, k, block_of), tk, wk, tk.shape[0], dark, pulse.table,
+                        pulse.lo, pulse.hi, t0, bw, shift, lo, up, amp, v, search, grad,
+                        info, f)
+        return grad, info, f
+
+    vis = [np.zeros(p[1].shape) for p in per]
+    amps = np.zeros((K, S))
+    scan(np.zeros(1), amps, True, vis, np.zeros((S, 1)))
+    good = amps.min(axis=0) > 0
+    alpha = float(np.median(amps[:, good])) if good.any() else 0.0
+    amp = np.where(good, alpha, 0.0)
+    nll = np.zeros((S, grid.size))
+    scan(grid, np.repeat(amp[None, :], K, axis=0), False, vis, nll)
+    g = np.argmin(nll, axis=1)
+    q = np.clip(g, 1, grid.size - 2)
+    f0, f1, f2 = nll[rows, q - 1], nll[rows, q], nll[rows, q + 1]
+    den = f0 - 2.0 * f1 + f2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where((den > 0) & np.isfinite(den),
+                        np.clip(0.5 * (f0 - f2) / den, -1.0, 1.0), 0.0)
+    shift = grid[q] + frac * step
+    for _ in range(SHIFT_ITERATIONS):
+        grad, info, f = terms(shift, vis, True)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            move = np.where(info > 0, grad / info, 0.0)
+        shift = np.clip(shift - np.clip(move, -0.5 * step, 0.5 * step), grid[0], grid[-1])
+    _, info, f = terms(shift, vis, False)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sigma = np.where(info > 0, 1.0 / np.sqrt(info), np.nan)
+    gain = nll[:, grid.size // 2] - f
+    edge = ~excluded & good & ((g == 0) | (g == grid.size - 1))
+    est = ~excluded & good & ~edge & (sigma < 0.25 * pulse.fwhm) & (gain > 0)
+    lit = sum(v.sum(axis=0) for v in vis).astype(np.int64)
+    return (np.where(est, shift, np.nan), np.where(est, sigma, np.nan),
+            np.where(est, gain, 0.0), lit, edge, out_sum, out_n)
+
+
+def _one(counts, k, cache):
+    """Measurement k's counts (S, T) of :class:`_Counts` ``counts`` (every measurement's
+    kept where they are held in memory; else read again)."""
+    if counts.held is not None:
+        return counts.held[k]
+    if k not in cache:
+        cache.clear()
+        cache[k] = np.asarray(counts.stack.transients[k])
+    return cache[k]
+
+
+def _whole_transients(counts, taus, weights, pulse, stack, mode, known, dead, hot, delay0,
+                      z0, searched, progress, start):
+    """The Calibration where too few pulses stand alone for offsets of their own (every
+    spot on at once): the delay of the lag histogram refined, and an offset per
+    detector point, from its whole transients
+    (:func:`_transient_shifts`, at arrivals ``taus`` (L, S) that include the histogram's
+    delay). Spots are not estimated: their errors cannot be told apart from the points'
+    offsets without pulses of their own. The offsets are applied where a likelihood-ratio
+    test (all points together) and their size (``MIN_EFFECT``) say so; the delay as in
+    :func:`_histogram_only`."""
+    shift, sigma, gain, lit, edge, out_sum, out_n = _transient_shifts(
+        counts, taus, weights, pulse, known | dead, progress)
+    # hot points again, from bins away from the whole pulse train (the windows of the
+    # pulse fits leave too few such bins where every pulse overlaps)
+    hot = _hot(out_sum, out_n, known | dead, _neighbours(stack.geometry))[0]
+    bad = known | dead | hot
+    sigma = np.where(hot, np.nan, sigma)
+    shift, gain = np.where(hot, np.nan, shift), np.where(hot, 0.0, gain)
+    edge = edge & ~bad
+    est = np.isfinite(sigma)
+    if est.sum() < max(MIN_DETECTOR_RAYS, 0.5 * (~bad).sum()):
+        return _histogram_only(stack, mode, known, dead, hot, delay0, z0, searched, pulse,
+                               start)
+    level = float(np.mean(shift[est]))
+    delay = delay0 + level
+    delay_sigma = float(np.sqrt(np.mean(sigma[est] ** 2) / est.sum()))
+    offsets = np.where(est, shift - level, 0.0)
+    material = (_rms(offsets[est]) >= MIN_EFFECT * pulse.fwhm and
+                bool(np.any(np.rint(offsets[est] / stack.bin_width) != 0)))
+    total = float(gain[est].sum())
+    gains = {"delay": round(0.5 * (delay / delay_sigma) ** 2, 3),
+             "offsets": round(total, 3) if material or mode != "auto" else None}
+    applied = []
+    if mode in ("time", "full") or (abs(delay) >= MIN_EFFECT * pulse.fwhm and
+                                    (delay / delay_sigma) ** 2 > chi2.isf(FALSE_ALARM, 1)):
+        applied.append("delay")
+    if mode in ("time", "full") or (material and
+                                    2.0 * total > chi2.isf(FALSE_ALARM, int(est.sum()))):
+        applied.append("offsets")
+        if "delay" not in applied:             # their mean is the delay
+            applied.insert(0, "delay")
+    corrected = "offsets" in applied
+    timing_off = (est & (np.abs(offsets) > pulse.fwhm)) | edge
+    excluded = bad | (timing_off & ~(est & corrected))
+    notes = ["the pulses of the spots on at once overlap: too few stand alone, so the "
+             "delay and one offset per detector point were fitted to whole transients "
+             "(spot positions cannot be told apart from the offsets there and were not "
+             "estimated)"]
+    if edge.any():
+        notes.append(f"{int(edge.sum())} detector points are off by more than the "
+                     f"+-{SHIFT_SEARCH * pulse.fwhm * 1e12:.0f} ps searched: their rays "
+                     f"are unknown")
+    return Calibration(
+        mode=mode, estimated=("delay", "offsets"), applied=tuple(applied),
+        delay=float(delay), delay_sigma=delay_sigma,
+        detector_offsets=offsets,
+        detector_offsets_sigma=sigma, laser_points=np.array(stack.geometry.laser_points),
+        written_laser_points=np.array(stack.geometry.laser_points),
+        spot_sigma=np.full(stack.n_spots, np.nan), dead=dead, hot=hot,
+        timing_off=timing_off, known_bad=known, excluded=excluded, gains=gains,
+        log_likelihood_gain=total if corrected else gains["delay"] if applied else 0.0,
+        rays=int(lit[est].sum()), search=searched, notes=tuple(notes),
+        seconds=time.perf_counter() - start, bin_width=stack.bin_width,
+        fitted_to="transients")
 
 
 # ---------------------------------------------------------------------------------------
@@ -1318,7 +1528,9 @@ def summary_lines(calibration):
         lines = [f"calibration ({c.mode}): nothing estimated"]
     else:
         done = lambda part: "applied" if part in c.applied else "not applied"  # noqa: E731
-        lines = [f"calibration ({c.mode}, {c.rays} clear pulses, delay searched "
+        fitted = (f"{c.rays} clear pulses" if c.fitted_to == "pulses" else
+                  f"whole transients, {c.rays} rays lit")
+        lines = [f"calibration ({c.mode}, {fitted}, delay searched "
                  f"{c.search[0] * 1e9:+.3g} to {c.search[1] * 1e9:+.3g} ns, "
                  f"{c.seconds:.2f} s): delay {c.delay * 1e12:+.1f} +- "
                  f"{c.delay_sigma * 1e12:.1f} ps ({done('delay')})"]
@@ -1337,8 +1549,9 @@ def summary_lines(calibration):
         if c.gains:
             lines.append("  log-likelihood gain of each part (nats): " + ", ".join(
                 f"{k} {'-' if v is None else format(v, '.3g')}" for k, v in c.gains.items()) +
-                f"; applied against written {c.log_likelihood_gain:.3g}; reduced chi-square "
-                f"{c.chi2_reduced:.2f}")
+                f"; applied against written {c.log_likelihood_gain:.3g}" +
+                (f"; reduced chi-square {c.chi2_reduced:.2f}"
+                 if np.isfinite(c.chi2_reduced) else ""))
     found = [f"{int(m.sum())} {name}" for name, m in (
         ("dead", c.dead), ("hot", c.hot),
         ("off by more than the FWHM and corrected", c.timing_off & ~c.excluded),

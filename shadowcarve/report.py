@@ -495,7 +495,9 @@ def report_notes(report):
     cal = report.get("calibration")
     if cal:
         done = ", ".join(cal["applied"]) or "nothing"
-        notes.append(f"Self-calibration ({cal['mode']}) from {cal['rays']} clear pulses: "
+        source = (f"whole transients ({cal['rays']} rays lit)"
+                  if cal.get("fitted_to") == "transients" else f"{cal['rays']} clear pulses")
+        notes.append(f"Self-calibration ({cal['mode']}) from {source}: "
                      f"applied {done}; delay {cal['delay_s'] * 1e12:+.1f} ps, detector offsets "
                      f"rms {cal['detector_offsets_rms_s'] * 1e12:.1f} ps, spots moved rms "
                      f"{cal['spot_move_rms_m'] * 1e3:.1f} mm; {cal['dead']} dead, {cal['hot']} "

@@ -79,6 +79,44 @@ def test_detector_skews_are_recovered_within_5_ps_rms(tmp_path, shape, detectors
     assert np.max(np.abs(again.detector_offsets[est])) < 0.5 * stack.bin_width + 5e-12
 
 
+@pytest.mark.parametrize("shape, detectors, lasers, seed, delay", [
+    ("union", (24, 16), (6, 4), 3, 300e-12), ("torus", (20, 14), (8, 5), 4, -3e-9),
+    ("capsule", (30, 20), (10, 6), 5, 0.0)])
+def test_skews_with_every_spot_on_at_once_are_recovered_within_5_ps_rms(
+        tmp_path, shape, detectors, lasers, seed, delay):
+    # all spots in one measurement: every transient is one train of overlapping pulses,
+    # too few of them alone for arrivals of their own; the shifts come from whole
+    # transients (a 30 ps rms skew used to be left in, and the plain command collapsed)
+    stack, flaws = _stack(tmp_path, shape, detectors,
+                          lambda g: Flaws.random(g, seed, skew_rms=40e-12, sync_delay=delay),
+                          lasers=lasers, measurements=1)
+    cal = calibrate_stack(stack)
+    est = np.isfinite(cal.detector_offsets_sigma)
+    assert est.mean() > 0.9
+    err = cal.detector_offsets[est] - flaws.detector_skew[est]
+    assert np.sqrt(np.mean(err ** 2)) < 5e-12
+    assert abs(cal.delay - delay) < 5e-12
+    assert {"delay", "offsets"} <= set(cal.applied) and "spots" not in cal.estimated
+    # the corrected stack (whole bins) needs nothing more
+    again = calibrate_stack(apply_calibration(stack, cal))
+    assert again.applied == () and abs(again.delay) < 5e-12
+
+
+def test_a_skewed_capture_with_every_spot_on_reconstructs_as_the_clean_one(tmp_path):
+    flawed, _ = _stack(tmp_path, "capsule", (24, 16),
+                       lambda g: Flaws.random(g, 6, skew_rms=40e-12), lasers=(10, 6),
+                       measurements=1, seed=2)
+    (tmp_path / "clean").mkdir()
+    clean, _ = _stack(tmp_path / "clean", "capsule", (24, 16), None, lasers=(10, 6),
+                      measurements=1, seed=2)
+    fixed = reconstruct(flawed, resolution=32)
+    left = reconstruct(flawed, resolution=32, calibrate="none")
+    truth = reconstruct(clean, resolution=32)
+    assert {"delay", "offsets"} <= set(fixed.calibration.applied)
+    wrong, kept = (np.mean(r.occupied != truth.occupied) for r in (fixed, left))
+    assert wrong < 0.005 and wrong < 0.3 * kept
+
+
 @pytest.mark.parametrize("shape, detectors, lasers", [
     ("capsule", (24, 16), (6, 4)), ("union", (30, 20), (5, 4))])
 def test_spot_positions_are_recovered_within_2_mm(tmp_path, shape, detectors, lasers):
@@ -117,12 +155,13 @@ def test_spots_on_together_are_moved_towards_their_places_not_offsets(tmp_path, 
     assert err.max() < 4 * error
 
 
-@pytest.mark.parametrize("shape, detectors, measurements", [
-    ("union", (24, 16), None), ("torus", (24, 16), 4)])
-def test_dead_and_hot_points_are_found(tmp_path, shape, detectors, measurements):
+@pytest.mark.parametrize("shape, detectors, measurements, lasers", [
+    ("union", (24, 16), None, (6, 4)), ("torus", (24, 16), 4, (6, 4)),
+    ("torus", (20, 14), 1, (10, 6))])
+def test_dead_and_hot_points_are_found(tmp_path, shape, detectors, measurements, lasers):
     stack, flaws = _stack(tmp_path, shape, detectors,
                           lambda g: Flaws.random(g, 7, dead_fraction=0.03, hot_fraction=0.03),
-                          measurements=measurements)
+                          measurements=measurements, lasers=lasers)
     cal = calibrate_stack(stack)
     np.testing.assert_array_equal(cal.dead, flaws.dead_mask(stack.n_detectors))
     np.testing.assert_array_equal(cal.hot, flaws.extra_dark(stack.n_detectors) > 0)
@@ -133,10 +172,12 @@ def test_dead_and_hot_points_are_found(tmp_path, shape, detectors, measurements)
     np.testing.assert_array_equal(rays.excluded, bad)
 
 
-@pytest.mark.parametrize("shape, detectors, measurements", [
-    ("capsule", (24, 16), None), ("union", (20, 14), None), ("torus", (24, 16), 4)])
-def test_a_clean_stack_is_left_as_it_is(tmp_path, shape, detectors, measurements):
-    stack, _ = _stack(tmp_path, shape, detectors, None, measurements=measurements)
+@pytest.mark.parametrize("shape, detectors, measurements, lasers", [
+    ("capsule", (24, 16), None, (6, 4)), ("union", (20, 14), None, (6, 4)),
+    ("torus", (24, 16), 4, (6, 4)), ("union", (24, 16), 1, (10, 6))])
+def test_a_clean_stack_is_left_as_it_is(tmp_path, shape, detectors, measurements, lasers):
+    stack, _ = _stack(tmp_path, shape, detectors, None, measurements=measurements,
+                      lasers=lasers)
     cal = calibrate_stack(stack)
     assert cal.applied == () and not cal.changes_stack
     assert abs(cal.delay) < 4 * cal.delay_sigma

@@ -18,7 +18,7 @@ nothing here checks its inputs.
 """
 
 from .calibration import (MAX_CLUSTER, arrival_slopes, fit_pulses, lag_histograms,
-                          near_profiles)
+                          near_profiles, shift_scan, shift_terms)
 from .carving import count_thick, count_thin
 from .gating import (D_FLOOR, MAX_ENUMERATE, binary_cluster, binary_descent, change_delta,
                      enumerate_cluster, gates_within, other_side, gate_evidence, gate_stats, poisson_term)
@@ -34,6 +34,7 @@ from .traversal import (RAYS_PER_CHUNK, axis_setup, center_distance2, chunk_rang
                         ray_spread, ray_sums, ray_voxels, segment_lists, slab)
 
 __all__ = ["MAX_CLUSTER", "arrival_slopes", "fit_pulses", "lag_histograms", "near_profiles",
+           "shift_scan", "shift_terms",
            "add_pulses", "alpha_slope", "fill_pulses", "gather_windows", "path_depths",
            "path_matrix", "path_spread", "poisson_terms", "pulses_on_bins", "ray_depths",
            "ray_zscores", "saturated_terms", "spread_depths", "transient_flags", "tv_terms",

@@ -12,9 +12,11 @@ import math
 import numba
 import numpy as np
 
+from .gating import D_FLOOR, binary_descent
 from .traversal import chunk_range
 
-__all__ = ["lag_histograms", "near_profiles", "fit_pulses", "arrival_slopes", "MAX_CLUSTER"]
+__all__ = ["lag_histograms", "near_profiles", "fit_pulses", "arrival_slopes", "MAX_CLUSTER",
+           "shift_scan", "shift_terms"]
 
 #: Pulses of one transient whose windows overlap are fitted together up to this many;
 #: larger clusters (heavily multiplexed measurements) are not fitted.
@@ -619,3 +621,238 @@ def arrival_slopes(points, origin, detectors, camera, l, s, basis, c, times, slo
         ux, uy, uz = gx / first + dx / seg, gy / first + dy / seg, gz / first + dz / seg
         for a in range(D):
             slopes[n, a] = (ux * basis[j, a, 0] + uy * basis[j, a, 1] + uz * basis[j, a, 2]) / c
+
+
+# ---------------------------------------------------------------------------------------
+# one time shift per detector from transients whose pulses all overlap
+
+@numba.njit(cache=True)
+def _shift_pulses(taus, w, m, s, shift, irf, glo, ghi, t0, bw, lo, up, amp, H, dH, la,
+                  lb):
+    """Rows ``H[j]`` (bins ``la[j]:lb[j]`` of the range ``lo:up``) of the pulses of
+    detector s's m rays at ``taus[j, s] + shift``, amplitude ``amp * w[j, s]``, within
+    their gates ``[tau + glo, tau + ghi]``; ``dH`` their derivatives by the shift."""
+    for j in range(m):
+        t = taus[j, s] + shift
+        a, b = _bins(t, glo, ghi, t0, bw, lo, up)
+        la[j] = a - lo
+        lb[j] = b - lo
+        if b > a:
+            _pulse(t, irf, t0, bw, a, b, H[j], dH[j], a - lo)
+            for i in range(a - lo, b - lo):
+                H[j, i] *= amp * w[j, s]
+                dH[j, i] *= amp * w[j, s]
+
+
+@numba.njit(cache=True)
+def _shift_workspace(counts, s, lo, width, M):
+    """Detector s's counts over bins ``lo:lo + width`` (float) and the scratch of the
+    shift fits: pulse rows and their derivatives (M, width), their bins, and the rates,
+    their logarithms and inverses."""
+    n = np.empty(width)
+    for i in range(width):
+        n[i] = float(counts[s, lo + i])
+    return (n, np.zeros((M, width)), np.zeros((M, width)), np.zeros(M, np.int64),
+            np.zeros(M, np.int64), np.empty(width), np.empty(width), np.empty(width))
+
+
+@numba.njit(cache=True)
+def _rates(v, H, la, lb, m, d, width, lam):
+    """lam = d + sum_j v_j H_j over the range (at least d)."""
+    for i in range(width):
+        lam[i] = d
+    for j in range(m):
+        if v[j] == 0.0:
+            continue
+        for i in range(la[j], lb[j]):
+            lam[i] += H[j, i]
+
+
+@numba.njit(cache=True)
+def _nll(lam, n, width):
+    f = 0.0
+    for i in range(width):
+        f += lam[i]
+        if n[i] > 0.0:
+            f -= n[i] * math.log(lam[i])
+    return f
+
+
+@numba.njit(parallel=True, cache=True)
+def shift_scan(counts, taus, w, n_on, dark, irf, glo, ghi, t0, bw, shifts, lo, up, amp,
+               fit_amp, vis, nll, sweeps):
+    """Profile likelihood of a time shift per detector, over a grid.
+
+    For each detector s (``counts[s]``, the rays' arrivals ``taus[:n_on, s]``, their
+    radiance weights ``w``): at the grid's shift nearest 0, every ray lit, and where
+    ``fit_amp`` the amplitude ``amp[s]`` (photons per unit weight; 0: from the counts)
+    and binary visibilities fitted by turns (visibilities by
+    :func:`~.gating.binary_descent`, the amplitude by Newton steps); then at each shift
+    ``shifts[g]``, outwards from there, the visibilities searched again (at most
+    ``sweeps`` sweeps) from the neighbouring shift's, the amplitude held, and the
+    Poisson NLL over the bins ``lo[s]:up[s]`` (the dark level ``dark[s]`` outside the
+    pulses) added to ``nll[s, g]``; a side's walk ends where the NLL has risen at two
+    shifts in a row (the shifts beyond get inf). On return ``amp[s]`` is the amplitude
+    and ``vis[:, s]`` the visibilities at the best shift."""
+    S = counts.shape[0]
+    M = taus.shape[0]
+    G = shifts.shape[0]
+    m = n_on
+    g0 = 0
+    for g in range(G):
+        if abs(shifts[g]) < abs(shifts[g0]):
+            g0 = g
+    for s in numba.prange(S):
+        width = up[s] - lo[s]
+        if width <= 0:
+            continue
+        d = max(dark[s], D_FLOOR)
+        n, H, dH, la, lb, lam, loglam, invlam = _shift_workspace(counts, s, lo[s], width, M)
+        total = 0.0
+        for i in range(width):
+            total += n[i]
+        v = np.ones(M)
+        v0 = np.ones(M)
+        rays = np.arange(m)
+        fixed = np.zeros(M, np.bool_)
+        _shift_pulses(taus, w, m, s, shifts[g0], irf, glo, ghi, t0, bw, lo[s], up[s], 1.0,
+                      H, dH, la, lb)
+        unit = 0.0
+        for j in range(m):
+            for i in range(la[j], lb[j]):
+                unit += H[j, i]
+        a = amp[s] if amp[s] > 0.0 else max(total - d * width, 0.0) / max(unit, 1e-300)
+        for _ in range(2 if fit_amp else 0):
+            if a <= 0.0:
+                break
+            _descend(v, H, la, lb, m, n, d, width, a, lam, loglam, invlam, rays, fixed,
+                     sweeps)
+            a = _amplitude(v, H, la, lb, m, n, d, width, a)
+        amp[s] = a
+        if a <= 0.0:
+            continue
+        for j in range(m):
+            v0[j] = v[j]
+        best = np.inf
+        f0 = np.inf
+        seen = np.zeros(G, np.bool_)
+        for side in range(2):
+            for j in range(m):
+                v[j] = v0[j]
+            g = g0 if side == 0 else g0 + 1
+            prev = np.inf if side == 0 else f0
+            rises = 0
+            while 0 <= g < G and rises < 2:
+                _shift_pulses(taus, w, m, s, shifts[g], irf, glo, ghi, t0, bw, lo[s], up[s],
+                              a, H, dH, la, lb)
+                f = _descend(v, H, la, lb, m, n, d, width, 1.0, lam, loglam, invlam, rays,
+                             fixed, sweeps)
+                nll[s, g] += f
+                seen[g] = True
+                if g == g0:
+                    f0 = f
+                rises = rises + 1 if f > prev else 0
+                prev = f
+                if f < best:
+                    best = f
+                    for j in range(m):
+                        vis[j, s] = v[j]
+                g = g - 1 if side == 0 else g + 1
+        for g in range(G):      # beyond two rises in a row on either side: not searched
+            if not seen[g]:
+                nll[s, g] = np.inf
+
+
+@numba.njit(cache=True)
+def _descend(v, H, la, lb, m, n, d, width, a, lam, loglam, invlam, rays, fixed, sweeps):
+    """Visibilities ``v`` searched from where they are (at most ``SCAN_SWEEPS`` sweeps)
+    for pulses ``a H``; the NLL."""
+    if a != 1.0:
+        for j in range(m):
+            for i in range(la[j], lb[j]):
+                H[j, i] *= a
+    _rates(v, H, la, lb, m, d, width, lam)
+    for i in range(width):
+        loglam[i] = math.log(lam[i])
+        invlam[i] = 1.0 / lam[i]
+    binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, rays, fixed, sweeps)
+    _rates(v, H, la, lb, m, d, width, lam)
+    if a != 1.0:
+        for j in range(m):
+            for i in range(la[j], lb[j]):
+                H[j, i] /= a
+    return _nll(lam, n, width)
+
+
+@numba.njit(cache=True)
+def _amplitude(v, H, la, lb, m, n, d, width, a):
+    """Newton steps on the amplitude ``a`` (``H`` per unit of it), visibilities held."""
+    u = np.zeros(width)
+    for j in range(m):
+        if v[j] == 0.0:
+            continue
+        for i in range(la[j], lb[j]):
+            u[i] += H[j, i]
+    for _ in range(20):
+        g = 0.0
+        h = 0.0
+        for i in range(width):
+            if u[i] == 0.0:
+                continue
+            lam_i = d + a * u[i]
+            g += u[i] * (1.0 - n[i] / lam_i)
+            h += n[i] * u[i] * u[i] / (lam_i * lam_i)
+        if h <= 0.0:
+            return 0.0
+        step = g / h
+        new = a - step
+        if new <= 0.5 * a:
+            new = 0.5 * a
+        if abs(new - a) <= 1e-9 * a:
+            return new
+        a = new
+    return a
+
+
+@numba.njit(parallel=True, cache=True)
+def shift_terms(counts, taus, w, n_on, dark, irf, glo, ghi, t0, bw, shift, lo, up, amp,
+                vis, search, grad, info, nll):
+    """At each detector's shift ``shift[s]`` (amplitude ``amp[s]``): its visibilities
+    ``vis[:, s]`` searched again from where they are (where ``search``), then the
+    Poisson NLL, its derivative by the shift and the shift's expected Fisher
+    information added to ``nll[s]``, ``grad[s]`` and ``info[s]`` (the bins and dark
+    levels as in :func:`shift_scan`)."""
+    S = counts.shape[0]
+    M = taus.shape[0]
+    m = n_on
+    for s in numba.prange(S):
+        width = up[s] - lo[s]
+        if width <= 0 or amp[s] <= 0.0:
+            continue
+        d = max(dark[s], D_FLOOR)
+        n, H, dH, la, lb, lam, loglam, invlam = _shift_workspace(counts, s, lo[s], width, M)
+        v = np.empty(M)
+        for j in range(m):
+            v[j] = vis[j, s]
+        rays = np.arange(m)
+        fixed = np.zeros(M, np.bool_)
+        _shift_pulses(taus, w, m, s, shift[s], irf, glo, ghi, t0, bw, lo[s], up[s], amp[s],
+                      H, dH, la, lb)
+        _rates(v, H, la, lb, m, d, width, lam)
+        if search:
+            for i in range(width):
+                loglam[i] = math.log(lam[i])
+                invlam[i] = 1.0 / lam[i]
+            binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, rays, fixed, 100)
+            _rates(v, H, la, lb, m, d, width, lam)
+        dt = np.zeros(width)     # d lam / d shift
+        for j in range(m):
+            vis[j, s] = v[j]
+            if v[j] == 0.0:
+                continue
+            for i in range(la[j], lb[j]):
+                dt[i] += dH[j, i]
+        for i in range(width):
+            grad[s] += (1.0 - n[i] / lam[i]) * dt[i]
+            info[s] += dt[i] * dt[i] / lam[i]
+        nll[s] += _nll(lam, n, width)
