@@ -36,7 +36,9 @@ Estimates
    spots, whichever has the lower Bayesian information criterion; the second has both.
 5. Where too few pulses stand alone for offsets (every spot on at once): each detector
    point's shift fitted to its whole transients, binary visibilities profiled out
-   (:func:`_transient_shifts`); the spots are not estimated.
+   (:func:`_transient_shifts`); the spots are not estimated, and where the model leaves
+   the counts unexplained (Pearson's chi-square per bin over ``MAX_PEARSON``) the
+   calibration says so.
 
 A common shift of every spot along the wall partly trades against the offsets (both
 change every arrival); the offsets are not constrained beyond their zero mean, and a
@@ -157,6 +159,8 @@ class Calibration:
     log_likelihood_gain : float
         Nats: the applied model against the written values.
     chi2_reduced : float
+        Of the arrival model; fitted to whole transients, Pearson's chi-square of the
+        counts per bin (bins expecting at least one count).
     rays : int
         Clear pulses the model was fitted to (after outliers were dropped).
     search : (float, float)
@@ -1225,6 +1229,10 @@ SHIFT_SEARCH = 2.0
 #: sweeps of the visibility search at each shift of the scan; Newton steps after it
 SCAN_SWEEPS = 5
 SHIFT_ITERATIONS = 6
+#: Pearson's chi-square per bin (bins expecting a count or more) of the whole-transient
+#: model above which the command warns (about 1.0-1.5 on flawless and corrected stacks,
+#: 2.0 with spots 1 cm off)
+MAX_PEARSON = 1.75
 
 
 def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
@@ -1254,6 +1262,8 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
         Points whose best shift lies at the search's edge (timing off by more than it).
     out_sum, out_n : (S,) float
         Counts and bins away from every pulse (beyond the search), for the dark rates.
+    pearson : float
+        Pearson's chi-square per bin of the fitted points' bins expecting a count or more.
     """
     stack = counts.stack
     K, S = stack.n_measurements, stack.n_detectors
@@ -1287,12 +1297,15 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
                        pulse.lo, pulse.hi, t0, bw, shifts, lo, up, amp[k], fit_amp, v, nll,
                        SCAN_SWEEPS)
 
+    fit = np.zeros((S, 2))
+
     def terms(shift, vis, search):
         grad, info, f = np.zeros(S), np.zeros(S), np.zeros(S)
+        fit[:] = 0.0
         for (k, tk, wk, lo, up, dark), v in zip(per, vis):
             shift_terms(_one(counts, k, block_of), tk, wk, tk.shape[0], dark, pulse.table,
                         pulse.lo, pulse.hi, t0, bw, shift, lo, up, amp, v, search, grad,
-                        info, f)
+                        info, f, fit)
         return grad, info, f
 
     vis = [np.zeros(p[1].shape) for p in per]
@@ -1323,8 +1336,9 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
     edge = ~excluded & good & ((g == 0) | (g == grid.size - 1))
     est = ~excluded & good & ~edge & (sigma < 0.25 * pulse.fwhm) & (gain > 0)
     lit = sum(v.sum(axis=0) for v in vis).astype(np.int64)
+    pearson = float(fit[est, 1].sum() / max(fit[est, 0].sum(), 1.0))
     return (np.where(est, shift, np.nan), np.where(est, sigma, np.nan),
-            np.where(est, gain, 0.0), lit, edge, out_sum, out_n)
+            np.where(est, gain, 0.0), lit, edge, out_sum, out_n, pearson)
 
 
 def _one(counts, k, cache):
@@ -1348,7 +1362,7 @@ def _whole_transients(counts, taus, weights, pulse, stack, mode, known, dead, ho
     offsets without pulses of their own. The offsets are applied where a likelihood-ratio
     test (all points together) and their size (``MIN_EFFECT``) say so; the delay as in
     :func:`_histogram_only`."""
-    shift, sigma, gain, lit, edge, out_sum, out_n = _transient_shifts(
+    shift, sigma, gain, lit, edge, out_sum, out_n, pearson = _transient_shifts(
         counts, taus, weights, pulse, known | dead, progress)
     # hot points again, from bins away from the whole pulse train (the windows of the
     # pulse fits leave too few such bins where every pulse overlaps)
@@ -1386,6 +1400,13 @@ def _whole_transients(counts, taus, weights, pulse, stack, mode, known, dead, ho
              "delay and one offset per detector point were fitted to whole transients "
              "(spot positions cannot be told apart from the offsets there and were not "
              "estimated)"]
+    if pearson > MAX_PEARSON:
+        notes.append(f"the whole-transient model leaves Pearson's chi-square at "
+                     f"{pearson:.2f} per bin (about 1 expected): the spots may be off their "
+                     f"written positions (with every spot on at once they are not "
+                     f"estimated: survey them with one spot per measurement), or the "
+                     f"response may not be the stack's (give it with --irf); expect a poor "
+                     f"reconstruction")
     if edge.any():
         notes.append(f"{int(edge.sum())} detector points are off by more than the "
                      f"+-{SHIFT_SEARCH * pulse.fwhm * 1e12:.0f} ps searched: their rays "
@@ -1399,7 +1420,7 @@ def _whole_transients(counts, taus, weights, pulse, stack, mode, known, dead, ho
         spot_sigma=np.full(stack.n_spots, np.nan), dead=dead, hot=hot,
         timing_off=timing_off, known_bad=known, excluded=excluded, gains=gains,
         log_likelihood_gain=total if corrected else gains["delay"] if applied else 0.0,
-        rays=int(lit[est].sum()), search=searched, notes=tuple(notes),
+        chi2_reduced=pearson, rays=int(lit[est].sum()), search=searched, notes=tuple(notes),
         seconds=time.perf_counter() - start, bin_width=stack.bin_width,
         fitted_to="transients")
 

@@ -100,6 +100,18 @@ def test_skews_with_every_spot_on_at_once_are_recovered_within_5_ps_rms(
     # the corrected stack (whole bins) needs nothing more
     again = calibrate_stack(apply_calibration(stack, cal))
     assert again.applied == () and abs(again.delay) < 5e-12
+    assert not any("chi-square" in n for n in cal.notes + again.notes)
+
+
+def test_spots_off_with_every_spot_on_are_flagged(tmp_path):
+    # not estimated from whole transients: the counts are left unexplained, and the
+    # calibration says so (Pearson's chi-square per bin about 2 against 1 when clean)
+    stack, _ = _stack(tmp_path, "union", (24, 16),
+                      lambda g: Flaws.random(g, 8, spot_error_rms=0.015), lasers=(10, 6),
+                      measurements=1)
+    cal = calibrate_stack(stack)
+    assert "spots" not in cal.estimated and cal.chi2_reduced > 1.75
+    assert any("spots may be off" in n for n in cal.notes)
 
 
 def test_a_skewed_capture_with_every_spot_on_reconstructs_as_the_clean_one(tmp_path):

@@ -816,12 +816,13 @@ def _amplitude(v, H, la, lb, m, n, d, width, a):
 
 @numba.njit(parallel=True, cache=True)
 def shift_terms(counts, taus, w, n_on, dark, irf, glo, ghi, t0, bw, shift, lo, up, amp,
-                vis, search, grad, info, nll):
+                vis, search, grad, info, nll, fit):
     """At each detector's shift ``shift[s]`` (amplitude ``amp[s]``): its visibilities
     ``vis[:, s]`` searched again from where they are (where ``search``), then the
     Poisson NLL, its derivative by the shift and the shift's expected Fisher
     information added to ``nll[s]``, ``grad[s]`` and ``info[s]`` (the bins and dark
-    levels as in :func:`shift_scan`)."""
+    levels as in :func:`shift_scan`); over the bins expecting at least one count, their
+    number and Pearson's statistic sum((n - lam)^2 / lam) added to ``fit[s]``."""
     S = counts.shape[0]
     M = taus.shape[0]
     m = n_on
@@ -855,4 +856,7 @@ def shift_terms(counts, taus, w, n_on, dark, irf, glo, ghi, t0, bw, shift, lo, u
         for i in range(width):
             grad[s] += (1.0 - n[i] / lam[i]) * dt[i]
             info[s] += dt[i] * dt[i] / lam[i]
+            if lam[i] >= 1.0:
+                fit[s, 0] += 1.0
+                fit[s, 1] += (n[i] - lam[i]) ** 2 / lam[i]
         nll[s] += _nll(lam, n, width)
