@@ -282,8 +282,9 @@ _WARM = []
 
 
 def warm_up():
-    """Run every reconstruction once on a tiny stack, so that numba's cached kernels are
-    loaded before anything is timed (once per process)."""
+    """Run the calibration and every reconstruction once on tiny stacks (one spot, a few
+    and every spot per measurement), so that numba's cached kernels are loaded before
+    anything is timed (once per process)."""
     if _WARM:
         return
     import tempfile
@@ -292,18 +293,23 @@ def warm_up():
     from data_synth import TwoWallSetup, grouped_patterns, synthesize
     from shadowcarve import read_stack
     from shadowcarve.backproject import backproject_stack
+    from shadowcarve.calibration import calibrate_stack
     from shadowcarve.carve import carve_stack
     from shadowcarve.mesh import volume_mesh
     setup = TwoWallSetup(laser_grid=(4, 3), detector_grid=(8, 6))
     g = setup.geometry()
     mesh = scene_mesh("sphere", g, 0.4)
     with tempfile.TemporaryDirectory() as folder:
-        for K, noiseless in ((12, False), (3, False), (12, True)):
+        for K, noiseless in ((12, False), (3, False), (12, True), (1, False)):
             path = os.path.join(folder, f"w{K}{noiseless}.npz")
             synthesize(mesh, g, path, patterns=grouped_patterns(12, K), photons=200.0,
                        dark=0.01, noiseless=noiseless, progress=False,
                        dtype=np.float64 if noiseless else None)
             stack = read_stack(path)
+            calibrate_stack(stack)
+            if K == 1:          # every spot on at once: its calibration's kernels only
+                stack.close()
+                continue
             for tof in (True, False):
                 _, c, _ = carve_stack(stack, resolution=16, tof=tof)
                 backproject_stack(stack, resolution=16, tof=tof)
