@@ -38,7 +38,7 @@ Estimates
    point's shift fitted to its whole transients, binary visibilities profiled out
    (:func:`_transient_shifts`); the spots are not estimated, and where the model leaves
    the counts unexplained (Pearson's chi-square per bin over ``MAX_PEARSON``) the
-   calibration says so.
+   offsets are not applied (``'auto'``) and the calibration says so.
 
 A common shift of every spot along the wall partly trades against the offsets (both
 change every arrival); the offsets are not constrained beyond their zero mean, and a
@@ -1388,7 +1388,10 @@ def _whole_transients(counts, taus, weights, pulse, stack, mode, known, dead, ho
     if mode in ("time", "full") or (abs(delay) >= MIN_EFFECT * pulse.fwhm and
                                     (delay / delay_sigma) ** 2 > chi2.isf(FALSE_ALARM, 1)):
         applied.append("delay")
-    if mode in ("time", "full") or (material and
+    # offsets fitted where the model does not explain the counts absorb whatever is
+    # wrong (spots off their written places): then not applied, as in _finish
+    explained = pearson <= MAX_PEARSON
+    if mode in ("time", "full") or (material and explained and
                                     2.0 * total > chi2.isf(FALSE_ALARM, int(est.sum()))):
         applied.append("offsets")
         if "delay" not in applied:             # their mean is the delay
@@ -1405,8 +1408,8 @@ def _whole_transients(counts, taus, weights, pulse, stack, mode, known, dead, ho
                      f"{pearson:.2f} per bin (about 1 expected): the spots may be off their "
                      f"written positions (with every spot on at once they are not "
                      f"estimated: survey them with one spot per measurement), or the "
-                     f"response may not be the stack's (give it with --irf); expect a poor "
-                     f"reconstruction")
+                     f"response may not be the stack's (give it with --irf); the offsets "
+                     f"were not applied; expect a poor reconstruction")
     if edge.any():
         notes.append(f"{int(edge.sum())} detector points are off by more than the "
                      f"+-{SHIFT_SEARCH * pulse.fwhm * 1e12:.0f} ps searched: their rays "

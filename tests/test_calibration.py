@@ -112,6 +112,8 @@ def test_spots_off_with_every_spot_on_are_flagged(tmp_path):
     cal = calibrate_stack(stack)
     assert "spots" not in cal.estimated and cal.chi2_reduced > 1.75
     assert any("spots may be off" in n for n in cal.notes)
+    # offsets fitted to counts the model does not explain would absorb the spots' errors
+    assert "offsets" not in cal.applied
 
 
 def test_a_skewed_capture_with_every_spot_on_reconstructs_as_the_clean_one(tmp_path):
