@@ -1238,57 +1238,40 @@ MAX_PEARSON = 1.75
 def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
     """Each detector point's time shift fitted to its whole transients.
 
-    The model of a transient: pulses at ``taus`` (L, S) seconds plus the point's shift,
-    of ``alpha`` photons per unit of the radiance ``weights`` (L, S) where the ray is
-    lit, on the point's dark level; binary visibilities profiled out. ``alpha`` is one
-    for the whole stack (the median of each point's own estimate at no shift): a
-    point's own would trade against its visibilities (more rays called shadowed, a
-    brighter rest), and with them its shift. The shift: over a grid of shifts a standard
-    deviation of the response apart within +- ``SHIFT_SEARCH`` FWHM
-    (:func:`~shadowcarve._kernels.shift_scan`), then Newton steps with the visibilities
-    searched again at each (:func:`~shadowcarve._kernels.shift_terms`).
+    The model: pulses at ``taus`` (L, S) seconds plus the point's shift, ``alpha``
+    photons per unit of the radiance ``weights`` (L, S) where lit, on the point's dark
+    level; binary visibilities profiled out. ``alpha`` is one for the stack (the median
+    of each point's own at no shift: a point's own trades against its visibilities, and
+    with them its shift). The shift: a grid a standard deviation of the response apart
+    within +- ``SHIFT_SEARCH`` FWHM (:func:`~shadowcarve._kernels.shift_scan`), then
+    Newton steps, the visibilities searched again at each
+    (:func:`~shadowcarve._kernels.shift_terms`).
 
     Returns
     -------
     shift, sigma : (S,) float
-        Seconds; sigma from the shift's Fisher information (visibilities held), NaN
-        where not estimated: ``excluded``, no signal, the best shift at the search's
-        edge, or a likelihood no better than at no shift.
+        Seconds (sigma from the shift's Fisher information); NaN where not estimated:
+        ``excluded``, no signal, the best shift at the search's edge, or no better
+        likelihood than at no shift.
     gain : (S,) float
         Nats: the log-likelihood at the shift against none (0 where not estimated).
     lit : (S,) int
         Rays found lit.
     edge : (S,) bool
-        Points whose best shift lies at the search's edge (timing off by more than it).
+        The best shift at the search's edge (timing off by more than it).
     out_sum, out_n : (S,) float
-        Counts and bins away from every pulse (beyond the search), for the dark rates.
+        Counts and bins away from every pulse, for the dark rates.
     pearson : float
-        Pearson's chi-square per bin of the fitted points' bins expecting a count or more.
+        Pearson's chi-square per bin (bins expecting a count or more) of the fit.
     """
     stack = counts.stack
     K, S = stack.n_measurements, stack.n_detectors
     step = pulse.sigma
     n = int(math.ceil(SHIFT_SEARCH * pulse.fwhm / step))
     grid = np.arange(-n, n + 1) * step
-    t0, bw, T = stack.t0, stack.bin_width, stack.n_bins
-    rows = np.arange(S)
-    per = []                          # (k, taus, w, lo, up, dark) of each measurement
-    out_sum, out_n = np.zeros(S), np.zeros(S)     # counts and bins away from the pulses
-    for k, block in _measurements(counts, progress, "calibration: transients"):
-        on = stack.spots_on(k)
-        tk, wk = np.ascontiguousarray(taus[on]), np.ascontiguousarray(weights[on])
-        lo = np.clip(np.floor((tk.min(axis=0) + pulse.lo + grid[0] - t0) / bw), 0, T)
-        up = np.clip(np.floor((tk.max(axis=0) + pulse.hi + grid[-1] - t0) / bw) + 1, 0, T)
-        lo, up = lo.astype(np.int64), up.astype(np.int64)
-        cs = np.zeros((S, T + 1))
-        np.cumsum(block, axis=1, out=cs[:, 1:])
-        rest = T - (up - lo)
-        out = cs[:, -1] - cs[rows, up] + cs[rows, lo]
-        out_sum, out_n = out_sum + out, out_n + rest
-        with np.errstate(invalid="ignore", divide="ignore"):
-            dark = np.where(rest > 0, out / rest, 0.0)
-        up[excluded] = lo[excluded]
-        per.append((k, tk, wk, lo, up, dark))
+    t0, bw = stack.t0, stack.bin_width
+    per, out_sum, out_n = _transient_windows(counts, taus, weights, pulse, grid, excluded,
+                                             progress)
     block_of = {}
 
     def scan(shifts, amp, fit_amp, vis, nll):
@@ -1316,14 +1299,7 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
     amp = np.where(good, alpha, 0.0)
     nll = np.zeros((S, grid.size))
     scan(grid, np.repeat(amp[None, :], K, axis=0), False, vis, nll)
-    g = np.argmin(nll, axis=1)
-    q = np.clip(g, 1, grid.size - 2)
-    f0, f1, f2 = nll[rows, q - 1], nll[rows, q], nll[rows, q + 1]
-    den = f0 - 2.0 * f1 + f2
-    with np.errstate(invalid="ignore", divide="ignore"):
-        frac = np.where((den > 0) & np.isfinite(den),
-                        np.clip(0.5 * (f0 - f2) / den, -1.0, 1.0), 0.0)
-    shift = grid[q] + frac * step
+    g, shift = _grid_minimum(nll, grid)
     for _ in range(SHIFT_ITERATIONS):
         grad, info, f = terms(shift, vis, True)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -1339,6 +1315,48 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
     pearson = float(fit[est, 1].sum() / max(fit[est, 0].sum(), 1.0))
     return (np.where(est, shift, np.nan), np.where(est, sigma, np.nan),
             np.where(est, gain, 0.0), lit, edge, out_sum, out_n, pearson)
+
+
+def _grid_minimum(nll, grid):
+    """Per row of ``nll`` (S, G) over the evenly spaced ``grid`` (G,): the index of its
+    minimum and the vertex of the parabola through it and its neighbours (within a
+    step of it; the grid point where a neighbour was not evaluated, inf)."""
+    rows = np.arange(nll.shape[0])
+    g = np.argmin(nll, axis=1)
+    q = np.clip(g, 1, grid.size - 2)
+    f0, f1, f2 = nll[rows, q - 1], nll[rows, q], nll[rows, q + 1]
+    den = f0 - 2.0 * f1 + f2
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where((den > 0) & np.isfinite(den),
+                        np.clip(0.5 * (f0 - f2) / den, -1.0, 1.0), 0.0)
+    return g, grid[q] + frac * (grid[1] - grid[0])
+
+
+def _transient_windows(counts, taus, weights, pulse, grid, excluded, progress):
+    """Per measurement of :func:`_transient_shifts`: (k, its rays' arrivals (m, S) and
+    weights (m, S), each point's bins ``lo:up`` (all its pulses at every shift of
+    ``grid``; empty where ``excluded``), its dark level per bin from the rest); and each
+    point's counts and bins in the rest, summed over the measurements."""
+    stack = counts.stack
+    S, t0, bw, T = stack.n_detectors, stack.t0, stack.bin_width, stack.n_bins
+    rows = np.arange(S)
+    per, out_sum, out_n = [], np.zeros(S), np.zeros(S)
+    for k, block in _measurements(counts, progress, "calibration: transients"):
+        on = stack.spots_on(k)
+        tk, wk = np.ascontiguousarray(taus[on]), np.ascontiguousarray(weights[on])
+        lo = np.clip(np.floor((tk.min(axis=0) + pulse.lo + grid[0] - t0) / bw), 0, T)
+        up = np.clip(np.floor((tk.max(axis=0) + pulse.hi + grid[-1] - t0) / bw) + 1, 0, T)
+        lo, up = lo.astype(np.int64), up.astype(np.int64)
+        cs = np.zeros((S, T + 1))
+        np.cumsum(block, axis=1, out=cs[:, 1:])
+        rest = T - (up - lo)
+        out = cs[:, -1] - cs[rows, up] + cs[rows, lo]
+        out_sum, out_n = out_sum + out, out_n + rest
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dark = np.where(rest > 0, out / rest, 0.0)
+        up[excluded] = lo[excluded]
+        per.append((k, tk, wk, lo, up, dark))
+    return per, out_sum, out_n
 
 
 def _one(counts, k, cache):
