@@ -86,7 +86,7 @@ def test_skews_with_every_spot_on_at_once_are_recovered_within_5_ps_rms(
         tmp_path, shape, detectors, lasers, seed, delay):
     # all spots in one measurement: every transient is one train of overlapping pulses,
     # too few of them alone for arrivals of their own; the shifts come from whole
-    # transients (a 30 ps rms skew used to be left in, and the plain command collapsed)
+    # transients (a 30 ps rms skew left in makes the plain command collapse)
     stack, flaws = _stack(tmp_path, shape, detectors,
                           lambda g: Flaws.random(g, seed, skew_rms=40e-12, sync_delay=delay),
                           lasers=lasers, measurements=1)
