@@ -116,7 +116,8 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
     top = out.dtype.type(np.iinfo(out.dtype).max)
     step, one, nxu = np.uint64(pixel_time), np.uint64(1), np.uint64(nx)
     line_bits = line_start | line_stop | frame_bit
-    ovf = np.uint64(0)
+    flat, n_bins = out.reshape(-1), np.uint64(out.shape[1])   # unsigned flat indices:
+    ovf = np.uint64(0)                                         # no wraparound checks
     frame, line = -1, -1
     counted, outside, saturated, others = 0, 0, 0, 0
     i = 0
@@ -144,6 +145,7 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
             start = ovf + np.uint64(nsync)
             edge, x = start + step, np.uint64(0)        # end of pixel x
             pixels = row_of_pixel[line]
+            base = np.uint64(pixels[0]) * n_bins         # out's flat index of (x, 0)
             while i < n:                           # in a line: its photons
                 kind, ch, nsync, dtime, marker, inc = decode(records[i], family)
                 if kind == MARKER and marker & line_bits:
@@ -160,18 +162,23 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
                 t = ovf + np.uint64(nsync)
                 if t < start:                      # timed before its line's marker
                     continue
-                while t >= edge and x < nxu:       # photons come in time order
-                    x += one
-                    edge += step
-                if x >= nxu:
-                    continue
+                if t >= edge:                      # photons come in time order
+                    while t >= edge and x < nxu:
+                        x += one
+                        edge += step
+                    if x >= nxu:
+                        continue
+                    base = np.uint64(pixels[int(x)]) * n_bins
                 b = bin_of_dtime[dtime]
                 if b < 0:
                     outside += 1
-                elif add_photon(out, pixels[int(x)], b, top):
-                    counted += 1
                 else:
-                    saturated += 1
+                    at = base + np.uint64(b)
+                    if flat[at] == top:
+                        saturated += 1
+                    else:
+                        flat[at] += 1
+                        counted += 1
     return counted, outside, saturated, others, frame + 1
 
 
