@@ -19,8 +19,14 @@ Columns: decisions of gating against the true visibility (lit rays called shadow
 shadowed rays called lit), GT recall (of the ground truth's voxels), Chamfer-L1 and
 Hausdorff (mm, shadowcarve.metrics), the calibration's seconds and the whole
 reconstruction's. The targets: after, against the same scene and capture
-without flaws: Chamfer within 15 %, Hausdorff within 25 %, GT recall within 0.02; the
-calibration at most 20 % of the default carve of a clean per-spot stack at 128^3.
+without flaws: Chamfer within 15 %, Hausdorff within 25 %, GT recall within 0.02. With
+spots off their written positions the rays are other rays than the flawless stack's
+(the visual hull they allow differs), so there the reference is the same capture (the
+same spots, the same seed) with its spots written where they are, reconstructed as
+written: what a perfect calibration hands on; the table also gives the ratios to the
+flawless stack, and the spots' distances to where they are. The calibration's time:
+best of three on the clean per-spot stacks, at most 20 % of the default carve at 128^3
+(which runs it).
 
 A measured response (the 128 ps Gaussian with a 30 % / 200 ps diffusion tail, K = 4,
 300 photons, 64^3, the stack saying only irf_fwhm and the response given as --irf):
@@ -105,7 +111,7 @@ def flaw_task(scene, capture, flaws, n_samples, detectors=(40, 28), seed=0):
     g = TwoWallSetup(detector_grid=tuple(detectors)).geometry()
     gt = place_in_volume(make_scene(scene), g.volume_min, g.volume_max)
     patterns = None if K is None else grouped_patterns(g.n_spots, K)
-    rows = []
+    rows, timing = [], None
     with tempfile.TemporaryDirectory() as folder:
         for n, (name, kw) in enumerate(f for f in FLAWS if f[0] in flaws):
             path = os.path.join(folder, f"s{n}.npz")
@@ -127,11 +133,58 @@ def flaw_task(scene, capture, flaws, n_samples, detectors=(40, 28), seed=0):
                     after = dict(before, calibration="none", calibration_s=round(seconds, 3),
                                  wall_s=round(before.get("wall_s", 0.0) + seconds, 2),
                                  note="nothing to apply: the same stack")
-            rows.append({"flaw": name, "before": before, "after": after,
-                         "applied": list(cal.applied), "delay_ps": round(cal.delay * 1e12, 2),
-                         "dead": int(cal.dead.sum()), "hot": int(cal.hot.sum()),
-                         "excluded": int(cal.excluded.sum()), "clear_pulses": cal.rays})
-    return {"scene": scene, "capture": label, "resolution": resolution, "rows": rows}
+                if name == "calibrated" and K is None:
+                    timing = _timing(stack, resolution)
+            row = {"flaw": name, "before": before, "after": after,
+                   "applied": list(cal.applied), "delay_ps": round(cal.delay * 1e12, 2),
+                   "dead": int(cal.dead.sum()), "hot": int(cal.hot.sum()),
+                   "excluded": int(cal.excluded.sum()), "clear_pulses": cal.rays}
+            if flaw is not None and flaw.laser_points is not None:
+                row["spot_error_mm"] = _spot_errors(cal, g, flaw)
+                row["oracle"] = _oracle(gt, g, flaw, os.path.join(folder, f"o{n}.npz"),
+                                        patterns, photons, int(seed) % 2**31 + n,
+                                        resolution, n_samples)
+            rows.append(row)
+    out = {"scene": scene, "capture": label, "resolution": resolution, "rows": rows}
+    return dict(out, timing=timing) if K is None and "calibrated" in flaws else out
+
+
+def _spot_errors(cal, geometry, flaw):
+    """Rms and largest distance (mm) of the spots to where they really are, as written and
+    as calibrated."""
+    written = np.linalg.norm(geometry.laser_points - flaw.laser_points, axis=1)
+    after = np.linalg.norm(cal.laser_points - flaw.laser_points, axis=1)
+    return {"written_rms": round(1e3 * float(np.sqrt(np.mean(written ** 2))), 2),
+            "calibrated_rms": round(1e3 * float(np.sqrt(np.mean(after ** 2))), 2),
+            "calibrated_max": round(1e3 * float(after.max()), 2)}
+
+
+def _oracle(gt, g, flaw, path, patterns, photons, seed, resolution, n_samples):
+    """The same capture (spots where the flaw put them, the same seed) with those spots
+    written: what a perfect calibration hands on; reconstructed as written."""
+    from dataclasses import replace
+    from data_synth import synthesize
+    from shadowcarve.io import read_stack
+    synthesize(gt, replace(g, laser_points=flaw.laser_points), path, patterns=patterns,
+               photons=photons, dark=0.002, seed=seed, progress=False)
+    vis = np.load(path[:-4] + ".visibility.npy")
+    with read_stack(path) as stack:
+        return _run(stack, resolution, gt, vis, n_samples, calibrate="none")[0]
+
+
+def _timing(stack, resolution, repeats=3):
+    """Best of ``repeats``: the calibration alone and the default carve (which runs it)."""
+    from shadowcarve.calibration import calibrate_stack
+    from shadowcarve.pipeline import reconstruct
+    best = {"calibration_s": np.inf, "default_carve_s": np.inf}
+    for _ in range(repeats):
+        t = time.perf_counter()
+        calibrate_stack(stack)
+        best["calibration_s"] = min(best["calibration_s"], time.perf_counter() - t)
+        t = time.perf_counter()
+        reconstruct(stack, resolution=resolution, progress=False)
+        best["default_carve_s"] = min(best["default_carve_s"], time.perf_counter() - t)
+    return {k: round(v, 3) for k, v in best.items()}
 
 
 def response_task(scene, n_samples, detectors=(40, 28), seed=5):
@@ -191,9 +244,12 @@ def verdicts(results):
     capture (:data:`TARGETS`), and the calibration's share of the default carve."""
     out = []
     for r in results:
-        ref = next(x["after"] for x in r["rows"] if x["flaw"] == "calibrated")
+        clean = next(x["after"] for x in r["rows"] if x["flaw"] == "calibrated")
         for row in r["rows"]:
             a = row["after"]
+            # spots off: the rays are other rays than the clean stack's; the reference is
+            # the same capture with its spots written where they are
+            ref = row.get("oracle", clean)
             if "refused" in a or "refused" in ref:
                 out.append({"scene": r["scene"], "capture": r["capture"], "flaw": row["flaw"],
                             "pass": False, "why": "refused"})
@@ -204,23 +260,26 @@ def verdicts(results):
             ok = c <= TARGETS["chamfer"] and h <= TARGETS["hausdorff"] and \
                 abs(dr) <= TARGETS["recall"]
             out.append({"scene": r["scene"], "capture": r["capture"], "flaw": row["flaw"],
+                        "reference": "spots written" if "oracle" in row else "calibrated",
                         "chamfer_ratio": round(c, 3), "hausdorff_ratio": round(h, 3),
-                        "recall_change": round(dr, 4), "pass": bool(ok)})
+                        "recall_change": round(dr, 4), "pass": bool(ok),
+                        "chamfer_to_clean": round(a["chamfer_mm"] / clean["chamfer_mm"], 3),
+                        "recall_to_clean": round(a["recall"] - clean["recall"], 4)})
     return out
 
 
 def cost(results):
-    """The calibration's seconds over the default carve's (without it) on the clean
-    per-spot stacks."""
+    """On the clean per-spot stacks (best of three each): the calibration's seconds, the
+    default carve's (which runs it) and the calibration's share of it; also its seconds
+    over the rest of the carve."""
     out = []
     for r in results:
-        if r["capture"] != "per spot":
+        if "timing" not in r:
             continue
-        row = next(x for x in r["rows"] if x["flaw"] == "calibrated")
-        carve = row["before"]["wall_s"]
-        out.append({"scene": r["scene"], "calibration_s": row["after"]["calibration_s"],
-                    "default_carve_s": carve,
-                    "share": round(row["after"]["calibration_s"] / carve, 3)})
+        cal, carve = r["timing"]["calibration_s"], r["timing"]["default_carve_s"]
+        out.append({"scene": r["scene"], "calibration_s": cal, "default_carve_s": carve,
+                    "share": round(cal / carve, 3),
+                    "over_the_rest": round(cal / max(carve - cal, 1e-9), 3)})
     return out
 
 
@@ -242,13 +301,27 @@ def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
                              "calibration_s", "wall_s", "applied", "note"])
     checks = verdicts(results)
     print("\nafter, against the calibrated stack of the same scene and capture (targets: "
-          "Chamfer x1.15, Hausdorff x1.25, recall +-0.02):")
-    C.table(checks, ["scene", "capture", "flaw", "chamfer_ratio", "hausdorff_ratio",
-                     "recall_change", "pass"])
+          "Chamfer x1.15, Hausdorff x1.25, recall +-0.02); with spots off, against the same "
+          "capture with its spots written where they are (a perfect calibration; "
+          "to_clean: against the flawless stack, whose rays are others):")
+    C.table(checks, ["scene", "capture", "flaw", "reference", "chamfer_ratio",
+                     "hausdorff_ratio", "recall_change", "pass", "chamfer_to_clean",
+                     "recall_to_clean"])
+    spots = [{"scene": r["scene"], "capture": r["capture"], "flaw": x["flaw"],
+              **x["spot_error_mm"], "oracle_recall": x["oracle"].get("recall"),
+              "oracle_chamfer_mm": x["oracle"].get("chamfer_mm"),
+              "oracle_hausdorff_mm": x["oracle"].get("hausdorff_mm")}
+             for r in results for x in r["rows"] if "oracle" in x]
+    if spots:
+        print("\nspots off: their distance to where they are (mm), as written and as "
+              "calibrated, and the capture with them written (the reference above):")
+        C.table(spots, ["scene", "capture", "flaw", "written_rms", "calibrated_rms",
+                        "calibrated_max", "oracle_recall", "oracle_chamfer_mm",
+                        "oracle_hausdorff_mm"])
     shares = cost(results)
-    print("\nthe calibration's time against the default carve of a clean per-spot stack "
-          f"(target <= {TARGETS['calibration_share']:.0%}):")
-    C.table(shares, ["scene", "calibration_s", "default_carve_s", "share"])
+    print("\nthe calibration's share of the default carve of a clean per-spot stack (which "
+          f"runs it; best of three each; target <= {TARGETS['calibration_share']:.0%}):")
+    C.table(shares, ["scene", "calibration_s", "default_carve_s", "share", "over_the_rest"])
     tails = C.sweep(response_task, [dict(scene=s, n_samples=n_samples,
                                          detectors=detectors) for s in scenes],
                     scheduler=scheduler, progress=progress)
