@@ -9,7 +9,8 @@ K = 4 at 30 photons and K = 1 (every spot on at once) at 300 photons, reconstruc
 64^3 (there the default fits the likelihood, about 75 s a stack at 128^3). Each flaw (data_synth.flaws) is rendered into the stack:
 sync delays of 100, 200, 500 ps and 2 ns (the written t0 is late by them),
 per-detector skews of 60 ps rms, spots 1 and 2.5 cm (rms) off their written positions,
-2 % dead and 2 % hot detector points. Each stack is reconstructed exactly as
+2 % dead and 2 % hot detector points, and the object's own echoes (light it scatters on
+to the detectors, a white Lambertian object: data_synth.echoes). Each stack is reconstructed exactly as
 ``shadowcarve carve STACK --out MESH`` does (``after``: the calibration on, as by
 default) and with ``--calibrate none`` (``before``). Where the calibration applies
 nothing and excludes no point, the stack it hands on is the same object, so ``after``
@@ -52,7 +53,8 @@ FLAWS = (("calibrated", {}), ("sync delay 100 ps", {"sync_delay": 100e-12}),
          ("skew 60 ps rms", {"skew_rms": 60e-12}),
          ("spots 1 cm off", {"spot_error_rms": 0.01}),
          ("spots 2.5 cm off", {"spot_error_rms": 0.025}),
-         ("2 % dead + 2 % hot", {"dead_fraction": 0.02, "hot_fraction": 0.02}))
+         ("2 % dead + 2 % hot", {"dead_fraction": 0.02, "hot_fraction": 0.02}),
+         ("object echoes, albedo 1", {"echo_albedo": 1.0}))
 TARGETS = {"chamfer": 1.15, "hausdorff": 1.25, "recall": 0.02, "calibration_share": 0.20}
 
 

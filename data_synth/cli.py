@@ -34,7 +34,7 @@ DEFAULTS = dict(scene="mannequin", multiplex=None, multiplex_order="strided", ph
                 laser_grid=(10, 6), detector_grid=(80, 55), wall_gap=1.2, fill=0.6,
                 no_fit=False, lambertian=False, irf=None, irf_tail=None, hide_irf=False,
                 laser_cycles=None, compression=None, sync_delay=0.0, skew=0.0, spot_error=0.0,
-                dead=0.0, hot=0.0)
+                dead=0.0, hot=0.0, echo=0.0)
 
 
 def _add_synth_args(p):
@@ -102,7 +102,10 @@ def _add_synth_args(p):
             ("--dead", "FRACTION", "instrument flaw: this fraction of the detectors records "
                                    "nothing (default 0)"),
             ("--hot", "FRACTION", "instrument flaw: this fraction of the detectors has 0.5 "
-                                  "extra dark counts per bin (default 0)")):
+                                  "extra dark counts per bin (default 0)"),
+            ("--echo", "ALBEDO", "the object's echoes: light scattered by the object (of "
+                                 "this Lambertian albedo, 0-1) on to the detectors added "
+                                 "(default 0: none)")):
         p.add_argument(flag, type=float, metavar=meta, help=text,
                        default=DEFAULTS[flag[2:].replace("-", "_")])
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -111,18 +114,20 @@ def _add_synth_args(p):
 def _flaws(o, geometry):
     """The instrument flaws of synth's options (data_synth.flaws), or None."""
     from .flaws import Flaws
-    for name in ("skew", "spot_error", "dead", "hot"):
+    for name in ("skew", "spot_error", "dead", "hot", "echo"):
         if not (np.isfinite(o[name]) and o[name] >= 0):
             raise InputError(name, f"expected a number >= 0, found {o[name]}")
+    if o["echo"] > 1:
+        raise InputError("echo", f"expected an albedo in [0, 1], found {o['echo']}")
     if o["dead"] + o["hot"] > 1:
         raise InputError("hot", f"expected dead + hot <= 1, found {o['dead'] + o['hot']}")
     if not np.isfinite(o["sync_delay"]):
         raise InputError("sync_delay", f"expected seconds, found {o['sync_delay']}")
-    if not any(o[n] for n in ("sync_delay", "skew", "spot_error", "dead", "hot")):
+    if not any(o[n] for n in ("sync_delay", "skew", "spot_error", "dead", "hot", "echo")):
         return None
     return Flaws.random(geometry, o["seed"], sync_delay=o["sync_delay"], skew_rms=o["skew"],
                         spot_error_rms=o["spot_error"], dead_fraction=o["dead"],
-                        hot_fraction=o["hot"])
+                        hot_fraction=o["hot"], echo_albedo=o["echo"])
 
 
 def _compression(out, compression):

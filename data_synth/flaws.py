@@ -3,7 +3,9 @@
 A real capture differs from its written description: the sync delay between the laser
 trigger and the TCSPC is unknown (the written ``t0`` is wrong), each SPAD pixel has its
 own timing skew, galvo-steered spots land off their nominal positions, and a few pixels
-are dead (no counts) or hot (a dark rate far above their neighbours'). A :class:`Flaws`
+are dead (no counts) or hot (a dark rate far above their neighbours'), and the object
+itself scatters some of the light it receives on to the detectors (echoes, a third
+bounce; :mod:`data_synth.echoes`). A :class:`Flaws`
 holds the truth of each; :func:`data_synth.render.synthesize` renders with it (true spot
 positions, skewed arrivals, dead and hot pixels) and writes the nominal description (the
 geometry it was given, ``t0`` off by the sync delay).
@@ -36,6 +38,9 @@ class Flaws:
         Detectors that record nothing (no signal, no dark counts).
     hot_rate : (S,) float, optional
         Extra dark counts per bin of each detector (0 for most).
+    echo_albedo : float
+        Lambertian albedo of the object: its echoes (light l -> object -> s) are added
+        to the transients (0: none).
     """
 
     sync_delay: float = 0.0
@@ -43,10 +48,11 @@ class Flaws:
     laser_points: np.ndarray = None
     dead: np.ndarray = None
     hot_rate: np.ndarray = None
+    echo_albedo: float = 0.0
 
     @classmethod
     def random(cls, geometry, seed=0, sync_delay=0.0, skew_rms=0.0, spot_error_rms=0.0,
-               dead_fraction=0.0, hot_fraction=0.0, hot_rate=0.5):
+               dead_fraction=0.0, hot_fraction=0.0, hot_rate=0.5, echo_albedo=0.0):
         """Random flaws of a given size.
 
         Parameters
@@ -66,6 +72,8 @@ class Flaws:
             Fractions of the detectors made dead and hot (disjoint sets).
         hot_rate : float
             Extra dark counts per bin of a hot detector.
+        echo_albedo : float
+            The object's albedo for its echoes (0: none).
 
         Returns
         -------
@@ -96,7 +104,7 @@ class Flaws:
             hot = np.zeros(S)
             hot[order[n_dead:n_dead + n_hot]] = float(hot_rate)
         return cls(sync_delay=float(sync_delay), detector_skew=skew, laser_points=spots,
-                   dead=dead, hot_rate=hot)
+                   dead=dead, hot_rate=hot, echo_albedo=float(echo_albedo))
 
     def true_geometry(self, geometry):
         """The geometry the light follows: ``geometry`` with the true spot positions."""
@@ -126,6 +134,8 @@ class Flaws:
         """The flaws as extra stack fields (``synth_flaw_*``: the truth a calibration is
         scored against; readers ignore extra fields)."""
         out = {"synth_flaw_sync_delay": float(self.sync_delay)}
+        if self.echo_albedo:
+            out["synth_flaw_echo_albedo"] = float(self.echo_albedo)
         for name, value in (("detector_skew", self.detector_skew),
                             ("laser_points", self.laser_points), ("dead", self.dead),
                             ("hot_rate", self.hot_rate)):

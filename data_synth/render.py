@@ -127,6 +127,20 @@ def expected_transient(times, amplitudes, t0, bin_width, n_bins, irf_fwhm, out=N
     return out
 
 
+def _echoes(mesh, true, flaws, seed, t0, bin_width, irf_fwhm, response):
+    """The object's echoes (:class:`data_synth.echoes.EchoModel`) and the response per
+    bin about a bin's centre, or None without them."""
+    if flaws is None or not flaws.echo_albedo:
+        return None
+    from .echoes import EchoModel
+    sigma = irf_sigma(irf_fwhm)
+    lo, hi = (-IRF_TAIL * sigma, IRF_TAIL * sigma) if response is None else response.support
+    h = int(np.ceil(max(-lo, hi) / bin_width)) + 1
+    kernel = expected_transient([[t0 + (h + 0.5) * bin_width]], [[1.0]], t0, bin_width,
+                                2 * h + 1, irf_fwhm, response=response)[0]
+    return EchoModel(mesh, true, flaws.echo_albedo, seed=seed), kernel
+
+
 def alpha_for_photons(geometry, photons):
     """``alpha`` such that the mean unoccluded segment gets ``photons`` expected photons."""
     return float(photons) / float(np.mean(radiance_weights(geometry)))
@@ -217,7 +231,8 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
         uncompressed; ``shadowcarve synth`` gives ``shadowcarve.io.DEFAULT_COMPRESSION``).
     flaws : data_synth.flaws.Flaws, optional
         Render as an uncalibrated instrument records: at the true spot positions, with
-        each detector's skew, dead and hot detectors; write ``geometry`` as it is and
+        each detector's skew, dead and hot detectors and the object's echoes
+        (:mod:`data_synth.echoes`); write ``geometry`` as it is and
         ``t0`` off by the sync delay (the flaws are kept as ``synth_flaw_*`` fields).
 
     Returns
@@ -257,6 +272,7 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
         alive = (~flaws.dead_mask(S)).astype(float)
     draw = (lambda r: r) if noiseless else rng.poisson if laser_cycles is None else \
         (lambda r: pileup_histogram(r, laser_cycles, rng))
+    echo = _echoes(mesh, true, flaws, seed, t0, bin_width, irf_fwhm, response)
     written_t0 = t0 if flaws is None else t0 + float(flaws.sync_delay)
     with output_set():       # the stack and its ground truth appear together, or none
         with StackWriter(out_path, geometry, patterns, n_bins, bin_width, written_t0,
@@ -268,6 +284,10 @@ def synthesize(mesh, geometry, out_path, patterns=None, photons=1000.0, dark=0.0
                 on = np.flatnonzero(patterns[k])
                 rate = expected_transient(times[on], amps[on], t0, bin_width, n_bins,
                                           irf_fwhm, response=response)
+                if echo is not None:
+                    model, kernel = echo
+                    rate += model.rate(on, alpha, t0, bin_width, n_bins, kernel,
+                                       shift=flaws.arrival_shift(S))
                 counts = draw(rate + (dark_arr[:, None] if dark_arr.ndim else dark_arr)
                               if np.any(dark_arr) else rate)
                 writer.write(counts if alive.all() else

@@ -189,3 +189,58 @@ def test_synth_compresses_h5_by_default_and_keeps_npz_uncompressed(tmp_path, cap
                 + small) != 0
     assert "--compression: a .npz stack is stored uncompressed" in capsys.readouterr().err
     assert not (tmp_path / "d.npz").exists()
+
+
+def _plate(side=0.01):
+    """A square plate of ``side`` metres in the plane y = 0, its normal +y."""
+    h = side / 2
+    v = [[-h, 0, -h], [h, 0, -h], [h, 0, h], [-h, 0, h]]
+    mesh = trimesh.Trimesh(v, [[0, 2, 1], [0, 3, 2]], process=False)
+    assert np.allclose(mesh.face_normals, [0, 1, 0])
+    return mesh
+
+
+def _echo_geometry(y=0.05):
+    return Geometry(laser_origin=[0.9, 0.4, 0.0], camera_origin=[-0.9, 0.4, 0.0],
+                    laser_points=[[0.5, y, 0.0]], detector_points=[[-0.5, y, 0.0]])
+
+
+def test_echo_of_a_small_plate_is_the_lambertian_third_bounce():
+    from data_synth.echoes import EchoModel
+    g, albedo, side = _echo_geometry(), 0.8, 0.01
+    w, t = EchoModel(_plate(side), g, albedo, n_samples=3000).impulses(0)
+    l, s = g.laser_points[0], g.detector_points[0]
+    d_in, d_out = np.linalg.norm(l), np.linalg.norm(s)     # the plate is at the origin
+    cos_in, cos_out = l[1] / d_in, s[1] / d_out
+    # rho / pi * cos * cos * dA / (|l-o|^2 |o-s|^2): a 1 cm plate at 0.5 m, to 1e-3
+    expected = albedo / np.pi * cos_in * cos_out * side ** 2 / (d_in ** 2 * d_out ** 2)
+    assert w.sum() == pytest.approx(expected, rel=1e-3)
+    tof = (np.linalg.norm(l - g.laser_origin) + d_in + d_out +
+           np.linalg.norm(s - g.camera_origin)) / SPEED_OF_LIGHT
+    assert np.sum(w * t) / w.sum() == pytest.approx(tof, abs=1e-13)
+    # facing away from both (normal -y) or the albedo 0: no echo
+    back = _plate(side)
+    back.faces = back.faces[:, ::-1]
+    assert EchoModel(back, g, albedo).impulses(0)[0].sum() == 0
+    assert EchoModel(_plate(side), g, 0.0).impulses(0)[0].sum() == 0
+
+
+def test_echoes_add_their_photons_to_the_stack_at_their_time(tmp_path):
+    from data_synth import Flaws
+    from data_synth.echoes import EchoModel
+    g, albedo = _echo_geometry(), 0.8
+    plate = _plate()
+    runs = {}
+    for name, flaws in (("plain", None), ("echo", Flaws(echo_albedo=albedo))):
+        info = synthesize(plate, g, str(tmp_path / f"{name}.npz"), photons=1e6,
+                          noiseless=True, dtype=np.float64, progress=False, flaws=flaws)
+        with read_stack(tmp_path / f"{name}.npz") as s:
+            runs[name] = np.asarray(s.measurement(0)[0], float)
+            times = s.t0 + (np.arange(s.n_bins) + 0.5) * s.bin_width
+    echo = runs["echo"] - runs["plain"]
+    w, t = EchoModel(plate, g, albedo, seed=0).impulses(0)
+    assert echo.min() >= 0
+    assert echo.sum() == pytest.approx(info["alpha"] * w.sum(), rel=2e-3)
+    # its centroid at the echo's arrival, to within half a bin (impulses are binned)
+    centre = np.sum(w * t) / w.sum()
+    assert abs(np.sum(echo * times) / echo.sum() - centre) <= 0.5 * 8e-12
