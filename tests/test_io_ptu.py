@@ -72,6 +72,25 @@ def test_the_fast_decoder_agrees_with_ptufile_on_frames_and_channels(tmp_path):
                 .lines_per_frame) == [5, 5]
 
 
+def test_image_counts_beyond_the_dtype_saturate_and_are_counted_apart(tmp_path):
+    """A bin of 300 photons decoded into uint8: 255 kept, 45 reported saturated; every
+    other bin exact."""
+    h = np.zeros((1, 2, 3, 1, 16), np.uint16)
+    h[0, 1, 2, 0, 7] = 300
+    h[0, 0, 1, 0, 3] = 17
+    path = str(tmp_path / "full.ptu")
+    ptufile.imwrite(path, h, global_resolution=16 * 8e-12, tcspc_resolution=8e-12,
+                    pixel_time=1e-6)
+    f = open_tcspc(path)
+    out = np.zeros((6, 16), np.uint8)
+    res = t3_image(read_records(f), f.record_type, 0, f.pixel_time, f.markers,
+                   np.ones(1, bool), np.arange(6).reshape(2, 3), bin_table(4096, 1, 0, 16),
+                   out)
+    want = np.minimum(h[0, :, :, 0].reshape(6, 16), 255)
+    np.testing.assert_array_equal(out, want)
+    assert (res.counted, res.saturated) == (255 + 17, 45)
+
+
 @pytest.mark.parametrize("image_x", ["u", "v"])
 def test_image_pixels_map_to_the_documented_detector_index(tmp_path, image_x):
     """Pixel (line y, column x) is grid point (x, y) with image_x u, (y, x) with v: the
