@@ -50,14 +50,12 @@ class EchoModel:
         if not 0.0 <= float(albedo) <= 1.0:
             raise ValueError(f"albedo: expected a value in [0, 1], found {albedo}")
         points, faces = trimesh.sample.sample_surface(mesh, int(n_samples), seed=seed)
+        points = np.asarray(points, float)
         normals = np.asarray(mesh.face_normals)[faces]
-        self.geometry = geometry
-        self.points = np.asarray(points, float)
-        self.normals = normals
-        nudged = self.points + NUDGE * normals        # for the occlusion tests only
+        nudged = points + NUDGE * normals             # for the occlusion tests only
         self.weight = float(albedo) / np.pi * float(mesh.area) / len(points)
         dets = geometry.detector_points
-        out = dets[None, :, :] - self.points[:, None, :]                 # o -> s
+        out = dets[None, :, :] - points[:, None, :]                 # o -> s
         self.d_out = np.linalg.norm(out, axis=2)
         cos_o = np.einsum("nsk,nk->ns", out, normals) / self.d_out
         seen = (cos_o > 0) & ~segments_blocked(mesh, nudged, dets)
@@ -67,7 +65,7 @@ class EchoModel:
         self.out_gain = np.where(seen, cos_o / self.d_out ** 2, 0.0)
         self.d_sh = np.linalg.norm(dets - geometry.camera_origin, axis=1)
         lp = geometry.laser_points
-        into = self.points[None, :, :] - lp[:, None, :]                  # l -> o
+        into = points[None, :, :] - lp[:, None, :]                  # l -> o
         self.d_in = np.linalg.norm(into, axis=2)
         cos_i = -np.einsum("lnk,nk->ln", into, normals) / self.d_in
         lit = (cos_i > 0) & ~segments_blocked(mesh, lp, nudged)

@@ -7,7 +7,7 @@ are dead (no counts) or hot (a dark rate far above their neighbours'), and the o
 itself scatters some of the light it receives on to the detectors (echoes, a third
 bounce; :mod:`data_synth.echoes`). A :class:`Flaws`
 holds the truth of each; :func:`data_synth.render.synthesize` renders with it (true spot
-positions, skewed arrivals, dead and hot pixels) and writes the nominal description (the
+positions, skewed arrivals, dead and hot pixels, echoes) and writes the nominal description (the
 geometry it was given, ``t0`` off by the sync delay).
 
 Units: seconds and metres.
