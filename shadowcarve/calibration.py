@@ -89,6 +89,7 @@ from .io.stack import bad_detector_mask
 from .pileup import correct_pileup
 from .response import Response, kernel_table, response_extent, stack_response
 from .progress import progress_bar
+from .spot_fit import fit_spots
 
 __all__ = ["MODES", "Calibration", "calibrate_stack", "apply_calibration",
            "summary_lines", "ShiftedTransients", "residuals"]
@@ -1043,7 +1044,8 @@ def calibrate_stack(stack, mode="auto", response=None, progress=None):
         return _unchanged(stack, mode, known, (), start)
     # the model's small dense solves: BLAS threads only contend with numba's
     with _blas().limit(limits=1, user_api="blas"):
-        return _calibrate(stack, mode, response, progress, known, start)
+        calibration = _calibrate(stack, mode, response, progress, known, start)
+        return _transient_spots(stack, calibration, response, progress, start)
 
 
 _CONTROLLER = []
@@ -1105,6 +1107,51 @@ def _calibrate(stack, mode, response, progress, known, start):
                                      known, dead, hot, delay0, z0, searched, progress,
                                      start)
     return _finish(stack, mode, final, obs, known, dead, hot, basis, pulse, searched, start)
+
+
+#: spots on at once up to this many are placed by their whole transients
+#: (:mod:`shadowcarve.spot_fit`)
+MAX_SPOTS_TOGETHER = 24
+
+
+def _transient_spots(stack, cal, response, progress, start):
+    """``cal`` with the spots placed by their whole transients where several are on at
+    once (not all: with every spot on, the points' offsets and the spots both move whole
+    trains of pulses), each spot in one measurement, in modes 'auto' and 'full'
+    (:func:`shadowcarve.spot_fit.fit_spots`; its notes). A measurement's spots are taken
+    where they explain its counts better than the written ones by the likelihood-ratio
+    test (``FALSE_ALARM``), each spot ('auto') where it moved by at least twice its
+    standard deviation; they replace the arrival model's."""
+    together = stack.patterns.sum(axis=1)
+    basis = _spot_basis(stack.geometry)
+    if (cal.mode not in ("auto", "full") or together.max() <= 1 or
+            together.max() > MAX_SPOTS_TOGETHER or stack.n_measurements < 2 or
+            basis.shape[1] != 2 or np.any(stack.patterns.sum(axis=0) != 1)):
+        return cal
+    fit = fit_spots(correct_pileup(stack), _pulse_model(stack, response).table, basis,
+                    delay=cal.delay if "delay" in cal.applied else 0.0,
+                    offsets=cal.detector_offsets if "offsets" in cal.applied else None,
+                    excluded=cal.excluded, progress=progress)
+    gain = np.nan_to_num(fit.chi2_written - fit.chi2_fitted)
+    accepted = gain > chi2.isf(FALSE_ALARM, np.maximum(fit.dof, 1))
+    spot_ok = accepted[np.argmax(stack.patterns, axis=0)]
+    written = cal.written_laser_points
+    move = np.linalg.norm(fit.laser_points - written, axis=1)
+    keep = spot_ok & (True if cal.mode == "full" else
+                      np.nan_to_num(move >= 2.0 * fit.sigma) & (move >= MIN_SPOT_MOVE))
+    applied = tuple(p for p in cal.applied if p != "spots") + (("spots",) if keep.any()
+                                                               else ())
+    notes = tuple(n for n in cal.notes if not n.startswith("too few spots"))
+    notes += (f"spots on together: {int(keep.sum())} of {stack.n_spots} placed by their "
+              f"whole transients ({int(accepted.sum())} of {stack.n_measurements} "
+              f"measurements explained better than by the written spots)",)
+    return replace(cal, estimated=tuple(p for p in PARTS if p in cal.estimated or
+                                        p == "spots"), applied=applied,
+                   laser_points=np.where(keep[:, None], fit.laser_points, written),
+                   spot_sigma=np.where(spot_ok, fit.sigma, np.nan),
+                   gains=dict(cal.gains, spots_whole_transients=round(
+                       0.5 * float(gain[accepted].sum()), 3)),
+                   notes=notes, seconds=time.perf_counter() - start)
 
 
 def _all_segments(stack):

@@ -10,15 +10,15 @@ nothing here checks its inputs.
   ``irf_quantile``, ``irf_extent``, ``irf_window``, ``window_mass``, ``TAIL``)
   and ``P`` / ``P^T`` of the shadow operator;
 - :mod:`.likelihood`: the Poisson fit's ray depths, pulses and terms (:mod:`shadowcarve.likelihood`);
-- :mod:`.calibration`: lag histograms and per-pulse arrival fits
-  (:mod:`shadowcarve.calibration`);
+- :mod:`.calibration`: lag histograms, per-pulse arrival fits and whole-transient spot fits
+  (:mod:`shadowcarve.calibration`, :mod:`shadowcarve.spot_fit`);
 - :mod:`.gating`: gate statistics and the per-ray evidence (Poisson likelihoods, cluster
   enumeration and bounded fits);
 - :mod:`.tttr`: PicoQuant TTTR records -> histograms (:mod:`shadowcarve.tttr`).
 """
 
 from .calibration import (MAX_CLUSTER, arrival_slopes, fit_pulses, lag_histograms,
-                          near_profiles, shift_scan, shift_terms)
+                          near_profiles, shift_scan, shift_terms, transient_terms)
 from .carving import count_thick, count_thin
 from .gating import (D_FLOOR, MAX_ENUMERATE, binary_cluster, binary_descent, change_delta,
                      enumerate_cluster, gates_within, other_side, gate_evidence, gate_stats, poisson_term)
@@ -34,7 +34,7 @@ from .traversal import (RAYS_PER_CHUNK, axis_setup, center_distance2, chunk_rang
                         ray_spread, ray_sums, ray_voxels, segment_lists, slab)
 
 __all__ = ["MAX_CLUSTER", "arrival_slopes", "fit_pulses", "lag_histograms", "near_profiles",
-           "shift_scan", "shift_terms",
+           "shift_scan", "shift_terms", "transient_terms",
            "add_pulses", "alpha_slope", "fill_pulses", "gather_windows", "path_depths",
            "path_matrix", "path_spread", "poisson_terms", "pulses_on_bins", "ray_depths",
            "ray_zscores", "saturated_terms", "spread_depths", "transient_flags", "tv_terms",

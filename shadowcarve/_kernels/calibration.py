@@ -16,7 +16,7 @@ from .gating import D_FLOOR, binary_descent
 from .traversal import chunk_range
 
 __all__ = ["lag_histograms", "near_profiles", "fit_pulses", "arrival_slopes", "MAX_CLUSTER",
-           "shift_scan", "shift_terms"]
+           "shift_scan", "shift_terms", "transient_terms"]
 
 #: Pulses of one transient whose windows overlap are fitted together up to this many;
 #: larger clusters (heavily multiplexed measurements) are not fitted.
@@ -860,3 +860,125 @@ def shift_terms(counts, taus, w, n_on, dark, irf, glo, ghi, t0, bw, shift, lo, u
                 fit[s, 0] += 1.0
                 fit[s, 1] += (n[i] - lam[i]) ** 2 / lam[i]
         nll[s] += _nll(lam, n, width)
+
+
+# ---------------------------------------------------------------------------------------
+# whole transients of spots on together: amplitudes and the spots' normal equations
+
+@numba.njit(cache=True, inline="always")
+def _cdf_density(x, table):
+    """Cumulative response and its density at delay ``x`` of a kernel table."""
+    n = table.shape[0] - 3
+    u = (x - table[0]) / table[1]
+    if u <= 0.0:
+        return 0.0, 0.0
+    if u >= n:
+        return 1.0, 0.0
+    j = int(math.floor(u))
+    c0 = table[2 + j]
+    step = table[3 + j] - c0
+    return c0 + (u - j) * step, step / table[1]
+
+
+@numba.njit(cache=True)
+def _bounded_amplitudes(G, b, amax, a, s, sweeps):
+    """Coordinate descent on ``0.5 a'Ga - b'a`` with ``0 <= a <= amax`` (row ``s``), at
+    most ``sweeps`` sweeps."""
+    n = G.shape[1]
+    for l in range(n):
+        a[s, l] = min(max(b[s, l], 0.0) / max(G[s, l, l], 1e-300), amax[s, l])
+    for _ in range(sweeps):
+        change, size = 0.0, 0.0
+        for l in range(n):
+            d = G[s, l, l]
+            if d <= 0.0:
+                a[s, l] = 0.0
+                continue
+            num = b[s, l]
+            for m in range(n):
+                if m != l:
+                    num -= G[s, l, m] * a[s, m]
+            new = min(max(num / d, 0.0), amax[s, l])
+            change = max(change, abs(new - a[s, l]))
+            size = max(size, new)
+            a[s, l] = new
+        if change <= 1e-6 * size:       # converged to a millionth of the largest
+            break
+
+
+@numba.njit(parallel=True, cache=True)
+def transient_terms(tau, counts, weights, dark, sq, t0, bin_width, table, lo, hi, amax,
+                    amp, G, b, M, grad, chi2, derivatives, sweeps):
+    """Pulses ``B_l`` at arrivals ``tau`` (n, S) binned on ``counts`` (S, T) over each
+    pulse's support ``[tau + lo, tau + hi)``, and, per detector point ``s`` (weighted
+    by ``weights`` (S, T)):
+
+    - ``derivatives`` False: ``G = B'WB``, ``b = B'W(y - dark)``, the bounded amplitudes
+      ``amp`` (``0 <= amp <= amax``, coordinate descent, ``sweeps``) and ``chi2`` = the
+      weighted squared residual (``sq`` = the weighted square of ``y - dark``);
+    - True, with ``amp`` given: ``M = D'WD`` (``D_l = dB_l / dtau``), ``grad = D'W r``
+      (r the residual) and ``chi2`` (of every bin, as above).
+    """
+    n, S = tau.shape
+    T = counts.shape[1]
+    for s in numba.prange(S):
+        j0 = np.empty(n, np.int64)
+        j1 = np.empty(n, np.int64)
+        first, last, width = T, 0, 1
+        for l in range(n):
+            j0[l] = min(max(int(math.floor((tau[l, s] + lo - t0) / bin_width)), 0), T)
+            j1[l] = max(min(int(math.ceil((tau[l, s] + hi - t0) / bin_width)), T), j0[l])
+            first, last = min(first, j0[l]), max(last, j1[l])
+            width = max(width, j1[l] - j0[l])
+        B = np.empty((n, width))       # B[l, i]: bin j0[l] + i
+        D = np.empty((n, width))
+        for l in range(n):
+            c0, d0 = _cdf_density(t0 + j0[l] * bin_width - tau[l, s], table)
+            for j in range(j0[l], j1[l]):
+                c1, d1 = _cdf_density(t0 + (j + 1) * bin_width - tau[l, s], table)
+                B[l, j - j0[l]] = c1 - c0
+                D[l, j - j0[l]] = d0 - d1
+                c0, d0 = c1, d1
+        if not derivatives:
+            for l in range(n):
+                acc = 0.0
+                for j in range(j0[l], j1[l]):
+                    acc += weights[s, j] * B[l, j - j0[l]] * (counts[s, j] - dark[s])
+                b[s, l] = acc
+                for m in range(l, n):
+                    g = 0.0
+                    for j in range(max(j0[l], j0[m]), min(j1[l], j1[m])):
+                        g += weights[s, j] * B[l, j - j0[l]] * B[m, j - j0[m]]
+                    G[s, l, m] = g
+                    G[s, m, l] = g
+            _bounded_amplitudes(G, b, amax, amp, s, sweeps)
+            f = sq[s]
+            for l in range(n):
+                f -= 2.0 * amp[s, l] * b[s, l]
+                for m in range(n):
+                    f += amp[s, l] * G[s, l, m] * amp[s, m]
+            chi2[s] = f
+            continue
+        r = np.empty(max(last - first, 0))
+        for j in range(first, last):
+            r[j - first] = counts[s, j] - dark[s]
+        for l in range(n):
+            if amp[s, l] != 0.0:
+                for j in range(j0[l], j1[l]):
+                    r[j - first] -= amp[s, l] * B[l, j - j0[l]]
+        f = sq[s]          # the bins beyond every pulse as in sq, the rest replaced
+        for j in range(first, last):
+            e = counts[s, j] - dark[s]
+            f += weights[s, j] * (r[j - first] * r[j - first] - e * e)
+        chi2[s] = f
+        for l in range(n):
+            acc = 0.0
+            for j in range(j0[l], j1[l]):
+                acc += weights[s, j] * D[l, j - j0[l]] * r[j - first]
+            grad[s, l] = acc
+            for m in range(l, n):
+                mm = 0.0
+                for j in range(max(j0[l], j0[m]), min(j1[l], j1[m])):
+                    mm += weights[s, j] * D[l, j - j0[l]] * D[m, j - j0[m]]
+                M[s, l, m] = mm
+                M[s, m, l] = mm
