@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from .carving import MODES, Carving, auto_footprint, carve, count_ray_evidence
-from .cleanup import TRIM_SIDE, fill_cavities
+from .cleanup import TRIM_SIDE, fill_cavities, restore_rims
 from .errors import InputError
 from .gating import gate_stack, is_photon_counts
 from .io import atomic_path, opens_paths
@@ -219,11 +219,16 @@ def run(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
 
 def carve_output(rays, carving, timings, min_support, unconstrained, trim_side):
     """The carve method's output: the carving cleaned
-    (:func:`shadowcarve.method.clean_occupancy`)."""
+    (:func:`shadowcarve.method.clean_occupancy`), and where rays are thick the voxels only
+    their rims carved restored in the notches of its surface
+    (:func:`shadowcarve.cleanup.restore_rims`)."""
     settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
                 "min_support": int(min_support)}
     occupied = clean_occupancy(carving.occupied, rays, carving.grid, min_support,
                                settings, timings, unconstrained, trim_side=trim_side)
+    if carving.thin_occupied is not None:
+        occupied, settings["rim_voxels_restored"] = restore_rims(
+            occupied, carving.occupied, carving.thin_occupied)
     return MethodOutput(grid=carving.grid, field=fill_cavities(occupied), level=0.5,
                         occupied=occupied, unobserved=carving.unobserved, result=carving,
                         rays=rays, timings=timings, settings=settings)

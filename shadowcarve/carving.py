@@ -66,6 +66,11 @@ class Carving:
         Crossed by no decided ray.
     log_odds : (nx, ny, nz) float32 or None
         Robust mode only.
+    thin_occupied : (nx, ny, nz) bool or None
+        Thick rays only: what the same rule calls occupied when each lit ray carves only
+        the voxels whose centre lies within ``lit_radius`` voxels of it (the rays' own
+        width, not their cones); ``occupied`` less it are the voxels that the cones' rims
+        alone carve (see :func:`shadowcarve.cleanup.restore_rims`).
     mode : str
     params : dict
         The parameters used (robust mode: eta, xi, prior, threshold; lit_radius).
@@ -77,6 +82,7 @@ class Carving:
     occupied: np.ndarray
     unobserved: np.ndarray
     log_odds: np.ndarray = None
+    thin_occupied: np.ndarray = None
     mode: str = "exact"
     params: dict = field(default_factory=dict)
 
@@ -210,20 +216,35 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
     unobserved = (lit == 0) & (shadow == 0)
     params = {"lit_radius": float(lit_radius), "rays_traversed": int(len(starts)),
               "rays_missing_volume": int((~inside).sum()), "footprint_m": radii}
-    log_odds = None
-    if mode == "exact":
-        occupied = (lit == 0) & (shadow > 0)
-    else:
-        w_shadow = np.log((1 - eta) / xi)
-        log_odds = lit * np.float32(w_floor)
-        log_odds += shadow.astype(np.float32) * np.float32(w_shadow)
-        log_odds += np.float32(np.log(prior / (1 - prior)))
-        occupied = (log_odds > np.log(threshold / (1 - threshold))) & (shadow > 0)
+    rule = _exact_rule if mode == "exact" else _robust_rule(eta, xi, prior, threshold)
+    occupied, log_odds = rule(lit, shadow)
+    thin = None
+    if radii is not None:       # the lit rays again, as thin as they are
+        thin_lit, _ = count_ray_evidence(starts[is_lit], ends[is_lit], weight[is_lit], grid,
+                                         lit_radius)
+        thin = rule(thin_lit, shadow)[0]
+    if mode == "robust":
         params.update(miss_prob=eta, false_alarm=xi, prior=float(prior),
                       threshold=float(threshold),
-                      shadows_per_lit=float(w_floor / -w_shadow))
+                      shadows_per_lit=float(w_floor / -np.log((1 - eta) / xi)))
     return Carving(grid=grid, lit=lit, shadow=shadow, occupied=occupied,
-                   unobserved=unobserved, log_odds=log_odds, mode=mode, params=params)
+                   unobserved=unobserved, log_odds=log_odds, thin_occupied=thin, mode=mode,
+                   params=params)
+
+
+def _exact_rule(lit, shadow):
+    """(occupied, None): the visual hull of the lit and shadowed evidence."""
+    return (lit == 0) & (shadow > 0), None
+
+
+def _robust_rule(eta, xi, prior, threshold):
+    """The robust mode's rule: lit and shadowed evidence -> (occupied, log-odds)."""
+    def rule(lit, shadow):
+        log_odds = lit * np.float32(np.log(eta / (1 - xi)))
+        log_odds += shadow.astype(np.float32) * np.float32(np.log((1 - eta) / xi))
+        log_odds += np.float32(np.log(prior / (1 - prior)))
+        return (log_odds > np.log(threshold / (1 - threshold))) & (shadow > 0), log_odds
+    return rule
 
 
 def auto_footprint(laser_points, detector_points, voxel_size):

@@ -51,7 +51,8 @@ from ._kernels import first_two_labels, nearest_unblocked, pin_runs
 from .errors import InputError
 from .voxels import Grid, bounding_box
 
-__all__ = ["component_support", "remove_unsupported", "fill_cavities", "blocked_rays",
+__all__ = ["component_support", "remove_unsupported", "fill_cavities", "restore_rims",
+           "RIM_NEIGHBOURS", "blocked_rays",
            "pinned_voxels",
            "inner_solid", "midway_solid", "coarse_copy", "trim_unconstrained",
            "UNCONSTRAINED", "TRIM_SIDE"]
@@ -382,6 +383,51 @@ def remove_unsupported(occupied, grid, starts, ends, min_rays=3, min_fraction=0.
             "removed_voxels": int(np.count_nonzero(occupied) - np.count_nonzero(kept)),
             "kept_support": sorted((int(s) for s in support[keep]), reverse=True)}
     return kept, info
+
+
+#: face neighbours (of 6) in the cleaned occupancy that a voxel carved by the rims of thick
+#: lit rays alone needs to be restored (:func:`restore_rims`)
+RIM_NEIGHBOURS = 3
+
+
+def restore_rims(occupied, hull, thin, min_neighbours=RIM_NEIGHBOURS):
+    """``occupied`` with the voxels that only the rims of thick lit rays carved restored
+    where they fill a notch of its surface.
+
+    A thick ray is a cone (the detector's pixel seen from the spot) so that the rays of a
+    spot cover the volume without gaps; a lit cone grazing the object also carves the
+    voxels just inside it whose centres lie within its radius, which erodes the surface
+    by up to that radius. A voxel carved by the cones but not by the rays as thin as they
+    are (outside ``hull``, inside ``thin``) is restored when at least ``min_neighbours``
+    of its six face neighbours are occupied: one voxel deep, where the erosion left a
+    step or a notch, not where the cones carve open space.
+
+    Parameters
+    ----------
+    occupied : (nx, ny, nz) bool
+        The cleaned occupancy (a subset of ``hull``).
+    hull : (nx, ny, nz) bool
+        The carving with thick rays (:attr:`shadowcarve.carving.Carving.occupied`).
+    thin : (nx, ny, nz) bool
+        The carving with the lit rays thin (:attr:`~shadowcarve.carving.Carving.thin_occupied`).
+    min_neighbours : int
+        1 to 6.
+
+    Returns
+    -------
+    restored : (nx, ny, nz) bool
+    added : int
+    """
+    if not 1 <= int(min_neighbours) <= 6:
+        raise InputError("min_neighbours", f"expected 1 to 6 face neighbours, found "
+                                           f"{min_neighbours}")
+    occupied = np.asarray(occupied, bool)
+    cross = ndimage.generate_binary_structure(3, 1).astype(np.int8)
+    cross[1, 1, 1] = 0
+    neighbours = ndimage.convolve(occupied.astype(np.int8), cross, mode="constant")
+    add = np.asarray(thin, bool) & ~np.asarray(hull, bool) & ~occupied & (
+        neighbours >= int(min_neighbours))
+    return occupied | add, int(add.sum())
 
 
 def fill_cavities(occupied):

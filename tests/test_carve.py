@@ -276,3 +276,19 @@ def test_thick_rays_match_brute_force_wide_cones_and_ends_inside():
                                                 r1)
         np.testing.assert_array_equal(lit.ravel(), ref_lit)
         np.testing.assert_array_equal(shadow.ravel(), ref_shadow)
+
+
+def test_the_thin_carving_is_the_lit_rays_without_their_cones(tmp_path):
+    # thick rays: thin_occupied is the visual hull with each lit ray carving only within
+    # lit_radius of it, against the thick rays' shadowed evidence
+    g = TwoWallSetup(laser_grid=(4, 3), detector_grid=(20, 14)).geometry()
+    mesh = place_in_volume(mannequin(), g.volume_min, g.volume_max)
+    path = tmp_path / "m.npz"
+    synthesize(mesh, g, str(path), noiseless=True, progress=False)
+    with read_stack(str(path)) as stack:
+        rays, thick, _ = carve_stack(stack, resolution=48, footprint=1.0, mode="exact")
+        _, thin, _ = carve_stack(stack, resolution=48, footprint=None, mode="exact")
+    assert thick.params["footprint_m"] is not None and thin.thin_occupied is None
+    np.testing.assert_array_equal(thick.thin_occupied, (thin.lit == 0) & (thick.shadow > 0))
+    assert np.all(thick.thin_occupied >= thick.occupied)      # cones carve more
+    assert np.any(thick.thin_occupied & ~thick.occupied)

@@ -342,3 +342,52 @@ def test_a_far_pin_does_not_stretch_the_inner_solid_into_a_wedge(monkeypatch):
     monkeypatch.setattr(cleanup, "GROW_STEP", np.inf)
     wedge, _ = trim_unconstrained(hull, grid, starts, ends)
     assert _extent(wedge, truth) > 0.75 * _extent(hull, truth)
+
+
+def _brute_rims(occupied, hull, thin, k):
+    out = occupied.copy()
+    nx, ny, nz = occupied.shape
+    for i in range(nx):
+        for j in range(ny):
+            for m in range(nz):
+                if not thin[i, j, m] or hull[i, j, m] or occupied[i, j, m]:
+                    continue
+                count = 0
+                for d in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1),
+                          (0, 0, -1)):
+                    a, b, c = i + d[0], j + d[1], m + d[2]
+                    if 0 <= a < nx and 0 <= b < ny and 0 <= c < nz and occupied[a, b, c]:
+                        count += 1
+                out[i, j, m] = count >= k
+    return out
+
+
+@pytest.mark.parametrize("k", [1, 3, 6])
+def test_rims_are_restored_voxel_by_voxel_by_the_rule(k):
+    from shadowcarve.cleanup import restore_rims
+    rng = np.random.default_rng(k)
+    hull = rng.random((9, 8, 7)) < 0.5
+    thin = hull | (rng.random(hull.shape) < 0.4)          # thin rays carve less
+    occupied = hull & (rng.random(hull.shape) < 0.8)       # the clean-up removes some
+    restored, added = restore_rims(occupied, hull, thin, k)
+    ref = _brute_rims(occupied, hull, thin, k)
+    np.testing.assert_array_equal(restored, ref)
+    assert added == int(ref.sum() - occupied.sum())
+    # nothing the clean-up removed from the hull comes back
+    assert not np.any(restored & hull & ~occupied)
+
+
+def test_a_notch_is_filled_and_open_space_is_not():
+    from shadowcarve.cleanup import restore_rims
+    occ = np.zeros((7, 7, 7), bool)
+    occ[1:6, 1:6, 1:6] = True
+    occ[3, 3, 5] = False                     # a notch in the top face: 5 neighbours
+    occ[1, 1, 1] = False                     # a cut corner: 3 neighbours
+    hull = occ.copy()
+    thin = np.ones_like(occ)                 # thin rays carve nothing
+    restored, added = restore_rims(occ, hull, thin)
+    assert restored[3, 3, 5] and restored[1, 1, 1]
+    assert not restored[3, 3, 6] and not restored[0, 3, 3]     # one face neighbour: open
+    assert added == 2
+    with pytest.raises(InputError, match="min_neighbours"):
+        restore_rims(occ, hull, thin, 7)

@@ -152,18 +152,23 @@ def test_reconstruct_names_bad_options(noiseless_stack_path):
 
 def test_a_grid_finer_than_trim_side_is_trimmed_on_a_coarse_copy(pair_stack):
     """The pipeline trims a 64^3 carving on a 32^3 copy: what it keeps is the carving less
-    the coarse voxels that trim_unconstrained removes from the copy."""
-    from shadowcarve.cleanup import coarse_copy, trim_unconstrained
+    the coarse voxels that trim_unconstrained removes from the copy (and the rims the
+    thick rays alone carved restored in its notches)."""
+    from shadowcarve.cleanup import coarse_copy, restore_rims, trim_unconstrained
     path, _ = pair_stack
     hull = reconstruct_file(str(path), resolution=64, unconstrained="hull", mesh=False)
     rec = reconstruct_file(str(path), resolution=64, trim_side=32, mesh=False)
-    coarse, coarse_grid, cells = coarse_copy(hull.occupied, hull.grid, 32)
+    carving = hull.result
+    base = hull.occupied & carving.occupied          # the fragments dropped, no rims
+    coarse, coarse_grid, cells = coarse_copy(base, hull.grid, 32)
     ll, ss = np.nonzero(hull.rays.state < 0)
     kept, _ = trim_unconstrained(coarse, coarse_grid, hull.rays.laser_points[ll],
                                  hull.rays.detector_points[ss], side=None)
     assert rec.settings["trim_grid"] == "x".join(map(str, coarse.shape))
-    assert max(coarse.shape) == 32 and hull.occupied.sum() > rec.occupied.sum() > 0
-    np.testing.assert_array_equal(rec.occupied, hull.occupied & kept[np.ix_(*cells)])
+    assert max(coarse.shape) == 32 and base.sum() > rec.occupied.sum() > 0
+    expected, _ = restore_rims(base & kept[np.ix_(*cells)], carving.occupied,
+                               carving.thin_occupied)
+    np.testing.assert_array_equal(rec.occupied, expected)
 
 
 def test_auto_method_fits_the_likelihood_only_where_rays_are_unsure(small_geometry,
@@ -344,3 +349,21 @@ def test_a_chosen_grid_that_leaves_nothing_falls_back_to_the_default(tmp_path):
     # no ray shadowed: not the grid's fault, so not run again on the finer grid
     assert hopeless.mesh is None and max(hopeless.grid.shape) == 64
     assert hopeless.empty[0] is None and "shadowed ray" in hopeless.empty[1]
+
+
+def test_the_torus_on_a_sparse_grid_keeps_its_ring(tmp_path):
+    # a newcomer's first try: synth --scene torus --detector-grid 30 20, then carve. The
+    # lit cones that cover the sparse rays' gaps cut the ring's rims; the voxels only the
+    # rims carved come back in the surface's notches
+    import trimesh
+    from shadowcarve.cli import main
+    from shadowcarve.metrics import volume_metrics
+    path = tmp_path / "torus.h5"
+    assert main(["synth", "--scene", "torus", "--detector-grid", "30", "20", "-o",
+                 str(path), "-q"]) == 0
+    gt = trimesh.load(str(tmp_path / "torus.gt.ply"))
+    with read_stack(str(path)) as stack:
+        rec = reconstruct(stack, progress=False)
+    assert rec.settings["rim_voxels_restored"] > 0
+    truth = grid_occupancy(gt, rec.grid)
+    assert volume_metrics(rec.occupied, truth)["recall"] >= 0.95
