@@ -453,9 +453,9 @@ def _wait_for_temp(folder, proc, timeout=120):
 
 def _default_signals():
     """In the child before it starts: a test run started in the background inherits
-    SIGINT and SIGQUIT ignored (and a command rightly keeps ignoring them); the test is of
-    a command that gets them."""
-    for sig in (signal.SIGINT, signal.SIGQUIT):
+    SIGINT and SIGQUIT ignored, and one started under nohup SIGHUP (a command rightly
+    keeps ignoring them); the test is of a command that gets them."""
+    for sig in (signal.SIGINT, signal.SIGQUIT, signal.SIGHUP):
         signal.signal(sig, signal.SIG_DFL)
 
 
