@@ -24,7 +24,10 @@ each bin by its inverse count (Neyman's chi-square) and hold each spot near its 
 position by a Gaussian prior of ``SPOT_PRIOR`` metres: where the path through a spot is
 near stationary, moving the spot along its wall barely changes the arrivals, and without
 the prior such a spot may wander to a distant minimum. A last pass at the response's own
-width, unweighted and without the prior, places the spots.
+width, unweighted and without the prior, places the spots. Two spots of a measurement may
+swap places nearly without changing its counts (their pulses trade places too); where the
+fitted spots lie nearer to one another's written positions, the reassignment with the
+higher posterior (weighted chi-square and the prior) is kept.
 
 A measurement's spots are taken when they explain its counts better than the written ones
 by the likelihood-ratio test of :mod:`shadowcarve.calibration` (weighted chi-square, two
@@ -38,6 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
 
 from ._kernels import transient_terms
 from .errors import InputError
@@ -50,7 +55,7 @@ __all__ = ["SpotFit", "fit_spots", "LEVELS", "SPOT_PRIOR", "BOX"]
 #: widths (times the response's) of the passes; the last is the response's own
 LEVELS = (4.0, 2.0, 1.0)
 #: metres: the prior on each spot's displacement in the weighted passes
-SPOT_PRIOR = 0.015
+SPOT_PRIOR = 0.005
 #: an amplitude is at most this many times the radiance model's at the measurement's alpha
 BOX = 1.5
 #: a Gauss-Newton step moves a spot at most this many response widths (times c)
@@ -262,6 +267,7 @@ class _Measurement:
                                   COARSE_TOLERANCE)
         points = self.descend(points, self.levels[1.0], weighted=False, prior=None,
                               tolerance=TOLERANCE)
+        points = self.unswap(points)
         chi_w, H, _ = self.normal(self.written, self.levels[1.0])
         chi_f, H, _ = self.normal(points, self.levels[1.0])
         n = len(self.on)
@@ -273,6 +279,25 @@ class _Measurement:
         except np.linalg.LinAlgError:
             sigma = np.full(n, np.nan)
         return points, sigma, chi_w, chi_f
+
+    def unswap(self, points):
+        """``points`` or, where the fitted spots lie nearer to one another's written
+        positions, the same positions reassigned (and polished) if that has the higher
+        posterior: spots that swap places change the counts little (their pulses trade
+        places too), and the prior decides."""
+        order = linear_sum_assignment(cdist(points, self.written, "sqeuclidean"))[1]
+        if np.array_equal(order, np.arange(len(order))):
+            return points
+        swapped = np.empty_like(points)
+        swapped[order] = points
+        swapped = self.descend(swapped, self.levels[1.0], weighted=False, prior=None,
+                               tolerance=TOLERANCE)
+
+        def posterior(p):
+            return (self.normal(p, self.levels[1.0])[0] +
+                    float(((p - self.written) ** 2).sum()) / SPOT_PRIOR ** 2)
+
+        return swapped if posterior(swapped) < posterior(points) else points
 
     def normal(self, points, lvl, weighted=True):
         """Weighted chi-square, normal matrix (2n, 2n) and gradient (2n,) at ``points``."""

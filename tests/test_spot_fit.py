@@ -10,11 +10,11 @@ from scipy.special import ndtr
 from data_synth import Flaws, TwoWallSetup, grouped_patterns, place_in_volume, synthesize
 from data_synth.scenes import make_scene
 from shadowcarve._kernels import transient_terms
-from shadowcarve.calibration import _spot_basis, apply_calibration, calibrate_stack
+from shadowcarve.calibration import _pulse_model, _spot_basis, apply_calibration, calibrate_stack
 from shadowcarve.errors import InputError
 from shadowcarve.io import read_stack
 from shadowcarve.response import Response, kernel_table
-from shadowcarve.spot_fit import _blurred, arrivals, fit_spots
+from shadowcarve.spot_fit import _blurred, _Measurement, arrivals, fit_spots
 
 
 def test_arrival_slopes_match_finite_differences():
@@ -154,3 +154,21 @@ def test_a_clean_multiplexed_capture_keeps_its_spots(tmp_path):
     cal = calibrate_stack(stack)
     assert "spots" not in cal.applied
     np.testing.assert_array_equal(cal.laser_points, stack.geometry.laser_points)
+
+
+def test_two_spots_that_swapped_places_are_reassigned(tmp_path):
+    stack, flaws = _capture(tmp_path, "torus", 0.01, 3, 300.0)
+    g = stack.geometry
+    on = stack.spots_on(0)
+    fit = _Measurement(stack, 0, on, _pulse_model(stack, None).table, _spot_basis(g), 0.0,
+                       np.zeros(stack.n_detectors), np.zeros(stack.n_detectors, bool))
+    truth = flaws.laser_points[on]
+    assert fit.unswap(truth) is truth            # each spot nearest its own written place
+    swapped = truth.copy()
+    swapped[[2, 5]] = truth[[5, 2]]
+    back = fit.unswap(swapped)
+    # where the polish from the true places goes (within the noise of the true places)
+    polished = fit.descend(truth, fit.levels[1.0], weighted=False, prior=None,
+                           tolerance=0.02)
+    assert np.linalg.norm(back - polished, axis=1).max() < 3e-4
+    assert np.linalg.norm(back - truth, axis=1).max() < 3e-3
