@@ -490,3 +490,41 @@ def test_occupancy_deviance_is_the_poisson_deviance(torus_setup, stack_from_visi
     assert got == pytest.approx(expected, rel=1e-2)
     # a solid volume blocks every ray crossing it: the lit counts then explain worse
     assert occupancy_deviance(model, np.ones(grid.shape, bool)) > got
+
+
+def test_the_occupied_level_widens_to_the_solid_the_counts_hold(torus_setup,
+                                                               stack_from_visibility):
+    """A fit whose object voxels sit at p = 0.35 and its eroded core at 0.6: the 0.5 level
+    set is the core, which leaves the rays through the outer layer lit against their
+    counts; the level chosen takes the whole object, and the same field with the object
+    at 0.6 keeps 0.5."""
+    from dataclasses import replace
+    from scipy import ndimage
+    from shadowcarve.likelihood import LikelihoodFit, occupancy_deviance, occupied_level
+    geometry, mesh, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=alpha_for_photons(geometry, 30.0), dark=0.002,
+                                  seed=5)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 24)
+    model = transient_model(stack, grid, alpha_for_photons(geometry, 30.0),
+                            dark=np.full((4, geometry.n_detectors), 0.002))
+    truth = grid_occupancy(mesh, grid)
+    core = ndimage.binary_erosion(truth)
+    assert core.any() and (truth & ~core).any()
+    p = np.where(core, 0.6, np.where(truth, 0.35, 0.0))
+    fit = LikelihoodFit(grid=grid, probability=p, depth=-np.log1p(-p), occupied=p >= 0.5,
+                        alpha=model.alpha, ray_residual=None, transient_deviance=None,
+                        read_bins=None, objective=0.0, iterations=1)
+    assert occupancy_deviance(model, truth) < occupancy_deviance(model, core)
+    wide = occupied_level(model, fit)
+    assert wide.level <= 0.35
+    np.testing.assert_array_equal(wide.occupied, truth)
+    # each level's deviance recorded; the chosen one no worse than the 0.5 level set's
+    dev = wide.params["level_deviance"]
+    assert dev[wide.level] <= dev[0.5]
+    assert dev[0.5] == pytest.approx(occupancy_deviance(model, core))
+    sharp = occupied_level(model, replace(fit, probability=np.where(truth, 0.6, 0.0)))
+    assert sharp.level == 0.5
+    np.testing.assert_array_equal(sharp.occupied, truth)
+    with pytest.raises(InputError, match="levels"):
+        occupied_level(model, fit, levels=(0.3, 0.5))

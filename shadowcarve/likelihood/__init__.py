@@ -13,7 +13,7 @@ voxel size): a segment r = (l -> s) is unoccluded with transmittance
 of ``radius`` voxels at the centre of each voxel v that r crosses (the exact DDA of
 :mod:`shadowcarve.voxels`; ``radius = 0``: the length of r inside the cube). The
 occupancy probability of a voxel is ``p_v = 1 - exp(-x_v)`` (the chance that a ray
-through its centre is blocked); the mesh is the surface ``p = 0.5``. The expected counts
+through its centre is blocked); the mesh is a level set of p (below). The expected counts
 of transient (k, s) are THE model of the synthesizer and of :mod:`shadowcarve.gating`::
 
     mu_ks(t) = sum_{l on in k} alpha g_ks w(l, s) T_ls IRF(t - tau_ls) + d_ks
@@ -55,7 +55,15 @@ variables, fewer and shorter rays, the same function. L-BFGS-B's steps, though, 
 on every variable's gradient (its scaling is ``y^T y / s^T y`` over all of them), so
 after the same iterations the two fits end a little apart (a few voxels of a thousand).
 
-Outputs: the occupancy probability field, the occupied voxels ``p >= 0.5``, and per-ray
+Level
+-----
+The occupied voxels are ``p >= level`` and the mesh is that level set: 0.5, or lower
+where a wider solid explains the counts at least as well (:func:`occupied_level`: the
+lowest of ``LEVELS``, 0.5 down to 0.3, whose opaque occupancy's Poisson deviance is not
+above the 0.5 level set's). With few photons per ray the prior spreads the surface and
+the object's voxels settle between 0.3 and 0.5.
+
+Outputs: the occupancy probability field, the occupied voxels ``p >= level``, and per-ray
 residuals: the matched-filter z-score of each segment's pulse, about N(0, 1) where the
 result explains the data; ``z < -4`` (less light than modelled) or ``z > 4`` on a
 segment the fit calls lit flags segments the model explains badly (model mismatch,
@@ -71,8 +79,9 @@ pulses, the expected counts and Poisson terms), ``fit`` (:func:`objective`, the 
 carve, calibrate, fit; the method's :func:`run`).
 """
 
-from .fit import (CROP_MARGIN, LikelihoodFit, alpha_given_transmittance, carving_fit,
-                  crop_box, fit_occupancy, objective, occupancy_deviance, tv_prior)
+from .fit import (CROP_MARGIN, LEVELS, LikelihoodFit, alpha_given_transmittance, carving_fit,
+                  crop_box, fit_occupancy, objective, occupancy_deviance, occupied_level,
+                  tv_prior)
 from .job import auto_smoothness, decided_exactly, likelihood_stack, run, write_fit
 from .model import (PATHS_MAX_BYTES, PATHS_MEMORY_FRACTION, PoissonWorkspace,
                     TransientModel, transient_model)
@@ -81,4 +90,4 @@ __all__ = ["TransientModel", "transient_model", "PoissonWorkspace", "LikelihoodF
            "fit_occupancy", "likelihood_stack", "objective", "alpha_given_transmittance",
            "tv_prior", "crop_box", "auto_smoothness", "write_fit", "decided_exactly",
            "carving_fit", "occupancy_deviance", "run", "CROP_MARGIN", "PATHS_MAX_BYTES",
-           "PATHS_MEMORY_FRACTION"]
+           "PATHS_MEMORY_FRACTION", "LEVELS", "occupied_level"]

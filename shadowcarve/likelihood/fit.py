@@ -6,7 +6,7 @@ maximum-likelihood alpha (:func:`alpha_given_transmittance`); :func:`carving_fit
 occupancy as it is. The model and the fit are described in :mod:`shadowcarve.likelihood`.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import Bounds, minimize
@@ -29,6 +29,10 @@ _TV_EPS = 0.05
 #: whole-grid fit grows far from the object, which no margin short of the grid would
 #: hold, the cropped fit leaves empty.
 CROP_MARGIN = 3
+
+#: the levels of p the occupied voxels are chosen among (:func:`occupied_level`), from
+#: the fit's own 0.5 down
+LEVELS = (0.5, 0.45, 0.4, 0.35, 0.3)
 
 
 
@@ -81,7 +85,7 @@ class LikelihoodFit:
     depth : (nx, ny, nz) float
         Optical depth per voxel length x (``sigma = depth / voxel_size``, 1/m).
     occupied : (nx, ny, nz) bool
-        ``probability >= 0.5``.
+        ``probability >= level``.
     alpha : float
         Radiance scale (fitted or given).
     ray_residual : (L, S) float
@@ -96,6 +100,9 @@ class LikelihoodFit:
     iterations : int
     params : dict
         The settings used and the optimiser's message.
+    level : float
+        The level of ``probability`` that bounds the occupied voxels and the surface
+        (0.5, or :func:`occupied_level`'s choice).
     """
 
     grid: object
@@ -109,14 +116,15 @@ class LikelihoodFit:
     objective: float
     iterations: int
     params: dict = field(default_factory=dict)
+    level: float = 0.5
 
     def solid(self):
         """(nx, ny, nz) bool: occupied voxels with enclosed cavities filled."""
         return fill_cavities(self.occupied)
 
     def mesh_field(self):
-        """(nx, ny, nz) float: the probability with enclosed cavities set to 1; its 0.5
-        level set (:func:`shadowcarve.mesh.volume_mesh`) is the result's surface."""
+        """(nx, ny, nz) float: the probability with enclosed cavities set to 1; its
+        ``level`` set (:func:`shadowcarve.mesh.volume_mesh`) is the result's surface."""
         return np.where(self.solid() & ~self.occupied, 1.0, self.probability)
 
 
@@ -440,6 +448,50 @@ def carving_fit(model, occupied, max_depth=5.0, n_spots=None):
                          objective=value, iterations=0, params=params)
 
 
+def occupied_level(model, fit, max_depth=5.0, levels=LEVELS):
+    """The fit at the lowest of ``levels`` whose occupied voxels explain the counts at
+    least as well as at the first.
+
+    The total-variation prior spreads the fitted surface over a voxel or two, and with
+    few photons per ray the object's voxels settle between p = 0.3 and 0.5: a wider
+    solid explains the counts as well as or better than the 0.5 level set, whose voxels
+    then leave out part of the object. Each level set, cavities filled, is scored as an
+    opaque occupancy by the Poisson deviance of the counts (:func:`occupancy_deviance`);
+    the lowest level whose deviance is not above the first level's is kept (the highest
+    level of the same solid, where several give it), so that the result is the largest
+    of these solids the counts do not speak against (a carving keeps every voxel no lit
+    ray crosses, in the same spirit).
+
+    Parameters
+    ----------
+    model : TransientModel
+        The fit's model (its alpha and dark levels).
+    fit : LikelihoodFit
+    max_depth : float
+    levels : sequence of float
+        Decreasing, in (0, 1).
+
+    Returns
+    -------
+    fit : LikelihoodFit
+        ``fit`` with ``level``, ``occupied`` (and ``params['level_deviance']``, each
+        level's deviance) at the chosen level.
+    """
+    levels = [float(v) for v in levels]
+    if not levels or any(not 0 < v < 1 for v in levels) or levels != sorted(levels)[::-1]:
+        raise InputError("levels", f"expected decreasing levels in (0, 1), found {levels}")
+    deviance, solids, level = {}, {}, levels[0]
+    for v in levels:
+        solids[v] = fill_cavities(fit.probability >= v)
+        deviance[v] = occupancy_deviance(model, solids[v], max_depth)
+        if deviance[v] <= deviance[levels[0]]:
+            level = v
+    # the highest level of the same solid: no lower than the voxels need
+    level = next(v for v in levels if np.array_equal(solids[v], solids[level]))
+    return replace(fit, level=level, occupied=fit.probability >= level,
+                   params={**fit.params, "level_deviance": deviance})
+
+
 def occupancy_deviance(model, occupied, max_depth=5.0):
     """The Poisson deviance of the model's read bins given an opaque occupancy: depth
     ``max_depth`` in the voxels ``occupied``, 0 elsewhere (the data term of
@@ -455,4 +507,10 @@ def occupancy_deviance(model, occupied, max_depth=5.0):
     -------
     deviance : float
     """
-    return float(carving_fit(model, occupied, max_depth).transient_deviance.sum())
+    occupied = np.asarray(occupied, bool)
+    if occupied.shape != model.grid.shape:
+        raise InputError("occupied", f"expected shape {model.grid.shape}, found "
+                         f"{occupied.shape}")
+    x = np.where(occupied, float(max_depth), 0.0)
+    terms = model.poisson(np.exp(-model.depths(x)), model.alpha, mu=False)
+    return float(terms["deviance"].sum())

@@ -20,7 +20,7 @@ from ..method import (MIN_SUPPORT, MethodOutput, check_trim_side, clean_occupanc
                       passes_options_to)
 from ..voxels import default_volume, grid_for_volume
 from .fit import (CROP_MARGIN, alpha_given_transmittance, binary_transmittance,
-                  carving_fit, crop_box, fit_occupancy)
+                  carving_fit, crop_box, fit_occupancy, occupied_level)
 from .model import transient_model
 
 __all__ = ["likelihood_stack", "auto_smoothness", "decided_exactly", "write_fit", "run"]
@@ -174,6 +174,7 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
                         smoothness=smoothness, sparsity=sparsity, iterations=iterations,
                         max_depth=max_depth, n_spots=stack.n_spots,
                         crop=_crop_of(carving, margin), progress=progress)
+    fit = occupied_level(model, fit, max_depth)
     timings["fit"] = time.perf_counter() - t
     return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), timings
 
@@ -198,7 +199,8 @@ def write_fit(fit, rays, path, calibration=None):
     Fields: ``probability``, ``depth`` (nx, ny, nz) float32; ``occupied`` bool; ``origin``
     (3,), ``voxel_size`` (metres); ``ray_residual`` (L, S) float32 (z-scores: segments the
     fit explains badly have |z| > 4); ``transient_deviance`` (K, S); ``ray_state`` (L, S)
-    int8 (gating's decisions that started the fit); ``alpha``; with a ``calibration`` its
+    int8 (gating's decisions that started the fit); ``alpha``; ``level`` (the level of
+    ``probability`` that bounds ``occupied``); with a ``calibration`` its
     ``calibration_*`` arrays (:meth:`shadowcarve.calibration.Calibration.as_arrays`).
     """
     if not str(path).lower().endswith(".npz"):
@@ -208,7 +210,7 @@ def write_fit(fit, rays, path, calibration=None):
                 origin=fit.grid.origin, voxel_size=fit.grid.voxel_size,
                 ray_residual=fit.ray_residual.astype(np.float32),
                 transient_deviance=fit.transient_deviance, ray_state=rays.state,
-                alpha=fit.alpha)
+                alpha=fit.alpha, level=fit.level)
     if calibration is not None:
         data.update(calibration.as_arrays())
     with atomic_path(path) as tmp:
@@ -240,6 +242,6 @@ def run(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
     occupied = clean_occupancy(fit.occupied, rays, fit.grid, min_support, settings,
                                timings, unconstrained, fitted=True, trim_side=trim_side)
     field = np.where(occupied, fit.mesh_field(), np.minimum(fit.probability, 0.0))
-    return MethodOutput(grid=fit.grid, field=field, level=0.5, occupied=occupied,
+    return MethodOutput(grid=fit.grid, field=field, level=fit.level, occupied=occupied,
                         unobserved=carving.unobserved, result=fit, rays=rays,
                         timings=timings, settings=settings)
