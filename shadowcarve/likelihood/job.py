@@ -144,8 +144,9 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     carving : Carving
         The start.
     fit : LikelihoodFit
-        The carving itself (:func:`carving_fit`, not fitted) when the stack is noiseless
-        and gating decided every ray (:func:`decided_exactly`).
+        Its occupied voxels at the level :func:`occupied_level` chooses; the carving
+        itself (:func:`carving_fit`, not fitted) when the stack is noiseless and gating
+        decided every ray (:func:`decided_exactly`).
     timings : dict
         Seconds: gating, carving, model (precomputation), alpha (calibration, when
         fitted; gating and carving include their second pass), fit (when fitted).
@@ -170,11 +171,10 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
                                                    options, timings)
     smoothness = auto_smoothness(model) if smoothness is None else smoothness
     t = time.perf_counter()
-    fit = fit_occupancy(model, np.where(carving.occupied, float(init_depth), 0.0),
-                        smoothness=smoothness, sparsity=sparsity, iterations=iterations,
-                        max_depth=max_depth, n_spots=stack.n_spots,
-                        crop=_crop_of(carving, margin), progress=progress)
-    fit = occupied_level(model, fit, max_depth)
+    fit = occupied_level(model, fit_occupancy(
+        model, np.where(carving.occupied, float(init_depth), 0.0), smoothness=smoothness,
+        sparsity=sparsity, iterations=iterations, max_depth=max_depth, n_spots=stack.n_spots,
+        crop=_crop_of(carving, margin), progress=progress), max_depth)
     timings["fit"] = time.perf_counter() - t
     return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), timings
 
