@@ -59,9 +59,9 @@ Level
 -----
 The occupied voxels are ``p >= level`` and the mesh is that level set: 0.5, or lower
 where a wider solid explains the counts at least as well (:func:`occupied_level`: the
-lowest of ``LEVELS``, 0.5 down to 0.3, whose opaque occupancy's Poisson deviance is not
+lowest of ``LEVELS``, 0.5 down to 0.2, whose opaque occupancy's Poisson deviance is not
 above the 0.5 level set's). With few photons per ray the prior spreads the surface and
-the object's voxels settle between 0.3 and 0.5.
+the object's voxels settle between 0.2 and 0.5.
 
 Outputs: the occupancy probability field, the occupied voxels ``p >= level``, and per-ray
 residuals: the matched-filter z-score of each segment's pulse, about N(0, 1) where the

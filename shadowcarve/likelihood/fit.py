@@ -32,7 +32,7 @@ CROP_MARGIN = 3
 
 #: the levels of p the occupied voxels are chosen among (:func:`occupied_level`), from
 #: the fit's own 0.5 down
-LEVELS = (0.5, 0.45, 0.4, 0.35, 0.3)
+LEVELS = (0.5, 0.45, 0.4, 0.35, 0.3, 0.25, 0.2)
 
 
 
@@ -453,7 +453,7 @@ def occupied_level(model, fit, max_depth=5.0, levels=LEVELS):
     least as well as at the first.
 
     The total-variation prior spreads the fitted surface over a voxel or two, and with
-    few photons per ray the object's voxels settle between p = 0.3 and 0.5: a wider
+    few photons per ray the object's voxels settle between p = 0.2 and 0.5: a wider
     solid explains the counts as well as or better than the 0.5 level set, whose voxels
     then leave out part of the object. Each level set, cavities filled, is scored as an
     opaque occupancy by the Poisson deviance of the counts (:func:`occupancy_deviance`);
