@@ -9,7 +9,9 @@ The fit never replaces a carving that explains the counts as well: both occupanc
 each opaque where it is occupied, are scored by the Poisson deviance of the same model
 (:func:`shadowcarve.likelihood.occupancy_deviance`, at the fit's alpha and dark levels),
 and the carving (the carve method's result) is kept where the fit's deviance is not
-lower, or where the fit collapsed: fewer than :data:`COLLAPSE_FRACTION` of the carving's
+lower (the fit's own 0.5 level set, cavities filled, must be lower too: a fit whose
+surface only a lower level (:func:`shadowcarve.likelihood.occupied_level`) brings level
+with the carving's counts does not replace it), or where the fit collapsed: fewer than :data:`COLLAPSE_FRACTION` of the carving's
 occupied voxels while the carving explains the counts better than an empty volume (its
 shadowed rays are real). ``settings['fit_check']`` says which and why.
 """
@@ -21,7 +23,7 @@ import numpy as np
 
 from . import carve, likelihood
 from .carve import carve_stack
-from .cleanup import TRIM_SIDE
+from .cleanup import TRIM_SIDE, fill_cavities
 from .likelihood import likelihood_stack, occupancy_deviance, transient_model
 from .method import (MIN_SUPPORT, check_trim_side, method_options, passes_options_to,
                      unsure_fraction)
@@ -43,7 +45,8 @@ def choose_fit(deviance, voxels, collapse_fraction=COLLAPSE_FRACTION):
     ----------
     deviance : dict
         Poisson deviances of the counts given the ``'fit'``, the ``'carving'`` and an
-        ``'empty'`` volume (:func:`shadowcarve.likelihood.occupancy_deviance`).
+        ``'empty'`` volume (:func:`shadowcarve.likelihood.occupancy_deviance`), and
+        optionally ``'fit_half'``, the fit's 0.5 level set's.
     voxels : dict
         Occupied voxels of the ``'fit'`` and the ``'carving'``.
     collapse_fraction : float
@@ -58,9 +61,11 @@ def choose_fit(deviance, voxels, collapse_fraction=COLLAPSE_FRACTION):
         return False, (f"the fit collapsed to {voxels['fit']} occupied voxels against the "
                        f"carving's {voxels['carving']}, whose shadows the counts hold "
                        f"(deviance {carving:.1f} against {empty:.1f} for an empty volume)")
-    if not fit < carving:
+    half = deviance.get("fit_half", fit)
+    if not max(fit, half) < carving:
         return False, (f"the fit explains the counts no better than the carving (Poisson "
-                       f"deviance {fit:.1f} against {carving:.1f})")
+                       f"deviance {fit:.1f}, {half:.1f} at its 0.5 level, against "
+                       f"{carving:.1f})")
     return True, (f"the fit explains the counts better than the carving (Poisson deviance "
                   f"{fit:.1f} against {carving:.1f})")
 
@@ -75,7 +80,8 @@ def _check_fit(stack, fit, carved, options):
     depth = options.get("max_depth", 5.0)
     deviance = {name: occupancy_deviance(model, occ, depth) for name, occ in
                 (("fit", fit.occupied), ("carving", carved.occupied),
-                 ("empty", np.zeros(fit.grid.shape, bool)))}
+                 ("empty", np.zeros(fit.grid.shape, bool)),
+                 ("fit_half", fill_cavities(fit.result.probability >= 0.5)))}
     return choose_fit(deviance, {"fit": int(fit.occupied.sum()),
                                  "carving": int(carved.occupied.sum())})
 
