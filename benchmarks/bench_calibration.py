@@ -22,9 +22,9 @@ Hausdorff (mm, shadowcarve.metrics), the calibration's seconds and the whole
 reconstruction's. The targets: after, against the same scene and capture
 without flaws: Chamfer within 15 %, Hausdorff within 25 %, GT recall within 0.02. With
 spots off their written positions the rays are other rays than the flawless stack's
-(the visual hull they allow differs), so there the reference is the same capture (the
-same spots, the same seed) with its spots written where they are, reconstructed as
-written: what a perfect calibration hands on; the table also gives the ratios to the
+(the visual hull they allow differs), so there the reference is the same capture (its
+own counts) with its spots written where they are, reconstructed as written: what a
+perfect calibration hands on; the table also gives the ratios to the
 flawless stack, and the spots' distances to where they are. The calibration's time:
 best of three on the clean per-spot stacks, at most 20 % of the default carve at 128^3
 (which runs it).
@@ -143,9 +143,8 @@ def flaw_task(scene, capture, flaws, n_samples, detectors=(40, 28), seed=0):
                    "excluded": int(cal.excluded.sum()), "clear_pulses": cal.rays}
             if flaw is not None and flaw.laser_points is not None:
                 row["spot_error_mm"] = _spot_errors(cal, g, flaw)
-                row["oracle"] = _oracle(gt, g, flaw, os.path.join(folder, f"o{n}.npz"),
-                                        patterns, photons, int(seed) % 2**31 + n,
-                                        resolution, n_samples)
+                with read_stack(path) as stack:
+                    row["oracle"] = _oracle(stack, gt, flaw, vis, resolution, n_samples)
             rows.append(row)
     out = {"scene": scene, "capture": label, "resolution": resolution, "rows": rows}
     return dict(out, timing=timing) if K is None and "calibrated" in flaws else out
@@ -161,17 +160,13 @@ def _spot_errors(cal, geometry, flaw):
             "calibrated_max": round(1e3 * float(after.max()), 2)}
 
 
-def _oracle(gt, g, flaw, path, patterns, photons, seed, resolution, n_samples):
-    """The same capture (spots where the flaw put them, the same seed) with those spots
-    written: what a perfect calibration hands on; reconstructed as written."""
+def _oracle(stack, gt, flaw, vis, resolution, n_samples):
+    """The same capture (its own counts) with its spots written where the flaw put them:
+    what a perfect calibration hands on; reconstructed as written."""
     from dataclasses import replace
-    from data_synth import synthesize
-    from shadowcarve.io import read_stack
-    synthesize(gt, replace(g, laser_points=flaw.laser_points), path, patterns=patterns,
-               photons=photons, dark=0.002, seed=seed, progress=False)
-    vis = np.load(path[:-4] + ".visibility.npy")
-    with read_stack(path) as stack:
-        return _run(stack, resolution, gt, vis, n_samples, calibrate="none")[0]
+    exact = stack.with_transients(stack.transients, geometry=replace(
+        stack.geometry, laser_points=flaw.laser_points))
+    return _run(exact, resolution, gt, vis, n_samples, calibrate="none")[0]
 
 
 def _timing(stack, resolution, repeats=3):
