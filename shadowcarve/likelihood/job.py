@@ -144,9 +144,8 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     carving : Carving
         The start.
     fit : LikelihoodFit
-        Its occupied voxels at the level :func:`occupied_level` chooses; the carving
-        itself (:func:`carving_fit`, not fitted) when the stack is noiseless and gating
-        decided every ray (:func:`decided_exactly`).
+        At the level :func:`occupied_level` chooses; the carving (:func:`carving_fit`)
+        when the stack is noiseless and gating decided every ray (:func:`decided_exactly`).
     timings : dict
         Seconds: gating, carving, model (precomputation), alpha (calibration, when
         fitted; gating and carving include their second pass), fit (when fitted).
