@@ -421,8 +421,11 @@ def test_a_failing_command_leaves_no_outputs(files, tmp_path, monkeypatch):
     assert_refused(["backproject", s, "--out", tmp_path / "m.ply", "--voxels",
                     tmp_path / "v.ply", "--volume-out", tmp_path / "nodir" / "f.npy",
                     "--quiet"], "--volume-out")
+    # carving with every ray unknown holds nothing (the default's fit of the whole
+    # transient would still find the sphere)
     status, _, _ = run_cli(["carve", s, "--out", tmp_path / "m.ply", "--evidence",
-                            tmp_path / "e.npz", "--min-evidence", "1e9", "--quiet"])
+                            tmp_path / "e.npz", "--min-evidence", "1e9", "--method",
+                            "carve", "--quiet"])
     assert status == 1
     import shadowcarve.pipeline as pipeline
 
