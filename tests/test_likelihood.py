@@ -402,8 +402,9 @@ def test_cropped_fit_is_the_whole_grids(torus_setup, stack_from_visibility):
     assert np.array_equal(carving.occupied, carving_all.occupied)
     assert whole.params["crop"] is None and fit.params["crop"] is not None
     box = fit.params["crop"]
-    assert fit.params["free_voxels"] == np.prod(np.subtract(box[1], box[0]))
-    outside = _embed(np.ones(fit.params["free_voxels"]), fit.grid.shape, box) == 0
+    assert fit.params["crop_voxels"] == np.prod(np.subtract(box[1], box[0]))
+    assert 0 < fit.params["free_voxels"] < fit.params["crop_voxels"]
+    outside = _embed(np.ones(fit.params["crop_voxels"]), fit.grid.shape, box) == 0
     assert outside.any() and not whole.occupied[outside].any()
     assert np.all(fit.depth[outside] == 0)
     assert fit.probability.shape == whole.probability.shape == carving.grid.shape
@@ -528,3 +529,30 @@ def test_the_occupied_level_widens_to_the_solid_the_counts_hold(torus_setup,
     np.testing.assert_array_equal(sharp.occupied, truth)
     with pytest.raises(InputError, match="levels"):
         occupied_level(model, fit, levels=(0.3, 0.5))
+
+
+def test_only_the_free_voxels_are_fitted(torus_setup, stack_from_visibility):
+    """A fit whose free voxels are every voxel is the plain fit, number for number; with
+    fewer, the others stay empty and the objective it reports is the model's own at its
+    result (the same function, fewer variables); no free voxel is refused."""
+    from scipy import ndimage
+
+    geometry, mesh, vis = torus_setup
+    alpha = alpha_for_photons(geometry, 300.0)
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=alpha, dark=0.002, seed=4)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 16)
+    model = transient_model(stack, grid, alpha, radius=0.4)
+    truth = grid_occupancy(mesh, grid)
+    x0 = np.where(ndimage.binary_dilation(truth), 1.5, 0.0)
+    plain = fit_occupancy(model, x0, iterations=15)
+    every = fit_occupancy(model, x0, iterations=15, free=np.ones(grid.shape, bool))
+    assert np.array_equal(plain.depth, every.depth)
+    free = ndimage.binary_dilation(truth, iterations=2)
+    some = fit_occupancy(model, x0, iterations=15, free=free)
+    assert np.all(some.depth[~free] == 0) and some.params["free_voxels"] == free.sum()
+    assert np.any(some.depth[free] != x0[free])
+    value, _, _ = objective(model, some.depth.ravel(), some.alpha, 3.0)
+    assert some.objective == pytest.approx(value, rel=1e-9)
+    with pytest.raises(InputError, match="free"):
+        fit_occupancy(model, x0, free=np.zeros(grid.shape, bool))

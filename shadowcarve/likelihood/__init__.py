@@ -54,6 +54,9 @@ objective and gradient are the whole grid's at x = 0 outside (to round-off): few
 variables, fewer and shorter rays, the same function. L-BFGS-B's steps, though, depend
 on every variable's gradient (its scaling is ``y^T y / s^T y`` over all of them), so
 after the same iterations the two fits end a little apart (a few voxels of a thousand).
+Inside the box only the voxels that no sure lit ray rules out, and the carving's, grown
+by ``margin``, are the optimiser's variables (the ``free`` of :func:`fit_occupancy`);
+the rest of the box stays at x = 0: L-BFGS-B's steps cost in proportion to its variables.
 
 Level
 -----

@@ -265,22 +265,32 @@ def binary_transmittance(model, x):
 
 def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state):
     """One L-BFGS-B run over x in [0, max_depth] at fixed alpha (a tqdm bar of its
-    iterations when ``state['progress']``)."""
+    iterations when ``state['progress']``); only the voxels ``state['free']`` (indices,
+    or None: all) are its variables, the others keep their values in ``x``. Returns the
+    optimiser's result and the whole x."""
+    free, full = state.get("free"), np.array(x, np.float64)
+
     def fun(z):
-        value, grad, _ = objective(model, z, alpha, smoothness, sparsity,
-                                   state["workspace"])
+        if free is not None:
+            full[free] = z
+        value, grad, _ = objective(model, z if free is None else full, alpha, smoothness,
+                                   sparsity, state["workspace"])
         state["evaluations"] += 1
-        return value, grad
+        return value, grad if free is None else grad[free]
 
     # Bounds, not a list of n pairs: SciPy converts the list to arrays and back (seconds
     # at a million voxels); the bounds are the same
     with progress_bar(total=int(iterations), desc="likelihood fit", unit="iteration", leave=False,
               show=state.get("progress")) as bar:
-        return minimize(fun, x, jac=True, method="L-BFGS-B",
-                        bounds=Bounds(0.0, float(max_depth)),
-                        callback=lambda _: bar.update(),
-                        options={"maxiter": int(iterations), "maxcor": 10, "ftol": 1e-10,
-                                 "gtol": 1e-8})
+        res = minimize(fun, full if free is None else full[free], jac=True,
+                       method="L-BFGS-B", bounds=Bounds(0.0, float(max_depth)),
+                       callback=lambda _: bar.update(),
+                       options={"maxiter": int(iterations), "maxcor": 10, "ftol": 1e-10,
+                                "gtol": 1e-8})
+    if free is None:
+        return res, res.x
+    full[free] = res.x
+    return res, full
 
 
 def _residuals(model, fit_model, x, alpha, shape_ls):
@@ -303,19 +313,48 @@ def _residuals(model, fit_model, x, alpha, shape_ls):
 
 
 def _fit_rounds(model, x, alpha, smoothness, sparsity, iterations, fit_alpha, alpha_rounds,
-                max_depth, progress=False):
-    """The alternation of :func:`fit_occupancy` on one model: (x, alpha, last L-BFGS-B
-    result, iterations, alpha history, evaluations)."""
-    state = {"evaluations": 0, "progress": progress, "workspace": PoissonWorkspace()}
+                max_depth, progress=False, free=None):
+    """The alternation of :func:`fit_occupancy` on one model (``free``: the indices of its
+    voxels the fit may change, None: all): (x, alpha, last L-BFGS-B result, iterations,
+    alpha history, evaluations)."""
+    state = {"evaluations": 0, "progress": progress, "workspace": PoissonWorkspace(),
+             "free": free}
     nit, history = 0, [alpha]
     for r in range(1 + (int(alpha_rounds) if fit_alpha else 0)):
         if fit_alpha:   # maximum-likelihood alpha given the current transmittances
             alpha = alpha_given_transmittance(model, binary_transmittance(model, x), alpha)
             history.append(alpha)
-        res = _lbfgsb(model, x, alpha, float(smoothness), float(sparsity),
-                      iterations if r == 0 else max(1, iterations // 4), max_depth, state)
-        x, nit = res.x, nit + int(res.nit)
+        res, x = _lbfgsb(model, x, alpha, float(smoothness), float(sparsity),
+                         iterations if r == 0 else max(1, iterations // 4), max_depth, state)
+        nit += int(res.nit)
     return x, alpha, res, nit, history, state["evaluations"]
+
+
+def _sizes(model, fit_model, free_at, crop):
+    """What a fit worked on: read bins, rays, the crop's voxels and rays, free voxels."""
+    return {"window_sigmas": model.window_sigmas, "read_bins": int(len(model.counts)),
+            "rays": model.n_rays, "crop_voxels": fit_model.grid.n_voxels,
+            "free_voxels": fit_model.grid.n_voxels if free_at is None else int(free_at.size),
+            "free_rays": fit_model.n_rays, "stored_paths": fit_model.paths is not None,
+            "crop": None if crop is None else np.asarray(fit_model.box).tolist()}
+
+
+def _free_indices(free, grid, box, x):
+    """The flat indices (in the crop ``box``, or the grid) of the voxels ``free`` (None:
+    None, every voxel free) and the start ``x`` (on the same voxels) 0 at the others."""
+    if free is None:
+        return None, x
+    free = np.asarray(free, bool)
+    if free.shape != grid.shape:
+        raise InputError("free", f"expected a volume of the grid's shape {grid.shape}, "
+                                 f"found {free.shape}")
+    at = np.flatnonzero((free if box is None else free[box]).ravel())
+    if not at.size:
+        raise InputError("free", "expected at least one free voxel (in the crop), found "
+                                 "none")
+    start = np.zeros_like(x)
+    start[at] = x[at]
+    return at, start
 
 
 def _check_fit_options(smoothness, sparsity, max_depth, iterations):
@@ -330,7 +369,7 @@ def _check_fit_options(smoothness, sparsity, max_depth, iterations):
 
 def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
                   fit_alpha=False, alpha_rounds=1, max_depth=5.0, n_spots=None, crop=None,
-                  progress=False):
+                  free=None, progress=False):
     """Fit the optical depth of every voxel to the stack (see the module notes).
 
     Parameters
@@ -363,6 +402,9 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
         :meth:`TransientModel.crop`, whose objective and gradient are the whole model's
         at x = 0 outside the box, over fewer voxels and rays; the result is on the whole
         grid, with every segment's residual. Default: every voxel is free.
+    free : (nx, ny, nz) bool, optional
+        The voxels the fit may change (in ``crop``), the optimiser's only variables; the
+        others stay at x = 0 (x0 there is ignored). Default: every voxel (of the crop).
     progress : bool or None
         A bar of the L-BFGS-B iterations (None: on a terminal only).
 
@@ -382,10 +424,11 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
         fit_model = model.crop(*crop)
         box = tuple(slice(a, b) for a, b in zip(*fit_model.box))
         xs = x.reshape(grid.shape)[box].ravel()
+    free_at, xs = _free_indices(free, grid, None if crop is None else box, xs)
     fit_model = fit_model.with_paths()
     xs, alpha, res, nit, history, evaluations = _fit_rounds(
         fit_model, xs, model.alpha, smoothness, sparsity, iterations, fit_alpha,
-        alpha_rounds, max_depth, progress)
+        alpha_rounds, max_depth, progress, free_at)
     if crop is None:
         x = xs
     else:
@@ -397,12 +440,8 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
     prob = (1.0 - np.exp(-x)).reshape(grid.shape)
     params = {"smoothness": float(smoothness), "sparsity": float(sparsity),
               "max_depth": float(max_depth), "fit_alpha": bool(fit_alpha),
-              "alpha_history": history,
-              "window_sigmas": model.window_sigmas, "evaluations": evaluations,
-              "message": str(res.message), "read_bins": int(len(model.counts)),
-              "rays": model.n_rays, "free_voxels": fit_model.grid.n_voxels,
-              "free_rays": fit_model.n_rays, "stored_paths": fit_model.paths is not None,
-              "crop": None if crop is None else np.asarray(fit_model.box).tolist()}
+              "alpha_history": history, "evaluations": evaluations,
+              "message": str(res.message), **_sizes(model, fit_model, free_at, crop)}
     return LikelihoodFit(grid=grid, probability=prob, depth=x.reshape(grid.shape),
                          occupied=prob >= 0.5, alpha=alpha, ray_residual=resid,
                          transient_deviance=dev, read_bins=nbins, objective=float(res.fun),

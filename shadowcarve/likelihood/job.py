@@ -10,6 +10,7 @@ import time
 from dataclasses import replace
 
 import numpy as np
+from scipy import ndimage
 
 from ..carving import carve
 from ..cleanup import TRIM_SIDE
@@ -17,7 +18,7 @@ from ..errors import InputError
 from ..gating import gate_stack, is_photon_counts
 from ..io import atomic_path, opens_paths
 from ..method import (MIN_SUPPORT, MethodOutput, check_trim_side, clean_occupancy,
-                      passes_options_to)
+                      passes_options_to, sure_lit)
 from ..voxels import default_volume, grid_for_volume
 from .fit import (CROP_MARGIN, alpha_given_transmittance, binary_transmittance,
                   carving_fit, crop_box, fit_occupancy, occupied_level)
@@ -56,12 +57,35 @@ def _gate_and_carve(stack, grid, alpha, options, timings, rays=None):
     return rays, carving, timings
 
 
-def _crop_of(carving, margin):
-    """The fit's free voxels given its start (None: all of them)."""
-    return None if margin is None else crop_box(carving.occupied, margin)
+def _free_voxels(rays, carving, grid, margin, options):
+    """The ``crop`` and ``free`` of :func:`fit_occupancy` for a fit started from
+    ``carving`` (:func:`crop_box`, :func:`_free_of`)."""
+    return {"crop": None if margin is None else crop_box(carving.occupied, margin),
+            "free": _free_of(rays, carving, grid, margin, options)}
 
 
-def _calibrate(stack, grid, model, carving, fit_options, options, timings):
+def _free_of(rays, carving, grid, margin, options):
+    """The fit's free voxels given its start: the voxels no ray gating surely lit rules
+    out (:func:`shadowcarve.method.sure_lit`; the carving itself where every lit ray is
+    sure) and the carving's, grown by ``margin`` voxels (a cube's neighbourhood). The
+    others a sure lit ray crosses, and the fit leaves empty; fewer variables make every
+    step of the optimiser cheaper. None (every voxel free) where nothing is occupied."""
+    if margin is None or not carving.occupied.any():
+        return None
+    unsure = (rays.state > 0) & ~sure_lit(rays)
+    free = carving.occupied
+    if unsure.any():
+        sure_only = replace(rays, state=np.where(unsure, 0, rays.state).astype(
+            rays.state.dtype))
+        free = free | carve(sure_only, grid, mode=options["mode"],
+                            footprint=options["footprint"],
+                            **options["carve_options"]).occupied
+    if margin == 0:
+        return free
+    return ndimage.binary_dilation(free, np.ones((3, 3, 3), bool), iterations=int(margin))
+
+
+def _calibrate(stack, grid, model, rays, carving, fit_options, options, timings):
     """alpha by maximum likelihood: given the carving's transmittances, then after a
     short fit; then gating and carving again with it (their decisions depend on it)."""
     t = time.perf_counter()
@@ -70,7 +94,7 @@ def _calibrate(stack, grid, model, carving, fit_options, options, timings):
                         sparsity=fit_options["sparsity"],
                         iterations=max(1, fit_options["iterations"] // 4), fit_alpha=True,
                         alpha_rounds=0, max_depth=fit_options["max_depth"],
-                        crop=_crop_of(carving, fit_options["margin"]),
+                        **_free_voxels(rays, carving, grid, fit_options["margin"], options),
                         progress=options["progress"])
     alpha = alpha_given_transmittance(model, binary_transmittance(model, pre.depth),
                                       pre.alpha)
@@ -166,14 +190,14 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
                                           stack.n_spots), timings
     fit_options["smoothness"] = auto_smoothness(model) if smoothness is None else smoothness
     if alpha is None if fit_alpha is None else fit_alpha:
-        model, rays, carving, history = _calibrate(stack, grid, model, carving, fit_options,
-                                                   options, timings)
+        model, rays, carving, history = _calibrate(stack, grid, model, rays, carving,
+                                                   fit_options, options, timings)
     smoothness = auto_smoothness(model) if smoothness is None else smoothness
     t = time.perf_counter()
     fit = occupied_level(model, fit_occupancy(
         model, np.where(carving.occupied, float(init_depth), 0.0), smoothness=smoothness,
         sparsity=sparsity, iterations=iterations, max_depth=max_depth, n_spots=stack.n_spots,
-        crop=_crop_of(carving, margin), progress=progress), max_depth)
+        progress=progress, **_free_voxels(rays, carving, grid, margin, options)), max_depth)
     timings["fit"] = time.perf_counter() - t
     return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), timings
 
