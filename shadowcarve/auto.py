@@ -24,7 +24,7 @@ import numpy as np
 from . import carve, likelihood
 from .carve import carve_stack
 from .cleanup import TRIM_SIDE, fill_cavities
-from .likelihood import likelihood_stack, occupancy_deviance, transient_model
+from .likelihood import likelihood_stack, occupancy_deviances, transient_model
 from .method import (MIN_SUPPORT, check_trim_side, method_options, passes_options_to,
                      unsure_fraction)
 
@@ -78,10 +78,10 @@ def _check_fit(stack, fit, carved, options):
                             window_sigmas=options.get("window_sigmas", 3.0),
                             radius=options.get("radius", 0.4))
     depth = options.get("max_depth", 5.0)
-    deviance = {name: occupancy_deviance(model, occ, depth) for name, occ in
-                (("fit", fit.occupied), ("carving", carved.occupied),
-                 ("empty", np.zeros(fit.grid.shape, bool)),
-                 ("fit_half", fill_cavities(fit.result.probability >= 0.5)))}
+    deviance = occupancy_deviances(model, {
+        "fit": fit.occupied, "carving": carved.occupied,
+        "empty": np.zeros(fit.grid.shape, bool),
+        "fit_half": fill_cavities(fit.result.probability >= 0.5)}, depth)
     return choose_fit(deviance, {"fit": int(fit.occupied.sum()),
                                  "carving": int(carved.occupied.sum())})
 

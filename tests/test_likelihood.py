@@ -556,3 +556,25 @@ def test_only_the_free_voxels_are_fitted(torus_setup, stack_from_visibility):
     assert some.objective == pytest.approx(value, rel=1e-9)
     with pytest.raises(InputError, match="free"):
         fit_occupancy(model, x0, free=np.zeros(grid.shape, bool))
+
+
+def test_deviances_on_the_crop_are_the_whole_models(torus_setup, stack_from_visibility):
+    """Several occupancies scored together on the crop around them (its paths stored)
+    have the deviances the whole model gives each by traversal, to round-off; nothing
+    occupied scores on the whole model."""
+    from shadowcarve.likelihood import occupancy_deviance, occupancy_deviances
+    geometry, mesh, vis = torus_setup
+    alpha = alpha_for_photons(geometry, 30.0)
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=alpha, dark=0.002, seed=5)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 20)
+    model = transient_model(stack, grid, alpha, radius=0.4)
+    truth = grid_occupancy(mesh, grid)
+    half = truth.copy()
+    half[: grid.shape[0] // 2] = False
+    empty = np.zeros(grid.shape, bool)
+    together = occupancy_deviances(model, {"truth": truth, "half": half, "empty": empty})
+    for name, occ in (("truth", truth), ("half", half), ("empty", empty)):
+        assert together[name] == pytest.approx(occupancy_deviance(model, occ), rel=1e-9)
+    assert together["truth"] < together["half"] < together["empty"]
+    assert occupancy_deviances(model, {"e": empty})["e"] == occupancy_deviance(model, empty)

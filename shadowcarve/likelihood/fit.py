@@ -19,7 +19,7 @@ from .model import PoissonWorkspace
 
 __all__ = ["LikelihoodFit", "fit_occupancy", "objective", "tv_prior",
            "alpha_given_transmittance", "crop_box", "binary_transmittance", "carving_fit",
-           "occupancy_deviance", "CROP_MARGIN"]
+           "occupancy_deviance", "occupancy_deviances", "CROP_MARGIN"]
 
 _TV_EPS = 0.05
 
@@ -519,16 +519,41 @@ def occupied_level(model, fit, max_depth=5.0, levels=LEVELS):
     levels = [float(v) for v in levels]
     if not levels or any(not 0 < v < 1 for v in levels) or levels != sorted(levels)[::-1]:
         raise InputError("levels", f"expected decreasing levels in (0, 1), found {levels}")
-    deviance, solids, level = {}, {}, levels[0]
-    for v in levels:
-        solids[v] = fill_cavities(fit.probability >= v)
-        deviance[v] = occupancy_deviance(model, solids[v], max_depth)
-        if deviance[v] <= deviance[levels[0]]:
-            level = v
+    solids = {v: fill_cavities(fit.probability >= v) for v in levels}
+    deviance = occupancy_deviances(model, solids, max_depth)
+    level = min(v for v in levels if deviance[v] <= deviance[levels[0]])
     # the highest level of the same solid: no lower than the voxels need
     level = next(v for v in levels if np.array_equal(solids[v], solids[level]))
     return replace(fit, level=level, occupied=fit.probability >= level,
                    params={**fit.params, "level_deviance": deviance})
+
+
+def occupancy_deviances(model, occupancies, max_depth=5.0):
+    """:func:`occupancy_deviance` of several occupancies, scored on one crop of the model
+    to the box around them all with its path matrix stored (the crop's deviances are the
+    whole model's to round-off, from fewer rays and one traversal for them all).
+
+    Parameters
+    ----------
+    model : TransientModel
+    occupancies : dict of key -> (nx, ny, nz) bool
+    max_depth : float
+
+    Returns
+    -------
+    deviances : dict of key -> float
+    """
+    occupancies = {k: np.asarray(v, bool) for k, v in occupancies.items()}
+    if any(v.shape != model.grid.shape for v in occupancies.values()):
+        raise InputError("occupied", f"expected shape {model.grid.shape}, found "
+                         f"{[v.shape for v in occupancies.values()]}")
+    union = np.logical_or.reduce(list(occupancies.values()))
+    scorer, box = model, (slice(None),) * 3
+    if union.any():
+        lo, hi = crop_box(union, 0)
+        scorer, box = model.crop(lo, hi).with_paths(), tuple(map(slice, lo, hi))
+    return {k: occupancy_deviance(scorer, v[box], max_depth)
+            for k, v in occupancies.items()}
 
 
 def occupancy_deviance(model, occupied, max_depth=5.0):
