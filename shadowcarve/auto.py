@@ -11,9 +11,10 @@ each opaque where it is occupied, are scored by the Poisson deviance of the same
 and the carving (the carve method's result) is kept where the fit's deviance is not
 lower (the fit's own 0.5 level set, cavities filled, must be lower too: a fit whose
 surface only a lower level (:func:`shadowcarve.likelihood.occupied_level`) brings level
-with the carving's counts does not replace it), or where the fit collapsed: fewer than :data:`COLLAPSE_FRACTION` of the carving's
-occupied voxels while the carving explains the counts better than an empty volume (its
-shadowed rays are real). ``settings['fit_check']`` says which and why.
+with the carving's counts does not replace it), or where the fit collapsed: fewer than
+:data:`COLLAPSE_FRACTION` of the carving's occupied voxels while the carving explains the
+counts better than an empty volume (its shadowed rays are real). ``settings['fit_check']``
+says which and why.
 """
 
 import time

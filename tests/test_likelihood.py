@@ -531,19 +531,25 @@ def test_the_occupied_level_widens_to_the_solid_the_counts_hold(torus_setup,
         occupied_level(model, fit, levels=(0.3, 0.5))
 
 
+def _torus_model(torus_setup, stack_from_visibility, photons, seed, resolution):
+    """The torus at K = 4 (dark 0.002) and its model on a grid of ``resolution`` voxels a
+    side, at the stack's own alpha; and the torus's occupancy on that grid."""
+    geometry, mesh, vis = torus_setup
+    alpha = alpha_for_photons(geometry, photons)
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=alpha, dark=0.002, seed=seed)
+    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, resolution)
+    return transient_model(stack, grid, alpha, radius=0.4), grid_occupancy(mesh, grid)
+
+
 def test_only_the_free_voxels_are_fitted(torus_setup, stack_from_visibility):
     """A fit whose free voxels are every voxel is the plain fit, number for number; with
     fewer, the others stay empty and the objective it reports is the model's own at its
     result (the same function, fewer variables); no free voxel is refused."""
     from scipy import ndimage
 
-    geometry, mesh, vis = torus_setup
-    alpha = alpha_for_photons(geometry, 300.0)
-    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
-                                  alpha=alpha, dark=0.002, seed=4)
-    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 16)
-    model = transient_model(stack, grid, alpha, radius=0.4)
-    truth = grid_occupancy(mesh, grid)
+    model, truth = _torus_model(torus_setup, stack_from_visibility, 300.0, 4, 16)
+    grid = model.grid
     x0 = np.where(ndimage.binary_dilation(truth), 1.5, 0.0)
     plain = fit_occupancy(model, x0, iterations=15)
     every = fit_occupancy(model, x0, iterations=15, free=np.ones(grid.shape, bool))
@@ -563,13 +569,8 @@ def test_deviances_on_the_crop_are_the_whole_models(torus_setup, stack_from_visi
     have the deviances the whole model gives each by traversal, to round-off; nothing
     occupied scores on the whole model."""
     from shadowcarve.likelihood import occupancy_deviance, occupancy_deviances
-    geometry, mesh, vis = torus_setup
-    alpha = alpha_for_photons(geometry, 30.0)
-    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
-                                  alpha=alpha, dark=0.002, seed=5)
-    grid = grid_for_volume(geometry.volume_min, geometry.volume_max, 20)
-    model = transient_model(stack, grid, alpha, radius=0.4)
-    truth = grid_occupancy(mesh, grid)
+    model, truth = _torus_model(torus_setup, stack_from_visibility, 30.0, 5, 20)
+    grid = model.grid
     half = truth.copy()
     half[: grid.shape[0] // 2] = False
     empty = np.zeros(grid.shape, bool)
