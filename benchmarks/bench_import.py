@@ -4,14 +4,17 @@ The demo-scale capture (``TwoWallSetup(laser_grid=(10, 6), detector_grid=(80, 55
 the mannequin, 1000 photons per segment, dark 0.002; ``--quick``: 5 x 3 spots, 40 x 28
 detectors) is synthesised as an ``.h5`` stack (LZ4, as ``shadowcarve synth`` writes it)
 and written as one T3 image-mode ``.ptu`` file per measurement with ptufile's own writer
-(``data_synth.ptu.write_ptu_capture``: 50 MHz sync, 8 ps bins) plus its setup file.
+(``data_synth.ptu.write_ptu_capture``: 50 MHz sync, 8 ps bins) plus its setup file, the
+detector grid given by three corners as a lab surveys it; a second setup lists every
+detector point instead (4400 coordinates of YAML to parse).
 
 Timed, best of ``repeats`` each, alternately, files in the page cache, wall clock and
 CPU time (``time.process_time``: both threads of the import, both numba threads of
 gating; steadier than the wall clock on a shared machine):
 
 - ``import``: ``shadowcarve.io.capture.import_capture`` (what ``shadowcarve import``
-  calls) writing an ``.h5`` stack (LZ4);
+  calls) writing an ``.h5`` stack (LZ4), the setup with the grid's corners;
+- ``import, every point listed``: the same with the setup that lists every point;
 - ``read``: ``read_any`` of the synthesised ``.h5`` and every measurement read into
   memory (``stack.measurement(k)``): what any use of the stack must pay at least once;
 - ``gate``: ``read_any`` and the gating pass (``gate_stack``), the first step of every
@@ -33,12 +36,13 @@ import time
 
 import numba
 import numpy as np
+import yaml
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
 from data_synth import TwoWallSetup, synthesize  # noqa: E402
-from data_synth.ptu import write_ptu_capture  # noqa: E402
+from data_synth.ptu import capture_setup, write_ptu_capture  # noqa: E402
 from shadowcarve.gating import gate_stack  # noqa: E402
 from shadowcarve.io import read_any  # noqa: E402
 from shadowcarve.io.capture import DECODERS, import_capture  # noqa: E402
@@ -85,10 +89,19 @@ def _capture(folder, quick, scene, progress):
                       write_ground_truth=False)
     with read_any(stack_path) as stack:
         t = time.perf_counter()
-        setup = write_ptu_capture(stack, folder, progress=progress)
+        setup = write_ptu_capture(stack, folder, progress=progress, corners=True)
         write_s = time.perf_counter() - t
         shape = stack.transients.shape
-    return stack_path, setup, write_s, shape, info
+        listed = os.path.join(folder, "listed.yaml")
+        with open(listed, "w") as fh:
+            files = [m["file"] for m in _setup_of(setup)["measurements"]]
+            yaml.safe_dump(capture_setup(stack, files), fh, sort_keys=False)
+    return stack_path, (setup, listed), write_s, shape, info
+
+
+def _setup_of(path):
+    with open(path) as fh:
+        return yaml.safe_load(fh)
 
 
 def run(quick=False, scheduler="sync", out=None, scene="mannequin", progress=False,
@@ -98,21 +111,24 @@ def run(quick=False, scheduler="sync", out=None, scene="mannequin", progress=Fal
     repeats = repeats or (2 if quick else 3)
     folder = tempfile.mkdtemp(prefix="bench_import_")
     try:
-        stack_path, setup, write_s, (K, S, T), info = _capture(folder, quick, scene,
-                                                                progress)
+        stack_path, (setup, listed), write_s, (K, S, T), info = _capture(folder, quick,
+                                                                          scene, progress)
         ptu_bytes = sum(os.path.getsize(os.path.join(folder, n)) for n in os.listdir(folder)
                         if n.endswith(".ptu"))
         out_path = os.path.join(folder, "imported.h5")
         photons = import_capture(setup, out_path).photons        # warm kernels and cache
-        if not _same_counts(stack_path, out_path):
-            raise SystemExit("the imported stack differs from the synthesised one")
+        for path in (setup, listed):
+            import_capture(path, out_path)
+            if not _same_counts(stack_path, out_path):
+                raise SystemExit("the imported stack differs from the synthesised one")
         _gate(stack_path)
-        best = {"import": np.inf, "read": np.inf, "gate": np.inf}
+        runs = {"import": lambda: import_capture(setup, out_path),
+                "read": lambda: _read(stack_path), "gate": lambda: _gate(stack_path),
+                "import, every point listed": lambda: import_capture(listed, out_path)}
+        best = {name: np.inf for name in runs}
         cpu = dict(best)
         for _ in range(repeats):
-            for name, fn in (("import", lambda: import_capture(setup, out_path)),
-                             ("read", lambda: _read(stack_path)),
-                             ("gate", lambda: _gate(stack_path))):
+            for name, fn in runs.items():
                 t, c = time.perf_counter(), time.process_time()
                 fn()
                 best[name] = min(best[name], time.perf_counter() - t)

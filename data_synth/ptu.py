@@ -86,7 +86,7 @@ def _image(counts, grid):
 
 
 def write_ptu_capture(stack, folder, sync_period=20e-9, sync_delay=0.0, name="meas",
-                      setup_name="setup.yaml", progress=None):
+                      setup_name="setup.yaml", progress=None, corners=False):
     """Write every measurement of ``stack`` as a T3 image ``.ptu`` file, and the setup.
 
     Parameters
@@ -104,6 +104,8 @@ def write_ptu_capture(stack, folder, sync_period=20e-9, sync_delay=0.0, name="me
     setup_name : str
         ``.yaml`` or ``.json``.
     progress : bool
+    corners : bool
+        Give the detector grid by three corners (:func:`capture_setup`).
 
     Returns
     -------
@@ -131,7 +133,7 @@ def write_ptu_capture(stack, folder, sync_period=20e-9, sync_delay=0.0, name="me
         files.append(f"{name}{k:03d}.ptu")
         ptufile.imwrite(os.path.join(folder, files[-1]), hist, global_resolution=sync_period,
                         tcspc_resolution=bw, pixel_time=pixel_time)
-    setup = capture_setup(stack, files, sync_delay)
+    setup = capture_setup(stack, files, sync_delay, corners=corners)
     path = os.path.join(folder, setup_name)
     with open(path, "w") as fh:
         if path.endswith(".json"):

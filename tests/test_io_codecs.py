@@ -164,3 +164,71 @@ def test_a_changed_byte_in_an_hdf5_stack_fails_the_read(tmp_path, capsys):
     assert not (tmp_path / "m.ply").exists()
     assert main(["carve", str(good), "--out", str(tmp_path / "m.ply"), "--resolution", "16",
                  "--quiet"]) == 0
+
+
+def _fletcher32_by_hand(data):
+    """HDF5's H5_checksum_fletcher32 written out: big-endian 16-bit words, both sums
+    folded every 360 words and at the end, an odd last byte as a word's high byte."""
+    sum1 = sum2 = 0
+    words, i = len(data) // 2, 0
+    while words:
+        run = min(words, 360)
+        words -= run
+        for _ in range(run):
+            sum1 += (data[i] << 8) | data[i + 1]
+            sum2 += sum1
+            i += 2
+        sum1, sum2 = (sum1 & 0xFFFF) + (sum1 >> 16), (sum2 & 0xFFFF) + (sum2 >> 16)
+    if len(data) % 2:
+        sum1 += data[-1] << 8
+        sum2 += sum1
+        sum1, sum2 = (sum1 & 0xFFFF) + (sum1 >> 16), (sum2 & 0xFFFF) + (sum2 >> 16)
+    sum1, sum2 = (sum1 & 0xFFFF) + (sum1 >> 16), (sum2 & 0xFFFF) + (sum2 >> 16)
+    return (sum2 << 16) | sum1
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 719, 720, 721, 4097])
+def test_fletcher32_is_hdf5s_checksum(n):
+    from shadowcarve.io.codecs import fletcher32
+    rng = np.random.default_rng(n)
+    for data in (rng.integers(0, 256, n, dtype=np.uint8).tobytes(), b"\xff" * n):
+        assert fletcher32(data) == _fletcher32_by_hand(data)
+
+
+@pytest.mark.parametrize("compression", ["lz4", "none"])
+@pytest.mark.parametrize("dtype", [np.uint16, np.uint32])
+def test_chunks_encoded_outside_hdf5_read_back_exactly(tmp_path, small_geometry, compression,
+                                                       dtype):
+    """Measurements prepared (compressed and checksummed without HDF5) and written as
+    they are read back bit for bit, in every chunk: rows split (more than 2 MiB of a
+    transient chunk), a last chunk of 44 of 128 bins, an incompressible one stored raw;
+    HDF5 checks their checksums (a flipped byte fails the read)."""
+    import h5py
+
+    from shadowcarve import Geometry
+    from shadowcarve.io import StackWriter
+    rng = np.random.default_rng(3)
+    geometry = small_geometry
+    S = 9001 if dtype == np.uint32 else geometry.n_detectors
+    K, T = 3, 300
+    g = Geometry(laser_origin=geometry.laser_origin, camera_origin=geometry.camera_origin,
+                 laser_points=geometry.laser_points[:K],
+                 detector_points=np.resize(geometry.detector_points, (S, 3)))
+    counts = rng.poisson(0.3, size=(K, S, T)).astype(dtype)
+    counts[1] = rng.integers(0, np.iinfo(dtype).max, (S, T), dtype=dtype)   # noise: raw
+    path = tmp_path / "p.h5"
+    with StackWriter(path, g, np.eye(K, dtype=np.uint8), T, 8e-12, 1e-8,
+                     1.28e-10, dtype, compression=compression) as w:
+        for k in range(K):
+            w.write(w.prepare(counts[k]))
+    with h5py_with_filters().File(path, "r") as f:
+        ds = f["transients"]
+        assert ds.fletcher32 and (ds.chunks[1] < S) == (dtype == np.uint32)
+        np.testing.assert_array_equal(ds[()], counts)
+        chunk = ds.id.get_chunk_info(ds.id.get_num_chunks() - 1)
+    data = bytearray(path.read_bytes())
+    data[chunk.byte_offset + chunk.size // 2] ^= 0x01
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(bytes(data))
+    with h5py.File(bad, "r") as f, pytest.raises(OSError):
+        f["transients"][()]

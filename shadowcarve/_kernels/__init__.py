@@ -14,7 +14,8 @@ nothing here checks its inputs.
   (:mod:`shadowcarve.calibration`, :mod:`shadowcarve.spot_fit`);
 - :mod:`.gating`: gate statistics and the per-ray evidence (Poisson likelihoods, cluster
   enumeration and bounded fits);
-- :mod:`.tttr`: PicoQuant TTTR records -> histograms (:mod:`shadowcarve.tttr`).
+- :mod:`.tttr`: PicoQuant TTTR records -> histograms (:mod:`shadowcarve.tttr`);
+- :mod:`.codecs`: HDF5's Fletcher-32 chunk checksum (:mod:`shadowcarve.io.codecs`).
 """
 
 from .calibration import (MAX_CLUSTER, arrival_slopes, fit_pulses, lag_histograms,

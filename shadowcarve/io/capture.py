@@ -3,8 +3,9 @@
 :func:`import_capture` reads the setup (:mod:`.setupfile`), the headers of every file
 (:mod:`.ptu`), plans the stack (the measurements and their spot patterns, the time
 axis, the channel), refuses anything that does not fit before writing, then decodes one
-measurement at a time (the next one in a second thread while the current one is
-written) into the atomic :class:`~shadowcarve.io.StackWriter`.
+measurement at a time (two at once in threads, each compressed there,
+:meth:`~shadowcarve.io.StackWriter.prepare`, while the main thread writes the one before)
+into the atomic :class:`~shadowcarve.io.StackWriter`.
 
 Times: raw delay bin 0 of the files starts at their TCSPC ``offset``; the stack's bin
 ``j`` covers the TCSPC delays ``[offset + (first + j) bw, offset + (first + j + 1) bw)``,
@@ -33,8 +34,8 @@ __all__ = ["import_capture", "plan_import", "ImportPlan", "ImportSummary", "DTYP
 
 #: stored dtypes of the counts an import writes
 DTYPES = ("uint16", "uint32")
-#: measurements decoded at once, in threads (the kernels release the GIL) while the
-#: main thread writes
+#: measurements decoded (and their chunks compressed) at once, in threads (the kernels
+#: and the codec release the GIL) while the main thread writes
 DECODERS = 2
 
 
@@ -387,7 +388,7 @@ def _plan(setup, bin_width):
 
 @dataclass(frozen=True)
 class _Decoded:
-    counts: np.ndarray          # (S, T)
+    counts: object              # (S, T) counts, or as StackWriter.prepare made them
     photons: int
     outside: int
     dropped_frames: int
@@ -427,10 +428,11 @@ def _decode_image(plan, source, out):
     ny = f.image[0]
     rows = _rows_of_pixels(plan, *f.image)
     table = bin_table(f.record_type.dtime_bins, plan.factor, plan.first_bin, plan.n_bins)
+    records = read_records(f, key, mmap=True)     # mapped: no copy of the file's records
     if frame == "sum":
-        records, use = read_records(f, key), np.ones(MAX_FRAMES, bool)
+        use = np.ones(MAX_FRAMES, bool)
     else:                                      # the frame's records: frame 0 of them
-        records, use = read_records(f, key, mmap=True)[frame[0]:frame[1]], np.ones(1, bool)
+        records, use = records[frame[0]:frame[1]], np.ones(1, bool)
     args = (records, f.record_type, plan.channel, f.pixel_time, f.markers)
     result = t3_image(*args, use, rows, table, out)
     complete = result.lines_per_frame >= ny
@@ -483,13 +485,15 @@ def _decode_curves(plan, source, out):
     return photons, outside, 0
 
 
-def _decode(plan, k, dtype):
-    """Measurement ``k`` as ``(S, T)`` counts."""
+def _decode(plan, k, dtype, writer=None):
+    """Measurement ``k`` as ``(S, T)`` counts, or as ``writer`` prepares them (checked
+    and compressed: work for this thread, not the one that writes)."""
     out = np.zeros((plan.setup.geometry.n_detectors, plan.n_bins), dtype)
     decode = {"image": _decode_image, "point": _decode_points,
               "histogram": _decode_curves}[plan.kind]
     photons, outside, dropped = decode(plan, plan.sources[k], out)
-    return _Decoded(out, photons, outside, dropped)
+    return _Decoded(out if writer is None else writer.prepare(out), photons, outside,
+                    dropped)
 
 
 def _extra(plan):
@@ -569,11 +573,12 @@ def _write(plan, out_path, dtype, compression, progress):
             StackWriter(out_path, g.geometry, plan.patterns, plan.n_bins, plan.bin_width,
                         plan.t0, g.irf_fwhm, dtype, extra=_extra(plan),
                         compression=compression) as writer:
-        pending = [pool.submit(_decode, plan, k, dtype) for k in range(min(DECODERS, K))]
+        pending = [pool.submit(_decode, plan, k, dtype, writer)
+                   for k in range(min(DECODERS, K))]
         for k in progress_bar(range(K), desc="import", unit="meas", show=progress):
             block = pending.pop(0).result()
             if k + DECODERS < K:                  # decode ahead while this one is written
-                pending.append(pool.submit(_decode, plan, k + DECODERS, dtype))
+                pending.append(pool.submit(_decode, plan, k + DECODERS, dtype, writer))
             writer.write(block.counts)
             photons += block.photons
             outside += block.outside

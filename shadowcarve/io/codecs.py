@@ -6,14 +6,22 @@ filters come from hdf5plugin, which registers them with HDF5 when imported:
 :func:`h5py_with_filters` imports it (with h5py) before a file is opened, so every HDF5
 reader in :mod:`shadowcarve.io` decodes them. The layout and filter ids are in
 ``docs/format.md``; ``benchmarks/bench_stack.py`` measures size and gating time of each.
+
+The chunks of the uncompressed and LZ4 codecs can also be encoded here, outside HDF5
+(:func:`encode_chunks`: the LZ4 filter's framing with python-lz4, then HDF5's Fletcher-32
+checksum), so that several threads compress while one writes them
+(``h5py``'s ``write_direct_chunk``); the file is the same to every reader.
 """
+
+import struct
 
 import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["COMPRESSIONS", "DEFAULT_COMPRESSION", "CHUNK_BINS", "check_compression",
-           "h5py_with_filters", "dataset_options", "chunk_shape", "codec_text"]
+__all__ = ["COMPRESSIONS", "DEFAULT_COMPRESSION", "CHUNK_BINS", "ENCODED_HERE",
+           "check_compression", "h5py_with_filters", "dataset_options", "chunk_shape",
+           "codec_text", "chunk_starts", "encode_chunks", "fletcher32"]
 
 #: Codec names of the counts of an HDF5 stack: uncompressed, Blosc2 (LZ4 or Zstd inside,
 #: byte-shuffled), plain Zstd and LZ4 (hdf5plugin), and HDF5's own gzip (deflate) and lzf.
@@ -21,6 +29,9 @@ COMPRESSIONS = ("none", "blosc2-lz4", "blosc2-zstd", "zstd", "lz4", "gzip", "lzf
 
 #: The codec ``shadowcarve synth`` and the demo write ``.h5`` stacks with.
 DEFAULT_COMPRESSION = "lz4"
+
+#: Codecs whose chunks :func:`encode_chunks` encodes itself.
+ENCODED_HERE = ("none", "lz4")
 
 #: Time bins per chunk of ``transients``: gating reads only the bins inside the union of
 #: a measurement's gates, so only the chunks that overlap them are decompressed.
@@ -139,3 +150,65 @@ def codec_text(dataset):
     text = " + ".join(filters) if filters else "uncompressed"
     return text + (f", chunks {tuple(dataset.chunks)}" if dataset.chunks else "") + \
         (", Fletcher-32 checksums" if checksum else "")
+
+
+def chunk_starts(shape, chunks):
+    """``(row, bin)`` start of every chunk of one measurement, ``(S, T)`` of
+    ``shape = (K, S, T)`` in ``chunks = (1, rows, bins)``, rows first."""
+    _, S, T = shape
+    return [(r, b) for r in range(0, S, chunks[1]) for b in range(0, T, chunks[2])]
+
+
+def fletcher32(data):
+    """HDF5's Fletcher-32 checksum (``H5_checksum_fletcher32``) of a bytes-like
+    ``data``, as the uint32 the Fletcher-32 filter appends (little-endian)."""
+    from .._kernels import codecs as k
+    return int(k.fletcher32(np.frombuffer(data, dtype=np.uint8)))
+
+
+def _lz4_frame(raw):
+    """``raw`` bytes as HDF5's LZ4 filter (id 32004) stores a chunk: the size (8 bytes,
+    big-endian), the block size (4; one block), the block's compressed size (4) and the
+    LZ4 block, or the raw bytes where compressing does not make them smaller."""
+    import lz4.block  # lazy: only direct chunk writes need it
+    n = len(raw)
+    packed = lz4.block.compress(raw, mode="default", store_size=False)
+    if len(packed) >= n:
+        packed = bytes(raw)
+    return struct.pack(">QII", n, n, len(packed)) + packed
+
+
+def encode_chunks(block, shape, chunks, compression):
+    """The stored bytes of every chunk of one measurement, as HDF5 writes them with
+    codec ``compression`` (:data:`ENCODED_HERE`) and Fletcher-32 checksums.
+
+    Parameters
+    ----------
+    block : (S, T) array
+        Counts in the dataset's dtype.
+    shape : (K, S, T) tuple of int
+    chunks : (1, rows, bins) tuple of int
+        The dataset's chunks (:func:`chunk_shape`); edge chunks are padded with zeros
+        (HDF5's fill value) to the full chunk.
+    compression : str
+
+    Returns
+    -------
+    encoded : list of ((row, bin), bytes)
+        In :func:`chunk_starts` order. Needs no HDF5 (safe in any thread; python-lz4
+        and the checksum kernel release the GIL).
+    """
+    name = check_compression(compression)
+    if name not in ENCODED_HERE:
+        raise InputError("compression", f"expected one of {', '.join(ENCODED_HERE)} to "
+                                        f"encode chunks here, found {compression!r}")
+    _, rows, bins = chunks
+    out = []
+    for r, b in chunk_starts(shape, chunks):
+        part = block[r:r + rows, b:b + bins]
+        if part.shape != (rows, bins):
+            part = np.pad(part, ((0, rows - part.shape[0]), (0, bins - part.shape[1])))
+        raw = np.ascontiguousarray(part).data.cast("B")
+        data = _lz4_frame(raw) if name == "lz4" else bytes(raw)
+        out.append(((r, b), data + struct.pack("<I", fletcher32(data))))
+    return out

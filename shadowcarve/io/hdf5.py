@@ -9,7 +9,8 @@ import numpy as np
 
 from ..errors import InputError
 from ._hdf5_checks import check_storage, open_h5, read_small
-from .codecs import CHUNK_BINS, chunk_shape, dataset_options, h5py_with_filters
+from .codecs import (CHUNK_BINS, ENCODED_HERE, chunk_shape, dataset_options, encode_chunks,
+                     h5py_with_filters)
 from .stack import FORMAT, check_stack_file, stack_from_fields
 
 __all__ = ["H5Sink", "read_h5"]
@@ -20,13 +21,19 @@ class H5Sink:
     :class:`~shadowcarve.io.npz.NpzSink`, ``compression`` (a
     :data:`~shadowcarve.io.codecs.COMPRESSIONS` name, None for none) of the transients
     dataset and its ``chunk_bins`` (time bins per chunk, see
-    :func:`~shadowcarve.io.codecs.chunk_shape`)."""
+    :func:`~shadowcarve.io.codecs.chunk_shape`).
+
+    :meth:`encode` compresses a measurement's chunks without HDF5 (in any thread) where
+    the codec is one of :data:`~shadowcarve.io.codecs.ENCODED_HERE`; :meth:`write` then
+    stores them as they are."""
 
     def __init__(self, path, fields, dtype, shape, compression=None, chunk_bins=CHUNK_BINS):
         h5py = h5py_with_filters()
         dtype = np.dtype(dtype)
         options = dataset_options(compression)
         chunks = chunk_shape(shape, dtype, chunk_bins)
+        self.shape, self.chunks = tuple(shape), chunks
+        self.compression = compression or "none"
         self._h5 = h5py.File(path, "w")
         for name, arr in fields.items():
             arr = np.asarray(arr)
@@ -40,9 +47,20 @@ class H5Sink:
         self._ds = self._h5.create_dataset("transients", shape=tuple(shape), dtype=dtype,
                                            chunks=chunks, fletcher32=True, **options)
 
+    def encode(self, block):
+        """``(S, T)`` counts as the chunks to store (a list of ``((row, bin), bytes)``),
+        or the block itself where HDF5's own filter is to compress it."""
+        if self.compression not in ENCODED_HERE:
+            return block
+        return encode_chunks(block, self.shape, self.chunks, self.compression)
+
     def write(self, k, block):
-        """Store measurement ``k``, ``(S, T)`` counts."""
-        self._ds[k] = block
+        """Store measurement ``k``: ``(S, T)`` counts or what :meth:`encode` made."""
+        if isinstance(block, np.ndarray):
+            self._ds[k] = block
+            return
+        for (row, first), data in block:
+            self._ds.id.write_direct_chunk((k, row, first), data)
 
     def close(self):
         self._h5.close()

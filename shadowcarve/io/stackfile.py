@@ -58,12 +58,22 @@ def _check_block(counts, shape, dtype):
             raise InputError("field 'transients': expected finite counts, found NaN/inf")
     if block.dtype.kind in "if" and block.size and block.min() < 0:
         raise InputError(f"field 'transients': expected counts >= 0, found {block.min()}")
-    if dtype.kind in "iu" and block.size:
+    if dtype.kind in "iu" and block.size and not (block.dtype.kind in "iu" and
+                                                  np.can_cast(block.dtype, dtype)):
         top = np.iinfo(dtype).max
         if block.max() > top:
             raise InputError(f"field 'transients': count {block.max()} does not fit "
                              f"{dtype} (max {top})")
     return np.ascontiguousarray(block, dtype=dtype)
+
+
+class _Prepared:
+    """A measurement :meth:`StackWriter.prepare` checked (and perhaps encoded)."""
+
+    __slots__ = ("data",)
+
+    def __init__(self, data):
+        self.data = data
 
 
 class StackWriter:
@@ -142,12 +152,22 @@ class StackWriter:
             discard(self._tmp)
             raise
 
+    def prepare(self, counts):
+        """``(S, T)`` counts checked and, for an HDF5 file, compressed chunk by chunk
+        where the codec allows (:func:`~shadowcarve.io.codecs.encode_chunks`): work for
+        any thread, no file touched. Pass the result to :meth:`write`."""
+        block = _check_block(counts, self.shape, self.dtype)
+        return _Prepared(self._sink.encode(block) if self.kind == "h5" else block)
+
     def write(self, counts):
-        """Append measurement ``k`` (the next one), ``(S, T)`` counts."""
+        """Append measurement ``k`` (the next one): ``(S, T)`` counts, or what
+        :meth:`prepare` made of them."""
         K = self.shape[0]
         if self._k >= K:
             raise InputError(f"field 'transients': all {K} measurements already written")
-        self._sink.write(self._k, _check_block(counts, self.shape, self.dtype))
+        block = counts.data if isinstance(counts, _Prepared) else \
+            _check_block(counts, self.shape, self.dtype)
+        self._sink.write(self._k, block)
         self._k += 1
 
     def close(self):
