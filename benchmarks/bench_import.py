@@ -45,7 +45,7 @@ from data_synth import TwoWallSetup, synthesize  # noqa: E402
 from data_synth.ptu import capture_setup, write_ptu_capture  # noqa: E402
 from shadowcarve.gating import gate_stack  # noqa: E402
 from shadowcarve.io import read_any  # noqa: E402
-from shadowcarve.io.capture import DECODERS, import_capture  # noqa: E402
+from shadowcarve.io.capture import decoder_threads, import_capture  # noqa: E402
 
 COLUMNS = ["what", "seconds", "ratio_to_read", "ratio_to_gate", "cpu_s", "cpu_ratio_to_read",
            "cpu_ratio_to_gate"]
@@ -151,7 +151,7 @@ def run(quick=False, scheduler="sync", out=None, scene="mannequin", progress=Fal
             "photons": photons, "repeats": repeats, "ptu_write_s": write_s,
             "import_over_read": best["import"] / best["read"],
             "import_over_gate": best["import"] / best["gate"], "target": 2.0,
-            "decoder_threads": DECODERS, "numba_threads": numba.get_num_threads()}
+            "decoder_threads": decoder_threads(), "numba_threads": numba.get_num_threads()}
 
 
 def main():

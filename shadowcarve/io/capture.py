@@ -2,10 +2,10 @@
 
 :func:`import_capture` reads the setup (:mod:`.setupfile`), the headers of every file
 (:mod:`.ptu`), plans the stack (the measurements and their spot patterns, the time
-axis, the channel), refuses anything that does not fit before writing, then decodes one
-measurement at a time (two at once in threads, each compressed there,
-:meth:`~shadowcarve.io.StackWriter.prepare`, while the main thread writes the one before)
-into the atomic :class:`~shadowcarve.io.StackWriter`.
+axis, the channel), refuses anything that does not fit before writing, then decodes the
+measurements, one per core (at least two) at once in threads, each compressed there
+(:meth:`~shadowcarve.io.StackWriter.prepare`) while the main thread writes the one
+before into the atomic :class:`~shadowcarve.io.StackWriter`.
 
 Times: raw delay bin 0 of the files starts at their TCSPC ``offset``; the stack's bin
 ``j`` covers the TCSPC delays ``[offset + (first + j) bw, offset + (first + j + 1) bw)``,
@@ -30,13 +30,24 @@ from .ptu import open_tcspc, read_curve, read_records
 from .setupfile import SETUP_KEYS, CaptureSetup, check_seconds, read_setup
 from .stackfile import StackWriter, stack_format_of
 
-__all__ = ["import_capture", "plan_import", "ImportPlan", "ImportSummary", "DTYPES"]
+__all__ = ["import_capture", "plan_import", "ImportPlan", "ImportSummary", "DTYPES",
+           "decoder_threads"]
 
 #: stored dtypes of the counts an import writes
 DTYPES = ("uint16", "uint32")
-#: measurements decoded (and their chunks compressed) at once, in threads (the kernels
-#: and the codec release the GIL) while the main thread writes
-DECODERS = 2
+#: the most measurements decoded (and their chunks compressed) at once, in threads (the
+#: kernels and the codec release the GIL) while the main thread writes: one per core the
+#: process may use, at least 2, at most this
+DECODERS = 8
+
+
+def decoder_threads():
+    """Measurements :func:`import_capture` decodes at once on this machine."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:                        # not on Linux
+        cores = os.cpu_count() or 1
+    return max(2, min(DECODERS, cores))
 
 
 @dataclass(frozen=True)
@@ -553,32 +564,33 @@ def import_capture(setup, out_path, bin_width=None, compression=None, dtype="uin
         compression = "none" if stack_format_of(out_path) == "npz" else DEFAULT_COMPRESSION
     S = plan.setup.geometry.n_detectors
     records = max(4 * f.n_records for f in plan.files.values())
-    check_allocation("bin_width", (DECODERS + 1) * S * plan.n_bins * np.dtype(dtype).itemsize
-                     + DECODERS * records, f"{DECODERS + 1} measurements of {S} x "
+    n = decoder_threads()
+    check_allocation("bin_width", (n + 1) * S * plan.n_bins * np.dtype(dtype).itemsize
+                     + n * records, f"{n + 1} measurements of {S} x "
                                            f"{plan.n_bins} counts and their records")
     try:
-        totals = _write(plan, out_path, dtype, compression, progress)
+        totals = _write(plan, out_path, dtype, compression, progress, n)
     except InputError as err:
         raise _named(err, plan.setup) from None
     return ImportSummary(str(out_path), plan, *totals, time.perf_counter() - start)
 
 
-def _write(plan, out_path, dtype, compression, progress):
+def _write(plan, out_path, dtype, compression, progress, threads):
     """Decode and write every measurement; ``(photons, outside, dropped frames)``."""
     from ..progress import progress_bar
     K = plan.patterns.shape[0]
     photons = outside = dropped = 0
     g = plan.setup
-    with ThreadPoolExecutor(max_workers=DECODERS) as pool, \
+    with ThreadPoolExecutor(max_workers=threads) as pool, \
             StackWriter(out_path, g.geometry, plan.patterns, plan.n_bins, plan.bin_width,
                         plan.t0, g.irf_fwhm, dtype, extra=_extra(plan),
                         compression=compression) as writer:
         pending = [pool.submit(_decode, plan, k, dtype, writer)
-                   for k in range(min(DECODERS, K))]
+                   for k in range(min(threads, K))]
         for k in progress_bar(range(K), desc="import", unit="meas", show=progress):
             block = pending.pop(0).result()
-            if k + DECODERS < K:                  # decode ahead while this one is written
-                pending.append(pool.submit(_decode, plan, k + DECODERS, dtype, writer))
+            if k + threads < K:                   # decode ahead while this one is written
+                pending.append(pool.submit(_decode, plan, k + threads, dtype, writer))
             writer.write(block.counts)
             photons += block.photons
             outside += block.outside
