@@ -323,3 +323,19 @@ def test_a_shared_reference_and_pair_give_the_same_scores(sphere_mesh):
     alone = explain_hausdorff(rec, gt, 4000)
     shared = explain_hausdorff(rec, gt, 4000, pair=pair)
     assert shared == alone and alone["fragments"] == 1     # the far little box
+
+
+def test_nearest_points_are_the_brute_force_nearest():
+    """Distances to the nearest of a point set equal the brute-force minimum over all
+    pairs, for queries on the set, near it and far from it; no query, no distances."""
+    from shadowcarve.metrics import NearestPoints
+    rng = np.random.default_rng(5)
+    points = rng.normal(size=(700, 3))
+    query = np.concatenate([points[:50], rng.normal(size=(200, 3)),
+                            rng.normal(size=(100, 3)) * 0.01 + 40.0])
+    want = np.sqrt(((query[:, None, :] - points[None]) ** 2).sum(-1)).min(axis=1)
+    np.testing.assert_allclose(NearestPoints(points).distances(query), want, rtol=1e-12,
+                               atol=1e-12)
+    assert NearestPoints(points).distances(np.zeros((0, 3))).shape == (0,)
+    with pytest.raises(InputError, match="points"):
+        NearestPoints(np.zeros((0, 3)))
