@@ -564,6 +564,29 @@ def test_only_the_free_voxels_are_fitted(torus_setup, stack_from_visibility):
         fit_occupancy(model, x0, free=np.zeros(grid.shape, bool))
 
 
+def test_paths_cut_to_the_free_voxels_give_the_same_numbers(torus_setup,
+                                                          stack_from_visibility):
+    """The optimiser's model keeps only the path entries of free voxels: at any x that
+    is 0 elsewhere its ray depths and the gradient at the free voxels are the stored
+    paths' own, bit for bit, with fewer entries."""
+    from scipy import ndimage
+
+    from shadowcarve.likelihood.fit import _on_free_paths
+    model, truth = _torus_model(torus_setup, stack_from_visibility, 300.0, 4, 16)
+    model = model.with_paths()
+    free = ndimage.binary_dilation(truth, iterations=1).ravel()
+    at = np.flatnonzero(free)
+    cut = _on_free_paths(model, at)
+    assert 0 < len(cut.paths[1]) < len(model.paths[1])
+    rng = np.random.default_rng(2)
+    x = np.zeros(model.grid.n_voxels)
+    x[at] = rng.uniform(0, 3, at.size)
+    assert np.array_equal(cut.depths(x), model.depths(x))
+    values = rng.normal(size=model.n_rays)
+    assert np.array_equal(cut.spread(values)[at], model.spread(values)[at])
+    assert _on_free_paths(model, None) is model
+
+
 def test_deviances_on_the_crop_are_the_whole_models(torus_setup, stack_from_visibility):
     """Several occupancies scored together on the crop around them (its paths stored)
     have the deviances the whole model gives each by traversal, to round-off; nothing

@@ -357,6 +357,23 @@ def _free_indices(free, grid, box, x):
     return at, start
 
 
+def _on_free_paths(model, free_at):
+    """``model`` with its stored paths cut to the voxels ``free_at`` (flat indices; None:
+    the model itself): what the optimiser's evaluations need, as every other voxel stays
+    at x = 0 and its gradient is not used. Depths at such x and the gradient at the free
+    voxels are the same numbers (the same terms summed in the same order, less terms
+    that are 0); only this fit's runs may use the model (at x != 0 elsewhere it is
+    wrong)."""
+    if free_at is None or model.paths is None:
+        return model
+    offsets, index, weight = model.paths
+    on = np.zeros(model.grid.n_voxels, bool)
+    on[free_at] = True
+    keep = on[index]
+    kept = np.concatenate([[0], np.cumsum(keep, dtype=np.int64)])
+    return replace(model, paths=(kept[offsets], index[keep], weight[keep]))
+
+
 def _check_fit_options(smoothness, sparsity, max_depth, iterations):
     for name, value in (("smoothness", smoothness), ("sparsity", sparsity)):
         if not (np.isfinite(value) and value >= 0):
@@ -427,8 +444,8 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
     free_at, xs = _free_indices(free, grid, None if crop is None else box, xs)
     fit_model = fit_model.with_paths()
     xs, alpha, res, nit, history, evaluations = _fit_rounds(
-        fit_model, xs, model.alpha, smoothness, sparsity, iterations, fit_alpha,
-        alpha_rounds, max_depth, progress, free_at)
+        _on_free_paths(fit_model, free_at), xs, model.alpha, smoothness, sparsity,
+        iterations, fit_alpha, alpha_rounds, max_depth, progress, free_at)
     if crop is None:
         x = xs
     else:
