@@ -9,8 +9,9 @@ from data_synth.scenes import make_scene
 from shadowcarve.carve import carve
 from shadowcarve.errors import InputError
 from shadowcarve.gating import ShadowRays
-from shadowcarve.likelihood import (PoissonWorkspace, decided_exactly, fit_occupancy,
-                                    likelihood_stack, objective, transient_model, tv_prior)
+from shadowcarve.likelihood import (PoissonWorkspace, crop_box, decided_exactly,
+                                    fit_occupancy, likelihood_stack, objective,
+                                    transient_model, tv_prior)
 from shadowcarve.metrics import grid_occupancy, volume_metrics
 from shadowcarve.voxels import grid_for_volume
 
@@ -602,3 +603,25 @@ def test_deviances_on_the_crop_are_the_whole_models(torus_setup, stack_from_visi
         assert together[name] == pytest.approx(occupancy_deviance(model, occ), rel=1e-9)
     assert together["truth"] < together["half"] < together["empty"]
     assert occupancy_deviances(model, {"e": empty})["e"] == occupancy_deviance(model, empty)
+    # on a crop given (a fit's), larger than their box, or one that misses part of them
+    # (a crop of their own is then made): the same deviances
+    lo, hi = crop_box(truth, 2)
+    for scorer in (model.crop(lo, hi).with_paths(), model.crop(lo, lo + 2)):
+        given = occupancy_deviances(model, {"truth": truth, "half": half}, scorer=scorer)
+        for name in ("truth", "half"):
+            assert given[name] == pytest.approx(together[name], rel=1e-9)
+
+
+def test_a_fit_on_a_crop_built_before_is_the_same_fit(torus_setup, stack_from_visibility):
+    """fit_occupancy on the crop passed in (``cropped``) gives the fit it makes itself,
+    number for number; a crop of another box is refused."""
+    model, truth = _torus_model(torus_setup, stack_from_visibility, 300.0, 4, 16)
+    x0 = np.where(truth, 1.5, 0.0)
+    box = crop_box(truth, 2)
+    own = fit_occupancy(model, x0, iterations=10, crop=box)
+    given = fit_occupancy(model, x0, iterations=10, crop=box,
+                          cropped=model.crop(*box).with_paths())
+    assert np.array_equal(own.depth, given.depth) and own.objective == given.objective
+    with pytest.raises(InputError, match="cropped"):
+        fit_occupancy(model, x0, iterations=1, crop=box,
+                      cropped=model.crop(box[0], box[1] - 1))

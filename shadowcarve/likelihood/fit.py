@@ -357,6 +357,19 @@ def _free_indices(free, grid, box, x):
     return at, start
 
 
+def _cropped(model, x, crop, cropped):
+    """The model a fit runs on (``cropped``, or the model cropped to ``crop``, or the
+    model itself), its box as slices of the grid (None: the whole grid) and x on it."""
+    if crop is None:
+        return model, None, x
+    fit_model = model.crop(*crop) if cropped is None else cropped
+    if cropped is not None and not (cropped.parent == model.grid and np.array_equal(
+            cropped.box, np.asarray(crop))):
+        raise InputError("cropped", f"expected the model cropped to {crop}")
+    box = tuple(slice(a, b) for a, b in zip(*fit_model.box))
+    return fit_model, box, x.reshape(model.grid.shape)[box].ravel()
+
+
 def _on_free_paths(model, free_at):
     """``model`` with its stored paths cut to the voxels ``free_at`` (flat indices; None:
     the model itself): what the optimiser's evaluations need, as every other voxel stays
@@ -386,7 +399,7 @@ def _check_fit_options(smoothness, sparsity, max_depth, iterations):
 
 def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
                   fit_alpha=False, alpha_rounds=1, max_depth=5.0, n_spots=None, crop=None,
-                  free=None, progress=False):
+                  free=None, progress=False, cropped=None):
     """Fit the optical depth of every voxel to the stack (see the module notes).
 
     Parameters
@@ -424,6 +437,9 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
         others stay at x = 0 (x0 there is ignored). Default: every voxel (of the crop).
     progress : bool or None
         A bar of the L-BFGS-B iterations (None: on a terminal only).
+    cropped : TransientModel, optional
+        ``model.crop(*crop)``, perhaps with its paths stored, when already built (to
+        score the result on it too, :func:`occupancy_deviances`).
 
     Returns
     -------
@@ -435,13 +451,8 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
     x = np.zeros(n) if x0 is None else np.clip(np.asarray(x0, float).ravel(), 0, max_depth)
     if x.size != n:
         raise InputError("x0", f"expected {n} voxels, found {x.size}")
-    if crop is None:
-        fit_model, xs = model, x
-    else:
-        fit_model = model.crop(*crop)
-        box = tuple(slice(a, b) for a, b in zip(*fit_model.box))
-        xs = x.reshape(grid.shape)[box].ravel()
-    free_at, xs = _free_indices(free, grid, None if crop is None else box, xs)
+    fit_model, box, xs = _cropped(model, x, crop, cropped)
+    free_at, xs = _free_indices(free, grid, box, xs)
     fit_model = fit_model.with_paths()
     xs, alpha, res, nit, history, evaluations = _fit_rounds(
         _on_free_paths(fit_model, free_at), xs, model.alpha, smoothness, sparsity,
@@ -504,7 +515,7 @@ def carving_fit(model, occupied, max_depth=5.0, n_spots=None):
                          objective=value, iterations=0, params=params)
 
 
-def occupied_level(model, fit, max_depth=5.0, levels=LEVELS):
+def occupied_level(model, fit, max_depth=5.0, levels=LEVELS, scorer=None):
     """The fit at the lowest of ``levels`` whose occupied voxels explain the counts at
     least as well as at the first.
 
@@ -526,6 +537,8 @@ def occupied_level(model, fit, max_depth=5.0, levels=LEVELS):
     max_depth : float
     levels : sequence of float
         Decreasing, in (0, 1).
+    scorer : TransientModel, optional
+        See :func:`occupancy_deviances` (e.g. the crop the fit ran on).
 
     Returns
     -------
@@ -537,7 +550,7 @@ def occupied_level(model, fit, max_depth=5.0, levels=LEVELS):
     if not levels or any(not 0 < v < 1 for v in levels) or levels != sorted(levels)[::-1]:
         raise InputError("levels", f"expected decreasing levels in (0, 1), found {levels}")
     solids = {v: fill_cavities(fit.probability >= v) for v in levels}
-    deviance = occupancy_deviances(model, solids, max_depth)
+    deviance = occupancy_deviances(model, solids, max_depth, scorer)
     level = min(v for v in levels if deviance[v] <= deviance[levels[0]])
     # the highest level of the same solid: no lower than the voxels need
     level = next(v for v in levels if np.array_equal(solids[v], solids[level]))
@@ -545,7 +558,7 @@ def occupied_level(model, fit, max_depth=5.0, levels=LEVELS):
                    params={**fit.params, "level_deviance": deviance})
 
 
-def occupancy_deviances(model, occupancies, max_depth=5.0):
+def occupancy_deviances(model, occupancies, max_depth=5.0, scorer=None):
     """:func:`occupancy_deviance` of several occupancies, scored on one crop of the model
     to the box around them all with its path matrix stored (the crop's deviances are the
     whole model's to round-off, from fewer rays and one traversal for them all).
@@ -555,6 +568,9 @@ def occupancy_deviances(model, occupancies, max_depth=5.0):
     model : TransientModel
     occupancies : dict of key -> (nx, ny, nz) bool
     max_depth : float
+    scorer : TransientModel, optional
+        A crop of ``model`` (:meth:`TransientModel.crop`, its paths best stored) to score
+        on where its box holds every occupied voxel, instead of a new crop.
 
     Returns
     -------
@@ -565,10 +581,15 @@ def occupancy_deviances(model, occupancies, max_depth=5.0):
         raise InputError("occupied", f"expected shape {model.grid.shape}, found "
                          f"{[v.shape for v in occupancies.values()]}")
     union = np.logical_or.reduce(list(occupancies.values()))
-    scorer, box = model, (slice(None),) * 3
+    given, scorer, box = scorer, model, (slice(None),) * 3
     if union.any():
         lo, hi = crop_box(union, 0)
-        scorer, box = model.crop(lo, hi).with_paths(), tuple(map(slice, lo, hi))
+        if given is not None and given.parent == model.grid and \
+                np.all(np.asarray(given.box[0]) <= lo) and \
+                np.all(hi <= np.asarray(given.box[1])):
+            scorer, box = given, tuple(map(slice, *given.box))
+        else:
+            scorer, box = model.crop(lo, hi).with_paths(), tuple(map(slice, lo, hi))
     return {k: occupancy_deviance(scorer, v[box], max_depth)
             for k, v in occupancies.items()}
 

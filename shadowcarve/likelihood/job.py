@@ -192,14 +192,25 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     if alpha is None if fit_alpha is None else fit_alpha:
         model, rays, carving, history = _calibrate(stack, grid, model, rays, carving,
                                                    fit_options, options, timings)
-    smoothness = auto_smoothness(model) if smoothness is None else smoothness
+    fit_options["smoothness"] = auto_smoothness(model) if smoothness is None else smoothness
     t = time.perf_counter()
-    fit = occupied_level(model, fit_occupancy(
-        model, np.where(carving.occupied, float(init_depth), 0.0), smoothness=smoothness,
-        sparsity=sparsity, iterations=iterations, max_depth=max_depth, n_spots=stack.n_spots,
-        progress=progress, **_free_voxels(rays, carving, grid, margin, options)), max_depth)
+    fit = _fit(model, rays, carving, grid, fit_options, options, stack.n_spots)
     timings["fit"] = time.perf_counter() - t
     return rays, carving, replace(fit, params={**fit.params, "alpha_history": history}), timings
+
+
+def _fit(model, rays, carving, grid, fit_options, options, n_spots):
+    """The fit from the carving at the level :func:`occupied_level` chooses, scored on the
+    crop it ran on (one traversal of its rays for both)."""
+    free = _free_voxels(rays, carving, grid, fit_options["margin"], options)
+    cropped = None if free["crop"] is None else model.crop(*free["crop"]).with_paths()
+    fit = fit_occupancy(model, np.where(carving.occupied, fit_options["init_depth"], 0.0),
+                        smoothness=fit_options["smoothness"],
+                        sparsity=fit_options["sparsity"],
+                        iterations=fit_options["iterations"],
+                        max_depth=fit_options["max_depth"], n_spots=n_spots,
+                        progress=options["progress"], cropped=cropped, **free)
+    return occupied_level(model, fit, fit_options["max_depth"], scorer=cropped)
 
 
 def decided_exactly(stack, rays):
