@@ -565,27 +565,37 @@ def test_only_the_free_voxels_are_fitted(torus_setup, stack_from_visibility):
         fit_occupancy(model, x0, free=np.zeros(grid.shape, bool))
 
 
-def test_paths_cut_to_the_free_voxels_give_the_same_numbers(torus_setup,
-                                                          stack_from_visibility):
-    """The optimiser's model keeps only the path entries of free voxels: at any x that
-    is 0 elsewhere its ray depths and the gradient at the free voxels are the stored
-    paths' own, bit for bit, with fewer entries."""
+@pytest.mark.parametrize("cropped", [False, True])
+def test_the_objective_on_the_free_voxels_is_the_whole_objective(torus_setup,
+                                                                 stack_from_visibility,
+                                                                 cropped):
+    """The optimiser's objective on the free voxels alone (their path entries, their
+    neighbours for the prior) is :func:`objective` at x = 0 elsewhere: value and
+    gradient at the free voxels, to round-off, on the grid and on a crop of it (free
+    voxels on its faces, whose outer neighbours are fixed empty)."""
     from scipy import ndimage
 
-    from shadowcarve.likelihood.fit import _on_free_paths
+    from shadowcarve.likelihood.fit import _free_objective, _free_voxels_of
     model, truth = _torus_model(torus_setup, stack_from_visibility, 300.0, 4, 16)
+    if cropped:
+        lo, hi = crop_box(truth, 0)
+        model, truth = model.crop(lo, hi), truth[tuple(map(slice, lo, hi))]
     model = model.with_paths()
-    free = ndimage.binary_dilation(truth, iterations=1).ravel()
-    at = np.flatnonzero(free)
-    cut = _on_free_paths(model, at)
-    assert 0 < len(cut.paths[1]) < len(model.paths[1])
+    at = np.flatnonzero(ndimage.binary_dilation(truth, iterations=1).ravel())
+    free = _free_voxels_of(model, at)
+    assert 0 < len(free.paths[1]) < len(model.paths[1])
+    if cropped:
+        assert (free.lower == -2).any() and (free.upper == -2).any() and model.empty_faces.any()
     rng = np.random.default_rng(2)
+    z = rng.uniform(0, 3, at.size)
     x = np.zeros(model.grid.n_voxels)
-    x[at] = rng.uniform(0, 3, at.size)
-    assert np.array_equal(cut.depths(x), model.depths(x))
-    values = rng.normal(size=model.n_rays)
-    assert np.array_equal(cut.spread(values)[at], model.spread(values)[at])
-    assert _on_free_paths(model, None) is model
+    x[at] = z
+    for smoothness, sparsity in ((3.0, 0.0), (0.0, 0.5), (1.5, 0.2)):
+        want, grad, _ = objective(model, x, model.alpha, smoothness, sparsity)
+        value, g = _free_objective(model, free, z, model.alpha, smoothness, sparsity, None)
+        assert value == pytest.approx(want, rel=1e-12)
+        np.testing.assert_allclose(g, grad[at], rtol=1e-10, atol=1e-10 * np.abs(grad).max())
+    assert _free_voxels_of(model, None) is None
 
 
 def test_deviances_on_the_crop_are_the_whole_models(torus_setup, stack_from_visibility):

@@ -24,9 +24,11 @@ from .carving import count_thick, count_thin
 from .gating import (D_FLOOR, MAX_ENUMERATE, binary_cluster, binary_descent, change_delta,
                      enumerate_cluster, gates_within, other_side, gate_evidence, gate_stats, poisson_term)
 from .likelihood import (add_pulses, alpha_slope, fill_pulses, gather_windows, path_depths,
-                         path_matrix, path_spread, poisson_terms, pulses_on_bins,
+                         path_matrix, path_spread, paths_on, poisson_terms,
+                         pulses_on_bins,
                          ray_depths, ray_zscores, saturated_terms, spread_depths,
-                         transient_flags, tv_terms, unit_rates, window_layout)
+                         transient_flags, tv_free_terms, tv_terms, unit_rates,
+                         window_layout)
 from .pulses import (TAIL, irf_cdf, irf_extent, irf_quantile, irf_window, phi, pulses_adjoint,
                      pulses_forward, window_mass)
 from .traversal import (RAYS_PER_CHUNK, axis_setup, center_distance2, chunk_range, clip_box,
@@ -37,8 +39,10 @@ from .traversal import (RAYS_PER_CHUNK, axis_setup, center_distance2, chunk_rang
 __all__ = ["MAX_CLUSTER", "arrival_slopes", "fit_pulses", "lag_histograms", "near_profiles",
            "shift_scan", "shift_terms", "transient_terms",
            "add_pulses", "alpha_slope", "fill_pulses", "gather_windows", "path_depths",
-           "path_matrix", "path_spread", "poisson_terms", "pulses_on_bins", "ray_depths",
-           "ray_zscores", "saturated_terms", "spread_depths", "transient_flags", "tv_terms",
+           "path_matrix", "path_spread", "paths_on",
+           "poisson_terms", "pulses_on_bins", "ray_depths",
+           "ray_zscores", "saturated_terms", "spread_depths", "transient_flags", "tv_free_terms",
+           "tv_terms",
            "unit_rates", "window_layout", "count_thick", "count_thin", "D_FLOOR", "MAX_ENUMERATE", "binary_cluster",
            "binary_descent", "change_delta", "enumerate_cluster", "gates_within", "other_side", "gate_evidence", "gate_stats",
            "poisson_term", "TAIL", "irf_cdf", "irf_extent", "irf_quantile",

@@ -129,6 +129,29 @@ def path_matrix(starts, ends, origin, h, nx, ny, nz, radius, chunks, counts_only
 
 
 @numba.njit(parallel=True, cache=True)
+def paths_on(offsets, index, weight, place, counts_only, out_offsets, out_index,
+             out_weight):
+    """The entries of stored paths (CSR by rays) at the voxels with ``place[v] >= 0``,
+    their index replaced by that place, in the same order: first the counts per ray
+    (``out_offsets[r + 1]``, ``counts_only``), then (``out_offsets`` cumulative) the
+    entries (parallel over rays)."""
+    R = offsets.shape[0] - 1
+    for r in numba.prange(R):
+        m = 0
+        o = 0 if counts_only else out_offsets[r]
+        for j in range(offsets[r], offsets[r + 1]):
+            q = place[index[j]]
+            if q < 0:
+                continue
+            if not counts_only:
+                out_index[o + m] = q
+                out_weight[o + m] = weight[j]
+            m += 1
+        if counts_only:
+            out_offsets[r + 1] = m
+
+
+@numba.njit(parallel=True, cache=True)
 def path_depths(offsets, index, weight, x, out):
     """out[r] = sum_j x[index[j]] * weight[j] over ray r's entries (:func:`ray_depths`)."""
     for r in numba.prange(out.shape[0]):
@@ -151,6 +174,40 @@ def path_spread(offsets, index, weight, values, out):
                 continue
             for j in range(offsets[r], offsets[r + 1]):
                 out[c, index[j]] += val * weight[j]
+
+
+@numba.njit(parallel=True, cache=True)
+def tv_free_terms(p, lower, upper, eps, empty_lo, empty_hi, grad):
+    """:func:`tv_terms` of a volume that is 0 but at some voxels, from those alone:
+    ``p`` (n,) their values, ``lower`` / ``upper`` (n, 3) their neighbour along each axis
+    (its position in ``p``; -1 a voxel at 0 inside the volume, -2 beyond its face: a
+    pair where ``empty_lo[a]`` / ``empty_hi[a]``). Every pair that holds one of them
+    counts once (pairs of two voxels at 0 add 0); ``grad`` (n,) the gradient at them."""
+    n = p.shape[0]
+    e2 = eps * eps
+    total = 0.0
+    for u in numba.prange(n):
+        v = p[u]
+        g = 0.0
+        acc = 0.0
+        for a in range(3):
+            lo = lower[u, a]
+            if lo >= -1 or empty_lo[a]:         # the pair with the lower neighbour
+                d = v - (p[lo] if lo >= 0 else 0.0)
+                r = math.sqrt(d * d + e2)
+                acc += r - eps
+                g += d / r
+            hi = upper[u, a]
+            if hi >= 0:                         # counted at that neighbour
+                d = p[hi] - v
+                g -= d / math.sqrt(d * d + e2)
+            elif hi == -1 or empty_hi[a]:       # its pair counts here
+                r = math.sqrt(v * v + e2)
+                acc += r - eps
+                g += v / r
+        grad[u] = g
+        total += acc
+    return total
 
 
 @numba.njit(parallel=True, cache=True)

@@ -8,10 +8,12 @@ occupancy as it is. The model and the fit are described in :mod:`shadowcarve.lik
 
 from dataclasses import dataclass, field, replace
 
+import numba
 import numpy as np
 from scipy.optimize import Bounds, minimize
 
-from .._kernels import alpha_slope, tv_terms
+from .._kernels import (alpha_slope, path_depths, path_spread, paths_on, tv_free_terms,
+                        tv_terms)
 from ..cleanup import fill_cavities
 from ..errors import InputError
 from ..progress import progress_bar
@@ -266,30 +268,36 @@ def binary_transmittance(model, x):
 def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state):
     """One L-BFGS-B run over x in [0, max_depth] at fixed alpha (a tqdm bar of its
     iterations when ``state['progress']``); only the voxels ``state['free']`` (indices,
-    or None: all) are its variables, the others keep their values in ``x``. Returns the
-    optimiser's result and the whole x."""
+    their :class:`_FreeVoxels`, or None: all) are its variables, the others keep their
+    values in ``x`` (0 with :class:`_FreeVoxels`). Returns the optimiser's result and the
+    whole x."""
     free, full = state.get("free"), np.array(x, np.float64)
+    compact = isinstance(free, _FreeVoxels)
+    at = free.at if compact else free
 
     def fun(z):
-        if free is not None:
-            full[free] = z
-        value, grad, _ = objective(model, z if free is None else full, alpha, smoothness,
-                                   sparsity, state["workspace"])
         state["evaluations"] += 1
-        return value, grad if free is None else grad[free]
+        if compact:
+            return _free_objective(model, free, z, alpha, smoothness, sparsity,
+                                   state["workspace"])
+        if at is not None:
+            full[at] = z
+        value, grad, _ = objective(model, z if at is None else full, alpha, smoothness,
+                                   sparsity, state["workspace"])
+        return value, grad if at is None else grad[at]
 
     # Bounds, not a list of n pairs: SciPy converts the list to arrays and back (seconds
     # at a million voxels); the bounds are the same
     with progress_bar(total=int(iterations), desc="likelihood fit", unit="iteration", leave=False,
               show=state.get("progress")) as bar:
-        res = minimize(fun, full if free is None else full[free], jac=True,
+        res = minimize(fun, full if at is None else full[at], jac=True,
                        method="L-BFGS-B", bounds=Bounds(0.0, float(max_depth)),
                        callback=lambda _: bar.update(),
                        options={"maxiter": int(iterations), "maxcor": 10, "ftol": 1e-10,
                                 "gtol": 1e-8})
-    if free is None:
+    if at is None:
         return res, res.x
-    full[free] = res.x
+    full[at] = res.x
     return res, full
 
 
@@ -315,8 +323,8 @@ def _residuals(model, fit_model, x, alpha, shape_ls):
 def _fit_rounds(model, x, alpha, smoothness, sparsity, iterations, fit_alpha, alpha_rounds,
                 max_depth, progress=False, free=None):
     """The alternation of :func:`fit_occupancy` on one model (``free``: the indices of its
-    voxels the fit may change, None: all): (x, alpha, last L-BFGS-B result, iterations,
-    alpha history, evaluations)."""
+    voxels the fit may change or their :class:`_FreeVoxels`, None: all): (x, alpha, last
+    L-BFGS-B result, iterations, alpha history, evaluations)."""
     state = {"evaluations": 0, "progress": progress, "workspace": PoissonWorkspace(),
              "free": free}
     nit, history = 0, [alpha]
@@ -370,21 +378,73 @@ def _cropped(model, x, crop, cropped):
     return fit_model, box, x.reshape(model.grid.shape)[box].ravel()
 
 
-def _on_free_paths(model, free_at):
-    """``model`` with its stored paths cut to the voxels ``free_at`` (flat indices; None:
-    the model itself): what the optimiser's evaluations need, as every other voxel stays
-    at x = 0 and its gradient is not used. Depths at such x and the gradient at the free
-    voxels are the same numbers (the same terms summed in the same order, less terms
-    that are 0); only this fit's runs may use the model (at x != 0 elsewhere it is
-    wrong)."""
-    if free_at is None or model.paths is None:
-        return model
+@dataclass(frozen=True, eq=False)
+class _FreeVoxels:
+    """A fit's free voxels as its optimiser's variables, on a model with stored paths:
+    the entries of the paths at free voxels, renumbered to their place among them
+    (``paths``), and each one's 6 neighbours (``lower``, ``upper`` (n, 3): the
+    neighbour's place, -1 a fixed voxel, -2 beyond the crop's face): what the objective
+    needs at x = 0 elsewhere (:func:`_free_objective`)."""
+
+    at: np.ndarray
+    paths: tuple
+    lower: np.ndarray
+    upper: np.ndarray
+    faces: np.ndarray
+
+
+def _free_voxels_of(model, free_at):
+    """:class:`_FreeVoxels` of the flat indices ``free_at`` (None where every voxel is
+    free or the paths are not stored: the dense objective, :func:`objective`)."""
+    if free_at is None or model.paths is None or free_at.size == model.grid.n_voxels:
+        return None
     offsets, index, weight = model.paths
-    on = np.zeros(model.grid.n_voxels, bool)
-    on[free_at] = True
-    keep = on[index]
-    kept = np.concatenate([[0], np.cumsum(keep, dtype=np.int64)])
-    return replace(model, paths=(kept[offsets], index[keep], weight[keep]))
+    place = np.full(model.grid.n_voxels, -1, index.dtype)
+    place[free_at] = np.arange(free_at.size)
+    counts = np.zeros_like(offsets)
+    paths_on(offsets, index, weight, place, True, counts, index[:0], weight[:0])
+    kept = np.cumsum(counts)
+    paths = (kept, np.empty(kept[-1], index.dtype), np.empty(kept[-1]))
+    paths_on(offsets, index, weight, place, False, *paths)
+    shape = model.grid.shape
+    ijk = np.stack(np.unravel_index(free_at, shape), axis=1)
+    lower, upper = (np.empty((free_at.size, 3), np.int64) for _ in range(2))
+    for axis in range(3):
+        for step, out in ((-1, lower), (1, upper)):
+            nb = ijk.copy()
+            nb[:, axis] += step
+            inside = (nb[:, axis] >= 0) & (nb[:, axis] < shape[axis])
+            flat = np.ravel_multi_index(tuple(np.where(inside[:, None], nb, 0).T), shape)
+            out[:, axis] = np.where(inside, place[flat], -2)
+    return _FreeVoxels(free_at, paths, lower, upper, model.empty_faces)
+
+
+def _free_objective(model, free, z, alpha, smoothness, sparsity, workspace):
+    """:func:`objective` at x = z on the free voxels (:class:`_FreeVoxels`), 0 elsewhere:
+    the value and the gradient at the free voxels, the same terms (summed in another
+    order: equal to round-off), in work proportional to the free voxels and their paths
+    rather than the crop's box."""
+    z = np.ascontiguousarray(z, dtype=np.float64)
+    offsets, index, weight = free.paths
+    depth = np.empty(model.n_rays)
+    path_depths(offsets, index, weight, z, depth)
+    trans = np.exp(-depth)
+    terms = model.poisson(trans, alpha, mu=False, workspace=workspace)
+    value = 0.5 * float(terms["deviance"].sum())
+    chunks = max(1, min(numba.get_num_threads(), model.n_rays // 4096 + 1))
+    spread = np.zeros((chunks, z.size))
+    path_spread(offsets, index, weight, -terms["grad_t"] * trans, spread)
+    grad = spread[0] if chunks == 1 else spread.sum(axis=0)
+    decay = np.exp(-z)
+    p = 1.0 - decay
+    if smoothness:
+        g_tv = np.empty_like(p)
+        value += smoothness * float(tv_free_terms(p, free.lower, free.upper, _TV_EPS,
+                                                  free.faces[0], free.faces[1], g_tv))
+        grad += smoothness * g_tv * decay
+    value += sparsity * float(p.sum())
+    grad += sparsity * decay
+    return value, grad
 
 
 def _check_fit_options(smoothness, sparsity, max_depth, iterations):
@@ -455,8 +515,8 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
     free_at, xs = _free_indices(free, grid, box, xs)
     fit_model = fit_model.with_paths()
     xs, alpha, res, nit, history, evaluations = _fit_rounds(
-        _on_free_paths(fit_model, free_at), xs, model.alpha, smoothness, sparsity,
-        iterations, fit_alpha, alpha_rounds, max_depth, progress, free_at)
+        fit_model, xs, model.alpha, smoothness, sparsity, iterations, fit_alpha,
+        alpha_rounds, max_depth, progress, _free_voxels_of(fit_model, free_at) or free_at)
     if crop is None:
         x = xs
     else:
