@@ -635,3 +635,32 @@ def test_a_fit_on_a_crop_built_before_is_the_same_fit(torus_setup, stack_from_vi
     with pytest.raises(InputError, match="cropped"):
         fit_occupancy(model, x0, iterations=1, crop=box,
                       cropped=model.crop(box[0], box[1] - 1))
+
+
+@pytest.mark.parametrize("iterations", [0, 7, 200])
+def test_lbfgsb_takes_scipys_steps(iterations):
+    """The fit's L-BFGS-B driver gives scipy.optimize.minimize's result number for number
+    (a bounded problem where some variables end on their bounds): the same iterate,
+    value, iterations and evaluations."""
+    from scipy.optimize import Bounds, minimize
+
+    from shadowcarve.likelihood.fit import LBFGSB, lbfgsb
+    rng = np.random.default_rng(9)
+    n = 300
+    a = rng.normal(size=(n, n)) / np.sqrt(n)
+    h = a @ a.T + 0.1 * np.eye(n)
+    b = rng.normal(size=n) * 3.0
+
+    def fun(x):
+        r = x - 1.0
+        return float(0.5 * x @ h @ x - b @ x + 0.25 * np.sum(r ** 4)), h @ x - b + r ** 3
+
+    x0 = rng.uniform(0, 2, n)
+    want = minimize(fun, x0, jac=True, method="L-BFGS-B", bounds=Bounds(0.0, 2.0),
+                    options={"maxiter": iterations, **{k: LBFGSB[k] for k in LBFGSB}})
+    calls = []
+    got = lbfgsb(fun, x0, 0.0, 2.0, iterations, lambda: calls.append(1))
+    assert np.array_equal(got.x, want.x) and got.fun == want.fun
+    assert (got.nit, got.nfev, len(calls)) == (want.nit, want.nfev, want.nit)
+    assert got.message == want.message
+    assert np.any(got.x == 0.0) and np.any(got.x == 2.0) or iterations < 200

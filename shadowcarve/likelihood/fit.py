@@ -265,6 +265,68 @@ def binary_transmittance(model, x):
     return (model.depths(x) < np.log(2.0)).astype(np.float64)
 
 
+#: L-BFGS-B's settings: corrections kept, tolerances of the objective's relative change
+#: and of the projected gradient, line-search steps at most
+LBFGSB = {"maxcor": 10, "ftol": 1e-10, "gtol": 1e-8, "maxls": 20}
+
+
+def lbfgsb(fun, x0, lower, upper, iterations, callback=None):
+    """Minimise ``fun`` (value and gradient of a (n,) float) over ``lower <= x <= upper``
+    (the same bounds for every variable) with L-BFGS-B, :data:`LBFGSB`.
+
+    SciPy's own routine (``scipy.optimize.minimize(method='L-BFGS-B')``: the same steps,
+    the same result, number for number), driven here without ``minimize``'s setup of the
+    bounds, a Python loop over the variables (about 2 s a run at 0.3 M voxels) that equal
+    bounds do not need; where SciPy's routine takes other arguments (other releases),
+    ``minimize`` itself.
+
+    Returns
+    -------
+    result : scipy.optimize.OptimizeResult
+        ``x``, ``fun``, ``nit``, ``nfev``, ``message``.
+    """
+    from scipy.optimize import OptimizeResult
+    from scipy.optimize import _lbfgsb_py as scipy_lbfgsb  # its routine and messages
+    n, m = x0.size, LBFGSB["maxcor"]
+    x = np.clip(np.array(x0, np.float64), lower, upper)
+    low, up, nbd = np.full(n, float(lower)), np.full(n, float(upper)), np.full(n, 2, np.int32)
+    f, g = np.array(0.0), np.zeros(n)
+    wa = np.zeros(2 * m * n + 5 * n + 11 * m * m + 8 * m)
+    iwa, task, ln_task = np.zeros(3 * n, np.int32), np.zeros(2, np.int32), np.zeros(2, np.int32)
+    lsave, isave, dsave = np.zeros(4, np.int32), np.zeros(44, np.int32), np.zeros(29)
+    factr = LBFGSB["ftol"] / np.finfo(float).eps
+    nit = nfev = 0
+    while True:
+        g = g.astype(np.float64)
+        try:
+            scipy_lbfgsb._lbfgsb.setulb(m, x, low, up, nbd, f, g, factr, LBFGSB["gtol"], wa,
+                                        iwa, task, lsave, isave, dsave, LBFGSB["maxls"],
+                                        ln_task)
+        except TypeError:                 # another release's routine: minimize drives it
+            if nfev:
+                raise
+            return minimize(lambda z: fun(z), x, jac=True, method="L-BFGS-B",
+                            bounds=Bounds(lower, upper),
+                            callback=None if callback is None else lambda _: callback(),
+                            options={"maxiter": int(iterations), **{
+                                k: LBFGSB[k] for k in ("maxcor", "ftol", "gtol", "maxls")}})
+        if task[0] == 3:                   # the value and gradient at x
+            f, g = fun(x)
+            nfev += 1
+        elif task[0] == 1:                 # a new iterate
+            nit += 1
+            if callback is not None:
+                callback()
+            if nit >= iterations:
+                task[0], task[1] = 5, 504
+        else:
+            break
+    message = scipy_lbfgsb.status_messages[task[0]] + ": " + \
+        scipy_lbfgsb.task_messages[task[1]]
+    return OptimizeResult(x=x, fun=float(f), nit=nit, nfev=nfev, message=message,
+                          success=bool(task[0] == 4))
+
+
 def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state):
     """One L-BFGS-B run over x in [0, max_depth] at fixed alpha (a tqdm bar of its
     iterations when ``state['progress']``); only the voxels ``state['free']`` (indices,
@@ -286,15 +348,10 @@ def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state)
                                    sparsity, state["workspace"])
         return value, grad if at is None else grad[at]
 
-    # Bounds, not a list of n pairs: SciPy converts the list to arrays and back (seconds
-    # at a million voxels); the bounds are the same
-    with progress_bar(total=int(iterations), desc="likelihood fit", unit="iteration", leave=False,
-              show=state.get("progress")) as bar:
-        res = minimize(fun, full if at is None else full[at], jac=True,
-                       method="L-BFGS-B", bounds=Bounds(0.0, float(max_depth)),
-                       callback=lambda _: bar.update(),
-                       options={"maxiter": int(iterations), "maxcor": 10, "ftol": 1e-10,
-                                "gtol": 1e-8})
+    with progress_bar(total=int(iterations), desc="likelihood fit", unit="iteration",
+                      leave=False, show=state.get("progress")) as bar:
+        res = lbfgsb(fun, full if at is None else full[at], 0.0, float(max_depth),
+                     int(iterations), lambda: bar.update())
     if at is None:
         return res, res.x
     full[at] = res.x
