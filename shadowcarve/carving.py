@@ -40,7 +40,8 @@ from .cleanup import fill_cavities
 from .errors import InputError
 from .voxels import Grid, as_segments, point_spacings, rays_in_box
 
-__all__ = ["Carving", "count_ray_evidence", "carve", "auto_footprint", "MODES"]
+__all__ = ["Carving", "count_ray_evidence", "carve", "carving_without", "auto_footprint",
+           "MODES"]
 
 MODES = ("exact", "robust")
 
@@ -230,6 +231,54 @@ def carve(rays, grid, mode="exact", lit_radius=0.5, miss_prob=0.01, false_alarm=
     return Carving(grid=grid, lit=lit, shadow=shadow, occupied=occupied,
                    unobserved=unobserved, log_odds=log_odds, thin_occupied=thin, mode=mode,
                    params=params)
+
+
+def carving_without(carving, rays, drop):
+    """The occupied voxels :func:`carve` gives when the lit rays ``drop`` are left out
+    (their state 0), from ``carving`` (:func:`carve` of ``rays``) less their own evidence:
+    one traversal of those rays alone, not of all.
+
+    Parameters
+    ----------
+    carving : Carving
+        Of ``rays``, with its settings (mode, lit radius, footprint, robust parameters).
+    rays : ShadowRays
+    drop : (L, S) bool
+        Segments to leave out; only the lit ones change the lit evidence (a shadowed one
+        left out would change the shadowed counts: not taken).
+
+    Returns
+    -------
+    occupied : (nx, ny, nz) bool
+        As ``carve`` of the rays without them: exactly in the exact mode (weights of 1,
+        whole numbers in float32); in the robust mode to the rounding of the float32 sums
+        (a remaining lit evidence within 1e-5 of what the voxel had is taken as none: its
+        log-odds move by less than 3e-5 of that evidence).
+    """
+    drop = np.asarray(drop, bool)
+    if drop.shape != rays.state.shape:
+        raise InputError("drop", f"expected the rays' shape {rays.state.shape}, found "
+                                 f"{drop.shape}")
+    if (drop & (rays.state < 0)).any():
+        raise InputError("drop", "expected lit rays only (a shadowed ray left out changes "
+                                 "the shadowed counts)")
+    p, grid = carving.params, carving.grid
+    ll, ss = np.nonzero(drop & (rays.state > 0))
+    starts, ends = rays.laser_points[ll], rays.detector_points[ss]
+    radii = p["footprint_m"]
+    grow = 0.0 if radii is None else max(radii)
+    inside = rays_in_box(starts, ends, grid.origin - grow, grid.upper + grow)
+    ll, ss, starts, ends = ll[inside], ss[inside], starts[inside], ends[inside]
+    if carving.mode == "exact":
+        weight, rule = np.ones(len(ll), np.float32), _exact_rule
+    else:
+        eta, xi = p["miss_prob"], p["false_alarm"]
+        weight = _robust_weights(rays.evidence[ll, ss], np.ones(len(ll), bool), eta, xi)
+        rule = _robust_rule(eta, xi, p["prior"], p["threshold"])
+    gone, _ = count_ray_evidence(starts, ends, weight, grid, p["lit_radius"], footprint=radii)
+    lit = carving.lit - gone
+    lit[(gone > 0) & (lit <= 1e-5 * carving.lit)] = 0.0        # nothing of theirs left
+    return rule(lit, carving.shadow)[0]
 
 
 def _exact_rule(lit, shadow):

@@ -3,7 +3,7 @@ import pytest
 
 from conftest import segment_in_boxes
 from data_synth import TwoWallSetup, mannequin, place_in_volume, synthesize
-from shadowcarve import read_stack
+from shadowcarve import InputError, read_stack
 from shadowcarve.carve import (carve, carve_stack, count_ray_evidence, to_open3d,
                                write_evidence, write_voxel_grid)
 from shadowcarve.gating import ShadowRays
@@ -292,3 +292,32 @@ def test_the_thin_carving_is_the_lit_rays_without_their_cones(tmp_path):
     np.testing.assert_array_equal(thick.thin_occupied, (thin.lit == 0) & (thick.shadow > 0))
     assert np.all(thick.thin_occupied >= thick.occupied)      # cones carve more
     assert np.any(thick.thin_occupied & ~thick.occupied)
+
+
+@pytest.mark.parametrize("mode", ["exact", "robust"])
+@pytest.mark.parametrize("footprint", [None, 1.0])
+def test_a_carving_without_some_lit_rays_is_their_carving_left_out(
+        small_geometry, sphere_visibility, stack_from_visibility, mode, footprint):
+    """carving_without (the carving less the evidence of the rays dropped) gives the
+    occupancy carve gives of the rays with those left out, voxel for voxel: thin and
+    thick rays, both modes, a gated low-photon stack (rays of every confidence)."""
+    from dataclasses import replace
+
+    from shadowcarve.carving import carving_without
+    from shadowcarve.gating import gate_stack
+    from shadowcarve.method import sure_lit
+    stack = stack_from_visibility(small_geometry, sphere_visibility, alpha=4.0, dark=0.002,
+                                  seed=3)
+    rays = gate_stack(stack, alpha=4.0)
+    grid = grid_for_volume(small_geometry.volume_min, small_geometry.volume_max, 24)
+    carving = carve(rays, grid, mode=mode, footprint=footprint)
+    for drop in ((rays.state > 0) & ~sure_lit(rays),
+                 (rays.state > 0) & (np.random.default_rng(1).random(rays.state.shape) < 0.3)):
+        assert drop.any()
+        kept = rays.state.copy()
+        kept[drop] = 0
+        want = carve(replace(rays, state=kept), grid, mode=mode, footprint=footprint).occupied
+        got = carving_without(carving, rays, drop)
+        assert np.array_equal(got, want) and got.sum() >= carving.occupied.sum()
+    with pytest.raises(InputError, match="drop"):
+        carving_without(carving, rays, rays.state < 0)

@@ -12,7 +12,7 @@ from dataclasses import replace
 import numpy as np
 from scipy import ndimage
 
-from ..carving import carve
+from ..carving import carve, carving_without
 from ..cleanup import TRIM_SIDE
 from ..errors import InputError
 from ..gating import gate_stack, is_photon_counts
@@ -74,12 +74,8 @@ def _free_of(rays, carving, grid, margin, options):
         return None
     unsure = (rays.state > 0) & ~sure_lit(rays)
     free = carving.occupied
-    if unsure.any():
-        sure_only = replace(rays, state=np.where(unsure, 0, rays.state).astype(
-            rays.state.dtype))
-        free = free | carve(sure_only, grid, mode=options["mode"],
-                            footprint=options["footprint"],
-                            **options["carve_options"]).occupied
+    if unsure.any():           # the carving of the sure lit rays: less the unsure ones'
+        free = free | carving_without(carving, rays, unsure)
     if margin == 0:
         return free
     return ndimage.binary_dilation(free, np.ones((3, 3, 3), bool), iterations=int(margin))
