@@ -664,3 +664,28 @@ def test_lbfgsb_takes_scipys_steps(iterations):
     assert (got.nit, got.nfev, len(calls)) == (want.nit, want.nfev, want.nit)
     assert got.message == want.message
     assert np.any(got.x == 0.0) and np.any(got.x == 2.0) or iterations < 200
+
+
+def test_paths_stored_in_one_traversal_are_the_counted_ones(torus_setup,
+                                                            stack_from_visibility):
+    """with_paths writes each ray's entries into room for its bound and packs them: the
+    same offsets, voxels and weights as counting first and filling after, on the grid
+    and on a crop; too little memory for the room falls back to counting (the same)."""
+    import numba
+
+    from shadowcarve._kernels import path_matrix
+    model, truth = _torus_model(torus_setup, stack_from_visibility, 300.0, 4, 16)
+    for m in (model, model.crop(*crop_box(truth, 1))):
+        op, g = m.operator, m.grid
+        args = (op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size, *g.shape,
+                m.radius, max(1, min(numba.get_num_threads(), m.n_rays)))
+        offsets = np.zeros(m.n_rays + 1, np.int64)
+        path_matrix(*args, True, offsets, np.empty(0, np.int32), np.empty(0))
+        offsets = np.cumsum(offsets)
+        want = (offsets, np.empty(offsets[-1], np.int32), np.empty(offsets[-1]))
+        path_matrix(*args, False, *want)
+        need = offsets[-1] * 12 + offsets.nbytes
+        for max_bytes in (None, need + 16):        # one traversal; counting first
+            got = m.with_paths(max_bytes=max_bytes).paths
+            assert all(np.array_equal(a, b) for a, b in zip(got, want))
+        assert m.with_paths(max_bytes=need - 1).paths is None

@@ -29,7 +29,7 @@ import numba
 import numpy as np
 
 from .pulses import TAIL, irf_window, window_mass
-from .traversal import center_distance2, ray_voxels
+from .traversal import axis_setup, center_distance2, clip_box, ray_voxels
 
 __all__ = ["ray_depths", "spread_depths", "path_matrix", "path_depths", "path_spread",
            "tv_terms", "window_layout", "fill_pulses", "poisson_terms", "saturated_terms",
@@ -126,6 +126,71 @@ def path_matrix(starts, ends, origin, h, nx, ny, nz, radius, chunks, counts_only
                 m += 1
             if counts_only:
                 offsets[r + 1] = m
+
+
+@numba.njit(parallel=True, cache=True)
+def path_bounds(starts, ends, origin, h, nx, ny, nz, out):
+    """``out[r]``: at most the entries ray ``r`` has in :func:`path_matrix`, from the
+    voxels of its clipped ends alone (the DDA steps once per boundary it crosses: the
+    index differences + 1, and one to spare per axis for rounding), at most
+    ``nx + ny + nz + 3`` (the traversal's own cap)."""
+    cap = nx + ny + nz + 3
+    for r in numba.prange(starts.shape[0]):
+        x0, y0, z0 = starts[r, 0], starts[r, 1], starts[r, 2]
+        dx, dy, dz = ends[r, 0] - x0, ends[r, 1] - y0, ends[r, 2] - z0
+        ox, oy, oz = origin[0], origin[1], origin[2]
+        ta, tb = clip_box(x0, y0, z0, dx, dy, dz, ox, oy, oz, ox + nx * h, oy + ny * h,
+                          oz + nz * h)
+        if ta >= tb:
+            out[r] = 0
+            continue
+        n = 4
+        for p, d, o, m in ((x0, dx, ox, nx), (y0, dy, oy, ny), (z0, dz, oz, nz)):
+            a = axis_setup(p, d, o, h, m, ta)[0]
+            b = axis_setup(p, d, o, h, m, tb)[0]
+            n += abs(b - a) + 1
+        out[r] = min(n, cap)
+
+
+@numba.njit(parallel=True, cache=True)
+def path_matrix_capped(starts, ends, origin, h, nx, ny, nz, radius, chunks, first, caps,
+                       index, weight, counts, overflow):
+    """:func:`path_matrix` in one traversal: ray ``r``'s entries from ``index[first[r]]``
+    on, at most ``caps[r]`` of them (:func:`path_bounds`), their number in ``counts[r]``;
+    ``overflow[c]`` 1 where a ray of share ``c`` had more (then the entries are not to be
+    used)."""
+    R = starts.shape[0]
+    share = (R + chunks - 1) // chunks
+    for c in numba.prange(chunks):
+        bi, bijk, b0, b1 = traversal_buffers(nx, ny, nz)
+        for r in range(c * share, min((c + 1) * share, R)):
+            n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
+            length = seg_length(starts, ends, r, h)
+            o = first[r]
+            m = 0
+            for q in range(n):
+                w = path_weight(starts[r], ends[r], bijk[q], b0[q], b1[q], origin, h,
+                                radius, length)
+                if w == 0.0:
+                    continue
+                if m == caps[r]:
+                    overflow[c] = 1
+                    break
+                index[o + m] = bi[q]
+                weight[o + m] = w
+                m += 1
+            counts[r] = m
+
+
+@numba.njit(parallel=True, cache=True)
+def compact_paths(first, counts, index, weight, offsets, out_index, out_weight):
+    """The entries ``index[first[r]:first[r] + counts[r]]`` (and ``weight``) of every
+    ray, one after another (``offsets``: their cumulative counts)."""
+    for r in numba.prange(first.shape[0]):
+        o = offsets[r]
+        for j in range(counts[r]):
+            out_index[o + j] = index[first[r] + j]
+            out_weight[o + j] = weight[first[r] + j]
 
 
 @numba.njit(parallel=True, cache=True)

@@ -12,8 +12,9 @@ from dataclasses import dataclass, field, replace
 import numba
 import numpy as np
 
-from .._kernels import (add_pulses, fill_pulses, gather_windows, path_depths, path_matrix,
-                        path_spread, poisson_terms, pulses_on_bins, ray_depths, ray_zscores,
+from .._kernels import (add_pulses, compact_paths, fill_pulses, gather_windows, path_bounds,
+                        path_depths, path_matrix, path_matrix_capped, path_spread,
+                        poisson_terms, pulses_on_bins, ray_depths, ray_zscores,
                         saturated_terms, spread_depths, transient_flags, unit_rates,
                         window_layout)
 from ..errors import InputError
@@ -192,20 +193,21 @@ class TransientModel:
         op, g = self.operator, self.grid
         args = (op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size, *g.shape,
                 self.radius, max(1, min(numba.get_num_threads(), self.n_rays)))
-        offsets = np.zeros(self.n_rays + 1, np.int64)
-        path_matrix(*args, True, offsets, np.empty(0, np.int32), np.empty(0))
-        offsets = np.cumsum(offsets)
         itype = np.int32 if g.n_voxels < 2**31 else np.int64
-        need = offsets[-1] * (8 + np.dtype(itype).itemsize) + offsets.nbytes
         if max_bytes is None:
             avail = available_bytes()
             max_bytes = PATHS_MAX_BYTES if avail is None else min(
                 PATHS_MAX_BYTES, PATHS_MEMORY_FRACTION * avail)
-        if need > max_bytes:
-            return self
-        index, weight = np.empty(offsets[-1], itype), np.empty(offsets[-1])
-        path_matrix(*args, False, offsets, index, weight)
-        return replace(self, paths=(offsets, index, weight))
+        paths = _paths_in_one_traversal(args, itype, max_bytes)
+        if paths is None:                 # the bound is too much: count them first
+            offsets = np.zeros(self.n_rays + 1, np.int64)
+            path_matrix(*args, True, offsets, np.empty(0, np.int32), np.empty(0))
+            offsets = np.cumsum(offsets)
+            if offsets[-1] * (8 + np.dtype(itype).itemsize) + offsets.nbytes > max_bytes:
+                return self
+            paths = (offsets, np.empty(offsets[-1], itype), np.empty(offsets[-1]))
+            path_matrix(*args, False, *paths)
+        return replace(self, paths=paths)
 
     def poisson(self, transmittance, alpha, mu=True, workspace=None):
         """Expected counts and Poisson terms for per-ray transmittances.
@@ -446,6 +448,28 @@ def _reference_gains(reference, layout, op, background, window_sigmas):
     with np.errstate(divide="ignore", invalid="ignore"):
         gain = measured / model
     return np.where(np.isfinite(gain) & (gain > 0), gain, 0.0)
+
+
+def _paths_in_one_traversal(args, itype, max_bytes):
+    """The stored paths (:meth:`TransientModel.with_paths`) from one traversal: each ray's
+    entries written into room for at most :func:`path_bounds` of them, then packed; None
+    where that room (or the packed result beside it) would take more than ``max_bytes``,
+    or a ray had more entries than its bound."""
+    starts, ends = args[0], args[1]
+    caps = np.empty(len(starts), np.int64)
+    path_bounds(starts, ends, *args[2:7], caps)
+    first = np.concatenate([[0], np.cumsum(caps)])
+    if first[-1] * 2 * (8 + np.dtype(itype).itemsize) > max_bytes:
+        return None
+    index, weight = np.empty(first[-1], itype), np.empty(first[-1])
+    counts, overflow = np.empty(len(starts), np.int64), np.zeros(args[-1], np.int64)
+    path_matrix_capped(*args, first[:-1], caps, index, weight, counts, overflow)
+    if overflow.any():
+        return None
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    out = (offsets, np.empty(offsets[-1], itype), np.empty(offsets[-1]))
+    compact_paths(first[:-1], counts, index, weight, *out)
+    return out
 
 
 def transient_model(stack, grid, alpha, dark=None, reference=None, window_sigmas=3.0,
