@@ -679,11 +679,11 @@ def test_paths_stored_in_one_traversal_are_the_counted_ones(torus_setup,
         op, g = m.operator, m.grid
         args = (op.starts, op.ends, np.asarray(g.origin, float), g.voxel_size, *g.shape,
                 m.radius, max(1, min(numba.get_num_threads(), m.n_rays)))
-        offsets = np.zeros(m.n_rays + 1, np.int64)
-        path_matrix(*args, True, offsets, np.empty(0, np.int32), np.empty(0))
-        offsets = np.cumsum(offsets)
+        counts, flag = np.empty(m.n_rays, np.int64), np.zeros(args[-1], np.int64)
+        path_matrix(*args, counts, counts, np.empty(0, np.int32), np.empty(0), counts, flag)
+        offsets = np.concatenate([[0], np.cumsum(counts)])
         want = (offsets, np.empty(offsets[-1], np.int32), np.empty(offsets[-1]))
-        path_matrix(*args, False, *want)
+        path_matrix(*args, offsets[:-1], counts, *want[1:], counts.copy(), flag)
         need = offsets[-1] * 12 + offsets.nbytes
         for max_bytes in (None, need + 16):        # one traversal; counting first
             got = m.with_paths(max_bytes=max_bytes).paths

@@ -24,7 +24,7 @@ from .carving import count_thick, count_thin
 from .gating import (D_FLOOR, MAX_ENUMERATE, binary_cluster, binary_descent, change_delta,
                      enumerate_cluster, gates_within, other_side, gate_evidence, gate_stats, poisson_term)
 from .likelihood import (add_pulses, alpha_slope, compact_paths, fill_pulses, gather_windows,
-                         path_bounds, path_depths, path_matrix, path_matrix_capped,
+                         path_bounds, path_depths, path_matrix,
                          path_spread, paths_on, poisson_terms,
                          pulses_on_bins,
                          ray_depths, ray_zscores, saturated_terms, spread_depths,
@@ -40,7 +40,7 @@ from .traversal import (RAYS_PER_CHUNK, axis_setup, center_distance2, chunk_rang
 __all__ = ["MAX_CLUSTER", "arrival_slopes", "fit_pulses", "lag_histograms", "near_profiles",
            "shift_scan", "shift_terms", "transient_terms",
            "add_pulses", "alpha_slope", "fill_pulses", "gather_windows", "path_depths",
-           "path_matrix", "path_spread", "paths_on", "path_bounds", "path_matrix_capped",
+           "path_matrix", "path_spread", "paths_on", "path_bounds",
            "compact_paths",
            "poisson_terms", "pulses_on_bins", "ray_depths",
            "ray_zscores", "saturated_terms", "spread_depths", "transient_flags", "tv_free_terms",

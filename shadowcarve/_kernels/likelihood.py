@@ -7,9 +7,11 @@ these by their public names. Every kernel is cached (``cache=True``).
   ray-voxel path matrix in voxel lengths over the voxels the exact DDA of
   :mod:`shadowcarve.voxels` says a segment crosses (:func:`path_weight`: the chord of the
   ball at the voxel centre, or the length inside the cube);
-- :func:`path_matrix` / :func:`path_depths` / :func:`path_spread`: the same ``D`` stored
-  (its non-zero entries by rays, from one traversal) and its products, for a model that
-  evaluates many times;
+- :func:`path_bounds` / :func:`path_matrix` / :func:`compact_paths` /
+  :func:`path_depths` / :func:`path_spread`: the same ``D`` stored (its non-zero entries
+  by rays, from one traversal into room for each ray's bound, packed after) and its
+  products, for a model that evaluates many times; :func:`paths_on` its entries at some
+  voxels, renumbered; :func:`tv_free_terms` the prior at those voxels alone;
 - :func:`tv_terms`: the smoothed total variation and its gradient in one pass;
 - :func:`window_layout` / :func:`fill_pulses`: the bins each transient reads (the union
   of its rays' windows) and each ray's pulse on its window;
@@ -34,7 +36,8 @@ from .traversal import axis_setup, center_distance2, clip_box, ray_voxels
 __all__ = ["ray_depths", "spread_depths", "path_matrix", "path_depths", "path_spread",
            "tv_terms", "window_layout", "fill_pulses", "poisson_terms", "saturated_terms",
            "unit_rates", "alpha_slope", "transient_flags", "gather_windows", "add_pulses",
-           "pulses_on_bins", "ray_zscores"]
+           "pulses_on_bins", "ray_zscores", "path_bounds", "compact_paths", "paths_on",
+           "tv_free_terms"]
 
 
 @numba.njit(cache=True, inline="always")
@@ -100,35 +103,6 @@ def spread_depths(starts, ends, origin, h, nx, ny, nz, radius, values, out):
 
 
 @numba.njit(parallel=True, cache=True)
-def path_matrix(starts, ends, origin, h, nx, ny, nz, radius, chunks, counts_only, offsets,
-                index, weight):
-    """The non-zero entries of ``D`` by rays (CSR), from the same traversal and weights as
-    :func:`ray_depths`: first the counts (``offsets[r + 1]``, ``counts_only``), then
-    (``offsets`` cumulative) ``index`` and ``weight`` of each ray's voxels, in the order
-    the ray crosses them (parallel over ``chunks`` shares of the rays)."""
-    R = starts.shape[0]
-    share = (R + chunks - 1) // chunks
-    for c in numba.prange(chunks):
-        bi, bijk, b0, b1 = traversal_buffers(nx, ny, nz)
-        for r in range(c * share, min((c + 1) * share, R)):
-            n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
-            length = seg_length(starts, ends, r, h)
-            o = 0 if counts_only else offsets[r]
-            m = 0
-            for q in range(n):
-                w = path_weight(starts[r], ends[r], bijk[q], b0[q], b1[q], origin, h,
-                                radius, length)
-                if w == 0.0:
-                    continue
-                if not counts_only:
-                    index[o + m] = bi[q]
-                    weight[o + m] = w
-                m += 1
-            if counts_only:
-                offsets[r + 1] = m
-
-
-@numba.njit(parallel=True, cache=True)
 def path_bounds(starts, ends, origin, h, nx, ny, nz, out):
     """``out[r]``: at most the entries ray ``r`` has in :func:`path_matrix`, from the
     voxels of its clipped ends alone (the DDA steps once per boundary it crosses: the
@@ -153,31 +127,34 @@ def path_bounds(starts, ends, origin, h, nx, ny, nz, out):
 
 
 @numba.njit(parallel=True, cache=True)
-def path_matrix_capped(starts, ends, origin, h, nx, ny, nz, radius, chunks, first, caps,
-                       index, weight, counts, overflow):
-    """:func:`path_matrix` in one traversal: ray ``r``'s entries from ``index[first[r]]``
-    on, at most ``caps[r]`` of them (:func:`path_bounds`), their number in ``counts[r]``;
-    ``overflow[c]`` 1 where a ray of share ``c`` had more (then the entries are not to be
-    used)."""
+def path_matrix(starts, ends, origin, h, nx, ny, nz, radius, chunks, first, caps, index,
+                weight, counts, overflow):
+    """The non-zero entries of ``D`` by rays, from the same traversal and weights as
+    :func:`ray_depths`, in the order each ray crosses its voxels (parallel over ``chunks``
+    shares of the rays): ray ``r``'s ``index`` and ``weight`` from ``first[r]`` on, at
+    most ``caps[r]`` of them (:func:`path_bounds`, or the counts themselves), their
+    number in ``counts[r]``; ``overflow[c]`` 1 where a ray of share ``c`` had more (then
+    the entries are not to be used). With ``index`` empty, only the counts."""
     R = starts.shape[0]
     share = (R + chunks - 1) // chunks
+    write = index.shape[0] > 0
     for c in numba.prange(chunks):
         bi, bijk, b0, b1 = traversal_buffers(nx, ny, nz)
         for r in range(c * share, min((c + 1) * share, R)):
             n = ray_voxels(starts[r], ends[r], origin, h, nx, ny, nz, bi, bijk, b0, b1)
             length = seg_length(starts, ends, r, h)
-            o = first[r]
             m = 0
             for q in range(n):
                 w = path_weight(starts[r], ends[r], bijk[q], b0[q], b1[q], origin, h,
                                 radius, length)
                 if w == 0.0:
                     continue
-                if m == caps[r]:
-                    overflow[c] = 1
-                    break
-                index[o + m] = bi[q]
-                weight[o + m] = w
+                if write:
+                    if m == caps[r]:
+                        overflow[c] = 1
+                        break
+                    index[first[r] + m] = bi[q]
+                    weight[first[r] + m] = w
                 m += 1
             counts[r] = m
 

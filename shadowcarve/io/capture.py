@@ -399,7 +399,7 @@ def _plan(setup, bin_width):
 
 @dataclass(frozen=True)
 class _Decoded:
-    counts: object              # (S, T) counts, or as StackWriter.prepare made them
+    counts: object              # (S, T) counts as StackWriter.prepare made them
     photons: int
     outside: int
     dropped_frames: int
@@ -496,15 +496,14 @@ def _decode_curves(plan, source, out):
     return photons, outside, 0
 
 
-def _decode(plan, k, dtype, writer=None):
-    """Measurement ``k`` as ``(S, T)`` counts, or as ``writer`` prepares them (checked
-    and compressed: work for this thread, not the one that writes)."""
+def _decode(plan, k, dtype, writer):
+    """Measurement ``k`` as ``writer`` prepares its ``(S, T)`` counts (checked and
+    compressed: work for this thread, not the one that writes)."""
     out = np.zeros((plan.setup.geometry.n_detectors, plan.n_bins), dtype)
     decode = {"image": _decode_image, "point": _decode_points,
               "histogram": _decode_curves}[plan.kind]
     photons, outside, dropped = decode(plan, plan.sources[k], out)
-    return _Decoded(out if writer is None else writer.prepare(out), photons, outside,
-                    dropped)
+    return _Decoded(writer.prepare(out), photons, outside, dropped)
 
 
 def _extra(plan):

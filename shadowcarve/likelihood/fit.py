@@ -305,7 +305,7 @@ def lbfgsb(fun, x0, lower, upper, iterations, callback=None):
         except TypeError:                 # another release's routine: minimize drives it
             if nfev:
                 raise
-            return minimize(lambda z: fun(z), x, jac=True, method="L-BFGS-B",
+            return minimize(fun, x, jac=True, method="L-BFGS-B",
                             bounds=Bounds(lower, upper),
                             callback=None if callback is None else lambda _: callback(),
                             options={"maxiter": int(iterations), **{

@@ -13,7 +13,7 @@ import numba
 import numpy as np
 
 from .._kernels import (add_pulses, compact_paths, fill_pulses, gather_windows, path_bounds,
-                        path_depths, path_matrix, path_matrix_capped, path_spread,
+                        path_depths, path_matrix, path_spread,
                         poisson_terms, pulses_on_bins, ray_depths, ray_zscores,
                         saturated_terms, spread_depths, transient_flags, unit_rates,
                         window_layout)
@@ -200,13 +200,15 @@ class TransientModel:
                 PATHS_MAX_BYTES, PATHS_MEMORY_FRACTION * avail)
         paths = _paths_in_one_traversal(args, itype, max_bytes)
         if paths is None:                 # the bound is too much: count them first
-            offsets = np.zeros(self.n_rays + 1, np.int64)
-            path_matrix(*args, True, offsets, np.empty(0, np.int32), np.empty(0))
-            offsets = np.cumsum(offsets)
+            counts = np.empty(self.n_rays, np.int64)
+            path_matrix(*args, counts, counts, np.empty(0, itype), np.empty(0), counts,
+                        np.zeros(args[-1], np.int64))
+            offsets = np.concatenate([[0], np.cumsum(counts)])
             if offsets[-1] * (8 + np.dtype(itype).itemsize) + offsets.nbytes > max_bytes:
                 return self
             paths = (offsets, np.empty(offsets[-1], itype), np.empty(offsets[-1]))
-            path_matrix(*args, False, *paths)
+            path_matrix(*args, offsets[:-1], counts, *paths[1:], counts.copy(),
+                        np.zeros(args[-1], np.int64))
         return replace(self, paths=paths)
 
     def poisson(self, transmittance, alpha, mu=True, workspace=None):
@@ -452,7 +454,7 @@ def _reference_gains(reference, layout, op, background, window_sigmas):
 
 def _paths_in_one_traversal(args, itype, max_bytes):
     """The stored paths (:meth:`TransientModel.with_paths`) from one traversal: each ray's
-    entries written into room for at most :func:`path_bounds` of them, then packed; None
+    entries written into room for at most ``path_bounds`` of them, then packed; None
     where that room (or the packed result beside it) would take more than ``max_bytes``,
     or a ray had more entries than its bound."""
     starts, ends = args[0], args[1]
@@ -463,7 +465,7 @@ def _paths_in_one_traversal(args, itype, max_bytes):
         return None
     index, weight = np.empty(first[-1], itype), np.empty(first[-1])
     counts, overflow = np.empty(len(starts), np.int64), np.zeros(args[-1], np.int64)
-    path_matrix_capped(*args, first[:-1], caps, index, weight, counts, overflow)
+    path_matrix(*args, first[:-1], caps, index, weight, counts, overflow)
     if overflow.any():
         return None
     offsets = np.concatenate([[0], np.cumsum(counts)])
