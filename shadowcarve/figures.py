@@ -32,8 +32,20 @@ VIEWS = (("front: from the imaging wall (-x)", 15.0, 180.0),
 _MESH_FILES = tuple(MESH_EXTENSIONS) + (".gltf",)
 
 
+#: :func:`decimate` first clusters vertices down to about this many times ``max_faces``
+#: (linear time), then decimates by quadric error from there (n log n: 2 s for a 200k-face
+#: mesh, a quarter of that from the clustered one)
+CLUSTER_FACTOR = 2.0
+
+
 def decimate(mesh, max_faces):
-    """The mesh with at most ``max_faces`` faces, by quadric error decimation (Open3D).
+    """The mesh with at most ``max_faces`` faces, for drawing (Open3D).
+
+    A mesh with more than ``1.5 * CLUSTER_FACTOR * max_faces`` faces is first simplified by
+    vertex clustering on cubes the size that leaves about ``CLUSTER_FACTOR * max_faces``
+    faces (a surface crossing a cube leaves about two triangles); then quadric error
+    decimation takes it to ``max_faces``. The clustering's error is below the final mesh's
+    edge length, so what a figure shows does not change.
 
     Parameters
     ----------
@@ -57,7 +69,15 @@ def decimate(mesh, max_faces):
     full = o3d.geometry.TriangleMesh(
         o3d.utility.Vector3dVector(np.asarray(mesh.vertices, dtype=np.float64)),
         o3d.utility.Vector3iVector(np.asarray(mesh.faces, dtype=np.int32)))
-    small = full.simplify_quadric_decimation(target_number_of_triangles=int(max_faces))
+    small, area = None, float(mesh.area)
+    if len(mesh.faces) > 1.5 * CLUSTER_FACTOR * max_faces and area > 0:
+        cube = np.sqrt(2.0 * area / (CLUSTER_FACTOR * max_faces))
+        clustered = full.simplify_vertex_clustering(
+            voxel_size=cube, contraction=o3d.geometry.SimplificationContraction.Quadric)
+        if len(clustered.triangles) > max_faces:    # else clustering went too far: skip it
+            small = clustered.simplify_quadric_decimation(int(max_faces))
+    if small is None or len(small.triangles) > max_faces:   # what clustering left stuck
+        small = full.simplify_quadric_decimation(target_number_of_triangles=int(max_faces))
     small.remove_unreferenced_vertices()
     return trimesh.Trimesh(np.asarray(small.vertices), np.asarray(small.triangles),
                            process=False)

@@ -27,6 +27,21 @@ def test_decimate_keeps_small_meshes_and_simplifies_big_ones():
         decimate(big, 2)
 
 
+def test_decimate_clusters_big_meshes_first_and_keeps_their_shape():
+    # 81920 faces: vertex clustering to about CLUSTER_FACTOR x 2000, then quadric
+    big = trimesh.creation.icosphere(subdivisions=6)
+    small = decimate(big, 2000)
+    assert 1000 <= len(small.faces) <= 2000 and small.is_watertight
+    assert np.allclose(np.linalg.norm(small.vertices, axis=1), 1.0, atol=0.01)
+    # a rod about as thin as the clustering's cubes: its extents move by less than the
+    # decimated mesh's own edge length
+    rod = trimesh.creation.cylinder(radius=0.01, height=1.0, sections=64)
+    rod = rod.subdivide_to_size(0.01)
+    small = decimate(rod, 300)
+    assert len(small.faces) <= 300
+    assert np.all(np.abs(small.extents - rod.extents) < small.edges_unique_length.mean())
+
+
 def test_face_shading_is_lambert_and_faces_the_viewer():
     tri = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], dtype=float)   # normal +z
     assert face_shading(tri, [0, 0, 2])[0] == pytest.approx(1.0)
