@@ -73,7 +73,18 @@ def choose_fit(deviance, voxels, collapse_fraction=COLLAPSE_FRACTION):
 
 def _check_fit(stack, fit, carved, options):
     """:func:`choose_fit` of the likelihood method's output ``fit`` against the carve
-    method's ``carved``, scored on one model (the fit's grid, alpha and dark levels)."""
+    method's ``carved``, scored on one model (the fit's grid, alpha and dark levels): the
+    deviances the fit's level choice scored with ``carved`` (its ``compare_with``), else
+    scored here."""
+    result = fit.result
+    scored = result.params.get("deviance", {})
+    if "compared" in scored and result.level in result.params.get("level_deviance", {}):
+        levels = result.params["level_deviance"]
+        deviance = {"fit": levels[result.level], "carving": scored["compared"],
+                    "empty": scored["empty"], "fit_half": levels.get(0.5, levels[
+                        result.level])}
+        return choose_fit(deviance, {"fit": int(fit.occupied.sum()),
+                                     "carving": int(carved.occupied.sum())})
     model = transient_model(stack, fit.grid, fit.result.alpha, dark=fit.rays.dark,
                             reference=options.get("reference"),
                             window_sigmas=options.get("window_sigmas", 3.0),
@@ -120,8 +131,9 @@ def run(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
     fit_options = method_options(likelihood_stack)
     opts = {k: v for k, v in options.items() if k in fit_options}
     opts.update(min_support=min_support, unconstrained=unconstrained, trim_side=trim_side)
-    if options.get("ambient") is None:   # the fit's own first gating: the same rays
-        opts["rays"] = rays
+    if options.get("ambient") is None:   # the fit's own first gating and carving: the same
+        opts.update(rays=rays, carving=carving)
+    opts["compare_with"] = carved.occupied        # scored with the fit's level sets
     fit = likelihood.run(stack, resolution=resolution, volume=volume, tof=tof,
                          progress=progress, **opts)
     t = time.perf_counter()

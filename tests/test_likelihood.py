@@ -9,9 +9,10 @@ from data_synth.scenes import make_scene
 from shadowcarve.carve import carve
 from shadowcarve.errors import InputError
 from shadowcarve.gating import ShadowRays
+from shadowcarve.cleanup import fill_cavities
 from shadowcarve.likelihood import (PoissonWorkspace, crop_box, decided_exactly,
                                     fit_occupancy, likelihood_stack, objective,
-                                    transient_model, tv_prior)
+                                    occupancy_deviance, transient_model, tv_prior)
 from shadowcarve.metrics import grid_occupancy, volume_metrics
 from shadowcarve.voxels import grid_for_volume
 
@@ -224,6 +225,59 @@ def test_given_rays_skip_the_first_gating_and_change_nothing(torus_setup,
     np.testing.assert_array_equal(rays.state, rays2.state)
     np.testing.assert_array_equal(carving.occupied, carving2.occupied)
     np.testing.assert_array_equal(fit.probability, fit2.probability)
+
+
+def test_given_carving_skips_the_first_carving_and_changes_nothing(
+        torus_setup, stack_from_visibility, monkeypatch):
+    """The carving of the given rays on this grid in this mode (what method 'auto' passes
+    on) starts the fit as the job's own would; one in another mode is carved again."""
+    import shadowcarve.likelihood.job as lik
+    from shadowcarve.gating import gate_stack
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=alpha_for_photons(geometry, 30.0), dark=0.002,
+                                  seed=6)
+    rays = gate_stack(stack)
+    _, _, fit, _ = likelihood_stack(stack, resolution=16, iterations=8, rays=rays)
+    start = carve(rays, fit.grid, mode="robust")       # what the job starts from
+    calls = []
+    monkeypatch.setattr(lik, "carve", lambda *a, **k: calls.append(k["mode"]) or
+                        carve(*a, **k))
+    _, _, fit2, _ = likelihood_stack(stack, resolution=16, iterations=8, rays=rays,
+                                     carving=start)
+    assert calls == ["robust"]                   # only after alpha's calibration
+    np.testing.assert_array_equal(fit.probability, fit2.probability)
+    exact = carve(rays, fit.grid, mode="exact")
+    _, _, fit3, _ = likelihood_stack(stack, resolution=16, iterations=8, rays=rays,
+                                     carving=exact)
+    assert calls == ["robust"] * 3                # another mode: carved again
+    np.testing.assert_array_equal(fit.probability, fit3.probability)
+
+
+def test_compare_with_is_scored_as_a_whole_model_scores_it(torus_setup,
+                                                           stack_from_visibility):
+    """The deviances of ``compare_with`` and of an empty volume, scored on the fit's crop
+    with its level sets, are those of :func:`occupancy_deviance` on the whole grid's
+    model (the fit's alpha and dark levels)."""
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=alpha_for_photons(geometry, 30.0), dark=0.002,
+                                  seed=6)
+    rays, carving, fit, _ = likelihood_stack(stack, resolution=16, iterations=8)
+    other = carving.occupied.copy()
+    other[tuple(np.argwhere(other)[0])] = False
+    rays, carving, fit, _ = likelihood_stack(stack, resolution=16, iterations=8,
+                                             compare_with=other)
+    model = transient_model(stack, fit.grid, fit.alpha, dark=rays.dark)
+    scored = fit.params["deviance"]
+    assert scored["compared"] == pytest.approx(occupancy_deviance(model, other), rel=1e-9)
+    assert scored["empty"] == pytest.approx(
+        occupancy_deviance(model, np.zeros(fit.grid.shape, bool)), rel=1e-9)
+    level = fill_cavities(fit.probability >= fit.level)
+    assert fit.params["level_deviance"][fit.level] == pytest.approx(
+        occupancy_deviance(model, level), rel=1e-9)
+    with pytest.raises(InputError, match="^compare_with: "):
+        likelihood_stack(stack, resolution=16, compare_with=np.zeros((3, 3, 3), bool))
 
 
 def test_reference_capture_sets_the_gains(torus_setup, stack_from_visibility):

@@ -632,7 +632,7 @@ def carving_fit(model, occupied, max_depth=5.0, n_spots=None):
                          objective=value, iterations=0, params=params)
 
 
-def occupied_level(model, fit, max_depth=5.0, levels=LEVELS, scorer=None):
+def occupied_level(model, fit, max_depth=5.0, levels=LEVELS, scorer=None, also=None):
     """The fit at the lowest of ``levels`` whose occupied voxels explain the counts at
     least as well as at the first.
 
@@ -656,6 +656,9 @@ def occupied_level(model, fit, max_depth=5.0, levels=LEVELS, scorer=None):
         Decreasing, in (0, 1).
     scorer : TransientModel, optional
         See :func:`occupancy_deviances` (e.g. the crop the fit ran on).
+    also : dict of str -> (nx, ny, nz) bool, optional
+        Other occupancies to score in the same pass (e.g. the carving the fit is checked
+        against), their deviances in ``params['deviance']``.
 
     Returns
     -------
@@ -666,13 +669,16 @@ def occupied_level(model, fit, max_depth=5.0, levels=LEVELS, scorer=None):
     levels = [float(v) for v in levels]
     if not levels or any(not 0 < v < 1 for v in levels) or levels != sorted(levels)[::-1]:
         raise InputError("levels", f"expected decreasing levels in (0, 1), found {levels}")
+    also = {str(k): v for k, v in (also or {}).items()}
     solids = {v: fill_cavities(fit.probability >= v) for v in levels}
-    deviance = occupancy_deviances(model, solids, max_depth, scorer)
+    scored = occupancy_deviances(model, {**solids, **also}, max_depth, scorer)
+    deviance = {v: scored[v] for v in levels}
     level = min(v for v in levels if deviance[v] <= deviance[levels[0]])
     # the highest level of the same solid: no lower than the voxels need
     level = next(v for v in levels if np.array_equal(solids[v], solids[level]))
+    extra = {"deviance": {k: scored[k] for k in also}} if also else {}
     return replace(fit, level=level, occupied=fit.probability >= level,
-                   params={**fit.params, "level_deviance": deviance})
+                   params={**fit.params, "level_deviance": deviance, **extra})
 
 
 def occupancy_deviances(model, occupancies, max_depth=5.0, scorer=None):

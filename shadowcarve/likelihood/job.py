@@ -38,12 +38,22 @@ def auto_smoothness(model, scale=0.6, lo=1.0, hi=6.0):
     return float(np.clip(scale * np.sqrt(max(photons, 0.0)), lo, hi))
 
 
-def _gate_and_carve(stack, grid, alpha, options, timings, rays=None):
-    """Gating (unless ``rays`` are given) and the carving that starts the fit, and
-    ``timings`` with their seconds added."""
+def _smoothness(model, fit_options):
+    """The TV weight of a fit on ``model``: the given one, else :func:`auto_smoothness`."""
+    given = fit_options["smoothness"]
+    return auto_smoothness(model) if given is None else given
+
+
+def _gate_and_carve(stack, grid, alpha, options, timings, rays=None, carving=None):
+    """Gating (unless ``rays`` are given) and the carving that starts the fit (unless
+    ``carving`` is that of ``rays`` on ``grid`` in this mode), and ``timings`` with their
+    seconds added."""
     if rays is not None and rays.state.shape != (stack.n_spots, stack.n_detectors):
         raise InputError("rays", f"expected the rays of this stack, ({stack.n_spots}, "
                                  f"{stack.n_detectors}) segments, found {rays.state.shape}")
+    if rays is not None and carving is not None and carving.mode == options["mode"] and \
+            _same_grid(carving.grid, grid):
+        return rays, carving, timings
     if rays is None:
         t = time.perf_counter()
         rays = gate_stack(stack, alpha=alpha, gate_sigmas=options["gate_sigmas"],
@@ -55,6 +65,12 @@ def _gate_and_carve(stack, grid, alpha, options, timings, rays=None):
                     **options["carve_options"])
     timings["carving"] = timings.get("carving", 0.0) + time.perf_counter() - t
     return rays, carving, timings
+
+
+def _same_grid(a, b):
+    """Whether two grids have the same voxels."""
+    return tuple(a.shape) == tuple(b.shape) and a.voxel_size == b.voxel_size and \
+        np.array_equal(a.origin, b.origin)
 
 
 def _free_voxels(rays, carving, grid, margin, options):
@@ -86,7 +102,7 @@ def _calibrate(stack, grid, model, rays, carving, fit_options, options, timings)
     short fit; then gating and carving again with it (their decisions depend on it)."""
     t = time.perf_counter()
     x0 = np.where(carving.occupied, fit_options["init_depth"], 0.0)
-    pre = fit_occupancy(model, x0, smoothness=fit_options["smoothness"],
+    pre = fit_occupancy(model, x0, smoothness=_smoothness(model, fit_options),
                         sparsity=fit_options["sparsity"],
                         iterations=max(1, fit_options["iterations"] // 4), fit_alpha=True,
                         alpha_rounds=0, max_depth=fit_options["max_depth"],
@@ -100,8 +116,10 @@ def _calibrate(stack, grid, model, rays, carving, fit_options, options, timings)
     return replace(model, alpha=alpha), rays, carving, [model.alpha, pre.alpha, alpha]
 
 
-def _check_job(stack, init_depth, max_depth, margin, mode, volume, resolution):
-    """The carving's mode and the grid, once the fit's options are checked."""
+def _check_job(stack, init_depth, max_depth, margin, mode, volume, resolution,
+               compare_with):
+    """The carving's mode, the grid and ``compare_with`` as a bool array, once the fit's
+    options are checked."""
     if not (np.isfinite(init_depth) and 0 <= init_depth <= max_depth):
         raise InputError("init_depth", f"expected a number in [0, max_depth = "
                          f"{max_depth}], found {init_depth}")
@@ -109,9 +127,14 @@ def _check_job(stack, init_depth, max_depth, margin, mode, volume, resolution):
         raise InputError("margin", f"expected an integer >= 0 or None, found {margin}")
     grid = grid_for_volume(*(default_volume(stack.geometry) if volume is None else volume),
                            resolution)
+    if compare_with is not None:
+        compare_with = np.asarray(compare_with, bool)
+        if compare_with.shape != tuple(grid.shape):
+            raise InputError("compare_with", f"expected an occupancy of the grid's shape "
+                             f"{tuple(grid.shape)}, found {compare_with.shape}")
     if mode == "auto":
-        return ("robust" if is_photon_counts(stack) else "exact"), grid
-    return mode, grid
+        mode = "robust" if is_photon_counts(stack) else "exact"
+    return mode, grid, compare_with
 
 
 @passes_options_to(carve)
@@ -120,7 +143,8 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
                      smoothness=None, sparsity=0.0, iterations=60, init_depth=1.5,
                      max_depth=5.0, fit_alpha=None, window_sigmas=3.0, radius=0.4,
                      mode="auto", footprint="auto", gate_sigmas=3.0, min_evidence=3.0,
-                     progress=False, margin=CROP_MARGIN, rays=None, **carve_options):
+                     progress=False, margin=CROP_MARGIN, rays=None, carving=None,
+                     compare_with=None, **carve_options):
     """Gate, carve and fit the occupancy to the whole transient: the main job, as one call.
 
     Parameters
@@ -134,35 +158,37 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     reference : TransientStack, optional
         Empty-scene capture (see :func:`shadowcarve.gating.gate_stack`).
     smoothness : float, optional
-        See :func:`fit_occupancy`. Default :func:`auto_smoothness` of the photons of an
-        unoccluded ray (with the calibrated alpha).
+        See :func:`fit_occupancy`. Default :func:`auto_smoothness` (calibrated alpha).
     sparsity, iterations, max_depth
         See :func:`fit_occupancy`.
     init_depth : float
         Start x of the voxels the carving calls occupied (0 elsewhere).
     fit_alpha : bool, optional
-        Calibrate alpha (default: when it is not given; gating's estimate is biased
-        under multiplexing and at a few photons per ray, see docs/likelihood.md): the
-        maximum-likelihood alpha given the carving's rays, a fit of a quarter of
-        ``iterations``, the same given its rays; gating and carving again, the fit.
+        Calibrate alpha (default: when not given; gating's is biased when multiplexed and
+        at a few photons, docs/likelihood.md): the maximum-likelihood alpha given the
+        carving's rays, after a fit of ``iterations // 4``; gating and carving again.
     window_sigmas, radius : float
         See :func:`transient_model`.
     mode, footprint, gate_sigmas, min_evidence, **carve_options
         The carving that starts the fit (:func:`shadowcarve.carve.carve_stack`).
     progress : bool or None
     margin : int, optional
-        Voxels: the fits are free inside the carving's bounding box grown by this many
-        (:func:`crop_box`, ``CROP_MARGIN``), every other voxel empty; None (or an empty
-        carving): every voxel is free (slower).
-    rays : ShadowRays, optional
+        Voxels: the fits are free inside the carving's box grown by this many
+        (:func:`crop_box`), every other voxel empty; None: every voxel free (slower).
+    rays, carving : ShadowRays and Carving, optional
         This stack gated with these ``alpha``, ``gate_sigmas``, ``min_evidence``,
-        ``reference`` (e.g. by a carving): the first gating is skipped (same rays).
+        ``reference``, and those rays carved with these ``footprint``, ``carve_options``
+        (e.g. by the carve method): the first gating and carving are skipped (the same
+        rays and carving; one carved in another ``mode`` or on another grid is redone).
+    compare_with : (nx, ny, nz) bool, optional
+        Scored with the fit's level sets (:func:`occupied_level`'s ``also``), e.g. the
+        carve method's result: ``fit.params['deviance']`` holds its Poisson deviance
+        (``'compared'``) and an empty volume's (``'empty'``).
 
     Returns
     -------
-    rays : ShadowRays
-    carving : Carving
-        The start.
+    rays, carving : ShadowRays and Carving
+        The rays and the carving the fit started from.
     fit : LikelihoodFit
         At the level :func:`occupied_level` chooses; the carving (:func:`carving_fit`)
         when the stack is noiseless and gating decided every ray (:func:`decided_exactly`).
@@ -170,13 +196,15 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         Seconds: gating, carving, model (precomputation), alpha (calibration, when
         fitted; gating and carving include their second pass), fit (when fitted).
     """
-    mode, grid = _check_job(stack, init_depth, max_depth, margin, mode, volume, resolution)
+    mode, grid, compare_with = _check_job(stack, init_depth, max_depth, margin, mode, volume,
+                                          resolution, compare_with)
     options = {"gate_sigmas": gate_sigmas, "min_evidence": min_evidence,
                "reference": reference, "progress": progress, "mode": mode,
                "footprint": footprint, "carve_options": carve_options}
     fit_options = {"smoothness": smoothness, "sparsity": sparsity, "iterations": iterations,
-                   "init_depth": float(init_depth), "max_depth": max_depth, "margin": margin}
-    rays, carving, timings = _gate_and_carve(stack, grid, alpha, options, {}, rays)
+                   "init_depth": float(init_depth), "max_depth": max_depth, "margin": margin,
+                   "compare_with": compare_with}
+    rays, carving, timings = _gate_and_carve(stack, grid, alpha, options, {}, rays, carving)
     t = time.perf_counter()
     model = transient_model(stack, grid, rays.alpha, dark=rays.dark, reference=reference,
                             window_sigmas=window_sigmas, radius=radius)
@@ -184,11 +212,9 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     if decided_exactly(stack, rays):     # nothing to fit: the carving (see there)
         return rays, carving, carving_fit(model, carving.occupied, max_depth,
                                           stack.n_spots), timings
-    fit_options["smoothness"] = auto_smoothness(model) if smoothness is None else smoothness
     if alpha is None if fit_alpha is None else fit_alpha:
         model, rays, carving, history = _calibrate(stack, grid, model, rays, carving,
                                                    fit_options, options, timings)
-    fit_options["smoothness"] = auto_smoothness(model) if smoothness is None else smoothness
     t = time.perf_counter()
     fit = _fit(model, rays, carving, grid, fit_options, options, stack.n_spots)
     timings["fit"] = time.perf_counter() - t
@@ -197,16 +223,20 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
 
 def _fit(model, rays, carving, grid, fit_options, options, n_spots):
     """The fit from the carving at the level :func:`occupied_level` chooses, scored on the
-    crop it ran on (one traversal of its rays for both)."""
+    crop it ran on (one traversal of its rays for both), with ``compare_with`` (of
+    ``fit_options``) and an empty volume where given."""
     free = _free_voxels(rays, carving, grid, fit_options["margin"], options)
     cropped = None if free["crop"] is None else model.crop(*free["crop"]).with_paths()
     fit = fit_occupancy(model, np.where(carving.occupied, fit_options["init_depth"], 0.0),
-                        smoothness=fit_options["smoothness"],
+                        smoothness=_smoothness(model, fit_options),
                         sparsity=fit_options["sparsity"],
                         iterations=fit_options["iterations"],
                         max_depth=fit_options["max_depth"], n_spots=n_spots,
                         progress=options["progress"], cropped=cropped, **free)
-    return occupied_level(model, fit, fit_options["max_depth"], scorer=cropped)
+    compare_with = fit_options.get("compare_with")
+    also = None if compare_with is None else {"compared": compare_with,
+                                               "empty": np.zeros(grid.shape, bool)}
+    return occupied_level(model, fit, fit_options["max_depth"], scorer=cropped, also=also)
 
 
 def decided_exactly(stack, rays):
