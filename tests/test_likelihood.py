@@ -254,6 +254,36 @@ def test_given_carving_skips_the_first_carving_and_changes_nothing(
     np.testing.assert_array_equal(fit.probability, fit3.probability)
 
 
+def test_fit_takes_the_alpha_calibrations_crop_of_the_same_box(torus_setup,
+                                                               stack_from_visibility,
+                                                               monkeypatch):
+    """A crop does not depend on alpha: where the carving after calibration has the same
+    box, the fit runs on the calibration's crop (paths stored once), to the same result
+    as on a crop of its own."""
+    import shadowcarve.likelihood.job as lik
+    from shadowcarve.likelihood.model import TransientModel
+    geometry, _, vis = torus_setup
+    stack = stack_from_visibility(geometry, vis, patterns=grouped_patterns(24, 4),
+                                  alpha=alpha_for_photons(geometry, 30.0), dark=0.002,
+                                  seed=6)
+    crops, crop = [], TransientModel.crop
+    monkeypatch.setattr(TransientModel, "crop", lambda self, lo, hi: crops.append(
+        (tuple(lo), tuple(hi))) or crop(self, lo, hi))
+    _, _, fit, _ = likelihood_stack(stack, resolution=16, iterations=8)
+    assert len(crops) == 1
+    calibrate = lik._calibrate
+
+    def own_crop(stack, grid, model, rays, carving, fit_options, options, timings):
+        out = calibrate(stack, grid, model, rays, carving, fit_options, options, timings)
+        fit_options.pop("cropped")
+        return out
+    monkeypatch.setattr(lik, "_calibrate", own_crop)
+    _, _, fresh, _ = likelihood_stack(stack, resolution=16, iterations=8)
+    assert len(crops) == 3 and crops[1] == crops[2] == crops[0]
+    np.testing.assert_array_equal(fit.probability, fresh.probability)
+    assert fit.alpha == fresh.alpha and fit.level == fresh.level
+
+
 def test_compare_with_is_scored_as_a_whole_model_scores_it(torus_setup,
                                                            stack_from_visibility):
     """The deviances of ``compare_with`` and of an empty volume, scored on the fit's crop

@@ -99,15 +99,19 @@ def _free_of(rays, carving, grid, margin, options):
 
 def _calibrate(stack, grid, model, rays, carving, fit_options, options, timings):
     """alpha by maximum likelihood: given the carving's transmittances, then after a
-    short fit; then gating and carving again with it (their decisions depend on it)."""
+    short fit; then gating and carving again with it (their decisions depend on it). The
+    short fit's crop (its paths stored; a crop does not depend on alpha) is left in
+    ``fit_options['cropped']`` for the fit, which takes it where its box is the same."""
     t = time.perf_counter()
     x0 = np.where(carving.occupied, fit_options["init_depth"], 0.0)
+    free = _free_voxels(rays, carving, grid, fit_options["margin"], options)
+    cropped = None if free["crop"] is None else model.crop(*free["crop"]).with_paths()
     pre = fit_occupancy(model, x0, smoothness=_smoothness(model, fit_options),
                         sparsity=fit_options["sparsity"],
                         iterations=max(1, fit_options["iterations"] // 4), fit_alpha=True,
                         alpha_rounds=0, max_depth=fit_options["max_depth"],
-                        **_free_voxels(rays, carving, grid, fit_options["margin"], options),
-                        progress=options["progress"])
+                        progress=options["progress"], cropped=cropped, **free)
+    fit_options["cropped"] = cropped
     alpha = alpha_given_transmittance(model, binary_transmittance(model, pre.depth),
                                       pre.alpha)
     timings["alpha"] = time.perf_counter() - t
@@ -224,9 +228,16 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
 def _fit(model, rays, carving, grid, fit_options, options, n_spots):
     """The fit from the carving at the level :func:`occupied_level` chooses, scored on the
     crop it ran on (one traversal of its rays for both), with ``compare_with`` (of
-    ``fit_options``) and an empty volume where given."""
+    ``fit_options``) and an empty volume where given; the crop is the alpha
+    calibration's (:func:`_calibrate`) where it has the same box."""
     free = _free_voxels(rays, carving, grid, fit_options["margin"], options)
-    cropped = None if free["crop"] is None else model.crop(*free["crop"]).with_paths()
+    cropped = fit_options.pop("cropped", None)       # the alpha calibration's, if any
+    if cropped is not None and free["crop"] is not None and \
+            np.array_equal(np.asarray(cropped.box), np.asarray(free["crop"])):
+        cropped = replace(cropped, alpha=model.alpha)
+    else:                                            # dropped before another is built
+        cropped = None
+        cropped = None if free["crop"] is None else model.crop(*free["crop"]).with_paths()
     fit = fit_occupancy(model, np.where(carving.occupied, fit_options["init_depth"], 0.0),
                         smoothness=_smoothness(model, fit_options),
                         sparsity=fit_options["sparsity"],
