@@ -84,9 +84,12 @@ def run_sweep(function, tasks, scheduler="local", seed=0, progress=None, n_worke
     cluster = None
     if scheduler == "local":
         import os
+        # CRITICAL only: at shutdown a worker's heartbeat may still reach for the closed
+        # scheduler and log a traceback at ERROR; a task's own failure comes back through
+        # its future (fut.result() below raises it), a lost worker as KilledWorker
         cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1,
                                threads_per_worker=1, processes=True, dashboard_address=":0",
-                               silence_logs=40)
+                               silence_logs=50)
         client = Client(cluster)
     else:
         client = Client(scheduler)
