@@ -462,7 +462,7 @@ def _decode_points(plan, source, out):
     for path, detectors, entry in source:
         f = plan.files[path]
         rows = {plan.channel if ch is None else ch: det for ch, det in detectors.items()}
-        records = read_records(f, f"{entry}.file")
+        records = read_records(f, f"{entry}.file", mmap=True)   # mapped: no copy
         if f.record_type.mode == "T2":
             result = t2_point(records, f.record_type, rows, plan.bin_width / f.resolution,
                               plan.first_bin, out)
@@ -562,11 +562,9 @@ def import_capture(setup, out_path, bin_width=None, compression=None, dtype="uin
     if compression is None:
         compression = "none" if stack_format_of(out_path) == "npz" else DEFAULT_COMPRESSION
     S = plan.setup.geometry.n_detectors
-    records = max(4 * f.n_records for f in plan.files.values())
-    n = decoder_threads()
-    check_allocation("bin_width", (n + 1) * S * plan.n_bins * np.dtype(dtype).itemsize
-                     + n * records, f"{n + 1} measurements of {S} x "
-                                           f"{plan.n_bins} counts and their records")
+    n = decoder_threads()      # the records are memory-mapped: the page cache holds them
+    check_allocation("bin_width", (n + 1) * S * plan.n_bins * np.dtype(dtype).itemsize,
+                     f"{n + 1} measurements of {S} x {plan.n_bins} counts")
     try:
         totals = _write(plan, out_path, dtype, compression, progress, n)
     except InputError as err:
