@@ -20,12 +20,10 @@ says which and why.
 import time
 from dataclasses import replace
 
-import numpy as np
-
 from . import carve, likelihood
 from .carve import carve_stack
-from .cleanup import TRIM_SIDE, fill_cavities
-from .likelihood import likelihood_stack, occupancy_deviances, transient_model
+from .cleanup import TRIM_SIDE
+from .likelihood import likelihood_stack
 from .method import (MIN_SUPPORT, check_trim_side, method_options, passes_options_to,
                      unsure_fraction)
 
@@ -71,29 +69,14 @@ def choose_fit(deviance, voxels, collapse_fraction=COLLAPSE_FRACTION):
                   f"{fit:.1f} against {carving:.1f})")
 
 
-def _check_fit(stack, fit, carved, options):
+def _check_fit(fit, carved):
     """:func:`choose_fit` of the likelihood method's output ``fit`` against the carve
-    method's ``carved``, scored on one model (the fit's grid, alpha and dark levels): the
-    deviances the fit's level choice scored with ``carved`` (its ``compare_with``), else
-    scored here."""
+    method's ``carved``, from the deviances the fit's level choice scored on its own crop
+    (the fit's level sets, ``carved`` as its ``compare_with`` and an empty volume)."""
     result = fit.result
-    scored = result.params.get("deviance", {})
-    if "compared" in scored and result.level in result.params.get("level_deviance", {}):
-        levels = result.params["level_deviance"]
-        deviance = {"fit": levels[result.level], "carving": scored["compared"],
-                    "empty": scored["empty"], "fit_half": levels.get(0.5, levels[
-                        result.level])}
-        return choose_fit(deviance, {"fit": int(fit.occupied.sum()),
-                                     "carving": int(carved.occupied.sum())})
-    model = transient_model(stack, fit.grid, fit.result.alpha, dark=fit.rays.dark,
-                            reference=options.get("reference"),
-                            window_sigmas=options.get("window_sigmas", 3.0),
-                            radius=options.get("radius", 0.4))
-    depth = options.get("max_depth", 5.0)
-    deviance = occupancy_deviances(model, {
-        "fit": fit.occupied, "carving": carved.occupied,
-        "empty": np.zeros(fit.grid.shape, bool),
-        "fit_half": fill_cavities(fit.result.probability >= 0.5)}, depth)
+    levels, scored = result.params["level_deviance"], result.params["deviance"]
+    deviance = {"fit": levels[result.level], "carving": scored["compared"],
+                "empty": scored["empty"], "fit_half": levels.get(0.5, levels[result.level])}
     return choose_fit(deviance, {"fit": int(fit.occupied.sum()),
                                  "carving": int(carved.occupied.sum())})
 
@@ -138,7 +121,7 @@ def run(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
                          progress=progress, **opts)
     t = time.perf_counter()
     keep, why = (True, "not fitted") if fit.result.iterations == 0 else \
-        _check_fit(stack, fit, carved, options)
+        _check_fit(fit, carved)
     timings = {f"carve {k}": v for k, v in carved.timings.items()}
     timings.update(fit.timings, **{"fit check": time.perf_counter() - t})
     unsure_text = f"{100 * unsure:.1f} % of the rays unsure"

@@ -231,12 +231,12 @@ def _fit(model, rays, carving, grid, fit_options, options, n_spots):
     ``fit_options``) and an empty volume where given; the crop is the alpha
     calibration's (:func:`_calibrate`) where it has the same box."""
     free = _free_voxels(rays, carving, grid, fit_options["margin"], options)
-    cropped = fit_options.pop("cropped", None)       # the alpha calibration's, if any
-    if cropped is not None and free["crop"] is not None and \
-            np.array_equal(np.asarray(cropped.box), np.asarray(free["crop"])):
-        cropped = replace(cropped, alpha=model.alpha)
-    else:                                            # dropped before another is built
-        cropped = None
+    reuse = fit_options.pop("cropped", None)         # the alpha calibration's, if any
+    if reuse is not None and free["crop"] is not None and \
+            np.array_equal(np.asarray(reuse.box), np.asarray(free["crop"])):
+        cropped = replace(reuse, alpha=model.alpha)
+    else:
+        reuse = None                                 # dropped before another is built
         cropped = None if free["crop"] is None else model.crop(*free["crop"]).with_paths()
     fit = fit_occupancy(model, np.where(carving.occupied, fit_options["init_depth"], 0.0),
                         smoothness=_smoothness(model, fit_options),
