@@ -176,12 +176,22 @@ class Geometry:
 
 
 def _min_pair_distance(a, b):
-    """Smallest distance between a point of ``a`` (N, 3) and one of ``b`` (M, 3)."""
+    """Smallest distance between a point of ``a`` (N, 3) and one of ``b`` (M, 3): each
+    point of ``a``'s nearest in ``b`` by ``|b|^2 - 2 a.b`` (in blocks; outer products,
+    no BLAS threads), its distance then taken exactly."""
+    if not len(a) or not len(b):
+        return np.inf
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    b2 = (b * b).sum(axis=1)
     best = np.inf
-    block = max(1, 1_000_000 // max(len(b), 1))
+    block = max(1, 1_000_000 // len(b))
     for i in range(0, len(a), block):
-        d = np.linalg.norm(a[i:i + block, None, :] - b[None, :, :], axis=2)
-        best = min(best, float(d.min()))
+        part = a[i:i + block]
+        score = b2 - 2.0 * np.multiply.outer(part[:, 0], b[:, 0])
+        for j in (1, 2):
+            score -= 2.0 * np.multiply.outer(part[:, j], b[:, j])
+        nearest = np.argmin(score, axis=1)
+        best = min(best, float(np.linalg.norm(part - b[nearest], axis=1).min()))
     return best
 
 

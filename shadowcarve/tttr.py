@@ -139,24 +139,43 @@ def _records(records):
     return np.ascontiguousarray(rec)
 
 
-def _out(out, n_rows=None):
-    if not isinstance(out, np.ndarray) or out.ndim != 2 or out.dtype.kind != "u" or \
-            not out.flags.c_contiguous or not out.flags.writeable:
-        raise InputError("out", "expected a writable C-contiguous 2-D unsigned array")
-    if n_rows is not None and out.shape[0] < n_rows:
-        raise InputError("out", f"expected at least {n_rows} rows, found {out.shape[0]}")
-    return out
+def _layout(out, offsets=None, n_rows=None):
+    """``(flat, row_offsets, bin_offsets)``: row ``r``, bin ``b`` of the histograms is
+    ``flat[row_offsets[r] + bin_offsets[b]]``; ``out`` is 2-D (rows, bins) or, with
+    ``offsets = (row_offsets, bin_offsets)``, 1-D."""
+    if offsets is None:
+        if not isinstance(out, np.ndarray) or out.ndim != 2 or out.dtype.kind != "u" or \
+                not out.flags.c_contiguous or not out.flags.writeable:
+            raise InputError("out", "expected a writable C-contiguous 2-D unsigned array")
+        R, T = out.shape
+        rows, bins = np.arange(R, dtype=np.int64) * T, np.arange(T, dtype=np.int64)
+        out = out.reshape(-1)
+    else:
+        if not isinstance(out, np.ndarray) or out.ndim != 1 or out.dtype.kind != "u" or \
+                not out.flags.c_contiguous or not out.flags.writeable:
+            raise InputError("out", "expected a writable contiguous 1-D unsigned array "
+                                    "with offsets")
+        rows, bins = (np.ascontiguousarray(o, dtype=np.int64) for o in offsets)
+        if rows.ndim != 1 or bins.ndim != 1 or not rows.size or not bins.size or \
+                min(rows.min(), bins.min()) < 0 or rows.max() + bins.max() >= out.size:
+            raise InputError("offsets", f"expected (rows,) and (bins,) offsets >= 0 within "
+                                        f"the {out.size} elements of out, found shapes "
+                                        f"{rows.shape}, {bins.shape}")
+    if n_rows is not None and rows.size < n_rows:
+        raise InputError("out", f"expected at least {n_rows} rows, found {rows.size}")
+    return out, rows, bins
 
 
-def _table(bin_of_dtime, rtype, out):
-    """The checked bin of each T3 delay value for ``out``'s bins."""
+def _table(bin_of_dtime, rtype, bins):
+    """The checked bin of each T3 delay value for ``bins`` bin offsets, as the offset of
+    that bin (-1: not kept)."""
     table = np.ascontiguousarray(bin_of_dtime, dtype=np.int64)
     if rtype.mode != "T3" or table.shape != (rtype.dtime_bins,) or \
-            table.max() >= out.shape[1]:
+            table.max() >= bins.size:
         raise InputError("bin_of_dtime", f"expected ({rtype.dtime_bins},) bins below "
-                                         f"{out.shape[1]} of T3 records, found "
+                                         f"{bins.size} of T3 records, found "
                                          f"{table.shape} for {rtype.name}")
-    return table
+    return np.where(table >= 0, bins[np.maximum(table, 0)], -1)
 
 
 def bin_table(n_values, factor, first_bin, n_bins):
@@ -194,7 +213,7 @@ def scan_t3(records, rtype, markers=None):
 
 
 def t3_image(records, rtype, channel, pixel_time, markers, use_frame, row_of_pixel,
-             bin_of_dtime, out):
+             bin_of_dtime, out, offsets=None):
     """Histogram one channel of a T3 image scan into ``out``.
 
     A line runs from its line-start marker to the next line-stop or frame marker; a
@@ -220,7 +239,10 @@ def t3_image(records, rtype, channel, pixel_time, markers, use_frame, row_of_pix
     bin_of_dtime : (rtype.dtime_bins,) int64
         Bin of each delay value (:func:`bin_table`; -1: not kept).
     out : (rows, bins) unsigned int
-        Added to.
+        Added to; or 1-D with ``offsets``.
+    offsets : ((rows,) int, (bins,) int), optional
+        Row ``r``, bin ``b`` is ``out[offsets[0][r] + offsets[1][b]]`` (a layout such as
+        :func:`shadowcarve.io.codecs.chunk_offsets`).
 
     Returns
     -------
@@ -228,12 +250,14 @@ def t3_image(records, rtype, channel, pixel_time, markers, use_frame, row_of_pix
         With ``lines_per_frame``, ``frame_records`` and ``others``.
     """
     from ._kernels import tttr as k
-    out = _out(out)
+    flat, row_offsets, bins = _layout(out, offsets)
     rows = np.ascontiguousarray(row_of_pixel, dtype=np.int64)
-    table = _table(bin_of_dtime, rtype, out)
-    if rows.ndim != 2 or rows.size == 0 or rows.min() < 0 or rows.max() >= out.shape[0]:
+    table = _table(bin_of_dtime, rtype, bins)
+    if rows.ndim != 2 or rows.size == 0 or rows.min() < 0 or \
+            rows.max() >= row_offsets.size:
         raise InputError("row_of_pixel", f"expected (ny, nx) rows of out (0-"
-                                         f"{out.shape[0] - 1}), found shape {rows.shape}")
+                                         f"{row_offsets.size - 1}), found shape "
+                                         f"{rows.shape}")
     if int(pixel_time) < 1 or len(set(markers)) != 3 or 0 in markers:
         raise InputError("pixel_time", f"expected >= 1 sync per pixel and three distinct "
                                        f"markers, found {pixel_time}, {markers}")
@@ -242,8 +266,8 @@ def t3_image(records, rtype, channel, pixel_time, markers, use_frame, row_of_pix
     seen = np.zeros((MAX_FRAMES, 2), np.int64)
     counted, outside, saturated, others, frames = k.t3_image(
         _records(records), rtype.family, int(channel), int(pixel_time), int(markers[0]),
-        int(markers[1]), int(markers[2]), np.asarray(use_frame, dtype=np.bool_), rows,
-        table, out, seen)
+        int(markers[1]), int(markers[2]), np.asarray(use_frame, dtype=np.bool_),
+        row_offsets[rows], table, flat, seen)
     if frames > MAX_FRAMES:
         raise InputError("records", f"more than {MAX_FRAMES} frames")
     return TttrCounts(int(counted), int(outside), int(saturated),
@@ -251,17 +275,18 @@ def t3_image(records, rtype, channel, pixel_time, markers, use_frame, row_of_pix
                       others=int(others))
 
 
-def _row_of_channel(rows):
-    """(64,) int64 row per channel from a dict ``{channel: row}``."""
+def _offset_of_channel(rows, row_offsets):
+    """(64,) int64 offset of each channel's row from a dict ``{channel: row}`` (-1: not
+    kept)."""
     table = np.full(MAX_CHANNELS, -1, np.int64)
     for ch, row in rows.items():
         if not 0 <= int(ch) < MAX_CHANNELS:
             raise InputError("channel", f"expected 0-{MAX_CHANNELS - 1}, found {ch}")
-        table[int(ch)] = int(row)
+        table[int(ch)] = row_offsets[int(row)]
     return table
 
 
-def t3_point(records, rtype, rows, bin_of_dtime, out):
+def t3_point(records, rtype, rows, bin_of_dtime, out, offsets=None):
     """Histogram T3 photons of fixed points: channel ``c`` into row ``rows[c]``.
 
     Parameters
@@ -274,7 +299,9 @@ def t3_point(records, rtype, rows, bin_of_dtime, out):
     bin_of_dtime : (rtype.dtime_bins,) int64
         :func:`bin_table`.
     out : (rows, bins) unsigned int
-        Added to.
+        Added to; or 1-D with ``offsets``.
+    offsets : ((rows,) int, (bins,) int), optional
+        As :func:`t3_image`'s.
 
     Returns
     -------
@@ -282,15 +309,16 @@ def t3_point(records, rtype, rows, bin_of_dtime, out):
         With ``channel_counts``.
     """
     from ._kernels import tttr as k
-    out = _out(out, max(rows.values(), default=-1) + 1)
-    table = _table(bin_of_dtime, rtype, out)
+    flat, row_offsets, bins = _layout(out, offsets, max(rows.values(), default=-1) + 1)
+    table = _table(bin_of_dtime, rtype, bins)
     counts = np.zeros(MAX_CHANNELS, np.int64)
     counted, outside, saturated = k.t3_point(_records(records), rtype.family,
-                                             _row_of_channel(rows), table, out, counts)
+                                             _offset_of_channel(rows, row_offsets), table,
+                                             flat, counts)
     return TttrCounts(int(counted), int(outside), int(saturated), counts)
 
 
-def t2_point(records, rtype, rows, ticks_per_bin, first_bin, out):
+def t2_point(records, rtype, rows, ticks_per_bin, first_bin, out, offsets=None):
     """Histogram T2 photons by their delay after the latest sync.
 
     A photon ``d`` time-tag ticks after the latest sync goes to bin
@@ -310,7 +338,9 @@ def t2_point(records, rtype, rows, ticks_per_bin, first_bin, out):
     first_bin : int
         Bin of the first column of ``out``.
     out : (rows, bins) unsigned int
-        Added to.
+        Added to; or 1-D with ``offsets``.
+    offsets : ((rows,) int, (bins,) int), optional
+        As :func:`t3_image`'s.
 
     Returns
     -------
@@ -318,7 +348,7 @@ def t2_point(records, rtype, rows, ticks_per_bin, first_bin, out):
         With ``channel_counts`` and ``syncs``.
     """
     from ._kernels import tttr as k
-    out = _out(out, max(rows.values(), default=-1) + 1)
+    flat, row_offsets, bins = _layout(out, offsets, max(rows.values(), default=-1) + 1)
     if rtype.mode != "T2":
         raise InputError("records", f"expected T2 records, found {rtype.name}")
     if not (np.isfinite(ticks_per_bin) and ticks_per_bin >= 1) or int(first_bin) < 0:
@@ -326,6 +356,6 @@ def t2_point(records, rtype, rows, ticks_per_bin, first_bin, out):
                                       f"{ticks_per_bin}")
     counts = np.zeros(MAX_CHANNELS, np.int64)
     counted, outside, saturated, syncs = k.t2_point(
-        _records(records), rtype.family, _row_of_channel(rows), float(ticks_per_bin),
-        int(first_bin), out, counts)
+        _records(records), rtype.family, _offset_of_channel(rows, row_offsets),
+        float(ticks_per_bin), int(first_bin), bins, flat, counts)
     return TttrCounts(int(counted), int(outside), int(saturated), counts, int(syncs))

@@ -48,6 +48,20 @@ def test_geometry_validation_names_the_field(kw, field):
         _geometry(**kw)
 
 
+@pytest.mark.parametrize("n, m", [(1, 1), (3, 200), (60, 4400), (2500, 7)])
+def test_the_closest_spot_detector_pair_is_the_brute_force_one(n, m):
+    """Points a few metres from the origin, one pair planted 3 mm apart: the distance
+    equals the minimum over every pair (to rounding), however the sets compare in size."""
+    from shadowcarve.geometry import _min_pair_distance
+    rng = np.random.default_rng(n + m)
+    a, b = rng.uniform(-2, 2, (n, 3)) + [5, 0, 0], rng.uniform(-2, 2, (m, 3)) + [5, 0, 0]
+    b[-1] = a[n // 2] + [0.003, 0.0, 0.0]
+    brute = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2)).min()
+    assert brute <= 0.003 + 1e-12
+    assert _min_pair_distance(a, b) == pytest.approx(brute, rel=1e-12, abs=1e-15)
+    assert _min_pair_distance(b, a) == pytest.approx(brute, rel=1e-12, abs=1e-15)
+
+
 def test_segments_blocked_by_a_cube_follow_the_geometry():
     """A unit cube at the origin: a segment is blocked where the straight line between its
     ends passes through the cube, not where it stops short or passes beside it."""

@@ -214,18 +214,23 @@ def test_bad_detectors_are_stored_as_a_mask(capture, tmp_path):
     assert np.flatnonzero(mask).tolist() == [3, 7]
 
 
-def test_the_spad_channel_must_be_named_when_several_have_photons(tmp_path):
-    rng = np.random.default_rng(6)
-    h = rng.poisson(1.0, size=(1, 2, 2, 2, 16)).astype(np.uint16)
+def _one_image_setup(tmp_path, h):
+    """A 2 x 2 image file of histograms ``h`` (T, Y, X, C, H) and its setup data."""
     ptufile.imwrite(str(tmp_path / "c.ptu"), h, global_resolution=16 * 8e-12,
                     tcspc_resolution=8e-12, pixel_time=1e-6)
-    data = {"format": "shadowcarve.setup/1", "laser_origin": [0.3, -1.5, 0],
+    return {"format": "shadowcarve.setup/1", "laser_origin": [0.3, -1.5, 0],
             "camera_origin": [-0.3, -1.5, 0], "irf_fwhm": 1.28e-10,
             "laser_points": [[0.6, 0.0, 0.0]],
             "detector_points": {"shape": [2, 2], "corner_00": [-0.6, -0.1, -0.1],
                                 "corner_10": [-0.6, 0.1, -0.1],
                                 "corner_01": [-0.6, -0.1, 0.1]},
             "measurements": [{"file": "c.ptu"}]}
+
+
+def test_the_spad_channel_must_be_named_when_several_have_photons(tmp_path):
+    rng = np.random.default_rng(6)
+    h = rng.poisson(1.0, size=(1, 2, 2, 2, 16)).astype(np.uint16)
+    data = _one_image_setup(tmp_path, h)
     assert_refused(["import", _write(tmp_path, data), "--out", tmp_path / "o.h5"],
                    "setup.yaml: channel", "[0, 1]")
     import_capture(_write(tmp_path, dict(data, channel=1)), str(tmp_path / "o.npz"))
@@ -233,6 +238,28 @@ def test_the_spad_channel_must_be_named_when_several_have_photons(tmp_path):
     for iu in range(2):
         for iv in range(2):                       # pixel (line iv, column iu)
             np.testing.assert_array_equal(counts[iu * 2 + iv], h[0, iv, iu, 1])
+
+
+def test_the_channel_found_at_the_start_of_the_file_is_checked_in_all_of_it(tmp_path,
+                                                                          monkeypatch):
+    """The channel is chosen from the first records (here 6): a second channel's photons
+    after them are still refused; where the first records hold no photon, the whole file
+    chooses."""
+    import shadowcarve.io.capture as capture
+    from shadowcarve.io.capture import plan_import
+    monkeypatch.setattr(capture, "CHANNEL_SCAN", 6)
+    h = np.zeros((1, 2, 2, 2, 16), np.uint16)
+    h[0, 0, 0, 0, 3] = 8                        # line 0: channel 0 only
+    h[0, 1, 1, 1, 5] = 2                        # line 1: channel 1 too
+    data = _one_image_setup(tmp_path, h)
+    with pytest.raises(InputError, match=r"channel: .*2 photons in channels other than 0"):
+        import_capture(_write(tmp_path, data), str(tmp_path / "o.npz"))
+    assert not (tmp_path / "o.npz").exists()
+    h[0, 0, 0, 0, 3] = 0                        # nothing at the start: channel 1 alone
+    data = _one_image_setup(tmp_path, h)
+    assert plan_import(_write(tmp_path, data)).channel == 1
+    import_capture(_write(tmp_path, data), str(tmp_path / "o.npz"))
+    assert read_stack(str(tmp_path / "o.npz")).measurement(0)[1 * 2 + 1, 5] == 2
 
 
 def test_outputs_that_are_inputs_are_refused(capture, tmp_path):

@@ -115,6 +115,53 @@ def test_image_pixels_map_to_the_documented_detector_index(tmp_path, image_x):
             assert counts[iu * nv + iv] == 1 + 10 * y + x
 
 
+@pytest.mark.parametrize("rtype, channel", [("PicoHarpT3", 0), ("PicoHarpT3", 2),
+                                            ("HydraHarpT3", 1), ("HydraHarp2T3", 5),
+                                            ("GenericT3", 63)])
+def test_image_records_encoded_by_hand_histogram_by_pixel_and_delay(rtype, channel):
+    """Lines of 6 pixels of 50 syncs (line start 1, stop 2, frame 4) over 300000 syncs
+    (overflow records): each photon of the channel inside a line adds one to its pixel's
+    row at its delay; photons of another channel, between lines or before a line's
+    marker add nothing, and the other channel's are counted apart."""
+    from conftest import encode_t3
+    from shadowcarve.tttr import MAX_FRAMES
+    rng = np.random.default_rng(channel)
+    ny, nx, pixel_time, n_dtime = 4, 6, 50, RECORD_TYPES_BY_NAME[rtype].dtime_bins
+    other = 3 if channel != 3 else 0
+    rows = rng.permutation(ny * nx).reshape(ny, nx)
+    want = np.zeros((ny * nx, 40), np.uint16)
+    events, others, sync = [(0, "marker", 0, 0, 4)], 0, 10
+    for y in range(ny):
+        events.append((sync, "photon", channel, 7, 0))             # before the marker:
+        events.append((sync + 1, "marker", 0, 0, 1))               # not in the line
+        start = sync + 1
+        for x in range(nx):
+            for t in np.sort(rng.integers(0, pixel_time, 5)):
+                ch = channel if rng.random() < 0.8 else other
+                d = int(rng.integers(0, 40))
+                events.append((start + x * pixel_time + int(t), "photon", ch, d, 0))
+                if ch == channel:
+                    want[rows[y, x], d] += 1
+                else:
+                    others += 1
+        stop = start + nx * pixel_time
+        events.append((stop, "marker", 0, 0, 2))
+        events.append((stop + 5, "photon", channel, 3, 0))          # between lines
+        sync = stop + 60_000 + int(rng.integers(0, 9000))           # overflows between
+    events.sort(key=lambda e: (e[0], e[1] == "photon"))
+    records = encode_t3(rtype, events)
+    assert (records >> 28 == 15).any() or rtype != "PicoHarpT3"
+    out = np.zeros((ny * nx, 40), np.uint16)
+    res = t3_image(records, RECORD_TYPES_BY_NAME[rtype], channel, pixel_time, (1, 2, 4),
+                   np.ones(MAX_FRAMES, bool), rows, bin_table(n_dtime, 1, 0, 40), out)
+    np.testing.assert_array_equal(out, want)
+    assert (res.counted, res.outside, res.others) == (want.sum(), 0, others)
+    assert list(res.lines_per_frame) == [ny]
+
+
+RECORD_TYPES_BY_NAME = {t.name: t for t in RECORD_TYPES.values()}
+
+
 def _t3_events(rng, n, period_bins, channels=(0,), markers=False):
     """Time-ordered T3 photons (several per sync at most 1), some markers."""
     syncs = np.sort(rng.choice(400_000, size=n, replace=False))

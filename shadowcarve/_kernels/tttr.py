@@ -83,21 +83,22 @@ def decode(rec, family):
 
 
 @numba.njit(cache=True, inline="always")
-def add_photon(out, row, b, top):
-    """Add one photon to ``out[row, b]`` unless that bin holds ``top``; whether added."""
-    if out[row, b] == top:
+def add_photon(flat, at, top):
+    """Add one photon to ``flat[at]`` unless that bin holds ``top``; whether added."""
+    if flat[at] == top:
         return False
-    out[row, b] += 1
+    flat[at] += 1
     return True
 
 
 @numba.njit(cache=True, nogil=True)
 def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_bit,
-             use_frame, row_of_pixel, bin_of_dtime, out, frames_seen):
-    """Add the photons of ``channel`` in the frames where ``use_frame`` is True to
-    ``out`` (rows, bins): a photon at ``s`` syncs after the start of line ``y`` falls in
-    pixel ``x = s // pixel_time`` (``0 <= x < nx``) and goes to row ``row_of_pixel[y, x]``
-    and bin ``bin_of_dtime[dtime]`` (-1: outside the bins). A line is open from its start
+             use_frame, offset_of_pixel, offset_of_dtime, flat, frames_seen):
+    """Add the photons of ``channel`` in the frames where ``use_frame`` is True to the
+    histograms in ``flat`` (1-D): a photon at ``s`` syncs after the start of line ``y``
+    falls in pixel ``x = s // pixel_time`` (``0 <= x < nx``) and goes to element
+    ``offset_of_pixel[y, x] + offset_of_dtime[dtime]`` (``offset_of_dtime`` -1: outside
+    the bins). A line is open from its start
     marker to the next line-stop, frame or line-start marker; a photon timed before the
     marker of its line is not counted (markers are coarser than photons). Photons are in
     time order among themselves. Line starts of frame ``f`` are counted into
@@ -108,16 +109,15 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
 
     Returns ``(counted, outside, saturated, others, frames)``: photons added, photons of
     the channel in open lines whose delay falls outside the bins, additions that would
-    have overflowed ``out``'s dtype (not made), photons of other channels, and the
+    have overflowed ``flat``'s dtype (not made), photons of other channels, and the
     frames seen.
     """
-    ny, nx = row_of_pixel.shape
+    ny, nx = offset_of_pixel.shape
     n = records.shape[0]
-    top = out.dtype.type(np.iinfo(out.dtype).max)
+    top = flat.dtype.type(np.iinfo(flat.dtype).max)
     step, one, nxu = np.uint64(pixel_time), np.uint64(1), np.uint64(nx)
     line_bits = line_start | line_stop | frame_bit
-    flat, n_bins = out.reshape(-1), np.uint64(out.shape[1])   # unsigned flat indices:
-    ovf = np.uint64(0)                                         # no wraparound checks
+    ovf = np.uint64(0)                        # unsigned flat indices: no wraparound checks
     frame, line = -1, -1
     counted, outside, saturated, others = 0, 0, 0, 0
     i = 0
@@ -144,8 +144,8 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
                 continue
             start = ovf + np.uint64(nsync)
             edge, x = start + step, np.uint64(0)        # end of pixel x
-            pixels = row_of_pixel[line]
-            base = np.uint64(pixels[0]) * n_bins         # out's flat index of (x, 0)
+            pixels = offset_of_pixel[line]
+            base = np.uint64(pixels[0])                  # flat index of (x, bin 0)
             while i < n:                           # in a line: its photons
                 kind, ch, nsync, dtime, marker, inc = decode(records[i], family)
                 if kind == MARKER and marker & line_bits:
@@ -168,8 +168,8 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
                         edge += step
                     if x >= nxu:
                         continue
-                    base = np.uint64(pixels[int(x)]) * n_bins
-                b = bin_of_dtime[dtime]
+                    base = np.uint64(pixels[int(x)])
+                b = offset_of_dtime[dtime]
                 if b < 0:
                     outside += 1
                 else:
@@ -183,27 +183,27 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
 
 
 @numba.njit(cache=True, nogil=True)
-def t3_point(records, family, row_of_channel, bin_of_dtime, out, channel_counts):
-    """Add T3 photons to ``out`` (rows, bins): channel ``c`` goes to row
-    ``row_of_channel[c]`` (-1: not kept), bin ``bin_of_dtime[dtime]`` (-1: outside);
-    photons of every channel are counted into ``channel_counts`` (64,).
+def t3_point(records, family, offset_of_channel, offset_of_dtime, flat, channel_counts):
+    """Add T3 photons to the histograms in ``flat`` (1-D): channel ``c`` goes to element
+    ``offset_of_channel[c] + offset_of_dtime[dtime]`` (-1 in either: not kept, outside
+    the bins); photons of every channel are counted into ``channel_counts`` (64,).
 
     Returns ``(counted, outside, saturated)`` as :func:`t3_image`.
     """
-    top = out.dtype.type(np.iinfo(out.dtype).max)
+    top = flat.dtype.type(np.iinfo(flat.dtype).max)
     counted, outside, saturated = 0, 0, 0
     for i in range(records.shape[0]):
         kind, ch, _, dtime, _, _ = decode(records[i], family)
         if kind != PHOTON:
             continue
         channel_counts[ch] += 1
-        if row_of_channel[ch] < 0:
+        if offset_of_channel[ch] < 0:
             continue
-        b = bin_of_dtime[dtime]
+        b = offset_of_dtime[dtime]
         if b < 0:
             outside += 1
             continue
-        if add_photon(out, row_of_channel[ch], b, top):
+        if add_photon(flat, offset_of_channel[ch] + b, top):
             counted += 1
         else:
             saturated += 1
@@ -211,17 +211,19 @@ def t3_point(records, family, row_of_channel, bin_of_dtime, out, channel_counts)
 
 
 @numba.njit(cache=True, nogil=True)
-def t2_point(records, family, row_of_channel, ticks_per_bin, first_bin, out,
-             channel_counts):
+def t2_point(records, family, offset_of_channel, ticks_per_bin, first_bin,
+             offset_of_bin, flat, channel_counts):
     """Histogram T2 photons by their delay after the latest sync: a photon ``d`` ticks
-    after it goes to bin ``floor(d / ticks_per_bin) - first_bin`` of row
-    ``row_of_channel[c]``; photons before the first sync are not counted. Photons per
-    channel are added to ``channel_counts`` (64,).
+    after it is in bin ``b = floor(d / ticks_per_bin) - first_bin`` (kept where ``0 <= b
+    < offset_of_bin.size``) and goes to element ``offset_of_channel[c] +
+    offset_of_bin[b]`` of ``flat`` (1-D) for its channel ``c`` (-1: not kept); photons
+    before the first sync are not counted. Photons per channel are added to
+    ``channel_counts`` (64,).
 
     Returns ``(counted, outside, saturated, syncs)``.
     """
-    n_bins = out.shape[1]
-    top = out.dtype.type(np.iinfo(out.dtype).max)
+    n_bins = offset_of_bin.shape[0]
+    top = flat.dtype.type(np.iinfo(flat.dtype).max)
     ovf = np.uint64(0)
     last = np.uint64(0)
     syncs, counted, outside, saturated = 0, 0, 0, 0
@@ -234,14 +236,14 @@ def t2_point(records, family, row_of_channel, ticks_per_bin, first_bin, out,
             syncs += 1
         elif kind == PHOTON:
             channel_counts[ch] += 1
-            if syncs == 0 or row_of_channel[ch] < 0:
+            if syncs == 0 or offset_of_channel[ch] < 0:
                 continue
             delay = ovf + np.uint64(tag) - last
             b = int(np.floor(delay / ticks_per_bin)) - first_bin
             if b < 0 or b >= n_bins:
                 outside += 1
                 continue
-            if add_photon(out, row_of_channel[ch], b, top):
+            if add_photon(flat, offset_of_channel[ch] + offset_of_bin[b], top):
                 counted += 1
             else:
                 saturated += 1

@@ -41,6 +41,11 @@ DTYPES = ("uint16", "uint32")
 DECODERS = 8
 
 
+#: records at the start of the first file whose photons choose the SPAD's channel where
+#: the setup names none (every photon of every file is then checked to be in it)
+CHANNEL_SCAN = 1 << 20
+
+
 def decoder_threads():
     """Measurements :func:`import_capture` decodes at once on this machine."""
     try:
@@ -320,12 +325,15 @@ def _channel(setup, files, kind):
                              f"{len(first.curves)} curves; say which is the SPAD's")
         return 0, False
     from ..tttr import scan_t3, t2_point
-    records = read_records(first, "measurements[0].file")
-    if first.record_type.mode == "T2":
-        counts = t2_point(records, first.record_type, {}, 1.0, 0,
-                          np.zeros((1, 1), np.uint8)).channel_counts
-    else:
-        counts = scan_t3(records, first.record_type).channel_counts
+    records = read_records(first, "measurements[0].file", mmap=True)
+    for part in (records[:CHANNEL_SCAN], records):   # the whole file where the start
+        if first.record_type.mode == "T2":           # holds no photon
+            counts = t2_point(part, first.record_type, {}, 1.0, 0,
+                              np.zeros((1, 1), np.uint8)).channel_counts
+        else:
+            counts = scan_t3(part, first.record_type).channel_counts
+        if counts.any() or part.size == records.size:
+            break
     return _only_channel(counts, first.path), False
 
 
@@ -419,8 +427,9 @@ def _check_counts(plan, result, path, used):
         if other or result.others:
             where = f"channels {sorted({plan.channel, *other})}" if other else \
                 f"{result.others} photons in channels other than {plan.channel}"
-            raise InputError("channel", f"'{path}' has {where} (the first file only "
-                                        f"channel {plan.channel}); say which is the SPAD")
+            raise InputError("channel", f"'{path}' has {where} (channel {plan.channel} "
+                                        f"was the only one at the start of the first "
+                                        f"file); say which is the SPAD")
 
 
 def _rows_of_pixels(plan, ny, nx):
@@ -430,7 +439,7 @@ def _rows_of_pixels(plan, ny, nx):
     return x * nv + y if plan.setup.image_x == "u" else y * nv + x
 
 
-def _decode_image(plan, source, out):
+def _decode_image(plan, source, out, offsets):
     """One image measurement: every complete frame of a file, or one frame's records."""
     from ..tttr import MAX_FRAMES, bin_table, t3_image
     path, frame, entry = source
@@ -445,18 +454,18 @@ def _decode_image(plan, source, out):
     else:                                      # the frame's records: frame 0 of them
         records, use = records[frame[0]:frame[1]], np.ones(1, bool)
     args = (records, f.record_type, plan.channel, f.pixel_time, f.markers)
-    result = t3_image(*args, use, rows, table, out)
+    result = t3_image(*args, use, rows, table, out, offsets)
     complete = result.lines_per_frame >= ny
     dropped = 0
     if frame == "sum" and not complete.all():          # incomplete frames: leave them out
         dropped = int((~complete).sum())
         out[:] = 0
-        result = t3_image(*args, complete, rows, table, out)
+        result = t3_image(*args, complete, rows, table, out, offsets)
     _check_counts(plan, result, path, {plan.channel})
     return result.counted, result.outside, dropped
 
 
-def _decode_points(plan, source, out):
+def _decode_points(plan, source, out, offsets):
     from ..tttr import bin_table, t2_point, t3_point
     photons = outside = 0
     for path, detectors, entry in source:
@@ -465,17 +474,17 @@ def _decode_points(plan, source, out):
         records = read_records(f, f"{entry}.file", mmap=True)   # mapped: no copy
         if f.record_type.mode == "T2":
             result = t2_point(records, f.record_type, rows, plan.bin_width / f.resolution,
-                              plan.first_bin, out)
+                              plan.first_bin, out, offsets)
         else:
             table = bin_table(f.record_type.dtime_bins, plan.factor, plan.first_bin,
                               plan.n_bins)
-            result = t3_point(records, f.record_type, rows, table, out)
+            result = t3_point(records, f.record_type, rows, table, out, offsets)
         _check_counts(plan, result, path, set(rows))
         photons, outside = photons + result.counted, outside + result.outside
     return photons, outside, 0
 
 
-def _decode_curves(plan, source, out):
+def _decode_curves(plan, source, out, offsets):
     photons = outside = 0
     top = np.iinfo(out.dtype).max
     for path, detectors, entry in source:
@@ -490,20 +499,26 @@ def _decode_curves(plan, source, out):
                 raise InputError("dtype", f"'{path}': a bin holds {int(kept.max())} counts, "
                                           f"more than {out.dtype} holds; store wider "
                                           f"counts (dtype uint32)")
-            out[det, :kept.size] = kept
+            out[offsets[0][det] + offsets[1][:kept.size]] = kept
             photons += int(kept.sum())
             outside += int(raw.sum(dtype=np.uint64)) - int(kept.sum())
     return photons, outside, 0
 
 
 def _decode(plan, k, dtype, writer):
-    """Measurement ``k`` as ``writer`` prepares its ``(S, T)`` counts (checked and
-    compressed: work for this thread, not the one that writes)."""
-    out = np.zeros((plan.setup.geometry.n_detectors, plan.n_bins), dtype)
+    """Measurement ``k`` as ``writer`` prepares its counts (checked and compressed: work
+    for this thread, not the one that writes), decoded straight into the writer's chunks
+    where it takes them (:meth:`~shadowcarve.io.StackWriter.chunk_offsets`)."""
+    S, T = plan.setup.geometry.n_detectors, plan.n_bins
+    chunked = writer.chunk_offsets()
+    layout = chunked or (np.arange(S, dtype=np.int64) * T, np.arange(T, dtype=np.int64),
+                         S * T)
+    out = np.zeros(layout[2], dtype)
     decode = {"image": _decode_image, "point": _decode_points,
               "histogram": _decode_curves}[plan.kind]
-    photons, outside, dropped = decode(plan, plan.sources[k], out)
-    return _Decoded(writer.prepare(out), photons, outside, dropped)
+    photons, outside, dropped = decode(plan, plan.sources[k], out, layout[:2])
+    counts = out if chunked is not None else out.reshape(S, T)
+    return _Decoded(writer.prepare(counts), photons, outside, dropped)
 
 
 def _extra(plan):

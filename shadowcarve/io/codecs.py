@@ -10,7 +10,8 @@ reader in :mod:`shadowcarve.io` decodes them. The layout and filter ids are in
 The chunks of the uncompressed and LZ4 codecs can also be encoded here, outside HDF5
 (:func:`encode_chunks`: the LZ4 filter's framing with python-lz4, then HDF5's Fletcher-32
 checksum), so that several threads compress while one writes them
-(``h5py``'s ``write_direct_chunk``); the file is the same to every reader.
+(``h5py``'s ``write_direct_chunk``); the file is the same to every reader. A measurement
+laid out chunk after chunk (:func:`chunk_offsets`) is encoded without copying a chunk.
 """
 
 import struct
@@ -21,7 +22,7 @@ from ..errors import InputError
 
 __all__ = ["COMPRESSIONS", "DEFAULT_COMPRESSION", "CHUNK_BINS", "ENCODED_HERE",
            "check_compression", "h5py_with_filters", "dataset_options", "chunk_shape",
-           "codec_text", "chunk_starts", "encode_chunks", "fletcher32"]
+           "codec_text", "chunk_starts", "chunk_offsets", "encode_chunks", "fletcher32"]
 
 #: Codec names of the counts of an HDF5 stack: uncompressed, Blosc2 (LZ4 or Zstd inside,
 #: byte-shuffled), plain Zstd and LZ4 (hdf5plugin), and HDF5's own gzip (deflate) and lzf.
@@ -178,14 +179,56 @@ def _lz4_frame(raw):
     return struct.pack(">QII", n, n, len(packed)) + packed
 
 
+def chunk_offsets(shape, chunks):
+    """Where the counts of one measurement lie when its chunks are laid out one after
+    another (:func:`chunk_starts` order, edge chunks padded to the full chunk): count
+    ``(s, b)`` is element ``row_offsets[s] + bin_offsets[b]`` of a flat buffer of
+    ``size`` elements, and chunk ``i`` is elements ``[i n, (i + 1) n)``, ``n = rows bins``.
+
+    Parameters
+    ----------
+    shape : (K, S, T) tuple of int
+    chunks : (1, rows, bins) tuple of int
+
+    Returns
+    -------
+    row_offsets : (S,) int64
+    bin_offsets : (T,) int64
+    size : int
+    """
+    _, S, T = (int(n) for n in shape)
+    _, rows, bins = (int(n) for n in chunks)
+    per_row_of_chunks = -(-T // bins) * rows * bins
+    s, b = np.arange(S, dtype=np.int64), np.arange(T, dtype=np.int64)
+    row_offsets = (s // rows) * per_row_of_chunks + (s % rows) * bins
+    bin_offsets = (b // bins) * (rows * bins) + b % bins
+    return row_offsets, bin_offsets, -(-S // rows) * per_row_of_chunks
+
+
+def _chunk_bytes(block, shape, chunks):
+    """The raw bytes of each chunk of ``block`` (``(S, T)``, or flat in the layout of
+    :func:`chunk_offsets`), in :func:`chunk_starts` order, one at a time."""
+    _, rows, bins = chunks
+    n = rows * bins
+    for i, (r, b) in enumerate(chunk_starts(shape, chunks)):
+        if block.ndim == 1:
+            yield block[i * n:(i + 1) * n].data.cast("B")
+            continue
+        part = block[r:r + rows, b:b + bins]
+        if part.shape != (rows, bins):
+            part = np.pad(part, ((0, rows - part.shape[0]), (0, bins - part.shape[1])))
+        yield np.ascontiguousarray(part).data.cast("B")
+
+
 def encode_chunks(block, shape, chunks, compression):
     """The stored bytes of every chunk of one measurement, as HDF5 writes them with
     codec ``compression`` (:data:`ENCODED_HERE`) and Fletcher-32 checksums.
 
     Parameters
     ----------
-    block : (S, T) array
-        Counts in the dataset's dtype.
+    block : (S, T) array or (size,) array
+        Counts in the dataset's dtype, or the same laid out chunk by chunk
+        (:func:`chunk_offsets`; no chunk is copied then).
     shape : (K, S, T) tuple of int
     chunks : (1, rows, bins) tuple of int
         The dataset's chunks (:func:`chunk_shape`); edge chunks are padded with zeros
@@ -202,13 +245,12 @@ def encode_chunks(block, shape, chunks, compression):
     if name not in ENCODED_HERE:
         raise InputError("compression", f"expected one of {', '.join(ENCODED_HERE)} to "
                                         f"encode chunks here, found {compression!r}")
-    _, rows, bins = chunks
+    block = np.asarray(block)
+    if block.ndim == 1 and block.size != chunk_offsets(shape, chunks)[2]:
+        raise InputError("block", f"expected {chunk_offsets(shape, chunks)[2]} counts laid "
+                                  f"out chunk by chunk, found {block.size}")
     out = []
-    for r, b in chunk_starts(shape, chunks):
-        part = block[r:r + rows, b:b + bins]
-        if part.shape != (rows, bins):
-            part = np.pad(part, ((0, rows - part.shape[0]), (0, bins - part.shape[1])))
-        raw = np.ascontiguousarray(part).data.cast("B")
+    for start, raw in zip(chunk_starts(shape, chunks), _chunk_bytes(block, shape, chunks)):
         data = _lz4_frame(raw) if name == "lz4" else bytes(raw)
-        out.append(((r, b), data + struct.pack("<I", fletcher32(data))))
+        out.append((start, data + struct.pack("<I", fletcher32(data))))
     return out

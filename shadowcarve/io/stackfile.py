@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import InputError, as_positive_scalar
 from ._hdf5_checks import read_small
-from .codecs import CHUNK_BINS, check_compression
+from .codecs import CHUNK_BINS, ENCODED_HERE, check_compression, chunk_offsets
 from .files import begin, discard, finish, not_a_file
 from .hdf5 import H5Sink, read_h5
 from .npz import NpzSink, read_npz
@@ -152,10 +152,26 @@ class StackWriter:
             discard(self._tmp)
             raise
 
+    def chunk_offsets(self):
+        """Where :meth:`prepare` takes a measurement laid out chunk by chunk, so that no
+        chunk is copied: ``(row_offsets, bin_offsets, size)`` of
+        :func:`~shadowcarve.io.codecs.chunk_offsets` for an HDF5 file whose codec is
+        encoded here, else None (pass ``(S, T)`` counts)."""
+        if self.kind != "h5" or self._sink.compression not in ENCODED_HERE:
+            return None
+        return chunk_offsets(self.shape, self._sink.chunks)
+
     def prepare(self, counts):
-        """``(S, T)`` counts checked and, for an HDF5 file, compressed chunk by chunk
-        where the codec allows (:func:`~shadowcarve.io.codecs.encode_chunks`): work for
-        any thread, no file touched. Pass the result to :meth:`write`."""
+        """``(S, T)`` counts (or, where :meth:`chunk_offsets` says so, the flat counts in
+        that layout) checked and, for an HDF5 file, compressed chunk by chunk where the
+        codec allows (:func:`~shadowcarve.io.codecs.encode_chunks`): work for any
+        thread, no file touched. Pass the result to :meth:`write`."""
+        if np.ndim(counts) == 1 and self.chunk_offsets() is not None:
+            block = np.asarray(counts)
+            if block.dtype != self.dtype:
+                raise InputError(f"field 'transients': expected {self.dtype} counts laid "
+                                 f"out chunk by chunk, found {block.dtype}")
+            return _Prepared(self._sink.encode(block))
         block = _check_block(counts, self.shape, self.dtype)
         return _Prepared(self._sink.encode(block) if self.kind == "h5" else block)
 
