@@ -65,6 +65,9 @@ class Backprojection:
     occupied, unobserved : (nx, ny, nz) bool
     solver : str
     alpha_source : str
+    shadowed : bool
+        Whether the rays miss light beyond their noise (:func:`shadow_significant`);
+        False leaves nothing occupied (an empty scene, or too few photons per ray).
     """
 
     grid: object
@@ -77,6 +80,7 @@ class Backprojection:
     unobserved: np.ndarray
     solver: str = "bp"
     alpha_source: str = "backprojected space"
+    shadowed: bool = True
 
 
 def auto_threshold(values, fraction=0.9, quantile=99.9):
@@ -128,9 +132,17 @@ def _data_terms(op, stack, dark, progress):
     return m0, m1, var
 
 
+#: the chance that a standard normal exceeds 3 (the tail that :func:`shadow_significant`
+#: counts rays in)
+_TAIL_3 = 0.0013498980316301
+
+
 def shadow_significant(deficit, expected, variance, z=5.0, fraction=0.1):
-    """Whether any ray is missing light beyond noise: a deficit of more than ``z``
-    Poisson standard deviations and more than ``fraction`` of its expected light.
+    """Whether the rays miss light beyond noise: one ray with a deficit of more than
+    ``z`` Poisson standard deviations, or more rays beyond 3 standard deviations than
+    noise puts there (their count above ``n p + z sqrt(n p) + z``, ``p`` the normal tail
+    beyond 3: a few photons per ray leave no ray alone significant, while thousands
+    together are), each also missing more than ``fraction`` of its expected light.
 
     Parameters
     ----------
@@ -147,7 +159,17 @@ def shadow_significant(deficit, expected, variance, z=5.0, fraction=0.1):
     with np.errstate(divide="ignore", invalid="ignore"):
         zs = deficit / np.sqrt(np.asarray(variance, float))
         frac = deficit / np.asarray(expected, float)
-    return bool(np.any((zs > z) & (frac > fraction)))
+    dark = frac > fraction
+    if np.any(dark & (zs > z)):
+        return True
+    chance = deficit.size * _TAIL_3
+    if np.sum(dark & (zs > 3.0)) > chance + z * np.sqrt(chance) + z:
+        return True
+    # beyond 2 deviations and a quarter of the light: noise (and a calibration's errors)
+    # make rays brighter as often as darker, a shadow only darker
+    darker = np.sum((zs > 2.0) & (frac > 0.25))
+    brighter = np.sum((zs < -2.0) & (frac < -0.25))
+    return bool(darker > 2 * brighter + z * np.sqrt(brighter) + z)
 
 
 def _check_options(solver, alpha, threshold, iterations):
@@ -231,13 +253,14 @@ def backproject_stack(stack, resolution=128, volume=None, tof=True, alpha=None,
     poisson = is_photon_counts(stack)                # counts, else expected counts
     peak = _peak_mass(op)
     var = var + op.weights * peak * alpha * m0 if poisson else np.zeros_like(var)
-    if not shadow_significant(alpha * m0 - m1, alpha * m0, var):
+    shadowed = shadow_significant(alpha * m0 - m1, alpha * m0, var)
+    if not shadowed:
         occupied[:] = False      # no ray is darker than its noise: an empty scene
     return Backprojection(grid=grid, value=value.reshape(shape), b0=b0.reshape(shape),
                           b1=b1.reshape(shape), alpha=alpha, threshold=thr,
                           occupied=occupied.reshape(shape),
                           unobserved=~observed.reshape(shape), solver=solver,
-                          alpha_source=source)
+                          alpha_source=source, shadowed=shadowed)
 
 
 def solve_bounded(op, stack, dark, alpha, x0=None, method="pgd", iterations=20,

@@ -264,6 +264,12 @@ def _median(x):
     return float(np.median(x)) if x.size else None
 
 
+def _scaled(value, scale, unit, spec=".1f"):
+    """``value * scale`` formatted with its unit, or ``'unknown'`` for None (no finite
+    value)."""
+    return "unknown" if value is None else f"{format(value * scale, spec)} {unit}"
+
+
 # ---------------------------------------------------------------------------------------
 # the response as the calibration kernels take it
 
@@ -1624,17 +1630,21 @@ def summary_lines(calibration):
                  f"{c.seconds:.2f} s): delay {c.delay * 1e12:+.1f} +- "
                  f"{c.delay_sigma * 1e12:.1f} ps ({done('delay')})"]
         est = np.isfinite(c.detector_offsets_sigma)
-        if "offsets" in c.estimated:
+        if "offsets" in c.estimated and est.any():
             lines.append(f"  detector offsets of {int(est.sum())} points: rms "
                          f"{_rms(c.detector_offsets[est]) * 1e12:.1f} ps, largest "
                          f"{np.abs(c.detector_offsets[est]).max() * 1e12:.1f} ps, median "
-                         f"uncertainty {_median(c.detector_offsets_sigma) * 1e12:.1f} ps "
+                         f"uncertainty {_scaled(_median(c.detector_offsets_sigma), 1e12, 'ps')}"
+                         f" ({done('offsets')})")
+        elif "offsets" in c.estimated:
+            lines.append(f"  detector offsets: none with a finite uncertainty "
                          f"({done('offsets')})")
         if "spots" in c.estimated:
             move = np.linalg.norm(c.laser_points - c.written_laser_points, axis=1)
             lines.append(f"  spot positions: moved rms {_rms(move) * 1e3:.1f} mm, largest "
                          f"{move.max() * 1e3:.1f} mm, median uncertainty "
-                         f"{_median(c.spot_sigma) * 1e3:.2f} mm ({done('spots')})")
+                         f"{_scaled(_median(c.spot_sigma), 1e3, 'mm', '.2f')} "
+                         f"({done('spots')})")
         if c.gains:
             lines.append("  log-likelihood gain of each part (nats): " + ", ".join(
                 f"{k} {'-' if v is None else format(v, '.3g')}" for k, v in c.gains.items()) +

@@ -596,13 +596,22 @@ def empty_cause(rec, geometry):
     if not rays_in_box(g.laser_points[ll], g.detector_points[ss], lo, hi).any():
         return ("volume", f"no segment from a spot to a detector point crosses the volume "
                           f"{box}, so no ray sees into it", True)
+    if rec.rays is None and not getattr(rec.result, "shadowed", True):
+        return (None, "no ray misses light beyond its noise: an empty scene, or too few "
+                      "photons per ray for backprojection (carving decides ray by ray)",
+                False)
     if rec.rays is None:
         return ("threshold", "no voxel reaches the threshold (`threshold`)", False)
     shadowed = rec.rays.state < 0
     if not shadowed.any():
-        return (None, f"gating found no shadowed ray ({rec.rays.counts['lit']} lit, "
-                      f"{rec.rays.counts['unknown']} unknown): an empty scene, or shadows "
-                      f"too faint for `min_evidence`", False)
+        lit, unknown = rec.rays.counts["lit"], rec.rays.counts["unknown"]
+        why = ("most rays undecided: with intensity only, the spots on together add up to "
+               "one number per detector point, which tells few lit rays from shadowed "
+               "ones (time of flight tells them apart)"
+               if unknown > lit and not rec.rays.tof else
+               "an empty scene, or shadows too faint for `min_evidence`")
+        return (None, f"gating found no shadowed ray ({lit} lit, {unknown} unknown): {why}",
+                False)
     ll, ss = np.nonzero(shadowed)
     crossing = int(rays_in_box(g.laser_points[ll], g.detector_points[ss], lo, hi).sum())
     if crossing == 0:

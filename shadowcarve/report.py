@@ -27,7 +27,7 @@ from .metrics import (DEFAULT_TAUS, explain_hausdorff, grid_occupancy, surface_m
                       surface_pair, surface_reference, volume_metrics)
 from .method import sure_lit
 from .pipeline import METHODS as PIPELINE_METHODS
-from .pipeline import calibrated, check_outputs, exact_hull, reconstruct
+from .pipeline import calibrated, check_outputs, empty_cause, exact_hull, reconstruct
 from .report_html import write_html
 
 __all__ = ["METHODS", "compare", "report_reconstructions", "score", "load_ground_truth",
@@ -190,6 +190,8 @@ def _write_report(recs, stack, stack_path, gt_path, report_dir, n_samples, taus,
                                                           reference=reference)
         row = dict(method=name, **score(rec, gt, truth, hull, n_samples, taus, pair),
                    timings={k: round(v, 3) for k, v in rec.timings.items()})
+        if not np.any(rec.occupied):
+            row["empty_because"] = empty_cause(rec, stack.geometry)[1].replace("`", "")
         if rec.mesh is not None:
             row["mesh"] = os.path.join(report_dir, f"{name}.ply")
             write_mesh(rec.mesh, row["mesh"])
@@ -521,6 +523,9 @@ def report_notes(report):
     for row in report["methods"]:
         if row.get("hausdorff_explained"):
             notes.append(f"{row['method']}: {row['hausdorff_explained']}")
+        if row.get("empty_because"):
+            notes.append(f"{row['method']}: nothing occupied, no mesh: "
+                         f"{row['empty_because']}.")
     if report.get("one_spot_per_measurement"):
         notes.append("Every measurement lights one spot (per-spot patterns): each detector's "
                      "transient then holds the arrival of a single segment, so "

@@ -163,3 +163,58 @@ def test_operator_checks_its_inputs(small_geometry, small_operator):
             shadow_operator(small_geometry, kw["patterns"], grid, kw["n_bins"], kw["t0"],
                             kw["bin_width"], kw["irf_fwhm"])
         assert err.value.param == name
+
+
+def _level_stack(geometry, visibility, photons, patterns, seed, stack_from_visibility):
+    from shadowcarve import radiance_weights
+    alpha = photons / radiance_weights(geometry).max()      # the brightest ray's photons
+    return stack_from_visibility(geometry, visibility, patterns, alpha=alpha, dark=0.002,
+                                 seed=seed)
+
+
+@pytest.mark.parametrize("measurements", [None, 4])
+def test_a_few_photons_per_ray_backproject_the_shape_and_an_empty_scene_nothing(
+        small_geometry, sphere_visibility, stack_from_visibility, measurements):
+    """At 15 and 8 photons per ray no shadowed ray alone is 5 standard deviations dark,
+    but hundreds are beyond 3 or 2 where noise puts a few (and as many brighter): the
+    sphere backprojects much as from its noiseless stack (IoU of the occupied voxels
+    above 0.8), and the empty scene at 8, 15 and 300 photons to nothing."""
+    g = small_geometry
+    patterns = None if measurements is None else grouped_patterns(g.n_spots, measurements)
+    for photons in (15.0, 8.0):
+        clean = backproject_stack(_level_stack(g, sphere_visibility, photons, patterns, None,
+                                               stack_from_visibility), resolution=32)
+        noisy = backproject_stack(_level_stack(g, sphere_visibility, photons, patterns, 1,
+                                               stack_from_visibility), resolution=32)
+        assert noisy.shadowed and clean.occupied.sum() > 500
+        both = (noisy.occupied & clean.occupied).sum()
+        assert both / (noisy.occupied | clean.occupied).sum() > 0.8
+    empty = np.ones_like(sphere_visibility)
+    for photons in (8.0, 15.0, 300.0):
+        for seed in (1, 2):
+            res = backproject_stack(_level_stack(g, empty, photons, patterns, seed,
+                                                 stack_from_visibility), resolution=32)
+            assert not res.shadowed and not res.occupied.any()
+
+
+def test_the_shadow_rules_count_rays_against_chance_and_against_brighter_rays():
+    """2160 rays of 15 expected photons: 3 rays 3.2 deviations dark are chance, 30 are
+    not; 60 rays 2.5 deviations (and 65 %) dark against 10 as bright are a shadow, against
+    40 as bright noise."""
+    from shadowcarve.backproject import shadow_significant
+    n, lam = 2160, 15.0
+    expected, variance = np.full(n, lam), np.full(n, lam)
+    deficit = np.zeros(n)
+    deficit[:3] = 3.2 * np.sqrt(lam)
+    assert not shadow_significant(deficit, expected, variance)
+    deficit[:30] = 3.2 * np.sqrt(lam)
+    assert shadow_significant(deficit, expected, variance)
+    deficit[:] = 0.0
+    deficit[:60] = 2.5 * np.sqrt(lam)
+    deficit[-10:] = -2.5 * np.sqrt(lam)
+    assert shadow_significant(deficit, expected, variance)
+    deficit[-40:] = -2.5 * np.sqrt(lam)
+    assert not shadow_significant(deficit, expected, variance)
+    deficit[:] = 0.0
+    deficit[0] = 5.5 * np.sqrt(lam)                       # one ray alone, far enough
+    assert shadow_significant(deficit, expected, variance)

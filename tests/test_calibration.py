@@ -327,3 +327,26 @@ def test_timing_fields_at_their_limits_give_an_estimate_or_nothing(tmp_path, fie
     cal = calibrate_stack(odd)
     assert np.isfinite(cal.delay) or not cal.applied
     assert set(cal.applied) <= {"delay", "offsets", "spots"}
+
+
+def test_the_summary_says_unknown_where_no_uncertainty_is_finite(tmp_path):
+    """Spots placed from whole transients may carry no finite uncertainty, and so may
+    every detector offset: the summary's lines say so, and give the moves and medians
+    where there are numbers."""
+    from dataclasses import replace
+
+    from shadowcarve.calibration import summary_lines
+    stack, _ = _stack(tmp_path, "torus", (24, 16), None, measurements=4)
+    cal = calibrate_stack(stack)
+    L, S = stack.geometry.n_spots, stack.geometry.n_detectors
+    moved = cal.written_laser_points + np.array([0.003, 0.0, 0.004])     # 5 mm each
+    blind = replace(cal, estimated=("delay", "offsets", "spots"), laser_points=moved,
+                    spot_sigma=np.full(L, np.nan),
+                    detector_offsets_sigma=np.full(S, np.nan))
+    text = "\n".join(summary_lines(blind))
+    assert "spot positions: moved rms 5.0 mm, largest 5.0 mm, median uncertainty " \
+           "unknown" in text
+    assert "detector offsets: none with a finite uncertainty" in text
+    sigma = np.linspace(1e-3, 3e-3, L)
+    text = "\n".join(summary_lines(replace(blind, spot_sigma=sigma)))
+    assert f"median uncertainty {np.median(sigma) * 1e3:.2f} mm" in text

@@ -370,3 +370,25 @@ def test_the_torus_on_a_sparse_grid_keeps_its_ring(tmp_path):
     assert rec.settings["rim_voxels_restored"] > 0
     truth = grid_occupancy(gt, rec.grid)
     assert volume_metrics(rec.occupied, truth)["recall"] >= 0.95
+
+
+def test_an_empty_result_says_why_for_intensity_only_with_every_spot_on(
+        small_geometry, sphere_visibility, stack_from_visibility):
+    """All 12 spots on at once, intensity only: gating decides few rays and no shadowed
+    one (the summed light of a detector point cannot say which segment is dark); with
+    time of flight the same stack carves the sphere."""
+    from data_synth import grouped_patterns
+    from shadowcarve.pipeline import empty_cause
+    g = small_geometry
+    stack = stack_from_visibility(g, sphere_visibility, grouped_patterns(g.n_spots, 1),
+                                  alpha=400.0, dark=0.002, seed=1)
+    rec = reconstruct(stack, "carve", resolution=32, tof=False, mesh=False, progress=False)
+    counts = rec.rays.counts
+    assert not rec.occupied.any() and counts["shadowed"] == 0
+    assert counts["unknown"] > counts["lit"]
+    param, text, bad_input = empty_cause(rec, g)
+    assert param is None and not bad_input
+    assert f"({counts['lit']} lit, {counts['unknown']} unknown)" in text
+    assert "intensity only" in text and "time of flight" in text
+    tof = reconstruct(stack, "carve", resolution=32, mesh=False, progress=False)
+    assert tof.occupied.any() and tof.rays.counts["shadowed"] > 0
