@@ -61,7 +61,11 @@ def choose_fit(deviance, voxels, collapse_fraction=COLLAPSE_FRACTION):
                        f"carving's {voxels['carving']}, whose shadows the counts hold "
                        f"(deviance {carving:.1f} against {empty:.1f} for an empty volume)")
     half = deviance.get("fit_half", fit)
-    if not max(fit, half) < carving:
+    if fit < carving and not half < carving:
+        return False, (f"the fit explains the counts better than the carving at its chosen "
+                       f"level but not at 0.5 (Poisson deviance {fit:.1f} and {half:.1f}, "
+                       f"against {carving:.1f}): too close a call to replace it")
+    if not fit < carving:
         return False, (f"the fit explains the counts no better than the carving (Poisson "
                        f"deviance {fit:.1f}, {half:.1f} at its 0.5 level, against "
                        f"{carving:.1f})")

@@ -244,7 +244,11 @@ def test_the_fit_is_kept_only_where_it_explains_the_counts_better():
     assert not choose_fit(dict(dev, fit=120.0), {"fit": 1000, "carving": 1200})[0]
     # the fit's own 0.5 level set must explain the counts better too
     assert choose_fit(dict(dev, fit_half=95.0), {"fit": 1000, "carving": 1200})[0]
-    assert not choose_fit(dict(dev, fit_half=100.0), {"fit": 1000, "carving": 1200})[0]
+    keep, why = choose_fit(dict(dev, fit_half=100.0), {"fit": 1000, "carving": 1200})
+    assert not keep and "better than the carving at its chosen level but not at 0.5" in why
+    keep, why = choose_fit(dict(dev, fit=101.0, fit_half=95.0), {"fit": 1000,
+                                                                 "carving": 1200})
+    assert not keep and "no better than the carving" in why
     few = int(COLLAPSE_FRACTION * 1200) - 1
     keep, why = choose_fit(dev, {"fit": few, "carving": 1200})
     assert not keep and "collapsed" in why
