@@ -1628,7 +1628,7 @@ def summary_lines(calibration):
         lines = [f"calibration ({c.mode}, {fitted}, delay searched "
                  f"{c.search[0] * 1e9:+.3g} to {c.search[1] * 1e9:+.3g} ns, "
                  f"{c.seconds:.2f} s): delay {c.delay * 1e12:+.1f} +- "
-                 f"{c.delay_sigma * 1e12:.1f} ps ({done('delay')})"]
+                 f"{c.delay_sigma * 1e12:.2g} ps ({done('delay')})"]
         est = np.isfinite(c.detector_offsets_sigma)
         if "offsets" in c.estimated and est.any():
             lines.append(f"  detector offsets of {int(est.sum())} points: rms "

@@ -348,5 +348,6 @@ def test_the_summary_says_unknown_where_no_uncertainty_is_finite(tmp_path):
            "unknown" in text
     assert "detector offsets: none with a finite uncertainty" in text
     sigma = np.linspace(1e-3, 3e-3, L)
-    text = "\n".join(summary_lines(replace(blind, spot_sigma=sigma)))
+    text = "\n".join(summary_lines(replace(blind, spot_sigma=sigma, delay_sigma=2.14e-14)))
     assert f"median uncertainty {np.median(sigma) * 1e3:.2f} mm" in text
+    assert "+- 0.021 ps" in text                 # a small uncertainty keeps its digits
