@@ -143,18 +143,16 @@ def _layout(out, offsets=None, n_rows=None):
     """``(flat, row_offsets, bin_offsets)``: row ``r``, bin ``b`` of the histograms is
     ``flat[row_offsets[r] + bin_offsets[b]]``; ``out`` is 2-D (rows, bins) or, with
     ``offsets = (row_offsets, bin_offsets)``, 1-D."""
+    ndim = 2 if offsets is None else 1
+    if not isinstance(out, np.ndarray) or out.ndim != ndim or out.dtype.kind != "u" or \
+            not out.flags.c_contiguous or not out.flags.writeable:
+        raise InputError("out", f"expected a writable C-contiguous {ndim}-D unsigned array"
+                                + (" with offsets" if offsets is not None else ""))
     if offsets is None:
-        if not isinstance(out, np.ndarray) or out.ndim != 2 or out.dtype.kind != "u" or \
-                not out.flags.c_contiguous or not out.flags.writeable:
-            raise InputError("out", "expected a writable C-contiguous 2-D unsigned array")
         R, T = out.shape
         rows, bins = np.arange(R, dtype=np.int64) * T, np.arange(T, dtype=np.int64)
         out = out.reshape(-1)
     else:
-        if not isinstance(out, np.ndarray) or out.ndim != 1 or out.dtype.kind != "u" or \
-                not out.flags.c_contiguous or not out.flags.writeable:
-            raise InputError("out", "expected a writable contiguous 1-D unsigned array "
-                                    "with offsets")
         rows, bins = (np.ascontiguousarray(o, dtype=np.int64) for o in offsets)
         if rows.ndim != 1 or bins.ndim != 1 or not rows.size or not bins.size or \
                 min(rows.min(), bins.min()) < 0 or rows.max() + bins.max() >= out.size:

@@ -505,19 +505,25 @@ def _decode_curves(plan, source, out, offsets):
     return photons, outside, 0
 
 
-def _decode(plan, k, dtype, writer):
-    """Measurement ``k`` as ``writer`` prepares its counts (checked and compressed: work
-    for this thread, not the one that writes), decoded straight into the writer's chunks
-    where it takes them (:meth:`~shadowcarve.io.StackWriter.chunk_offsets`)."""
-    S, T = plan.setup.geometry.n_detectors, plan.n_bins
+def _layout(plan, writer):
+    """``(row_offsets, bin_offsets, size, chunked)`` of the counts a measurement is
+    decoded into: the writer's chunks where it takes them
+    (:meth:`~shadowcarve.io.StackWriter.chunk_offsets`), else ``(S, T)`` row by row."""
     chunked = writer.chunk_offsets()
-    layout = chunked or (np.arange(S, dtype=np.int64) * T, np.arange(T, dtype=np.int64),
-                         S * T)
+    if chunked is not None:
+        return (*chunked, True)
+    S, T = plan.setup.geometry.n_detectors, plan.n_bins
+    return np.arange(S, dtype=np.int64) * T, np.arange(T, dtype=np.int64), S * T, False
+
+
+def _decode(plan, k, dtype, writer, layout):
+    """Measurement ``k`` decoded into ``layout`` (:func:`_layout`) as ``writer`` prepares
+    it (checked and compressed: work for this thread, not the one that writes)."""
     out = np.zeros(layout[2], dtype)
     decode = {"image": _decode_image, "point": _decode_points,
               "histogram": _decode_curves}[plan.kind]
     photons, outside, dropped = decode(plan, plan.sources[k], out, layout[:2])
-    counts = out if chunked is not None else out.reshape(S, T)
+    counts = out if layout[3] else out.reshape(plan.setup.geometry.n_detectors, plan.n_bins)
     return _Decoded(writer.prepare(counts), photons, outside, dropped)
 
 
@@ -597,12 +603,14 @@ def _write(plan, out_path, dtype, compression, progress, threads):
             StackWriter(out_path, g.geometry, plan.patterns, plan.n_bins, plan.bin_width,
                         plan.t0, g.irf_fwhm, dtype, extra=_extra(plan),
                         compression=compression) as writer:
-        pending = [pool.submit(_decode, plan, k, dtype, writer)
+        layout = _layout(plan, writer)
+        pending = [pool.submit(_decode, plan, k, dtype, writer, layout)
                    for k in range(min(threads, K))]
         for k in progress_bar(range(K), desc="import", unit="meas", show=progress):
             block = pending.pop(0).result()
             if k + threads < K:                   # decode ahead while this one is written
-                pending.append(pool.submit(_decode, plan, k + threads, dtype, writer))
+                pending.append(pool.submit(_decode, plan, k + threads, dtype, writer,
+                                           layout))
             writer.write(block.counts)
             photons += block.photons
             outside += block.outside

@@ -202,7 +202,14 @@ def chunk_offsets(shape, chunks):
     s, b = np.arange(S, dtype=np.int64), np.arange(T, dtype=np.int64)
     row_offsets = (s // rows) * per_row_of_chunks + (s % rows) * bins
     bin_offsets = (b // bins) * (rows * bins) + b % bins
-    return row_offsets, bin_offsets, -(-S // rows) * per_row_of_chunks
+    return row_offsets, bin_offsets, _chunked_size(shape, chunks)
+
+
+def _chunked_size(shape, chunks):
+    """Elements of one measurement laid out chunk by chunk (edge chunks padded)."""
+    _, S, T = (int(n) for n in shape)
+    _, rows, bins = (int(n) for n in chunks)
+    return -(-S // rows) * -(-T // bins) * rows * bins
 
 
 def _chunk_bytes(block, shape, chunks):
@@ -246,8 +253,8 @@ def encode_chunks(block, shape, chunks, compression):
         raise InputError("compression", f"expected one of {', '.join(ENCODED_HERE)} to "
                                         f"encode chunks here, found {compression!r}")
     block = np.asarray(block)
-    if block.ndim == 1 and block.size != chunk_offsets(shape, chunks)[2]:
-        raise InputError("block", f"expected {chunk_offsets(shape, chunks)[2]} counts laid "
+    if block.ndim == 1 and block.size != _chunked_size(shape, chunks):
+        raise InputError("block", f"expected {_chunked_size(shape, chunks)} counts laid "
                                   f"out chunk by chunk, found {block.size}")
     out = []
     for start, raw in zip(chunk_starts(shape, chunks), _chunk_bytes(block, shape, chunks)):

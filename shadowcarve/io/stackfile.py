@@ -157,16 +157,20 @@ class StackWriter:
         chunk is copied: ``(row_offsets, bin_offsets, size)`` of
         :func:`~shadowcarve.io.codecs.chunk_offsets` for an HDF5 file whose codec is
         encoded here, else None (pass ``(S, T)`` counts)."""
-        if self.kind != "h5" or self._sink.compression not in ENCODED_HERE:
+        if not self._takes_chunks:
             return None
         return chunk_offsets(self.shape, self._sink.chunks)
+
+    @property
+    def _takes_chunks(self):
+        return self.kind == "h5" and self._sink.compression in ENCODED_HERE
 
     def prepare(self, counts):
         """``(S, T)`` counts (or, where :meth:`chunk_offsets` says so, the flat counts in
         that layout) checked and, for an HDF5 file, compressed chunk by chunk where the
         codec allows (:func:`~shadowcarve.io.codecs.encode_chunks`): work for any
         thread, no file touched. Pass the result to :meth:`write`."""
-        if np.ndim(counts) == 1 and self.chunk_offsets() is not None:
+        if np.ndim(counts) == 1 and self._takes_chunks:
             block = np.asarray(counts)
             if block.dtype != self.dtype:
                 raise InputError(f"field 'transients': expected {self.dtype} counts laid "
