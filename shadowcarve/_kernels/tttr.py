@@ -117,13 +117,15 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
     top = flat.dtype.type(np.iinfo(flat.dtype).max)
     step, one, nxu = np.uint64(pixel_time), np.uint64(1), np.uint64(nx)
     line_bits = line_start | line_stop | frame_bit
-    ovf = np.uint64(0)                        # unsigned flat indices: no wraparound checks
+    ovf = np.uint64(0)
     frame, line = -1, -1
     counted, outside, saturated, others = 0, 0, 0, 0
-    i = 0
+    # unsigned indices of records and flat: no negative-index wraparound in the hot loop
+    # (about a sixth of its time)
+    n, i, next_ = np.uint64(n), np.uint64(0), np.uint64(1)
     while i < n:                                   # between lines: markers, overflows
         kind, ch, nsync, _, marker, inc = decode(records[i], family)
-        i += 1
+        i += next_
         if kind == PHOTON:
             others += ch != channel
         elif kind == OVERFLOW:
@@ -137,7 +139,7 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
             if line == 0:
                 frame += 1
                 if frame < frames_seen.shape[0]:
-                    frames_seen[frame, 1] = i - 1
+                    frames_seen[frame, 1] = np.int64(i) - 1
             if frame < frames_seen.shape[0]:
                 frames_seen[frame, 0] += 1
             if not (frame < use_frame.shape[0] and use_frame[frame] and line < ny):
@@ -150,7 +152,7 @@ def t3_image(records, family, channel, pixel_time, line_start, line_stop, frame_
                 kind, ch, nsync, dtime, marker, inc = decode(records[i], family)
                 if kind == MARKER and marker & line_bits:
                     break                          # the outer loop takes it
-                i += 1
+                i += next_
                 if kind == OVERFLOW:
                     ovf += np.uint64(inc)
                     continue
