@@ -8,13 +8,17 @@ and written as one T3 image-mode ``.ptu`` file per measurement with ptufile's ow
 detector grid given by three corners as a lab surveys it; a second setup lists every
 detector point instead (4400 coordinates of YAML to parse).
 
-Timed, best of ``repeats`` each, alternately, files in the page cache, wall clock and
+Timed, best of ``repeats`` (5) each, alternately, files in the page cache, wall clock and
 CPU time (``time.process_time``: both threads of the import, both numba threads of
 gating; steadier than the wall clock on a shared machine):
 
 - ``import``: ``shadowcarve.io.capture.import_capture`` (what ``shadowcarve import``
-  calls) writing an ``.h5`` stack (LZ4), the setup with the grid's corners;
-- ``import, every point listed``: the same with the setup that lists every point;
+  calls) writing a new ``.h5`` stack (LZ4), the setup with the grid's corners (the
+  previous repetition's output is removed before the clock starts);
+- ``import over an existing stack``: the same onto the stack the last one wrote (the
+  atomic replacement of a file costs more: ext4 allocates and starts writing the new
+  file's blocks when a rename replaces one);
+- ``import, every point listed``: the setup that lists every point (to a new file);
 - ``read``: ``read_any`` of the synthesised ``.h5`` and every measurement read into
   memory (``stack.measurement(k)``): what any use of the stack must pay at least once;
 - ``gate``: ``read_any`` and the gating pass (``gate_stack``), the first step of every
@@ -108,7 +112,7 @@ def run(quick=False, scheduler="sync", out=None, scene="mannequin", progress=Fal
         repeats=None):
     """Time the import against reading; return the JSON payload."""
     del scheduler, out  # one process, serial timings
-    repeats = repeats or (2 if quick else 3)
+    repeats = repeats or (2 if quick else 5)
     folder = tempfile.mkdtemp(prefix="bench_import_")
     try:
         stack_path, (setup, listed), write_s, (K, S, T), info = _capture(folder, quick,
@@ -122,13 +126,17 @@ def run(quick=False, scheduler="sync", out=None, scene="mannequin", progress=Fal
             if not _same_counts(stack_path, out_path):
                 raise SystemExit("the imported stack differs from the synthesised one")
         _gate(stack_path)
-        runs = {"import": lambda: import_capture(setup, out_path),
+        new_path = os.path.join(folder, "new.h5")
+        runs = {"import": lambda: import_capture(setup, new_path),
                 "read": lambda: _read(stack_path), "gate": lambda: _gate(stack_path),
-                "import, every point listed": lambda: import_capture(listed, out_path)}
+                "import over an existing stack": lambda: import_capture(setup, out_path),
+                "import, every point listed": lambda: import_capture(listed, new_path)}
         best = {name: np.inf for name in runs}
         cpu = dict(best)
         for _ in range(repeats):
             for name, fn in runs.items():
+                if os.path.exists(new_path):
+                    os.remove(new_path)
                 t, c = time.perf_counter(), time.process_time()
                 fn()
                 best[name] = min(best[name], time.perf_counter() - t)
@@ -157,7 +165,7 @@ def run(quick=False, scheduler="sync", out=None, scene="mannequin", progress=Fal
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a small capture")
-    ap.add_argument("--repeats", type=int, default=None, help="runs of each (default 3)")
+    ap.add_argument("--repeats", type=int, default=None, help="runs of each (default 5)")
     args = ap.parse_args()
     payload = run(quick=args.quick, repeats=args.repeats)
     print("wrote", C.write_json("import" + ("_quick" if args.quick else ""), payload))
