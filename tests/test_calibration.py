@@ -14,6 +14,7 @@ from shadowcarve.gating import gate_stack
 from shadowcarve.io import read_stack, write_stack
 from shadowcarve.io.stack import bad_detector_mask
 from shadowcarve.pipeline import reconstruct
+from shadowcarve.response import Response
 
 
 def _union():
@@ -57,6 +58,26 @@ def test_a_sync_delay_is_recovered_within_5_ps(tmp_path, shape, detectors, delay
     assert fixed.t0 == pytest.approx(stack.t0 - cal.delay, abs=1e-18)
     # the corrected stack calibrates to no delay at all
     assert abs(calibrate_stack(fixed).delay) < 5e-12
+
+
+@pytest.mark.parametrize("shape, photons", [("capsule", 40.0), ("torus", 40.0)])
+def test_a_sync_delay_is_recovered_with_a_tailed_response(tmp_path, shape, photons):
+    """A SPAD's diffusion tail (stored in the stack) skews the arrivals' errors: weighted
+    by their own counts' spread (a late photon widens it), the delay would come out
+    early (by 12-14 ps here, with offsets of 7 ps rms made up); the expected counts'
+    spread weighs them. No offset or spot move is made up."""
+    g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(24, 16)).geometry()
+    mesh = place_in_volume(SHAPES[shape](), g.volume_min, g.volume_max)
+    path = str(tmp_path / "tail.npz")
+    synthesize(mesh, g, path, photons=photons, dark=0.002, seed=2, progress=False,
+               flaws=Flaws(sync_delay=200e-12),
+               response=Response.spad(128e-12, 8e-12, 0.2, 300e-12))
+    with read_stack(path) as stack:
+        assert stack.response is not None
+        cal = calibrate_stack(stack)
+    assert abs(cal.delay - 200e-12) < 4 * cal.delay_sigma + 1e-12
+    assert abs(cal.delay - 200e-12) < 8e-12
+    assert "offsets" not in cal.applied and "spots" not in cal.applied
 
 
 @pytest.mark.parametrize("shape, detectors, measurements, photons", [

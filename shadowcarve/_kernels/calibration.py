@@ -318,30 +318,25 @@ def _fisher(members, amp, lam, mass, slope, pa, pb, width, inv_prior, sig_t, sig
 @numba.njit(cache=True, inline="always")
 def _count_sums(row, dark, a, b, bw):
     """Sums over bins ``a:b`` of ``row`` for :func:`_alone` (x: a bin centre's distance
-    from bin a's start): of (n - dark) x, n - dark, n, and of v, v x, v x^2 with v =
-    max(n, dark)."""
-    sx = sn = sc = s0 = s1 = s2 = 0.0
+    from bin a's start): of (n - dark) x, n - dark and n."""
+    sx = sn = sc = 0.0
     for i in range(a, b):
         x = (i - a + 0.5) * bw          # from the window's start: no cancellation
         n = float(row[i])
         sx += (n - dark) * x
         sn += n - dark
         sc += n
-        v = max(n, dark)
-        s0 += v
-        s1 += v * x
-        s2 += v * x * x
-    return sx, sn, sc, s0, s1, s2
+    return sx, sn, sc
 
 
 @numba.njit(cache=True, inline="always")
 def _mass_sums(t, irf, t0, bw, a, b):
-    """Sums over bins ``a:b`` of the response mass of a pulse at t (as :func:`_pulse`)
-    and of it times x (as :func:`_count_sums`)."""
+    """Sums over bins ``a:b`` of the response mass of a pulse at t (as :func:`_pulse`),
+    of it times x and times x^2 (x as :func:`_count_sums`)."""
     n = irf.shape[0] - 3
     step = bw / irf[1]
     u = (t0 + a * bw - t - irf[0]) / irf[1]
-    c0 = sm = smx = 0.0
+    c0 = sm = smx = smxx = 0.0
     for i in range(a, b + 1):
         if u <= 0.0:
             c1 = 0.0
@@ -352,11 +347,13 @@ def _mass_sums(t, irf, t0, bw, a, b):
             lo_c = irf[2 + j]
             c1 = lo_c + (u - j) * (irf[3 + j] - lo_c)
         if i > a:
+            x = (i - 1 - a + 0.5) * bw
             sm += c1 - c0
-            smx += (c1 - c0) * ((i - 1 - a + 0.5) * bw)
+            smx += (c1 - c0) * x
+            smxx += (c1 - c0) * x * x
         c0 = c1
         u += step
-    return sm, smx
+    return sm, smx, smxx
 
 
 @numba.njit(cache=True)
@@ -366,31 +363,39 @@ def _alone(row, j, start, dark, irf, lo, hi, core, bound, t0, bw, ra, rb, cs, t,
     modelled centroid over the window's bins matches that of the counts less the dark
     level (a fixed point, exact for any response: the model's centroid is computed over
     the same bins); photons as the window's excess over its modelled mass; the
-    variances from the counts (Poisson). The counts' sums are taken again only where
+    variances Poisson, of the counts the model expects (photons times the response's
+    mass, plus the dark level, in each bin): the counts' own spread would weigh each
+    arrival by its own error (with a response's tail, late photons widen it), and the
+    arrival model's fit would lean early. The counts' sums are taken again only where
     the window's bins change."""
     tj = _peak_start(row, start, bound, core[0], core[1], t0, bw, ra, rb, cs)
     t[j], amp[j], sig_t[j], sig_a[j] = tj, 0.0, np.inf, np.inf
     pa = pb = -1
-    sx = sn = sc = s0 = s1 = s2 = 0.0
+    sx = sn = sc = 0.0
     for _ in range(4):
         a, b = _bins(tj, lo, hi, t0, bw, ra, rb)
         if b - a < 2:
             return
         if a != pa or b != pb:
-            sx, sn, sc, s0, s1, s2 = _count_sums(row, dark, a, b, bw)
+            sx, sn, sc = _count_sums(row, dark, a, b, bw)
             pa, pb = a, b
         if sn <= 0.0:
             return
-        sm, smx = _mass_sums(tj, irf, t0, bw, a, b)
+        sm, smx, smxx = _mass_sums(tj, irf, t0, bw, a, b)
         if sm <= 0.0:
             return
         c = sx / sn
         shift = c - smx / sm
         new = min(max(tj + shift, start - bound), start + bound)
-        # the counts' centroid's variance: their spread about it, and where in its bin
-        # each count lies
-        var = s2 - 2.0 * c * s1 + c * c * s0 + sc * bw * bw / 12.0
-        t[j], amp[j] = new, sn / sm
+        photons = sn / sm
+        # the centroid's variance: the expected counts' spread about it (the pulse's and
+        # the dark level's, bins at x = (i + 1/2) bw, i < m), and where in its bin each
+        # count lies
+        m = float(b - a)
+        spread = photons * (smxx - 2.0 * c * smx + c * c * sm) + dark * bw * bw * (
+            m * m * m / 3.0 - m / 12.0 - c / bw * m * m + c * c / (bw * bw) * m)
+        var = spread + (photons * sm + dark * m) * bw * bw / 12.0
+        t[j], amp[j] = new, photons
         sig_a[j], sig_t[j] = math.sqrt(sc) / sm, math.sqrt(max(var, 0.0)) / sn
         if abs(new - tj) < 1e-13:
             return
