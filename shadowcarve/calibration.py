@@ -593,8 +593,9 @@ def _gaps(starts):
 def _fit_arrivals(counts, pred, pulse, bound, progress):
     """Every pulse of every measurement fitted from ``pred`` (L, S) within ``+- bound``
     seconds: observation arrays (:data:`_OBS`) and per-transient statistics (counts and
-    bins outside the pulses' windows, and in all the bins read: the windows and
-    ``DARK_MARGIN`` around them; (K, S) each)."""
+    bins before the first pulse's window, the dark level's: a response's tail and the
+    object's echoes come after the pulses; and in all the bins read: the windows,
+    ``DARK_MARGIN`` after them and three times that before; (K, S) each)."""
     stack = counts.stack
     K, S = stack.n_measurements, stack.n_detectors
     obs = {name: [] for name in _OBS}
@@ -869,7 +870,7 @@ def _neighbour_median(values, nb):
 
 
 def _hot(out_sum, out_n, known, nb):
-    """(S,) bool hot points from their counts ``out_sum`` in ``out_n`` bins away from
+    """(S,) bool hot points from their counts ``out_sum`` in ``out_n`` bins before
     the pulses (a dark rate over HOT_FACTOR times their neighbours' median, by a clear
     Poisson margin), and the median dark rate per bin."""
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -121,12 +121,18 @@ def arrival_agreement(stack, n_measurements=TIMING_MEASUREMENTS):
     agreement : dict
         ``pulses`` (transients used), ``correlation`` (Pearson, measured against
         predicted; None when fewer than :data:`MIN_PULSES` or no spread to judge),
-        ``offset_s`` (median measured minus predicted, seconds, or None).
+        ``offset_s`` (median measured minus predicted, seconds, or None). A measured
+        arrival is the centroid of a transient's counts above its dark level (with one
+        spot on, within three FWHM of its brightest bin, less the same centroid of the
+        stack's measured response where it has one: a SPAD's tail moves the counts'
+        centroid later); several spots on, of all of them, against the mean of their
+        arrivals weighted by their light.
     """
     times = path_times(stack.geometry)
     weights = radiance_weights(stack.geometry)
     K, bw = stack.n_measurements, stack.bin_width
     centres = stack.t0 + bw * (np.arange(stack.n_bins) + 0.5)
+    reach = _reach(stack)
     measured, predicted = [], []
     for k in np.unique(np.linspace(0, K - 1, min(K, n_measurements)).round().astype(int)):
         on = stack.spots_on(k)
@@ -134,6 +140,11 @@ def arrival_agreement(stack, n_measurements=TIMING_MEASUREMENTS):
         dark = np.median(x, axis=1, keepdims=True)
         excess = x - dark
         excess[excess < 3.0 * np.sqrt(dark) + 1.0] = 0.0      # the pulse, not dark noise
+        if len(on) == 1:      # one pulse: its counts about its brightest bin only (dark
+            # counts far from it, a tail after it, pull the centroid towards the
+            # window's middle or later)
+            peak = np.argmax(excess, axis=1)[:, None]
+            excess[np.abs(np.arange(stack.n_bins)[None, :] - peak) > reach] = 0.0
         total = excess.sum(axis=1)
         pulse = total >= 20.0
         if not pulse.any():
@@ -146,13 +157,33 @@ def arrival_agreement(stack, n_measurements=TIMING_MEASUREMENTS):
     if out["pulses"] < MIN_PULSES:
         return out
     m, p = np.concatenate(measured), np.concatenate(predicted)
-    out["offset_s"] = float(np.median(m - p))
+    single = stack.patterns.sum(axis=1).max() == 1
+    out["offset_s"] = float(np.median(m - p)) - (
+        _response_centroid(stack.response, reach) if single else 0.0)
     if np.std(p) > 2.0 * bw and np.std(m) > 0:
         out["correlation"] = float(np.corrcoef(m, p)[0, 1])
     return out
 
 
-def check_consistency(stack):
+def _reach(stack):
+    """Bins either side of a transient's brightest bin that its arrival's centroid takes:
+    three FWHM of the response."""
+    return int(np.ceil(3.0 * stack.irf_fwhm / stack.bin_width))
+
+
+def _response_centroid(response, reach):
+    """Delay after the arrival (seconds) of a measured response's centroid within
+    ``reach`` of its own brightest sample, as :func:`arrival_agreement` takes the
+    counts' (0 for the Gaussian: symmetric)."""
+    if response is None:
+        return 0.0
+    s = response.samples
+    centres = response.t_first + response.bin_width * (np.arange(s.size) + 0.5)
+    near = np.abs(np.arange(s.size) - np.argmax(s)) <= reach
+    return float(s[near] @ centres[near] / s[near].sum())
+
+
+def check_consistency(stack, timing_note=True):
     """Refuse a stack whose data cannot come from its own geometry; notes for the suspect.
 
     Refused (``InputError``): every spot on the detector wall (:func:`check_setup`), a
@@ -162,6 +193,10 @@ def check_consistency(stack):
     Parameters
     ----------
     stack : TransientStack
+    timing_note : bool
+        Note a median offset of the pulses from the geometry's arrivals (a sync delay);
+        False where the self-calibration has measured the delay itself (its estimate,
+        from fitted pulses, is the one to report: this one is the counts' centroids).
 
     Returns
     -------
@@ -176,7 +211,8 @@ def check_consistency(stack):
                                        f"{agree['pulses']} transients): the time axis looks "
                                        f"reversed (bin 0 should be the earliest time, t0)")
     offset, irf = agree["offset_s"], stack.irf_fwhm
-    if r is not None and r >= 0.5 and abs(offset) > max(irf, 4 * stack.bin_width):
+    if timing_note and r is not None and r >= 0.5 and abs(offset) > max(irf,
+                                                                        4 * stack.bin_width):
         notes.append(f"the pulses arrive {offset * 1e12:+.0f} ps from where the geometry puts "
                      f"them (median over {agree['pulses']} transients; the IRF is "
                      f"{irf * 1e12:.0f} ps wide): a sync delay, or t0 off by that much")

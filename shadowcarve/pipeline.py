@@ -187,8 +187,9 @@ def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
     t = time.perf_counter()
     calibration, fixed, options = calibrated(stack, calibrate, options, progress)
     seconds = time.perf_counter() - t
-    if fixed is not stack:                        # judged again as the calibration left it
-        checks, stack = check_consistency(fixed), fixed
+    timed = bool(np.isfinite(calibration.delay_sigma))     # the delay measured by its pulses
+    if fixed is not stack or timed:               # judged again as the calibration left it
+        checks, stack = check_consistency(fixed, timing_note=not timed), fixed
     with progress_bar(total=2, desc=f"{method}: reconstruct, mesh", unit="stage",
                       show=progress, leave=False) as stages:
         out = spec.run(stack, resolution=resolution, volume=volume, tof=tof,

@@ -207,6 +207,27 @@ def test_dead_and_hot_points_are_found(tmp_path, shape, detectors, measurements,
     np.testing.assert_array_equal(rays.excluded, bad)
 
 
+@pytest.mark.parametrize("measurements", [None, 4])
+def test_hot_points_are_found_under_a_response_tail_the_stack_does_not_hold(tmp_path,
+                                                                            measurements):
+    """A SPAD's tail (0.3 of the light, 500 ps) the stack does not describe (only its
+    Gaussian FWHM): the light after the pulses is no dark level, so the hot points are
+    exactly the synthesised ones and no point is taken for dead."""
+    g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(24, 16)).geometry()
+    mesh = place_in_volume(SHAPES["capsule"](), g.volume_min, g.volume_max)
+    flaws = Flaws.random(g, 7, hot_fraction=0.03)
+    path = str(tmp_path / "tail.npz")
+    patterns = None if measurements is None else grouped_patterns(g.n_spots, measurements)
+    synthesize(mesh, g, path, patterns=patterns, photons=300.0, dark=0.002, seed=3,
+               progress=False, flaws=flaws, record_response=False,
+               response=Response.spad(128e-12, 8e-12, 0.3, 500e-12))
+    with read_stack(path) as stack:
+        assert stack.response is None
+        cal = calibrate_stack(stack)
+    np.testing.assert_array_equal(cal.hot, flaws.extra_dark(g.n_detectors) > 0)
+    assert not cal.dead.any()
+
+
 @pytest.mark.parametrize("shape, detectors, measurements, lasers", [
     ("capsule", (24, 16), None, (6, 4)), ("union", (20, 14), None, (6, 4)),
     ("torus", (24, 16), 4, (6, 4)), ("union", (24, 16), 1, (10, 6))])

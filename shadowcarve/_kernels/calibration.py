@@ -483,14 +483,18 @@ def _fit_row(row, st, dark, irf, lo, hi, sup, bound, core, t0, bw, prior, max_st
 
 
 @numba.njit(cache=True)
-def _region(st, lo, hi, bound, margin, t0, bw, T):
-    """Bins ``ra:rb`` of one transient's region: from ``margin`` seconds before its first
-    window to as much after its last."""
+def _region(st, lo, hi, bound, margin, t0, bw, T, before=1.0):
+    """Bins ``ra:rb`` of one transient's region: from ``before`` times ``margin`` seconds
+    before its first window to ``margin`` after its last."""
     first, last = st[0], st[0]
     for j in range(st.shape[0]):
         first, last = min(first, st[j]), max(last, st[j])
-    return (_bins(first, lo - bound - margin, 0.0, t0, bw, 0, T)[0],
+    return (_bins(first, lo - bound - before * margin, 0.0, t0, bw, 0, T)[0],
             _bins(last, 0.0, hi + bound + margin, t0, bw, 0, T)[1])
+
+
+#: the dark level's bins: this many times the margin before a transient's first window
+DARK_BEFORE = 3.0
 
 
 @numba.njit(cache=True, inline="always")
@@ -514,22 +518,15 @@ def _span_sum(counts, b, s, lo, hi):
 
 @numba.njit(cache=True, inline="always")
 def _outside(counts, b, s, st, lo, hi, bound, t0, bw, ra, rb, order_buf):
-    """Counts and bins of transient (b, s)'s region ``ra:rb`` outside every window, and
-    its counts there (``order_buf``: scratch of ``len(st)`` ints); each bin read once."""
+    """Counts and bins of transient (b, s)'s region ``ra:rb`` before its first window
+    (the dark level's: light comes only after a pulse starts, and a response's tail or
+    the object's echoes follow it), and its counts in the whole region (``order_buf``:
+    scratch of ``len(st)`` ints); each bin read once."""
     T = counts.shape[2]
     order = _argsort_small(st, order_buf)
-    out = inside = 0.0
-    n, end = rb - ra, ra    # the windows' union, sorted: each merged run's bins apart
-    for q in range(st.shape[0]):
-        a, e = _bins(st[order[q]], lo - bound, hi + bound, t0, bw, 0, T)
-        a = max(a, end)
-        if e > a:
-            out += _span_sum(counts, b, s, end, a)
-            inside += _span_sum(counts, b, s, a, e)
-            n -= e - a
-            end = e
-    out += _span_sum(counts, b, s, end, rb)
-    return out, n, out + inside
+    first = min(max(_bins(st[order[0]], lo - bound, hi + bound, t0, bw, 0, T)[0], ra), rb)
+    out = _span_sum(counts, b, s, ra, first)
+    return out, first - ra, out + _span_sum(counts, b, s, first, rb)
 
 
 @numba.njit(parallel=True, cache=True)
@@ -540,14 +537,15 @@ def fit_pulses(counts, starts, n_on, lo, hi, sup_lo, sup_hi, bound, core_lo, cor
 
     ``counts`` (B, S, T); measurement b has ``n_on[b]`` pulses per detector, starting at
     ``starts[b, :n_on[b], s]``; the outputs are (B, M, S) like ``starts`` and (B, S).
-    First, per transient, within its region (the bins from ``margin`` seconds before the
-    first window to as much after the last: ``region_sum``, ``region_n``, the only bins
-    read) the counts and bins outside every window ``[start + lo - bound, start + hi +
-    bound]`` (``out_sum``, ``out_n``); the dark level of a transient is their ratio
-    shrunk towards its measurement's (50 pseudo-bins). Then the pulses stay within
-    ``+- bound`` of their starts; those whose windows overlap form a cluster and are
-    fitted together by Poisson maximum likelihood over those windows' bins, each pulse
-    over its response's support ``[t + sup_lo, t + sup_hi]``; a pulse alone by its
+    First, per transient, within its region (the bins from :data:`DARK_BEFORE` times
+    ``margin`` seconds before the first window to ``margin`` after the last:
+    ``region_sum``, ``region_n``, the only bins read) the counts and bins before the
+    first window ``[start + lo - bound, start + hi + bound]`` (``out_sum``, ``out_n``:
+    a response's tail and the object's echoes come after the pulses); the dark level of
+    a transient is their ratio shrunk towards its measurement's (50 pseudo-bins). Then
+    the pulses stay within ``+- bound`` of their starts; those whose windows overlap
+    form a cluster and are fitted together by Poisson maximum likelihood over those
+    windows' bins, each pulse over its response's support ``[t + sup_lo, t + sup_hi]``; a pulse alone by its
     centroid (:func:`_alone`), from the peak of its counts within ``+- bound`` (box sums
     over ``[core_lo, core_hi]`` after the arrival). ``prior``: standard deviation
     (seconds) of a weak prior on each arrival at its start, so that a pulse without
@@ -569,7 +567,7 @@ def fit_pulses(counts, starts, n_on, lo, hi, sup_lo, sup_hi, bound, core_lo, cor
             m = n_on[b]
             for j in range(m):
                 st[j] = starts[b, j, s]
-            ra, rb = _region(st[:m], lo, hi, bound, margin, t0, bw, T)
+            ra, rb = _region(st[:m], lo, hi, bound, margin, t0, bw, T, DARK_BEFORE)
             out_sum[b, s], out_n[b, s], region_sum[b, s] = _outside(
                 counts, b, s, st[:m], lo, hi, bound, t0, bw, ra, rb, order_buf)
             region_n[b, s] = rb - ra
