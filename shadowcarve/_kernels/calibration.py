@@ -545,12 +545,13 @@ def fit_pulses(counts, starts, n_on, lo, hi, sup_lo, sup_hi, bound, core_lo, cor
     a transient is their ratio shrunk towards its measurement's (50 pseudo-bins). Then
     the pulses stay within ``+- bound`` of their starts; those whose windows overlap
     form a cluster and are fitted together by Poisson maximum likelihood over those
-    windows' bins, each pulse over its response's support ``[t + sup_lo, t + sup_hi]``; a pulse alone by its
-    centroid (:func:`_alone`), from the peak of its counts within ``+- bound`` (box sums
-    over ``[core_lo, core_hi]`` after the arrival). ``prior``: standard deviation
-    (seconds) of a weak prior on each arrival at its start, so that a pulse without
-    photons keeps it. ``flag``: 1 fitted in a cluster, 2 fitted alone, 3 in a cluster of
-    more than :data:`MAX_CLUSTER`, 0 with its window outside the histogram.
+    windows' bins, each pulse over its response's support ``[t + sup_lo, t + sup_hi]``;
+    a pulse alone by its centroid (:func:`_alone`), from the peak of its counts within
+    ``+- bound`` (box sums over ``[core_lo, core_hi]`` after the arrival). ``prior``:
+    standard deviation (seconds) of a weak prior on each arrival at its start, so that a
+    pulse without photons keeps it. ``flag``: 1 fitted in a cluster, 2 fitted alone, 3
+    in a cluster of more than :data:`MAX_CLUSTER`, 0 with its window outside the
+    histogram.
     """
     B, S, T = counts.shape
     M = starts.shape[1]
