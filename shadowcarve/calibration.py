@@ -593,13 +593,14 @@ def _gaps(starts):
 def _fit_arrivals(counts, pred, pulse, bound, progress):
     """Every pulse of every measurement fitted from ``pred`` (L, S) within ``+- bound``
     seconds: observation arrays (:data:`_OBS`) and per-transient statistics (counts and
-    bins before the first pulse's window, the dark level's: a response's tail and the
-    object's echoes come after the pulses; and in all the bins read: the windows,
-    ``DARK_MARGIN`` after them and three times that before; (K, S) each)."""
+    bins outside the pulses' windows; before the first window, the dark rate's: a
+    response's tail and the object's echoes come after the pulses; and in the windows
+    and ``DARK_MARGIN`` around them; (K, S) each)."""
     stack = counts.stack
     K, S = stack.n_measurements, stack.n_detectors
     obs = {name: [] for name in _OBS}
-    stats = {name: np.zeros((K, S)) for name in ("out_sum", "out_n", "total", "bins")}
+    stats = {name: np.zeros((K, S)) for name in ("out_sum", "out_n", "pre_sum", "pre_n",
+                                                 "total", "bins")}
     for k0, k1, block, starts, spots, n_on in _batches(counts, pred, progress,
                                                         "calibration: pulses"):
         res = {name: np.zeros(starts.shape) for name in ("t", "sig_t", "amp", "sig_a")}
@@ -610,7 +611,8 @@ def _fit_arrivals(counts, pred, pulse, bound, progress):
                        stack.t0, stack.bin_width, 3.0 * pulse.fwhm, 0.5 * pulse.sigma,
                        max(DARK_MARGIN, 4.0 * pulse.fwhm), res["t"], res["sig_t"],
                        res["amp"], res["sig_a"], flag, stats["out_sum"][k0:k1],
-                       stats["out_n"][k0:k1], stats["total"][k0:k1], stats["bins"][k0:k1])
+                       stats["out_n"][k0:k1], stats["pre_sum"][k0:k1], stats["pre_n"][k0:k1],
+                       stats["total"][k0:k1], stats["bins"][k0:k1])
         for b, m in enumerate(n_on):
             rows = {name: v[b, :m] for name, v in res.items()}
             rows.update(flag=flag[b, :m], start=starts[b, :m], gap=_gaps(starts[b, :m]),
@@ -889,8 +891,9 @@ def _dead_and_hot(stack, stats, obs, weights, known):
     """(S,) bool dead and hot detector points (see the module notes)."""
     S = stack.n_detectors
     nb = _neighbours(stack.geometry)
-    out_sum, out_n = stats["out_sum"].sum(axis=0), stats["out_n"].sum(axis=0)
-    hot, ref = _hot(out_sum, out_n, known, nb)
+    # the rate before the pulses: after them a response's tail the stack may not hold
+    # (and the object's echoes) would raise every point's, and hide the hot ones
+    hot, ref = _hot(stats["pre_sum"].sum(axis=0), stats["pre_n"].sum(axis=0), known, nb)
     total = stats["total"].sum(axis=0)
     dark_expect = ref * stats["bins"].sum(axis=0)
     if np.median(dark_expect) >= DEAD_MIN_DARK:

@@ -493,7 +493,8 @@ def _region(st, lo, hi, bound, margin, t0, bw, T, before=1.0):
             _bins(last, 0.0, hi + bound + margin, t0, bw, 0, T)[1])
 
 
-#: the dark level's bins: this many times the margin before a transient's first window
+#: the dark rate's bins (:func:`fit_pulses`' ``pre_sum``): from this many margins
+#: before a transient's first window to it
 DARK_BEFORE = 3.0
 
 
@@ -517,32 +518,48 @@ def _span_sum(counts, b, s, lo, hi):
 
 
 @numba.njit(cache=True, inline="always")
-def _outside(counts, b, s, st, lo, hi, bound, t0, bw, ra, rb, order_buf):
-    """Counts and bins of transient (b, s)'s region ``ra:rb`` before its first window
-    (the dark level's: light comes only after a pulse starts, and a response's tail or
-    the object's echoes follow it), and its counts in the whole region (``order_buf``:
-    scratch of ``len(st)`` ints); each bin read once."""
+def _outside(counts, b, s, st, lo, hi, bound, t0, bw, ra, rb, early, order_buf):
+    """Counts and bins of transient (b, s)'s region ``ra:rb`` outside every window; the
+    same from ``early`` (<= ``ra``) to its first window; and its counts in the region
+    (``order_buf``: scratch of ``len(st)`` ints); each bin read once."""
     T = counts.shape[2]
     order = _argsort_small(st, order_buf)
-    first = min(max(_bins(st[order[0]], lo - bound, hi + bound, t0, bw, 0, T)[0], ra), rb)
-    out = _span_sum(counts, b, s, ra, first)
-    return out, first - ra, out + _span_sum(counts, b, s, first, rb)
+    before = _span_sum(counts, b, s, early, ra)
+    out = inside = 0.0
+    pre, n_pre = -1.0, 0
+    n, end = rb - ra, ra    # the windows' union, sorted: each merged run's bins apart
+    for q in range(st.shape[0]):
+        a, e = _bins(st[order[q]], lo - bound, hi + bound, t0, bw, 0, T)
+        a = max(a, end)
+        if e > a:
+            out += _span_sum(counts, b, s, end, a)
+            if pre < 0.0:                      # the bins before the first window
+                pre, n_pre = before + out, a - early
+            inside += _span_sum(counts, b, s, a, e)
+            n -= e - a
+            end = e
+    out += _span_sum(counts, b, s, end, rb)
+    if pre < 0.0:
+        pre, n_pre = before + out, rb - early
+    return out, n, pre, n_pre, out + inside
 
 
 @numba.njit(parallel=True, cache=True)
 def fit_pulses(counts, starts, n_on, lo, hi, sup_lo, sup_hi, bound, core_lo, core_hi, irf,
                t0, bw, prior, max_step, margin, t_out, st_out, a_out, sa_out, flag, out_sum,
-               out_n, region_sum, region_n):
+               out_n, pre_sum, pre_n, region_sum, region_n):
     """Fit every pulse of B measurements: arrival (seconds) and photons.
 
     ``counts`` (B, S, T); measurement b has ``n_on[b]`` pulses per detector, starting at
     ``starts[b, :n_on[b], s]``; the outputs are (B, M, S) like ``starts`` and (B, S).
-    First, per transient, within its region (the bins from :data:`DARK_BEFORE` times
-    ``margin`` seconds before the first window to ``margin`` after the last:
-    ``region_sum``, ``region_n``, the only bins read) the counts and bins before the
-    first window ``[start + lo - bound, start + hi + bound]`` (``out_sum``, ``out_n``:
-    a response's tail and the object's echoes come after the pulses); the dark level of
-    a transient is their ratio shrunk towards its measurement's (50 pseudo-bins). Then
+    First, per transient, within its region (the bins from ``margin`` seconds before the
+    first window to as much after the last: ``region_sum``, ``region_n``) the counts and
+    bins outside every window ``[start + lo - bound, start + hi + bound]`` (``out_sum``,
+    ``out_n``), and from :data:`DARK_BEFORE` margins before the first window to it
+    (``pre_sum``, ``pre_n``: the dark rate alone, where neither a response's tail nor
+    the object's echoes have come; these and the region are the only bins read); the
+    dark level of a transient's fits is the ratio outside shrunk towards its
+    measurement's (50 pseudo-bins). Then
     the pulses stay within ``+- bound`` of their starts; those whose windows overlap
     form a cluster and are fitted together by Poisson maximum likelihood over those
     windows' bins, each pulse over its response's support ``[t + sup_lo, t + sup_hi]``;
@@ -568,9 +585,11 @@ def fit_pulses(counts, starts, n_on, lo, hi, sup_lo, sup_hi, bound, core_lo, cor
             m = n_on[b]
             for j in range(m):
                 st[j] = starts[b, j, s]
-            ra, rb = _region(st[:m], lo, hi, bound, margin, t0, bw, T, DARK_BEFORE)
-            out_sum[b, s], out_n[b, s], region_sum[b, s] = _outside(
-                counts, b, s, st[:m], lo, hi, bound, t0, bw, ra, rb, order_buf)
+            ra, rb = _region(st[:m], lo, hi, bound, margin, t0, bw, T)
+            early = _region(st[:m], lo, hi, bound, margin, t0, bw, T, DARK_BEFORE)[0]
+            (out_sum[b, s], out_n[b, s], pre_sum[b, s], pre_n[b, s],
+             region_sum[b, s]) = _outside(
+                counts, b, s, st[:m], lo, hi, bound, t0, bw, ra, rb, early, order_buf)
             region_n[b, s] = rb - ra
             # the bins the fits read (:func:`_fit_row`'s clusters'), a bin either side
             span[b, s, 0], span[b, s, 1] = _region(st[:m], min(lo, sup_lo), max(hi, sup_hi),
