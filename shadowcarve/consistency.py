@@ -133,6 +133,7 @@ def arrival_agreement(stack, n_measurements=TIMING_MEASUREMENTS):
     K, bw = stack.n_measurements, stack.bin_width
     centres = stack.t0 + bw * (np.arange(stack.n_bins) + 0.5)
     reach = _reach(stack)
+    own = _response_centroid(stack.response, reach)
     measured, predicted = [], []
     for k in np.unique(np.linspace(0, K - 1, min(K, n_measurements)).round().astype(int)):
         on = stack.spots_on(k)
@@ -149,7 +150,8 @@ def arrival_agreement(stack, n_measurements=TIMING_MEASUREMENTS):
         pulse = total >= 20.0
         if not pulse.any():
             continue
-        measured.append(excess[pulse] @ centres / total[pulse])
+        measured.append(excess[pulse] @ centres / total[pulse] - (own if len(on) == 1
+                                                                  else 0.0))
         w = weights[on][:, pulse]
         predicted.append((times[on][:, pulse] * w).sum(axis=0) / w.sum(axis=0))
     out = {"pulses": int(sum(len(m) for m in measured)), "correlation": None,
@@ -157,9 +159,7 @@ def arrival_agreement(stack, n_measurements=TIMING_MEASUREMENTS):
     if out["pulses"] < MIN_PULSES:
         return out
     m, p = np.concatenate(measured), np.concatenate(predicted)
-    single = stack.patterns.sum(axis=1).max() == 1
-    out["offset_s"] = float(np.median(m - p)) - (
-        _response_centroid(stack.response, reach) if single else 0.0)
+    out["offset_s"] = float(np.median(m - p))
     if np.std(p) > 2.0 * bw and np.std(m) > 0:
         out["correlation"] = float(np.corrcoef(m, p)[0, 1])
     return out

@@ -559,10 +559,10 @@ def fit_pulses(counts, starts, n_on, lo, hi, sup_lo, sup_hi, bound, core_lo, cor
     (``pre_sum``, ``pre_n``: the dark rate alone, where neither a response's tail nor
     the object's echoes have come; these and the region are the only bins read); the
     dark level of a transient's fits is the ratio outside shrunk towards its
-    measurement's (50 pseudo-bins). Then
-    the pulses stay within ``+- bound`` of their starts; those whose windows overlap
-    form a cluster and are fitted together by Poisson maximum likelihood over those
-    windows' bins, each pulse over its response's support ``[t + sup_lo, t + sup_hi]``;
+    measurement's (50 pseudo-bins). Then the pulses stay within ``+- bound`` of their
+    starts; those whose windows overlap form a cluster and are fitted together by
+    Poisson maximum likelihood over those windows' bins, each pulse over its response's
+    support ``[t + sup_lo, t + sup_hi]``;
     a pulse alone by its centroid (:func:`_alone`), from the peak of its counts within
     ``+- bound`` (box sums over ``[core_lo, core_hi]`` after the arrival). ``prior``:
     standard deviation (seconds) of a weak prior on each arrival at its start, so that a
