@@ -4,7 +4,8 @@ A file can be valid field by field and still describe no two-bounce shadow captu
 time axis stored backwards, a window that holds no arrival, spots on the detector wall.
 Reconstructing such a stack gives a confident, wrong mesh. :func:`check_consistency`
 refuses what would be meaningless (``InputError`` naming the field) and returns notes for
-what is merely suspect; :func:`shadowcarve.pipeline.reconstruct` calls it first.
+what is merely suspect (:func:`consistency_notes`: the same, the timing note apart);
+:func:`shadowcarve.pipeline.reconstruct` runs them first.
 
 The timing check reads a few measurements: in each, the transients with a clear pulse
 (its counts well above the transient's own dark level) give a measured arrival (the
@@ -19,7 +20,8 @@ import numpy as np
 from .errors import InputError
 from .geometry import SPEED_OF_LIGHT, path_times, radiance_weights
 
-__all__ = ["check_consistency", "check_setup", "check_window", "arrival_agreement",
+__all__ = ["check_consistency", "consistency_notes", "check_setup", "check_window",
+           "arrival_agreement",
            "MAX_WINDOW_MISS", "PLANE_TOLERANCE"]
 
 #: a window that misses every possible arrival by more than this (seconds) is refused:
@@ -183,7 +185,7 @@ def _response_centroid(response, reach):
     return float(s[near] @ centres[near] / s[near].sum())
 
 
-def check_consistency(stack, timing_note=True):
+def check_consistency(stack):
     """Refuse a stack whose data cannot come from its own geometry; notes for the suspect.
 
     Refused (``InputError``): every spot on the detector wall (:func:`check_setup`), a
@@ -193,14 +195,30 @@ def check_consistency(stack, timing_note=True):
     Parameters
     ----------
     stack : TransientStack
-    timing_note : bool
-        Note a median offset of the pulses from the geometry's arrivals (a sync delay);
-        False where the self-calibration has measured the delay itself (its estimate,
-        from fitted pulses, is the one to report: this one is the counts' centroids).
 
     Returns
     -------
     notes : list of str
+    """
+    notes, timing = consistency_notes(stack)
+    return notes + ([timing] if timing else [])
+
+
+def consistency_notes(stack):
+    """:func:`check_consistency`'s refusals and notes, the timing note apart.
+
+    Parameters
+    ----------
+    stack : TransientStack
+
+    Returns
+    -------
+    notes : list of str
+    timing : str or None
+        The pulses' median offset from the geometry's arrivals (a sync delay), where it
+        is over the IRF's width; to leave out where a self-calibration has measured the
+        delay from fitted pulses (its estimate is the one to report: this one is the
+        counts' centroids).
     """
     notes = check_setup(stack.geometry) + check_window(stack)
     agree = arrival_agreement(stack)
@@ -210,14 +228,13 @@ def check_consistency(stack, timing_note=True):
                                        f"them later (correlation {r:.2f} over "
                                        f"{agree['pulses']} transients): the time axis looks "
                                        f"reversed (bin 0 should be the earliest time, t0)")
-    offset, irf = agree["offset_s"], stack.irf_fwhm
-    if timing_note and r is not None and r >= 0.5 and abs(offset) > max(irf,
-                                                                        4 * stack.bin_width):
-        notes.append(f"the pulses arrive {offset * 1e12:+.0f} ps from where the geometry puts "
-                     f"them (median over {agree['pulses']} transients; the IRF is "
-                     f"{irf * 1e12:.0f} ps wide): a sync delay, or t0 off by that much")
+    offset, irf, timing = agree["offset_s"], stack.irf_fwhm, None
+    if r is not None and r >= 0.5 and abs(offset) > max(irf, 4 * stack.bin_width):
+        timing = (f"the pulses arrive {offset * 1e12:+.0f} ps from where the geometry puts "
+                  f"them (median over {agree['pulses']} transients; the IRF is "
+                  f"{irf * 1e12:.0f} ps wide): a sync delay, or t0 off by that much")
     if r is not None and r < 0.5:
         notes.append(f"the pulses' arrival times follow the geometry poorly (correlation "
                      f"{r:.2f} over {agree['pulses']} transients): check the spots' and "
                      f"detector points' coordinates and the time axis")
-    return notes
+    return notes, timing

@@ -33,7 +33,7 @@ from .calibration import (Calibration, apply_calibration, calibrate_stack, resid
 from .carve import run as run_carve, write_evidence, write_voxel_grid
 from .carving import auto_footprint, carve
 from .cleanup import fill_cavities, remove_unsupported
-from .consistency import check_consistency
+from .consistency import consistency_notes
 from .errors import InputError
 from .gating import FEW_PHOTONS, ShadowRays, gate_stack, photon_level
 from .io import (DEFAULT_COMPRESSION, atomic_path, opens_paths, output_set, read_any,
@@ -183,13 +183,14 @@ def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
     if smooth > max(grid.shape):
         raise InputError("smooth", f"expected voxels <= {max(grid.shape)} (the grid's "
                                    f"longest side), found {smooth}")
-    given, checks = (stack, dict(options)), check_consistency(stack)   # unexplained data
+    given, (checks, timing) = (stack, dict(options)), consistency_notes(stack)
     t = time.perf_counter()
     calibration, fixed, options = calibrated(stack, calibrate, options, progress)
     seconds = time.perf_counter() - t
-    timed = bool(np.isfinite(calibration.delay_sigma))     # the delay measured by its pulses
-    if fixed is not stack or timed:               # judged again as the calibration left it
-        checks, stack = check_consistency(fixed, timing_note=not timed), fixed
+    if fixed is not stack:                        # judged again as the calibration left it
+        (checks, timing), stack = consistency_notes(fixed), fixed
+    if timing and not np.isfinite(calibration.delay_sigma):  # else the calibration's says
+        checks = checks + [timing]
     with progress_bar(total=2, desc=f"{method}: reconstruct, mesh", unit="stage",
                       show=progress, leave=False) as stages:
         out = spec.run(stack, resolution=resolution, volume=volume, tof=tof,
