@@ -183,14 +183,11 @@ def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
     if smooth > max(grid.shape):
         raise InputError("smooth", f"expected voxels <= {max(grid.shape)} (the grid's "
                                    f"longest side), found {smooth}")
-    given, (checks, timing) = (stack, dict(options)), consistency_notes(stack)
+    given, found = (stack, dict(options)), consistency_notes(stack)   # unexplained data
     t = time.perf_counter()
     calibration, fixed, options = calibrated(stack, calibrate, options, progress)
     seconds = time.perf_counter() - t
-    if fixed is not stack:                        # judged again as the calibration left it
-        (checks, timing), stack = consistency_notes(fixed), fixed
-    if timing and not np.isfinite(calibration.delay_sigma):  # else the calibration's says
-        checks = checks + [timing]
+    checks, stack = _checks_after(stack, fixed, found, calibration), fixed
     with progress_bar(total=2, desc=f"{method}: reconstruct, mesh", unit="stage",
                       show=progress, leave=False) as stages:
         out = spec.run(stack, resolution=resolution, volume=volume, tof=tof,
@@ -212,6 +209,16 @@ def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
                           + _notes(out, stack.geometry) + tuple(_edge_note(out))
                           + tuple(calibration.notes),
                           empty=empty, **fields)
+
+
+def _checks_after(stack, fixed, found, calibration):
+    """The consistency notes of the stack a calibration left (``found``, the
+    :func:`~shadowcarve.consistency.consistency_notes` of ``stack``, where it changed
+    nothing), with the timing note only where the calibration did not measure the delay
+    from the pulses (its summary reports its own estimate)."""
+    checks, timing = found if fixed is stack else consistency_notes(fixed)
+    return checks + ([timing] if timing and not np.isfinite(calibration.delay_sigma)
+                     else [])
 
 
 def _resolution(stack, spec, resolution, volume, options):
