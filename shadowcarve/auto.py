@@ -15,19 +15,30 @@ with the carving's counts does not replace it), or where the fit collapsed: fewe
 :data:`COLLAPSE_FRACTION` of the carving's occupied voxels while the carving explains the
 counts better than an empty volume (its shadowed rays are real). ``settings['fit_check']``
 says which and why.
+
+A fit that is kept gets back the carving's voxels near its surface that it does not rule
+out (:func:`keep_carved_surface`): the total-variation prior spreads the fitted surface
+over a voxel or two, and where no ray decides a surface voxel (most on the side that
+faces the laser wall, which the rays graze) the prior takes it out while the carving,
+which keeps every voxel no lit ray crosses, keeps it. Without them the fit holds a few
+per cent less of the object than the carving at a few photons per ray.
 """
 
 import time
 from dataclasses import replace
 
+import numpy as np
+
 from . import carve, likelihood
 from .carve import carve_stack
-from .cleanup import TRIM_SIDE
+from .cleanup import TRIM_SIDE, fill_cavities, near_surface
+from .errors import InputError
 from .likelihood import likelihood_stack
 from .method import (MIN_SUPPORT, check_trim_side, method_options, passes_options_to,
                      unsure_fraction)
 
-__all__ = ["run", "AUTO_LIKELIHOOD_FRACTION", "COLLAPSE_FRACTION", "choose_fit"]
+__all__ = ["run", "AUTO_LIKELIHOOD_FRACTION", "COLLAPSE_FRACTION", "choose_fit",
+           "keep_carved_surface", "SURFACE_BAND", "SURFACE_PROBABILITY"]
 
 #: the likelihood is fitted when more than this fraction of the rays is unsure
 AUTO_LIKELIHOOD_FRACTION = 0.005
@@ -35,6 +46,20 @@ AUTO_LIKELIHOOD_FRACTION = 0.005
 #: a fit with fewer occupied voxels than this fraction of the carving's has collapsed
 #: when the carving explains the counts better than an empty volume
 COLLAPSE_FRACTION = 0.5
+
+#: :func:`keep_carved_surface`: the carving's voxels within this many face steps of the
+#: fit's occupied voxels, where the fit's probability is at least
+#: :data:`SURFACE_PROBABILITY`. Measured on three scenes at 1 to 300 photons per ray, per
+#: spot and K = 4, 64^3 (``benchmarks/bench_lowlight.py``): with two steps the default's
+#: GT recall is at most 0.004 below the carving's wherever it fits (38 stacks; the fit
+#: alone up to 0.061 below), Chamfer-L1 2.6 mm lower to 4.4 mm higher than the fit's
+#: alone; one step left it up to 0.022 below; with no bound whole slabs of the carving
+#: that no ray decides came back (Chamfer up to 9 mm worse than the fit's)
+SURFACE_BAND = 2
+#: the fit's probability below which it rules a voxel out; 0.2 (the lowest level
+#: :func:`shadowcarve.likelihood.occupied_level` tries) added 6-42 % more voxels for at
+#: most 0.005 of GT recall (and up to 1.9 mm of Chamfer-L1)
+SURFACE_PROBABILITY = 0.3
 
 
 def choose_fit(deviance, voxels, collapse_fraction=COLLAPSE_FRACTION):
@@ -71,6 +96,40 @@ def choose_fit(deviance, voxels, collapse_fraction=COLLAPSE_FRACTION):
                        f"{carving:.1f})")
     return True, (f"the fit explains the counts better than the carving (Poisson deviance "
                   f"{fit:.1f} against {carving:.1f})")
+
+
+def keep_carved_surface(fit, carved, band=SURFACE_BAND, probability=SURFACE_PROBABILITY):
+    """The likelihood method's output with the carving's voxels near its surface that it
+    does not rule out added: those of ``carved.occupied`` within ``band`` face steps of
+    ``fit.occupied`` (:func:`shadowcarve.cleanup.near_surface`) inside the fit's solid at
+    ``probability`` (:func:`shadowcarve.cleanup.fill_cavities` of the probability at least
+    that). Each is opaque in the field the mesh is drawn from (1, as in the carving's).
+
+    Parameters
+    ----------
+    fit, carved : MethodOutput
+        The likelihood method's (its ``result`` a LikelihoodFit) and the carve method's,
+        on one grid.
+    band : int
+        Face steps, >= 0.
+    probability : float
+        In (0, 1).
+
+    Returns
+    -------
+    output : MethodOutput
+        ``settings['carving_voxels_kept']``: how many were added.
+    """
+    if not 0 < probability < 1:
+        raise InputError("probability", f"expected a probability in (0, 1), found "
+                                        f"{probability!r}")
+    near = near_surface(fit.occupied, carved.occupied, band)
+    if near.any():
+        near &= fill_cavities(fit.result.probability >= probability)
+    field = np.array(fit.field, dtype=np.float32)
+    field[near] = 1.0
+    return replace(fit, occupied=fit.occupied | near, field=field,
+                   settings={**fit.settings, "carving_voxels_kept": int(near.sum())})
 
 
 def _check_fit(fit, carved):
@@ -126,6 +185,8 @@ def run(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
     t = time.perf_counter()
     keep, why = (True, "not fitted") if fit.result.iterations == 0 else \
         _check_fit(fit, carved)
+    if keep and fit.result.iterations:
+        fit = keep_carved_surface(fit, carved)
     timings = {f"carve {k}": v for k, v in carved.timings.items()}
     timings.update(fit.timings, **{"fit check": time.perf_counter() - t})
     unsure_text = f"{100 * unsure:.1f} % of the rays unsure"

@@ -52,7 +52,7 @@ from .errors import InputError
 from .voxels import Grid, bounding_box
 
 __all__ = ["component_support", "remove_unsupported", "fill_cavities", "restore_rims",
-           "RIM_NEIGHBOURS", "blocked_rays",
+           "RIM_NEIGHBOURS", "near_surface", "blocked_rays",
            "pinned_voxels",
            "inner_solid", "midway_solid", "coarse_copy", "trim_unconstrained",
            "UNCONSTRAINED", "TRIM_SIDE"]
@@ -428,6 +428,38 @@ def restore_rims(occupied, hull, thin, min_neighbours=RIM_NEIGHBOURS):
     add = np.asarray(thin, bool) & ~np.asarray(hull, bool) & ~occupied & (
         neighbours >= int(min_neighbours))
     return occupied | add, int(add.sum())
+
+
+def near_surface(occupied, candidates, width):
+    """The ``candidates`` outside ``occupied`` within ``width`` face steps of it.
+
+    A voxel is ``d`` face steps from ``occupied`` when the shortest path of face
+    neighbours from an occupied voxel to it has ``d`` steps (the L1 distance between voxel
+    indices, on a grid with no obstacles): ``width`` dilations by the six-neighbour cross.
+
+    Parameters
+    ----------
+    occupied, candidates : (nx, ny, nz) bool
+    width : int
+        >= 0 (0: none).
+
+    Returns
+    -------
+    near : (nx, ny, nz) bool
+        Inside ``candidates``, outside ``occupied``.
+    """
+    occupied, candidates = np.asarray(occupied, bool), np.asarray(candidates, bool)
+    if occupied.shape != candidates.shape or occupied.ndim != 3:
+        raise InputError("candidates", f"expected a 3D mask of the shape of occupied "
+                                       f"{occupied.shape}, found {candidates.shape}")
+    if int(width) != width or width < 0:
+        raise InputError("width", f"expected a whole number of voxels >= 0, found {width!r}")
+    if width == 0 or not occupied.any():
+        return np.zeros_like(occupied)
+    box = bounding_box(occupied, int(width))
+    grown = np.zeros_like(occupied)
+    grown[box] = ndimage.binary_dilation(occupied[box], iterations=int(width))
+    return grown & candidates & ~occupied
 
 
 def fill_cavities(occupied):

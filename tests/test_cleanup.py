@@ -391,3 +391,29 @@ def test_a_notch_is_filled_and_open_space_is_not():
     assert added == 2
     with pytest.raises(InputError, match="min_neighbours"):
         restore_rims(occ, hull, thin, 7)
+
+
+@pytest.mark.parametrize("width", [0, 1, 2, 3])
+def test_near_surface_holds_the_candidates_within_width_face_steps(width):
+    """Brute force: a voxel is within ``width`` face steps of the occupied ones when its
+    index is within L1 distance ``width`` of one of theirs (a grid with no obstacles)."""
+    from shadowcarve.cleanup import near_surface
+    rng = np.random.default_rng(width)
+    occupied = np.zeros((9, 8, 7), bool)
+    occupied[3:5, 2:6, 3] = True
+    occupied[0, 0, 0] = True                     # reaches the corner of the array
+    candidates = rng.random(occupied.shape) < 0.6
+    idx = np.indices(occupied.shape).reshape(3, -1).T
+    d = np.abs(idx[:, None, :] - np.argwhere(occupied)[None]).sum(axis=2).min(axis=1)
+    want = (d.reshape(occupied.shape) <= width) & candidates & ~occupied
+    np.testing.assert_array_equal(near_surface(occupied, candidates, width), want)
+    assert not near_surface(np.zeros_like(occupied), candidates, width).any()
+
+
+def test_near_surface_names_its_bad_inputs():
+    from shadowcarve.cleanup import near_surface
+    occupied = np.ones((3, 3, 3), bool)
+    with pytest.raises(InputError, match="width"):
+        near_surface(occupied, occupied, 1.5)
+    with pytest.raises(InputError, match="candidates"):
+        near_surface(occupied, occupied[:2], 1)

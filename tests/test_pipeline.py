@@ -1,5 +1,7 @@
 """The pipeline: one function from a stack to a mesh, and its defaults."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -282,6 +284,40 @@ def test_the_default_never_returns_less_than_carving(small_geometry, sphere_mesh
     assert rec.settings["method"].startswith("carve (the likelihood fit not kept")
     np.testing.assert_array_equal(rec.occupied, carved.occupied)
     assert any(n.startswith("the carving was kept") for n in rec.notes)
+
+
+def test_a_kept_fit_gets_back_the_carved_voxels_near_its_surface_it_does_not_rule_out():
+    """The carving's voxels within two face steps of the fit (L1 distance of indices) whose
+    probability is at least 0.3, opaque in the mesh's field; a plane the fit rules out
+    (p = 0.2) stays out, the carving's voxels farther away too."""
+    from types import SimpleNamespace
+    from shadowcarve.auto import SURFACE_BAND, SURFACE_PROBABILITY, keep_carved_surface
+    from shadowcarve.method import MethodOutput
+    from shadowcarve.voxels import Grid
+    assert (SURFACE_BAND, SURFACE_PROBABILITY) == (2, 0.3)
+    shape = (14, 14, 14)
+    fit_occ = np.zeros(shape, bool)
+    fit_occ[5:9, 5:9, 5:9] = True
+    probability = np.where(fit_occ, 0.9, 0.35)
+    probability[9] = 0.2                                 # the plane x = 9: ruled out
+    carved_occ = np.zeros(shape, bool)
+    carved_occ[2:12, 2:12, 2:12] = True
+    grid = Grid(np.zeros(3), 0.01, shape)
+    fit = MethodOutput(grid=grid, field=np.where(fit_occ, probability, 0.0), level=0.5,
+                       occupied=fit_occ, unobserved=np.zeros(shape, bool),
+                       result=SimpleNamespace(probability=probability), settings={})
+    carved = replace(fit, field=carved_occ.astype(float), occupied=carved_occ, result=None)
+    out = keep_carved_surface(fit, carved)
+    idx = np.indices(shape).reshape(3, -1).T
+    d = np.abs(idx[:, None, :] - np.argwhere(fit_occ)[None]).sum(axis=2).min(axis=1)
+    want = (d.reshape(shape) >= 1) & (d.reshape(shape) <= 2) & carved_occ & \
+        (probability >= 0.3)
+    np.testing.assert_array_equal(out.occupied, fit_occ | want)
+    assert out.settings["carving_voxels_kept"] == want.sum() > 0
+    assert np.all(out.field[want] == 1.0) and np.all(out.field[fit_occ] == 0.9)
+    assert not keep_carved_surface(fit, carved, band=0).settings["carving_voxels_kept"]
+    with pytest.raises(InputError, match="probability"):
+        keep_carved_surface(fit, carved, probability=1.0)
 
 
 def test_the_summary_reports_the_photon_level(small_geometry, sphere_mesh, tmp_path):
