@@ -129,9 +129,8 @@ _FOOTPRINT = ("--footprint", dict(type=footprint, nargs="?", const=1.0, default=
 
 _CARVE = (  # flag, argparse keywords, help
     ("--method", dict(choices=sorted(n for n, m in METHODS.items() if m.command == "carve"),
-                      default="auto"), "auto: carve, "
-     "or fit the whole transient where over 0.5 %% of the rays are unsure (likelihood, "
-     "with the carving's voxels near its surface that the fit does not rule out)"),
+                      default="auto"), "auto: carve, or fit the whole transient "
+     "where over 0.5 %% of the rays are unsure (likelihood, plus the carving's surface it allows)"),
     ("--reference", dict(metavar="EMPTY_STACK"), "a capture of the empty scene (same geometry, "
      "patterns, bins): expected unoccluded counts are taken from it"),
     ("--gate-sigmas", dict(type=float, default=3.0), "gate half-width in IRF standard "
