@@ -538,7 +538,9 @@ def _sparse_side(side, mid):
 def _notes(out, geometry):
     """Warnings worth a user's attention: sparse rays, alpha from a weak estimate."""
     notes, grid = [], out.grid
-    if out.rays is not None and out.rays.alpha_source == "upper envelope":
+    fitted_alpha = len(getattr(out.result, "params", {}).get("alpha_history", ())) > 1
+    if out.rays is not None and out.rays.alpha_source == "upper envelope" and \
+            not fitted_alpha:         # a likelihood fit's own is the maximum-likelihood one
         notes.append("fewer than 200 lit rays are alone in their gates, so alpha comes from "
                      "the brightest transients and is low if none is fully lit; give `alpha` if "
                      "it is known")

@@ -195,6 +195,8 @@ def test_multiplexed_noisy_fit_beats_gating(torus_setup, stack_from_visibility):
                                   alpha=alpha, dark=0.002, seed=4)
     rays, carving, fit, timings = likelihood_stack(stack, resolution=24, iterations=20)
     assert "alpha" in timings
+    # the alpha calibration's short fit is the fit's first quarter: 5 + 15 iterations
+    assert fit.iterations == 20 and fit.params["alpha_history"][0] == rays.alpha
     assert fit.alpha == pytest.approx(alpha, rel=0.05)
     truth = grid_occupancy(mesh, carving.grid)
     ours, theirs = volume_metrics(fit.occupied, truth), volume_metrics(carving.occupied,
@@ -207,7 +209,8 @@ def test_given_rays_skip_the_first_gating_and_change_nothing(torus_setup,
                                                              stack_from_visibility,
                                                              monkeypatch):
     """The rays of the carving that asked for the fit (what method 'auto' passes on): the
-    same fit as gating again, with one gating pass less."""
+    same fit as gating again, with no gating pass; gating runs once (not again at the
+    calibrated alpha), and its rays are gate_stack's own."""
     import shadowcarve.likelihood.job as lik
     from shadowcarve.gating import gate_stack
     geometry, _, vis = torus_setup
@@ -221,7 +224,9 @@ def test_given_rays_skip_the_first_gating_and_change_nothing(torus_setup,
     passes_again = len(calls)
     rays2, carving2, fit2, _ = likelihood_stack(stack, resolution=16, iterations=8,
                                                 rays=gate_stack(stack))
-    assert passes_again == 2 and len(calls) == 3      # alpha recalibrated: gated again
+    assert passes_again == 1 and len(calls) == 1      # alpha recalibrated, not gated again
+    assert fit.alpha != rays.alpha and len(fit.params["alpha_history"]) == 3
+    np.testing.assert_array_equal(rays.state, gate_stack(stack).state)
     np.testing.assert_array_equal(rays.state, rays2.state)
     np.testing.assert_array_equal(carving.occupied, carving2.occupied)
     np.testing.assert_array_equal(fit.probability, fit2.probability)
@@ -245,21 +250,20 @@ def test_given_carving_skips_the_first_carving_and_changes_nothing(
                         carve(*a, **k))
     _, _, fit2, _ = likelihood_stack(stack, resolution=16, iterations=8, rays=rays,
                                      carving=start)
-    assert calls == ["robust"]                   # only after alpha's calibration
+    assert calls == []                           # not carved at all
     np.testing.assert_array_equal(fit.probability, fit2.probability)
     exact = carve(rays, fit.grid, mode="exact")
     _, _, fit3, _ = likelihood_stack(stack, resolution=16, iterations=8, rays=rays,
                                      carving=exact)
-    assert calls == ["robust"] * 3                # another mode: carved again
+    assert calls == ["robust"]                    # another mode: carved again
     np.testing.assert_array_equal(fit.probability, fit3.probability)
 
 
 def test_fit_takes_the_alpha_calibrations_crop_of_the_same_box(torus_setup,
                                                                stack_from_visibility,
                                                                monkeypatch):
-    """A crop does not depend on alpha: where the carving after calibration has the same
-    box, the fit runs on the calibration's crop (paths stored once), to the same result
-    as on a crop of its own."""
+    """A crop does not depend on alpha: the fit runs on the alpha calibration's crop
+    (paths stored once), to the same result as on a crop of its own of the same box."""
     import shadowcarve.likelihood.job as lik
     from shadowcarve.likelihood.model import TransientModel
     geometry, _, vis = torus_setup
@@ -273,8 +277,8 @@ def test_fit_takes_the_alpha_calibrations_crop_of_the_same_box(torus_setup,
     assert len(crops) == 1
     calibrate = lik._calibrate
 
-    def own_crop(stack, grid, model, rays, carving, fit_options, options, timings):
-        out = calibrate(stack, grid, model, rays, carving, fit_options, options, timings)
+    def own_crop(grid, model, rays, carving, fit_options, options, timings):
+        out = calibrate(grid, model, rays, carving, fit_options, options, timings)
         fit_options.pop("cropped")
         return out
     monkeypatch.setattr(lik, "_calibrate", own_crop)
