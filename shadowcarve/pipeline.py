@@ -402,11 +402,13 @@ def _write_outputs(rec, written, mesh_path, voxels_path, evidence_path, field_pa
         if rec.rays is None:
             raise InputError("evidence_path", f"the {rec.method} method keeps no ray "
                                               f"evidence")
+        # either with the occupancy that was kept (cleaned; a fit's with the carving's
+        # surface it keeps), the voxels of the mesh and the voxel grid
+        kept = replace(rec.result, occupied=rec.occupied)
         if hasattr(rec.result, "ray_residual"):          # a likelihood fit
-            write_fit(rec.result, rec.rays, evidence_path, rec.calibration)
-        else:   # the carving's evidence with the occupancy that was kept (no fragments)
-            write_evidence(replace(rec.result, occupied=rec.occupied), rec.rays,
-                           evidence_path, rec.calibration)
+            write_fit(kept, rec.rays, evidence_path, rec.calibration)
+        else:
+            write_evidence(kept, rec.rays, evidence_path, rec.calibration)
         written.append((evidence_path, "evidence"))
     if field_path:
         with atomic_path(field_path) as tmp:

@@ -286,6 +286,26 @@ def test_the_default_never_returns_less_than_carving(small_geometry, sphere_mesh
     assert any(n.startswith("the carving was kept") for n in rec.notes)
 
 
+def test_the_evidence_of_a_fitted_stack_holds_the_voxels_kept(small_geometry, sphere_mesh,
+                                                             tmp_path):
+    """Five photons per ray (the default fits): the evidence file's ``occupied`` is the
+    reconstruction's occupancy, read back voxel for voxel (cleaned, with the carving's
+    surface the fit keeps), and its probability and level are the fit's."""
+    from shadowcarve.pipeline import write_reconstruction
+    path = tmp_path / "p5.npz"
+    synthesize(sphere_mesh, small_geometry, str(path), photons=5.0, dark=0.002,
+               progress=False)
+    rec = reconstruct(read_stack(path), resolution=16, mesh=False)
+    assert rec.settings["method"].startswith("likelihood")
+    assert not np.array_equal(rec.occupied, rec.result.occupied)     # cleaned, kept
+    write_reconstruction(rec, evidence_path=str(tmp_path / "ev.npz"))
+    with np.load(tmp_path / "ev.npz") as ev:
+        np.testing.assert_array_equal(ev["occupied"], rec.occupied)
+        np.testing.assert_array_equal(ev["probability"],
+                                      rec.result.probability.astype(np.float32))
+        assert float(ev["level"]) == rec.result.level
+
+
 def test_a_kept_fit_gets_back_the_carved_voxels_near_its_surface_it_does_not_rule_out():
     """The carving's voxels within two face steps of the fit (L1 distance of indices) whose
     probability is at least 0.3, opaque in the mesh's field; a plane the fit rules out

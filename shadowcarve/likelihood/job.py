@@ -279,11 +279,12 @@ def decided_exactly(stack, rays):
 def write_fit(fit, rays, path, calibration=None):
     """Write a fit's fields and per-ray residuals to ``.npz``, atomically.
 
-    Fields: ``probability``, ``depth`` (nx, ny, nz) float32; ``occupied`` bool; ``origin``
+    Fields: ``probability``, ``depth`` (nx, ny, nz) float32; ``occupied`` bool (the fit's
+    ``occupied``: a reconstruction writes the voxels it kept); ``origin``
     (3,), ``voxel_size`` (metres); ``ray_residual`` (L, S) float32 (z-scores: segments the
     fit explains badly have |z| > 4); ``transient_deviance`` (K, S); ``ray_state`` (L, S)
     int8 (gating's decisions that started the fit); ``alpha``; ``level`` (the level of
-    ``probability`` that bounds ``occupied``); with a ``calibration`` its
+    ``probability`` the fit's own occupancy is taken at); with a ``calibration`` its
     ``calibration_*`` arrays (:meth:`shadowcarve.calibration.Calibration.as_arrays`).
     """
     if not str(path).lower().endswith(".npz"):
