@@ -195,7 +195,7 @@ def test_multiplexed_noisy_fit_beats_gating(torus_setup, stack_from_visibility):
                                   alpha=alpha, dark=0.002, seed=4)
     rays, carving, fit, timings = likelihood_stack(stack, resolution=24, iterations=20)
     assert "alpha" in timings
-    # the alpha calibration's short fit is the fit's first quarter: 5 + 15 iterations
+    # the fit's own 20 iterations from gating's rays (the short fit's 5 apart)
     assert fit.iterations == 20 and fit.params["alpha_history"][0] == rays.alpha
     assert fit.alpha == pytest.approx(alpha, rel=0.05)
     truth = grid_occupancy(mesh, carving.grid)

@@ -1,7 +1,7 @@
 """The whole job: gate, carve, calibrate alpha and fit, and the likelihood method's run.
 
 :func:`likelihood_stack` is the main call (the carving starts the fit, alpha is calibrated
-by maximum likelihood after the fit's first iterations, then the fit goes on); :func:`run`
+by maximum likelihood after a short fit, then the fit, gating run once); :func:`run`
 is the method of :data:`shadowcarve.pipeline.METHODS` (the fit cleaned with the rays it
 blocks).
 """
@@ -99,12 +99,11 @@ def _free_of(rays, carving, grid, margin, options):
 
 def _calibrate(grid, model, rays, carving, fit_options, options, timings):
     """alpha by maximum likelihood: given the carving's transmittances, then after a
-    short fit (the first ``iterations // 4`` of the fit, which goes on from it). Gating
-    and carving are not run again with it: their decisions only start the fit and bound
-    its free voxels, and the fit from the rays gated at the estimated alpha explains the
-    counts as well (docs/likelihood.md). The short fit's crop (its paths stored; a crop
-    does not depend on alpha) and its result are left in ``fit_options['cropped']`` and
-    ``fit_options['start']`` for the fit."""
+    short fit (``iterations // 4``). Gating and carving are not run again with it: their
+    decisions only start the fit and bound its free voxels, and the fit from the rays
+    gated at the estimated alpha explains the counts as well (docs/likelihood.md). The
+    short fit's crop (its paths stored; a crop does not depend on alpha) is left in
+    ``fit_options['cropped']`` for the fit."""
     t = time.perf_counter()
     x0 = np.where(carving.occupied, fit_options["init_depth"], 0.0)
     free = _free_voxels(rays, carving, grid, fit_options["margin"], options)
@@ -114,7 +113,7 @@ def _calibrate(grid, model, rays, carving, fit_options, options, timings):
                         iterations=_short_fit(fit_options["iterations"]), fit_alpha=True,
                         alpha_rounds=0, max_depth=fit_options["max_depth"],
                         progress=options["progress"], cropped=cropped, **free)
-    fit_options.update(cropped=cropped, start=(pre.depth, pre.iterations))
+    fit_options["cropped"] = cropped
     alpha = alpha_given_transmittance(model, binary_transmittance(model, pre.depth),
                                       pre.alpha)
     timings["alpha"] = time.perf_counter() - t
@@ -177,8 +176,8 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     fit_alpha : bool, optional
         Calibrate alpha (default: when not given; gating's is biased when multiplexed and
         at a few photons, docs/likelihood.md): the maximum-likelihood alpha given the
-        carving's rays, after the first ``iterations // 4`` of the fit (which goes on
-        from there); gating runs once, at its own estimate.
+        carving's rays, after a fit of ``iterations // 4``; gating runs once, at its
+        own estimate.
     window_sigmas, radius : float
         See :func:`transient_model`.
     mode, footprint, gate_sigmas, min_evidence, **carve_options
@@ -206,7 +205,7 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
         when the stack is noiseless and gating decided every ray (:func:`decided_exactly`).
     timings : dict
         Seconds: gating, carving, model (precomputation), alpha (calibration, when
-        fitted: the fit's first iterations), fit (when fitted: the rest).
+        fitted), fit (when fitted).
     """
     mode, grid, compare_with = _check_job(stack, init_depth, max_depth, margin, mode, volume,
                                           resolution, compare_with)
@@ -237,9 +236,7 @@ def _fit(model, rays, carving, grid, fit_options, options, n_spots):
     """The fit from the carving at the level :func:`occupied_level` chooses, scored on the
     crop it ran on (one traversal of its rays for both), with ``compare_with`` (of
     ``fit_options``) and an empty volume where given; the crop is the alpha
-    calibration's (:func:`_calibrate`) where it has the same box, and the fit goes on
-    from its short fit (``fit_options['start']``: its depths and iterations) for the rest
-    of the iterations."""
+    calibration's (:func:`_calibrate`) where it has the same box."""
     free = _free_voxels(rays, carving, grid, fit_options["margin"], options)
     reuse = fit_options.pop("cropped", None)         # the alpha calibration's, if any
     if reuse is not None and free["crop"] is not None and \
@@ -248,14 +245,12 @@ def _fit(model, rays, carving, grid, fit_options, options, n_spots):
     else:
         reuse = None                                 # dropped before another is built
         cropped = None if free["crop"] is None else model.crop(*free["crop"]).with_paths()
-    x0, done = fit_options.pop("start", None) or \
-        (np.where(carving.occupied, fit_options["init_depth"], 0.0), 0)
-    fit = fit_occupancy(model, x0, smoothness=_smoothness(model, fit_options),
+    fit = fit_occupancy(model, np.where(carving.occupied, fit_options["init_depth"], 0.0),
+                        smoothness=_smoothness(model, fit_options),
                         sparsity=fit_options["sparsity"],
-                        iterations=max(1, fit_options["iterations"] - done),
+                        iterations=fit_options["iterations"],
                         max_depth=fit_options["max_depth"], n_spots=n_spots,
                         progress=options["progress"], cropped=cropped, **free)
-    fit = replace(fit, iterations=fit.iterations + done)
     compare_with = fit_options.get("compare_with")
     also = None if compare_with is None else {"compared": compare_with,
                                                "empty": np.zeros(grid.shape, bool)}
