@@ -176,8 +176,7 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
     fit_alpha : bool, optional
         Calibrate alpha (default: when not given; gating's is biased when multiplexed and
         at a few photons, docs/likelihood.md): the maximum-likelihood alpha given the
-        carving's rays, after a fit of ``iterations // 4``; gating runs once, at its
-        own estimate.
+        carving's rays, after a fit of ``iterations // 4`` (gating runs once).
     window_sigmas, radius : float
         See :func:`transient_model`.
     mode, footprint, gate_sigmas, min_evidence, **carve_options
