@@ -336,8 +336,10 @@ def reconstruct(stack, method, tof, resolution, **options):
     mesh_s = rec.timings.get("mesh", 0.0)
     extra = {}
     if rec.rays is not None:
+        tm = rec.timings       # every pass ('carve gating' where the default fits too)
         extra = {"unknown_rays": int((rec.rays.state == 0).sum()),
-                 "gating_s": rec.timings["gating"], "carving_s": rec.timings["carving"]}
+                 "gating_s": sum(v for k, v in tm.items() if k.endswith("gating")),
+                 "carving_s": sum(v for k, v in tm.items() if k.endswith("carving"))}
     return dict(extra, grid=rec.grid, occupied=rec.occupied, mesh=rec.mesh,
                 seconds=total - mesh_s, mesh_s=mesh_s, settings=rec.settings)
 
