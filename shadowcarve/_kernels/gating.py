@@ -402,13 +402,20 @@ def gate_evidence(counts, taus, amps, dark, irf, g, t0, bw, llr, vis, isolated):
                 lo = min(lo, ga[members[r]])
                 up = max(up, gb[members[r]])
             width = up - lo
-            H = np.zeros((m, width))
+            H = np.empty((m, width))
             la = np.empty(m, np.int64)
             lb = np.empty(m, np.int64)
+            reach = 0
+            for r in range(c):
+                reach = max(reach, gb[members[r]] - ga[members[r]])
             for r in range(c):
                 j = members[r]
                 la[j] = ga[j] - lo
                 lb[j] = gb[j] - lo
+                # zeros where the row is read: its bins and a gate either side (a swap's
+                # two pulses lie within a third of a gate of each other); the rest of
+                # the (m, width) scratch is never read
+                H[j, max(la[j] - reach, 0):min(lb[j] + reach, width)] = 0.0
                 tau = taus[j, s]
                 e0 = edge_mass(tau, irf, t0, bw, ga[j])
                 for i in range(ga[j], gb[j]):
