@@ -102,28 +102,22 @@ def _calibrate(grid, model, rays, carving, fit_options, options, timings):
     short fit (``iterations // 4``). Gating and carving are not run again with it: their
     decisions only start the fit and bound its free voxels, and the fit from the rays
     gated at the estimated alpha explains the counts as well (docs/likelihood.md). The
-    short fit's crop (its paths stored; a crop does not depend on alpha) is left in
-    ``fit_options['cropped']`` for the fit."""
+    short fit's free voxels and crop (its paths stored; neither depends on alpha) are
+    left in ``fit_options['free']`` and ``fit_options['cropped']`` for the fit."""
     t = time.perf_counter()
     x0 = np.where(carving.occupied, fit_options["init_depth"], 0.0)
     free = _free_voxels(rays, carving, grid, fit_options["margin"], options)
     cropped = None if free["crop"] is None else model.crop(*free["crop"]).with_paths()
     pre = fit_occupancy(model, x0, smoothness=_smoothness(model, fit_options),
                         sparsity=fit_options["sparsity"],
-                        iterations=_short_fit(fit_options["iterations"]), fit_alpha=True,
+                        iterations=max(1, fit_options["iterations"] // 4), fit_alpha=True,
                         alpha_rounds=0, max_depth=fit_options["max_depth"],
                         progress=options["progress"], cropped=cropped, **free)
-    fit_options["cropped"] = cropped
+    fit_options.update(free=free, cropped=cropped)
     alpha = alpha_given_transmittance(model, binary_transmittance(model, pre.depth),
                                       pre.alpha)
     timings["alpha"] = time.perf_counter() - t
     return replace(model, alpha=alpha), [model.alpha, pre.alpha, alpha]
-
-
-def _short_fit(iterations):
-    """Iterations of the alpha calibration's short fit: a quarter of the fit's, at least
-    one."""
-    return max(1, int(iterations) // 4)
 
 
 def _check_job(stack, init_depth, max_depth, margin, mode, volume, resolution,
@@ -234,9 +228,11 @@ def likelihood_stack(stack, resolution=128, volume=None, alpha=None, reference=N
 def _fit(model, rays, carving, grid, fit_options, options, n_spots):
     """The fit from the carving at the level :func:`occupied_level` chooses, scored on the
     crop it ran on (one traversal of its rays for both), with ``compare_with`` (of
-    ``fit_options``) and an empty volume where given; the crop is the alpha
-    calibration's (:func:`_calibrate`) where it has the same box."""
-    free = _free_voxels(rays, carving, grid, fit_options["margin"], options)
+    ``fit_options``) and an empty volume where given; the free voxels are the alpha
+    calibration's (:func:`_calibrate`: the same rays and carving), and so is the crop
+    where it has the same box."""
+    free = fit_options.pop("free", None) or \
+        _free_voxels(rays, carving, grid, fit_options["margin"], options)
     reuse = fit_options.pop("cropped", None)         # the alpha calibration's, if any
     if reuse is not None and free["crop"] is not None and \
             np.array_equal(np.asarray(reuse.box), np.asarray(free["crop"])):
