@@ -38,7 +38,7 @@ from .method import (MIN_SUPPORT, check_trim_side, method_options, passes_option
                      unsure_fraction)
 
 __all__ = ["run", "AUTO_LIKELIHOOD_FRACTION", "COLLAPSE_FRACTION", "choose_fit",
-           "keep_carved_surface", "SURFACE_BAND", "SURFACE_PROBABILITY"]
+           "keep_carved_surface", "SURFACE_BAND", "SURFACE_PROBABILITY", "TRIMMED_BAND"]
 
 #: the likelihood is fitted when more than this fraction of the rays is unsure
 AUTO_LIKELIHOOD_FRACTION = 0.005
@@ -60,6 +60,14 @@ SURFACE_BAND = 2
 #: :func:`shadowcarve.likelihood.occupied_level` tries) added 6-42 % more voxels for at
 #: most 0.005 of GT recall (and up to 1.9 mm of Chamfer-L1)
 SURFACE_PROBABILITY = 0.3
+#: :func:`keep_carved_surface`: face steps within which the fit's voxels that its clean-up
+#: trimmed come back. At two (as any other voxel) they regrew the unconstrained space the
+#: trim had cut: the blob at 2 photons per ray got 1,500 voxels back of which none was the
+#: object's, Chamfer-L1 18.0 mm against 15.4 with one; none at all cost up to 0.03 of GT
+#: recall (a blob at 5 photons: 0.989 -> 0.956; one step: 0.979). Measured on 14 stacks of
+#: three scenes, per spot and K = 4, 2 to 300 photons, 64^3: Chamfer-L1 0 to 2.6 mm lower
+#: than with two steps, GT recall at most 0.010 lower
+TRIMMED_BAND = 1
 
 
 def choose_fit(deviance, voxels, collapse_fraction=COLLAPSE_FRACTION):
@@ -98,20 +106,26 @@ def choose_fit(deviance, voxels, collapse_fraction=COLLAPSE_FRACTION):
                   f"{fit:.1f} against {carving:.1f})")
 
 
-def keep_carved_surface(fit, carved, band=SURFACE_BAND, probability=SURFACE_PROBABILITY):
+def keep_carved_surface(fit, carved, band=SURFACE_BAND, probability=SURFACE_PROBABILITY,
+                        trimmed_band=TRIMMED_BAND):
     """The likelihood method's output with the carving's voxels near its surface that it
     does not rule out added: those of ``carved.occupied`` within ``band`` face steps of
     ``fit.occupied`` (:func:`shadowcarve.cleanup.near_surface`) inside the fit's solid at
     ``probability`` (:func:`shadowcarve.cleanup.fill_cavities` of the probability at least
-    that). Each is opaque in the field the mesh is drawn from (1, as in the carving's).
+    that). Of the fit's own voxels that its clean-up took out (``fit.result.occupied`` but
+    not ``fit.occupied``: space no ray constrains, parts that explain no shadow) only those
+    within ``trimmed_band`` face steps come back: the carving keeps that space for want of a
+    lit ray, which is no reason to grow it back; one step restores the voxel the cut
+    through it rounds off. Each is opaque in the field the mesh is drawn from (1, as in the
+    carving's).
 
     Parameters
     ----------
     fit, carved : MethodOutput
-        The likelihood method's (its ``result`` a LikelihoodFit) and the carve method's,
-        on one grid.
-    band : int
-        Face steps, >= 0.
+        The likelihood method's (its ``result`` a LikelihoodFit, whose ``occupied`` is
+        the fit's before the clean-up) and the carve method's, on one grid.
+    band, trimmed_band : int
+        Face steps, >= 0 (``trimmed_band`` at most ``band``).
     probability : float
         In (0, 1).
 
@@ -126,6 +140,9 @@ def keep_carved_surface(fit, carved, band=SURFACE_BAND, probability=SURFACE_PROB
     near = near_surface(fit.occupied, carved.occupied, band)
     if near.any():
         near &= fill_cavities(fit.result.probability >= probability)
+        trimmed = near & fit.result.occupied & ~fit.occupied
+        if trimmed.any() and trimmed_band < band:
+            near &= ~trimmed | near_surface(fit.occupied, carved.occupied, trimmed_band)
     field = np.array(fit.field, dtype=np.float32)
     field[near] = 1.0
     return replace(fit, occupied=fit.occupied | near, field=field,

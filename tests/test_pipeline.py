@@ -309,33 +309,43 @@ def test_the_evidence_of_a_fitted_stack_holds_the_voxels_kept(small_geometry, sp
 def test_a_kept_fit_gets_back_the_carved_voxels_near_its_surface_it_does_not_rule_out():
     """The carving's voxels within two face steps of the fit (L1 distance of indices) whose
     probability is at least 0.3, opaque in the mesh's field; a plane the fit rules out
-    (p = 0.2) stays out, the carving's voxels farther away too."""
+    (p = 0.2) stays out, the carving's voxels farther away too; of the fit's own voxels
+    that its clean-up removed (a slab two voxels thick beside the cube) only the layer one
+    step away comes back."""
     from types import SimpleNamespace
-    from shadowcarve.auto import SURFACE_BAND, SURFACE_PROBABILITY, keep_carved_surface
+    from shadowcarve.auto import (SURFACE_BAND, SURFACE_PROBABILITY, TRIMMED_BAND,
+                                  keep_carved_surface)
     from shadowcarve.method import MethodOutput
     from shadowcarve.voxels import Grid
-    assert (SURFACE_BAND, SURFACE_PROBABILITY) == (2, 0.3)
+    assert (SURFACE_BAND, SURFACE_PROBABILITY, TRIMMED_BAND) == (2, 0.3, 1)
     shape = (14, 14, 14)
     fit_occ = np.zeros(shape, bool)
     fit_occ[5:9, 5:9, 5:9] = True
     probability = np.where(fit_occ, 0.9, 0.35)
     probability[9] = 0.2                                 # the plane x = 9: ruled out
+    raw = fit_occ.copy()
+    raw[5:9, 5:9, 3:5] = True                            # fitted, then cleaned away
+    probability[raw & ~fit_occ] = 0.9
     carved_occ = np.zeros(shape, bool)
     carved_occ[2:12, 2:12, 2:12] = True
     grid = Grid(np.zeros(3), 0.01, shape)
     fit = MethodOutput(grid=grid, field=np.where(fit_occ, probability, 0.0), level=0.5,
                        occupied=fit_occ, unobserved=np.zeros(shape, bool),
-                       result=SimpleNamespace(probability=probability), settings={})
+                       result=SimpleNamespace(probability=probability, occupied=raw),
+                       settings={})
     carved = replace(fit, field=carved_occ.astype(float), occupied=carved_occ, result=None)
     out = keep_carved_surface(fit, carved)
     idx = np.indices(shape).reshape(3, -1).T
     d = np.abs(idx[:, None, :] - np.argwhere(fit_occ)[None]).sum(axis=2).min(axis=1)
-    want = (d.reshape(shape) >= 1) & (d.reshape(shape) <= 2) & carved_occ & \
-        (probability >= 0.3)
+    d = d.reshape(shape)
+    want = (d >= 1) & (d <= 2) & carved_occ & (probability >= 0.3) & ~(raw & (d == 2))
+    assert (raw & ~fit_occ & want).sum() == 16 and (raw & (d == 2)).sum() == 16
     np.testing.assert_array_equal(out.occupied, fit_occ | want)
     assert out.settings["carving_voxels_kept"] == want.sum() > 0
     assert np.all(out.field[want] == 1.0) and np.all(out.field[fit_occ] == 0.9)
     assert not keep_carved_surface(fit, carved, band=0).settings["carving_voxels_kept"]
+    both = keep_carved_surface(fit, carved, trimmed_band=2)     # the slab's far layer too
+    np.testing.assert_array_equal(both.occupied, out.occupied | (raw & (d == 2)))
     with pytest.raises(InputError, match="probability"):
         keep_carved_surface(fit, carved, probability=1.0)
 
