@@ -1286,6 +1286,9 @@ SHIFT_SEARCH = 2.0
 #: sweeps of the visibility search at each shift of the scan; Newton steps after it
 SCAN_SWEEPS = 5
 SHIFT_ITERATIONS = 6
+#: a detector point's Newton steps end once one moves its shift less than this many
+#: standard deviations of the response (the others go on)
+SHIFT_TOLERANCE = 1e-3
 #: Pearson's chi-square per bin (bins expecting a count or more) of the whole-transient
 #: model above which the command warns (about 1.0-1.5 on flawless and corrected stacks,
 #: 2.0 with spots 1 cm off)
@@ -1302,7 +1305,8 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
     with them its shift). The shift: a grid a standard deviation of the response apart
     within +- ``SHIFT_SEARCH`` FWHM (:func:`~shadowcarve._kernels.shift_scan`), then
     Newton steps, the visibilities searched again at each
-    (:func:`~shadowcarve._kernels.shift_terms`).
+    (:func:`~shadowcarve._kernels.shift_terms`), until a step moves the point's shift by
+    less than ``SHIFT_TOLERANCE`` standard deviations of the response.
 
     Returns
     -------
@@ -1339,7 +1343,7 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
 
     fit = np.zeros((S, 2))
 
-    def terms(shift, vis, search):
+    def terms(shift, vis, search, amp):
         grad, info, f = np.zeros(S), np.zeros(S), np.zeros(S)
         fit[:] = 0.0
         for (k, tk, wk, lo, up, dark), v in zip(per, vis):
@@ -1357,12 +1361,16 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
     nll = np.zeros((S, grid.size))
     scan(grid, np.repeat(amp[None, :], K, axis=0), False, vis, nll)
     g, shift = _grid_minimum(nll, grid)
+    moving = amp > 0                  # the kernel skips a point whose amplitude is 0
     for _ in range(SHIFT_ITERATIONS):
-        grad, info, f = terms(shift, vis, True)
+        grad, info, f = terms(shift, vis, True, np.where(moving, amp, 0.0))
         with np.errstate(invalid="ignore", divide="ignore"):
-            move = np.where(info > 0, grad / info, 0.0)
-        shift = np.clip(shift - np.clip(move, -0.5 * step, 0.5 * step), grid[0], grid[-1])
-    _, info, f = terms(shift, vis, False)
+            move = np.clip(np.where(info > 0, grad / info, 0.0), -0.5 * step, 0.5 * step)
+        shift = np.clip(shift - move, grid[0], grid[-1])
+        moving &= np.abs(move) > SHIFT_TOLERANCE * step
+        if not moving.any():
+            break
+    _, info, f = terms(shift, vis, False, amp)
     with np.errstate(invalid="ignore", divide="ignore"):
         sigma = np.where(info > 0, 1.0 / np.sqrt(info), np.nan)
     gain = nll[:, grid.size // 2] - f
