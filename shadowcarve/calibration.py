@@ -1265,15 +1265,18 @@ def _unchanged(stack, mode, known, notes, start, searched=(0.0, 0.0), dead=None,
 
 def _histogram_only(stack, mode, known, dead, hot, delay, z, searched, pulse, start):
     """Where no pulse can be fitted alone (every measurement's pulses overlap in large
-    clusters): the delay of the lag histogram, its standard deviation taken as the
-    response's sigma over the peak's signal-to-noise ratio."""
+    clusters, or too few photons stand in any one): the delay of the lag histogram, its
+    standard deviation taken as the response's sigma over the peak's signal-to-noise
+    ratio."""
     sigma = pulse.sigma / max(z, 1.0)
     apply = mode in ("time", "full") or (
         abs(delay) >= MIN_EFFECT * pulse.fwhm and
         (delay / sigma) ** 2 > chi2.isf(FALSE_ALARM, 1))
+    why = (f"the pulses of the spots on at once overlap in clusters of more than "
+           f"{MAX_CLUSTER}" if stack.patterns.sum(axis=1).max() > 1 else
+           "too few pulses hold enough photons to be fitted alone")
     return _unchanged(stack, mode, known, (
-        f"the pulses of the spots on at once overlap in clusters of more than "
-        f"{MAX_CLUSTER}: only the delay was estimated (from the lag histogram)",), start,
+        f"{why}: only the delay was estimated (from the lag histogram)",), start,
         searched, dead, hot, delay, sigma, ("delay",) if apply else ())
 
 

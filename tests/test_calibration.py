@@ -100,6 +100,18 @@ def test_detector_skews_are_recovered_within_5_ps_rms(tmp_path, shape, detectors
     assert np.max(np.abs(again.detector_offsets[est])) < 0.5 * stack.bin_width + 5e-12
 
 
+def test_at_one_photon_per_spot_the_delay_comes_from_the_lag_histogram(tmp_path):
+    # no pulse holds enough photons to be fitted alone; the lag histogram of all of
+    # them still places the delay, and the note says why nothing more was estimated
+    # (not the clusters of a multiplexed capture: one spot per measurement)
+    stack, _ = _stack(tmp_path, "capsule", (24, 16), Flaws(sync_delay=300e-12),
+                      photons=1.0)
+    cal = calibrate_stack(stack)
+    assert abs(cal.delay - 300e-12) < 5e-12 and cal.applied == ("delay",)
+    assert cal.notes == ("too few pulses hold enough photons to be fitted alone: only "
+                         "the delay was estimated (from the lag histogram)",)
+
+
 @pytest.mark.parametrize("shape, detectors, lasers, seed, delay", [
     ("union", (24, 16), (6, 4), 3, 300e-12), ("torus", (20, 14), (8, 5), 4, -3e-9),
     ("capsule", (30, 20), (10, 6), 5, 0.0)])
