@@ -14,6 +14,12 @@ at every level and is never worse than ``--method carve`` on the same stack (Cha
 within 5 %, recall within 0.02); at 2 photons per spot and at 8 photons at K = 4, GT
 recall >= 0.9 and Chamfer <= 2 x the same scene's 300-photon result.
 
+At those levels and at 300 photons the same stacks are also reconstructed with no
+resolution given, the plain command and ``--method carve`` exactly as typed (the grid
+they choose: 128^3 on these detectors, 64^3 for the likelihood fit below
+``LOW_LIGHT_PHOTONS``), and checked the same way against each other and the as-typed
+300-photon result.
+
 Usage: python benchmarks/run.py --only lowlight [--quick]
    or: python benchmarks/bench_lowlight.py [--quick]
 """
@@ -31,6 +37,8 @@ CAPTURES = (("per spot", None, (1.0, 2.0, 3.0, 5.0, 10.0, 30.0, 300.0)),
             ("K = 4", 4, (1.0, 2.0, 3.0, 5.0, 8.0, 10.0, 30.0, 300.0)))
 QUICK_CAPTURES = (("per spot", None, (2.0, 300.0)),)
 METHODS = (("plain", None), ("carve", "carve"), ("likelihood", "likelihood"))
+#: the same commands with no resolution given, at the levels of BOUNDS and 300 photons
+AS_TYPED = (("plain as typed", None), ("carve as typed", "carve"))
 #: (capture, photons) where the bounds apply: recall and Chamfer against 300 photons
 BOUNDS = {("per spot", 2.0), ("K = 4", 8.0)}
 MIN_RECALL, MAX_CHAMFER_RATIO = 0.9, 2.0
@@ -65,13 +73,16 @@ def lowlight_task(scene, capture, detectors, resolution, n_samples, seed=4):
             path = os.path.join(folder, f"s{n}.npz")
             synthesize(gt, g, path, patterns=patterns, photons=photons, dark=0.002,
                        seed=seed + n, progress=False, write_ground_truth=False)
+            typed = AS_TYPED if (label, photons) in BOUNDS or photons == 300.0 else ()
             with read_stack(path) as stack:
-                for name, method in METHODS:
+                for name, method in METHODS + typed:
                     options = {} if method is None else {"method": method}
+                    if name.endswith("as typed"):
+                        options["resolution"] = None
                     t = time.perf_counter()
                     try:
-                        rec = reconstruct(stack, resolution=resolution, progress=False,
-                                          **options)
+                        rec = reconstruct(stack, **{"resolution": resolution, **options},
+                                          progress=False)
                     except InputError as err:   # "nothing is occupied" and the like
                         rows.append({"photons": photons, "method": name, "mesh": False,
                                      "recall": 0.0, "chamfer_mm": float("nan"),
@@ -79,18 +90,22 @@ def lowlight_task(scene, capture, detectors, resolution, n_samples, seed=4):
                                      "chosen": "", "note": str(err)[:80]})
                         continue
                     row = _row(rec, gt, n_samples, time.perf_counter() - t)
-                    rows.append(dict(row, photons=photons, method=name))
+                    rows.append(dict(row, photons=photons, method=name,
+                                     resolution=max(rec.grid.shape)))
     return {"scene": scene, "capture": label, "rows": rows}
 
 
-def checks(results):
-    """The targets of the module notes, one row per (scene, capture, photons)."""
+def checks(results, names=("plain", "carve")):
+    """The targets of the module notes, one row per (scene, capture, photons), of the
+    plain command and ``--method carve`` as ``names`` say (the 64^3 rows, or those as
+    typed)."""
     out = []
     for r in results:
         by = {(x["photons"], x["method"]): x for x in r["rows"]}
-        top = by.get((300.0, "plain"))
-        for photons in sorted({x["photons"] for x in r["rows"]}):
-            plain, carve = by[(photons, "plain")], by[(photons, "carve")]
+        top = by.get((300.0, names[0]))
+        for photons in sorted({x["photons"] for x in r["rows"]
+                               if x["method"] == names[0]}):
+            plain, carve = by[(photons, names[0])], by[(photons, names[1])]
             row = {"scene": r["scene"], "capture": r["capture"], "photons": photons,
                    "mesh": plain["mesh"]}
             if carve["mesh"]:
@@ -159,8 +174,9 @@ def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
             for x in r["rows"]]
     print(f"\nevery method at every photon level ({detectors[0]} x {detectors[1]} "
           f"detectors, 10 x 6 spots, {resolution}^3):")
-    C.table(rows, ["scene", "capture", "photons", "method", "chosen", "mesh", "recall",
-                   "chamfer_mm", "seconds"])
+    C.table([x for x in rows if not x["method"].endswith("as typed")],
+            ["scene", "capture", "photons", "method", "chosen", "mesh", "recall",
+             "chamfer_mm", "seconds"])
     verdict = checks(results)
     print(f"\nthe plain command against --method carve (Chamfer within "
           f"{NOT_WORSE[0]:.2f} x, recall within {NOT_WORSE[1]}) and, at 2 photons per "
@@ -168,10 +184,19 @@ def run(quick=False, scheduler="sync", out=None, scene=None, progress=True):
           f"{MAX_CHAMFER_RATIO:g} x the 300-photon result:")
     C.table(verdict, ["scene", "capture", "photons", "mesh", "not_worse", "chamfer_ratio",
                       "bounds"])
+    typed = [x for x in rows if x["method"].endswith("as typed")]
+    verdict_typed = checks(results, tuple(name for name, _ in AS_TYPED))
+    print("\nthe same stacks, no resolution given (the commands exactly as typed), and the "
+          "same checks against --method carve as typed and the as-typed 300-photon result:")
+    C.table(typed, ["scene", "capture", "photons", "method", "resolution", "chosen",
+                    "mesh", "recall", "chamfer_mm", "seconds"])
+    C.table(verdict_typed, ["scene", "capture", "photons", "mesh", "not_worse",
+                            "chamfer_ratio", "bounds"])
     png = os.path.join(out or C.RESULTS, "lowlight" + ("_quick" if quick else "") + ".png")
     _plot(results, png)
     print("wrote", png)
     return {"description": __doc__, "results": results, "checks": verdict,
+            "checks_as_typed": verdict_typed,
             "detectors": detectors, "resolution": resolution}
 
 

@@ -1298,6 +1298,23 @@ SHIFT_TOLERANCE = 1e-3
 MAX_PEARSON = 1.75
 
 
+def _newton_shifts(terms, shift, vis, amp, step, grid):
+    """Newton steps of :func:`_transient_shifts` from ``shift`` (S,) seconds, each at most
+    half a ``step``, within ``grid``; a point's end once one moves it by less than
+    ``SHIFT_TOLERANCE`` steps (``terms(shift, vis, search, amp)``: a zero amplitude skips
+    a point)."""
+    moving = amp > 0
+    for _ in range(SHIFT_ITERATIONS):
+        grad, info, _ = terms(shift, vis, True, np.where(moving, amp, 0.0))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            move = np.clip(np.where(info > 0, grad / info, 0.0), -0.5 * step, 0.5 * step)
+        shift = np.clip(shift - move, grid[0], grid[-1])
+        moving &= np.abs(move) > SHIFT_TOLERANCE * step
+        if not moving.any():
+            break
+    return shift
+
+
 def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
     """Each detector point's time shift fitted to its whole transients.
 
@@ -1364,15 +1381,7 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
     nll = np.zeros((S, grid.size))
     scan(grid, np.repeat(amp[None, :], K, axis=0), False, vis, nll)
     g, shift = _grid_minimum(nll, grid)
-    moving = amp > 0                  # the kernel skips a point whose amplitude is 0
-    for _ in range(SHIFT_ITERATIONS):
-        grad, info, f = terms(shift, vis, True, np.where(moving, amp, 0.0))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            move = np.clip(np.where(info > 0, grad / info, 0.0), -0.5 * step, 0.5 * step)
-        shift = np.clip(shift - move, grid[0], grid[-1])
-        moving &= np.abs(move) > SHIFT_TOLERANCE * step
-        if not moving.any():
-            break
+    shift = _newton_shifts(terms, shift, vis, amp, step, grid)
     _, info, f = terms(shift, vis, False, amp)
     with np.errstate(invalid="ignore", divide="ignore"):
         sigma = np.where(info > 0, 1.0 / np.sqrt(info), np.nan)

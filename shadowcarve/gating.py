@@ -96,7 +96,7 @@ from .response import response_extent, stack_response
 
 __all__ = ["is_photon_counts", "ShadowRays", "gate_stack", "dark_levels", "ambient_levels",
            "irf_sigma", "mixture_alpha", "shadow_threshold", "photon_level", "FEW_PHOTONS",
-           "SHADOW_EVIDENCE"]
+           "SHADOW_EVIDENCE", "estimate_photon_level", "ESTIMATE_MEASUREMENTS"]
 
 _DARK_PSEUDO_BINS = 50.0
 #: Below this many expected photons per lit ray a ray's shadowed evidence can no longer reach
@@ -460,9 +460,48 @@ def photon_level(rays):
     level : dict
         ``mean``, ``max`` (photons).
     """
-    d = rays.laser_points[:, None, :] - rays.detector_points[None, :, :]
+    return _level(rays.alpha, rays.laser_points, rays.detector_points)
+
+
+def _level(alpha, laser_points, detector_points):
+    """:func:`photon_level` of a radiance scale on these segments."""
+    d = laser_points[:, None, :] - detector_points[None, :, :]
     w = 1.0 / np.sum(d * d, axis=-1)
-    return {"mean": float(rays.alpha * w.mean()), "max": float(rays.alpha * w.max())}
+    return {"mean": float(alpha * w.mean()), "max": float(alpha * w.max())}
+
+
+#: :func:`estimate_photon_level` reads at most this many measurements, evenly spaced
+ESTIMATE_MEASUREMENTS = 8
+
+
+def estimate_photon_level(stack, gate_sigmas=3.0, response=None):
+    """:func:`photon_level` of the rays :func:`gate_stack` would decide, from its alpha
+    alone, estimated as it does (``alpha=None``: the first pass, no ray decided) on at
+    most :data:`ESTIMATE_MEASUREMENTS` measurements evenly spaced: a look at the light
+    before a grid is chosen, at a fraction of gating's cost.
+
+    Parameters
+    ----------
+    stack : TransientStack
+    gate_sigmas : float
+    response : Response, optional
+        As for :func:`gate_stack`.
+
+    Returns
+    -------
+    level : dict
+        ``mean``, ``max`` (photons).
+    """
+    geometry = stack.geometry
+    stack = correct_pileup(stack)
+    times = path_times(geometry)
+    _check_arrivals(stack, times)
+    model = (times, radiance_weights(geometry), stack_response(stack, response), gate_sigmas)
+    K = stack.n_measurements
+    only = np.unique(np.rint(np.linspace(0, K - 1, min(K, ESTIMATE_MEASUREMENTS))))
+    cal = _calibrate(stack, model, None, True, False, bad=bad_detector_mask(stack),
+                     only=only.astype(int))
+    return _level(_estimate_alpha(cal)[0], geometry.laser_points, geometry.detector_points)
 
 
 def shadow_threshold(signal, min_evidence):
@@ -535,13 +574,15 @@ def _ambient(stack, ambient, gate_sigmas, response):
     return level
 
 
-def _calibrate(stack, model, reference, tof, progress, ambient=None, bad=None):
+def _calibrate(stack, model, reference, tof, progress, ambient=None, bad=None, only=None):
     """Pass 1: per transient, the read range, the dark level, the reference gains and
     the statistics that estimate alpha.
 
     ``model`` is ``(times (L, S), weights (L, S), irf (kernel table), gate_sigmas)``;
     ``ambient`` (K, S), when given, replaces the estimated dark levels; the detector
-    points ``bad`` (S,) bool do not count towards alpha.
+    points ``bad`` (S,) bool do not count towards alpha; ``only`` (indices) reads those
+    measurements alone (the lists hold theirs; the others' rows of the arrays stay as
+    they start).
     """
     times, weights, irf, gate_sigmas = model
     K, S, T = stack.n_measurements, stack.n_detectors, stack.n_bins
@@ -550,7 +591,8 @@ def _calibrate(stack, model, reference, tof, progress, ambient=None, bad=None):
            "iso_sig": [], "iso_mass": [], "iso_dark": [], "signal": 0.0, "counts": 0.0}
     kept = 0                     # bytes of the blocks kept for pass 2 (read once, not twice)
     gains, dark = cal["gains"], cal["dark"]    # per transient: reference / modelled counts
-    for k in progress_bar(range(K), desc="gating: dark/alpha", show=progress, unit="meas"):
+    for k in progress_bar(range(K) if only is None else only, desc="gating: dark/alpha",
+                          show=progress, unit="meas"):
         on = stack.spots_on(k)
         if reference is not None:
             gains[k] = _reference_gain(reference, k, times[on], weights[on], irf,

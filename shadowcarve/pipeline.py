@@ -35,7 +35,8 @@ from .carving import auto_footprint, carve
 from .cleanup import fill_cavities, remove_unsupported
 from .consistency import consistency_notes
 from .errors import InputError
-from .gating import FEW_PHOTONS, ShadowRays, gate_stack, photon_level
+from .gating import (FEW_PHOTONS, ShadowRays, estimate_photon_level, gate_stack,
+                     is_photon_counts, photon_level)
 from .io import (DEFAULT_COMPRESSION, atomic_path, opens_paths, output_set, read_any,
                  read_irf, stack_format_of, write_stack)
 from .likelihood import run as run_likelihood, write_fit
@@ -168,16 +169,8 @@ def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
     reconstruction : Reconstruction
         ``timings`` holds ``calibration``, the method's stages and ``mesh`` (seconds).
     """
-    if method not in METHODS:
-        raise InputError("method", f"expected one of {', '.join(METHODS)}, found {method!r}")
-    spec = METHODS[method]
-    unknown = sorted(set(options) - set(spec.options))
-    if unknown:
-        raise InputError(unknown[0], f"not an option of the {method} method (it takes "
-                                     f"{', '.join(spec.options)})")
-    smooth = DEFAULT_SMOOTH.get(method, 0.0) if smooth is None else smooth
-    if not (np.isfinite(smooth) and smooth >= 0):
-        raise InputError("smooth", f"expected voxels >= 0, found {smooth}")
+    spec, smooth = _check_call(method, smooth, options)
+    asked = resolution
     resolution, chosen = _resolution(stack, spec, resolution, volume, options)
     grid = check_memory(stack, spec, resolution, volume)
     if smooth > max(grid.shape):
@@ -186,14 +179,19 @@ def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
     given, found = (stack, dict(options)), consistency_notes(stack)   # unexplained data
     t = time.perf_counter()
     calibration, fixed, options = calibrated(stack, calibrate, options, progress)
-    seconds = time.perf_counter() - t
     checks, stack = _checks_after(stack, fixed, found, calibration), fixed
+    seconds, t = time.perf_counter() - t, time.perf_counter()
+    if asked is None:
+        resolution, chosen = _low_light_resolution(stack, spec, resolution, tof, options) \
+            or (resolution, chosen)
+    light = time.perf_counter() - t
     with progress_bar(total=2, desc=f"{method}: reconstruct, mesh", unit="stage",
                       show=progress, leave=False) as stages:
         out = spec.run(stack, resolution=resolution, volume=volume, tof=tof,
                        progress=progress, **options)
         stages.update()
-        timings = {"calibration": seconds, **out.timings}
+        timings = {"calibration": seconds, **({"photon level": light} if light > 1e-3
+                                              else {}), **out.timings}
         surface = _surface(out, smooth, timings) if mesh else None
         stages.update()
     fields = {name: getattr(out, name) for name in MethodOutput.__dataclass_fields__}
@@ -209,6 +207,22 @@ def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
                           + _notes(out, stack.geometry) + tuple(_edge_note(out))
                           + tuple(calibration.notes),
                           empty=empty, **fields)
+
+
+def _check_call(method, smooth, options):
+    """The method's :class:`Method` and the smoothing, once both and the options are
+    checked."""
+    if method not in METHODS:
+        raise InputError("method", f"expected one of {', '.join(METHODS)}, found {method!r}")
+    spec = METHODS[method]
+    unknown = sorted(set(options) - set(spec.options))
+    if unknown:
+        raise InputError(unknown[0], f"not an option of the {method} method (it takes "
+                                     f"{', '.join(spec.options)})")
+    smooth = DEFAULT_SMOOTH.get(method, 0.0) if smooth is None else smooth
+    if not (np.isfinite(smooth) and smooth >= 0):
+        raise InputError("smooth", f"expected voxels >= 0, found {smooth}")
+    return spec, smooth
 
 
 def _checks_after(stack, fixed, found, calibration):
@@ -231,16 +245,47 @@ def _resolution(stack, spec, resolution, volume, options):
     return DEFAULT_RESOLUTION, None
 
 
+#: below this many expected photons per unoccluded ray (the mean,
+#: :func:`shadowcarve.gating.estimate_photon_level`) the methods that fit the likelihood
+#: grid the volume with :data:`LOW_LIGHT_RESOLUTION` voxels a side when none is given:
+#: on the lowlight benchmark's stacks (40 x 28 detectors) at 2 and 5 photons per spot the
+#: plain command at 128^3 kept the carving (the fit eroded; Chamfer-L1 29-53 mm) where
+#: 64^3 fitted (10-23 mm), in a third of the time; at 10 photons both fitted, within 2 mm
+LOW_LIGHT_PHOTONS = 10.0
+LOW_LIGHT_RESOLUTION = 64
+
+
+def _low_light_resolution(stack, spec, resolution, tof, options):
+    """:data:`LOW_LIGHT_RESOLUTION` and a note where a method that fits the likelihood
+    (it takes ``smoothness``) would grid a stack of photon counts with fewer than
+    :data:`LOW_LIGHT_PHOTONS` per unoccluded ray finer; else None (also where ``alpha``
+    or a ``reference`` is given: the estimate is gating's own)."""
+    if not tof or "smoothness" not in spec.options or resolution <= LOW_LIGHT_RESOLUTION \
+            or options.get("alpha") is not None or options.get("reference") is not None \
+            or not is_photon_counts(stack):
+        return None
+    photons = estimate_photon_level(stack, options.get("gate_sigmas", 3.0))["mean"]
+    if not photons < LOW_LIGHT_PHOTONS:
+        return None
+    return LOW_LIGHT_RESOLUTION, (
+        f"resolution {LOW_LIGHT_RESOLUTION}, not {resolution}: about {photons:.2g} photons "
+        f"per unoccluded ray, too few for the likelihood fit on the finer grid, which "
+        f"erodes the object there (docs/likelihood.md, low light); give `resolution` to "
+        f"choose")
+
+
 def _on_default_grid(given, method, resolution, calibration, **kwargs):
     """:func:`reconstruct` on :data:`DEFAULT_RESOLUTION` (the calibration reused) where
-    the grid :func:`auto_resolution` chose left nothing to mesh because of its voxels
-    (too coarse, or fragments too small to explain a shadow; not where no ray is
-    shadowed or the volume misses the object); a note says so."""
+    the grid :func:`auto_resolution` or :func:`_low_light_resolution` chose left nothing
+    to mesh because of its voxels (too coarse, or fragments too small to explain a
+    shadow; not where no ray is shadowed or the volume misses the object); a note says
+    so."""
     stack, options = given
     rec = reconstruct(stack, method, resolution=DEFAULT_RESOLUTION, calibrate=calibration,
                       **kwargs, **options)
     note = (f"resolution {DEFAULT_RESOLUTION}: on the {resolution} voxels a side chosen for "
-            f"the sparse detector grid nothing was left to mesh (too few rays)")
+            f"the sparse detector grid or the low light nothing was left to mesh (too few "
+            f"rays)")
     return replace(rec, notes=(note,) + tuple(n for n in rec.notes
                                               if "a coarser grid did better" not in n))
 

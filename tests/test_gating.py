@@ -259,3 +259,23 @@ def test_evidence_in_a_large_cluster_is_the_binary_profile_likelihood_ratio(
             np.testing.assert_array_equal(rays.visibility[:, s], codes[np.argmin(F)])
             checked += 1
     assert checked >= 4                    # detectors whose 16 pulses form one cluster
+
+
+@pytest.mark.parametrize("photons, patterns", [(2.0, None), (30.0, None), (30.0, 3)])
+def test_the_photon_estimate_is_the_photon_level_of_the_stack(small_geometry, sphere_mesh,
+                                                              tmp_path, photons, patterns):
+    """The synthesiser's ``photons`` is the mean unoccluded ray's expectation: the
+    estimate from a few measurements gives it within 10 %, and gating's own level (all
+    measurements, rays decided) within 5 %."""
+    from data_synth import synthesize
+    from shadowcarve.gating import ESTIMATE_MEASUREMENTS, estimate_photon_level, photon_level
+    assert small_geometry.n_spots > ESTIMATE_MEASUREMENTS     # a subset is read
+    path = tmp_path / "s.npz"
+    synthesize(sphere_mesh, small_geometry, str(path), photons=photons, dark=0.002,
+               seed=3, progress=False, patterns=None if patterns is None else
+               grouped_patterns(small_geometry.n_spots, patterns))
+    stack = read_stack(path)
+    level = estimate_photon_level(stack)
+    assert level["mean"] == pytest.approx(photons, rel=0.1)
+    assert level["mean"] == pytest.approx(photon_level(gate_stack(stack))["mean"], rel=0.05)
+    assert level["max"] > level["mean"]

@@ -462,3 +462,39 @@ def test_an_empty_result_says_why_for_intensity_only_with_every_spot_on(
     assert "intensity only" in text and "time of flight" in text
     tof = reconstruct(stack, "carve", resolution=32, mesh=False, progress=False)
     assert tof.occupied.any() and tof.rays.counts["shadowed"] > 0
+
+
+@pytest.fixture(scope="module")
+def low_light_stacks(tmp_path_factory, sphere_mesh):
+    """The sphere on 40 x 28 detectors (a grid that gets 128 voxels a side), 4 x 3 spots,
+    at 2 and at 30 photons per unoccluded ray."""
+    g = TwoWallSetup(laser_grid=(4, 3), detector_grid=(40, 28)).geometry()
+    folder, paths = tmp_path_factory.mktemp("lowlight"), {}
+    for photons in (2.0, 30.0):
+        paths[photons] = folder / f"p{photons:g}.npz"
+        synthesize(sphere_mesh, g, str(paths[photons]), photons=photons, dark=0.002,
+                   seed=5, progress=False)
+    return paths
+
+
+def test_below_ten_photons_the_fitting_methods_grid_coarser(low_light_stacks):
+    """The likelihood methods get 64 voxels a side, not 128, below LOW_LIGHT_PHOTONS per
+    ray when no resolution is given (a note says why); carving keeps 128, and so does
+    a stack at 30 photons."""
+    from shadowcarve.pipeline import (DEFAULT_RESOLUTION, LOW_LIGHT_PHOTONS,
+                                      LOW_LIGHT_RESOLUTION, METHODS, _low_light_resolution,
+                                      auto_resolution)
+    dim, bright = (read_stack(low_light_stacks[p]) for p in (2.0, 30.0))
+    assert auto_resolution(dim.geometry) == (DEFAULT_RESOLUTION, None)
+    assert LOW_LIGHT_PHOTONS == 10.0 and LOW_LIGHT_RESOLUTION == 64
+    n, note = _low_light_resolution(dim, METHODS["auto"], DEFAULT_RESOLUTION, True, {})
+    assert n == 64 and "about 2 photons per unoccluded ray" in note
+    assert _low_light_resolution(dim, METHODS["likelihood"], 128, True, {})[0] == 64
+    assert _low_light_resolution(dim, METHODS["carve"], 128, True, {}) is None
+    assert _low_light_resolution(dim, METHODS["auto"], 128, False, {}) is None
+    assert _low_light_resolution(dim, METHODS["auto"], 128, True, {"alpha": 3.0}) is None
+    assert _low_light_resolution(bright, METHODS["auto"], 128, True, {}) is None
+    rec = reconstruct(dim, mesh=False)
+    assert rec.grid.shape == (64, 64, 64) and any(x.startswith("resolution 64, not 128")
+                                                  for x in rec.notes)
+    assert "likelihood" in rec.settings["method"]         # the fit ran on that grid

@@ -79,7 +79,7 @@ _CALIBRATE = ("--calibrate", dict(choices=("auto", "none", "time", "full"), defa
 
 _GRID = (
     (("-r", "--resolution"), dict(type=int, metavar="N"), "voxels along the longest side "
-     "of the volume (default 128, fewer on sparse detector grids: the command says so)"),
+     "of the volume (default 128; fewer on sparse detectors, or below 10 photons a ray)"),
     ("--volume", dict(type=float, nargs=6, metavar=VOLUME), "box to reconstruct, metres "
      "(default: the stack's volume_min/max, else the space between the walls)"),
     ("--smooth", dict(type=float, metavar="VOXELS"), "Gaussian smoothing (sigma, voxels) "
