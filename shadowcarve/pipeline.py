@@ -143,7 +143,9 @@ def reconstruct(stack, method="auto", *, resolution=None, volume=None, tof=True,
         A key of :data:`METHODS`.
     resolution : int, optional
         Voxels along the longest side of the volume; default :func:`auto_resolution`
-        (:data:`DEFAULT_RESOLUTION`, coarser on sparse detector grids; a note says so).
+        (:data:`DEFAULT_RESOLUTION`, coarser on sparse detector grids), and
+        :data:`LOW_LIGHT_RESOLUTION` for the methods that fit the likelihood below
+        :data:`LOW_LIGHT_PHOTONS` per unoccluded ray; a note says so.
     volume : ((3,) float, (3,) float), optional
         ``(volume_min, volume_max)`` in metres; default
         :func:`shadowcarve.voxels.default_volume`.
