@@ -14,9 +14,9 @@ at every level and is never worse than ``--method carve`` on the same stack (Cha
 within 5 %, recall within 0.02); at 2 photons per spot and at 8 photons at K = 4, GT
 recall >= 0.9 and Chamfer <= 2 x the same scene's 300-photon result.
 
-At those levels and at 300 photons the same stacks are also reconstructed with no
-resolution given, the plain command and ``--method carve`` exactly as typed (the grid
-they choose: 128^3 on these detectors, 64^3 for the likelihood fit below
+Every per-spot stack, and at K = 4 those at 8 and 300 photons, is also reconstructed
+with no resolution given, the plain command and ``--method carve`` exactly as typed (the
+grid they choose: 128^3 on these detectors, 64^3 for the likelihood fit below
 ``LOW_LIGHT_PHOTONS``), and checked the same way against each other and the as-typed
 300-photon result.
 
@@ -37,7 +37,8 @@ CAPTURES = (("per spot", None, (1.0, 2.0, 3.0, 5.0, 10.0, 30.0, 300.0)),
             ("K = 4", 4, (1.0, 2.0, 3.0, 5.0, 8.0, 10.0, 30.0, 300.0)))
 QUICK_CAPTURES = (("per spot", None, (2.0, 300.0)),)
 METHODS = (("plain", None), ("carve", "carve"), ("likelihood", "likelihood"))
-#: the same commands with no resolution given, at the levels of BOUNDS and 300 photons
+#: the same commands with no resolution given: per spot at every level, at K = 4 at the
+#: level of BOUNDS and 300 photons
 AS_TYPED = (("plain as typed", None), ("carve as typed", "carve"))
 #: (capture, photons) where the bounds apply: recall and Chamfer against 300 photons
 BOUNDS = {("per spot", 2.0), ("K = 4", 8.0)}
@@ -73,7 +74,8 @@ def lowlight_task(scene, capture, detectors, resolution, n_samples, seed=4):
             path = os.path.join(folder, f"s{n}.npz")
             synthesize(gt, g, path, patterns=patterns, photons=photons, dark=0.002,
                        seed=seed + n, progress=False, write_ground_truth=False)
-            typed = AS_TYPED if (label, photons) in BOUNDS or photons == 300.0 else ()
+            typed = AS_TYPED if K is None or (label, photons) in BOUNDS or \
+                photons == 300.0 else ()
             with read_stack(path) as stack:
                 for name, method in METHODS + typed:
                     options = {} if method is None else {"method": method}
