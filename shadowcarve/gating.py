@@ -417,12 +417,7 @@ def gate_stack(stack, alpha=None, tof=True, gate_sigmas=3.0, min_evidence=DEFAUL
     if reference is not None:
         _check_reference(stack, reference)
         reference = correct_pileup(reference)
-    stack = correct_pileup(stack)
-    times = path_times(geometry)
-    weights = radiance_weights(geometry)
-    _check_arrivals(stack, times)
-    model = (times, weights, stack_response(stack, response), gate_sigmas)
-    bad = bad_detector_mask(stack)
+    stack, model, bad = _prepare(stack, gate_sigmas, response)
     cal = _calibrate(stack, model, reference, tof, progress,
                      _ambient(stack, ambient, gate_sigmas, response), bad)
     alpha_source = "given"
@@ -492,16 +487,24 @@ def estimate_photon_level(stack, gate_sigmas=3.0, response=None):
     level : dict
         ``mean``, ``max`` (photons).
     """
-    geometry = stack.geometry
-    stack = correct_pileup(stack)
-    times = path_times(geometry)
-    _check_arrivals(stack, times)
-    model = (times, radiance_weights(geometry), stack_response(stack, response), gate_sigmas)
+    stack, model, bad = _prepare(stack, gate_sigmas, response)
     K = stack.n_measurements
     only = np.unique(np.rint(np.linspace(0, K - 1, min(K, ESTIMATE_MEASUREMENTS))))
-    cal = _calibrate(stack, model, None, True, False, bad=bad_detector_mask(stack),
-                     only=only.astype(int))
-    return _level(_estimate_alpha(cal)[0], geometry.laser_points, geometry.detector_points)
+    cal = _calibrate(stack, model, None, True, False, bad=bad, only=only.astype(int))
+    return _level(_estimate_alpha(cal)[0], stack.geometry.laser_points,
+                  stack.geometry.detector_points)
+
+
+def _prepare(stack, gate_sigmas, response):
+    """The stack with pile-up corrected, the model of :func:`_calibrate` (``(times,
+    weights, irf, gate_sigmas)``, its arrivals checked against the bins) and the bad
+    detector points."""
+    stack = correct_pileup(stack)
+    times = path_times(stack.geometry)
+    _check_arrivals(stack, times)
+    model = (times, radiance_weights(stack.geometry), stack_response(stack, response),
+             gate_sigmas)
+    return stack, model, bad_detector_mask(stack)
 
 
 def shadow_threshold(signal, min_evidence):
