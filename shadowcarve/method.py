@@ -120,11 +120,14 @@ def clean_occupancy(occupied, rays, grid, min_support, settings, timings,
     """``occupied`` less the components that explain no shadow (``min_support`` of gating's
     shadowed rays) and less the space no ray constrains (``unconstrained``, see
     :func:`shadowcarve.cleanup.trim_unconstrained`): given gating's shadowed rays, or, for
-    a ``fitted`` occupancy, the rays it blocks (its own decisions; where many rays are
-    unsure, gating's shadowed rays leave out parts of the object) less those gating calls
-    surely lit (:func:`sure_lit`: voxels of the fit that block them do not make them
-    shadows; taken as shadows, they grew the inner solid back over the flares). The trim
-    works on a grid of at most ``trim_side`` voxels a side (None: ``grid``)."""
+    a ``fitted`` occupancy, those of them it blocks (a shadowed ray the fit lets through
+    pins nothing). The rays gating leaves unsure or lit pin nothing, even where the fit
+    blocks them: every ray through the flares also crosses the object, so the fit leaves
+    the flares near their starting depth and blocks the rays through them, lit ones that
+    gating left unsure among them; taken as shadows they grow the inner solid back over
+    the flares (docs/likelihood.md: with all spots on at 100 photons, 128^3, a union of
+    parts at 41.0 mm Chamfer-L1 against 21.8 without them, a hammer 32.8 against 13.0;
+    with four on at 300 photons a blob 20.0 against 7.4, the carving's 7.3). The trim works on a grid of at most ``trim_side`` voxels a side (None: ``grid``)."""
     if not min_support and unconstrained == "hull":
         return occupied
     t = time.perf_counter()
@@ -135,10 +138,7 @@ def clean_occupancy(occupied, rays, grid, min_support, settings, timings,
                                             MIN_SUPPORT_FRACTION)
         settings["removed_fragments"] = info["removed"]
     if fitted and unconstrained != "hull":
-        ll, ss = (i.ravel() for i in np.indices(rays.state.shape))
-        starts, ends = rays.laser_points[ll], rays.detector_points[ss]
-        # rays gating calls surely lit are lit, whatever the fit's voxels block
-        blocked = blocked_rays(occupied, grid, starts, ends) & ~sure_lit(rays).ravel()
+        blocked = blocked_rays(occupied, grid, starts, ends)
         starts, ends = starts[blocked], ends[blocked]
     occupied, info = trim_unconstrained(occupied, grid, starts, ends, unconstrained,
                                         trim_side)

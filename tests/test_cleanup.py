@@ -417,3 +417,41 @@ def test_near_surface_names_its_bad_inputs():
         near_surface(occupied, occupied, 1.5)
     with pytest.raises(InputError, match="candidates"):
         near_surface(occupied, occupied[:2], 1)
+
+
+def test_a_fitted_occupancy_is_trimmed_by_gatings_shadowed_rays_alone(convex_hulls):
+    """Lit rays near the sphere that gating left unsure keep their voxels in the hull,
+    which blocks them; the trim of a fitted occupancy is the same whether they are unsure
+    or decided (they pin nothing), while taken as shadows they would grow it."""
+    from dataclasses import replace
+
+    from data_synth import TwoWallSetup, place_in_volume, segment_visibility
+    from data_synth.scenes import make_scene
+
+    from shadowcarve.carve import auto_footprint
+    from shadowcarve.cleanup import blocked_rays
+    from shadowcarve.gating import ShadowRays
+    from shadowcarve.method import clean_occupancy
+    from shadowcarve.pipeline import exact_hull
+    grid, _, truth, _, _ = convex_hulls["sphere"]
+    g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(40, 28)).geometry()
+    mesh = place_in_volume(make_scene("sphere"), g.volume_min, g.volume_max, fill=0.45)
+    vis = segment_visibility(mesh, g.laser_points, g.detector_points)
+    ll, ss = (i.ravel() for i in np.indices(vis.shape))
+    starts, ends = g.laser_points[ll], g.detector_points[ss]
+    near = blocked_rays(ndimage.binary_dilation(truth, iterations=3), grid, starts, ends)
+    unsure = (near & vis.ravel()).reshape(vis.shape)
+    unsure &= np.random.default_rng(0).random(vis.shape) < 0.3
+    footprint = auto_footprint(g.laser_points, g.detector_points, grid.voxel_size)
+    occupied = exact_hull(g, vis & ~unsure, grid, footprint)     # the unsure ones uncarved
+    decided = ShadowRays.from_visibility(g, vis)
+    gated = replace(decided, state=np.where(unsure, 0, decided.state).astype(np.int8))
+    kept = {}
+    for name, rays in (("decided", decided), ("gated", gated)):
+        kept[name] = clean_occupancy(occupied, rays, grid, 3, {}, {}, "midway", fitted=True)
+    assert blocked_rays(occupied, grid, starts, ends)[unsure.ravel()].sum() > 200
+    np.testing.assert_array_equal(kept["gated"], kept["decided"])
+    # the same rays taken as shadows pin the hull's rim and keep more of the flares
+    shadows = ((vis == 0) | unsure).ravel() & blocked_rays(occupied, grid, starts, ends)
+    grown, _ = trim_unconstrained(occupied, grid, starts[shadows], ends[shadows])
+    assert grown.sum() > kept["gated"].sum() + 50

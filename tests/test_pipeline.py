@@ -70,22 +70,27 @@ def test_default_pipeline_trims_the_flares_and_keeps_the_objects(pair_stack):
     assert len(rec.mesh.split(only_watertight=False)) == 2
 
 
-def test_a_fit_is_trimmed_given_the_rays_it_blocks(tmp_path):
-    """Three photons per segment, 4 measurements: gating leaves a tenth of the rays
-    unknown. The fit is trimmed given the rays it blocks itself, so the parts whose rays
-    gating could not call shadowed stay (given gating's shadowed rays alone, 7 % of the
-    truth the fit holds was cut here)."""
+def test_rays_gating_leaves_unsure_do_not_pin_a_fits_trim(tmp_path):
+    """Twelve spots on at a time, 300 photons: gating leaves the rays whose pulses overlap
+    unsure (about 1 %). Every ray through the flares also crosses the blob, so the fit
+    leaves the flares opaque and blocks those rays too; they are not taken as shadows,
+    and the flares are trimmed as on sure rays: the farthest occupied voxel from the truth
+    at most about half the untrimmed fit's (taken as shadows, the unsure rays kept the
+    flares whole here: 13.5 voxels out)."""
     from data_synth import grouped_patterns
     g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(40, 28)).geometry()
-    mesh = place_in_volume(make_scene("mannequin"), g.volume_min, g.volume_max)
-    synthesize(mesh, g, str(tmp_path / "s.npz"), patterns=grouped_patterns(24, 4),
-               photons=3.0, dark=0.002, progress=False, seed=3)
+    mesh = place_in_volume(make_scene("blob"), g.volume_min, g.volume_max)
+    synthesize(mesh, g, str(tmp_path / "s.npz"), patterns=grouped_patterns(24, 2),
+               photons=300.0, dark=0.002, progress=False, seed=3)
     stack = read_stack(tmp_path / "s.npz")
     rec = reconstruct(stack, "likelihood", resolution=48)
     hull = reconstruct(stack, "likelihood", resolution=48, unconstrained="hull")
     truth = grid_occupancy(mesh, rec.grid)
-    assert (rec.rays.state == 0).mean() > 0.05 and rec.settings["trimmed_voxels"] > 0
-    assert (rec.occupied & truth).sum() >= 0.97 * (hull.occupied & truth).sum()
+    to_truth = ndimage.distance_transform_edt(~truth)
+    assert (rec.rays.state == 0).mean() > 0.005
+    assert to_truth[hull.occupied].max() > 10
+    assert to_truth[rec.occupied].max() <= 0.5 * to_truth[hull.occupied].max() + 2
+    assert (rec.occupied & truth).sum() >= 0.9 * (hull.occupied & truth).sum()
 
 
 def test_a_fit_is_trimmed_as_far_as_the_carving_on_sure_rays(pair_stack):
