@@ -138,23 +138,24 @@ def change_delta(j, sj, j2, s2, H, la, lb, n, lam, loglam, invlam, d, exact):
         lo = min(lo, la[j2])
         hi = max(hi, lb[j2])
     df = 0.0
+    if not exact:       # branch-free: a bin without a change or without counts adds 0
+        for i in range(lo, hi):
+            dl = sj * H[j, i]
+            if s2 != 0.0:
+                dl += s2 * H[j2, i]
+            x = dl * invlam[i]
+            df += dl - n[i] * (x - 0.5 * x * x / (1.0 + max(x, 0.0)))
+        return df
     for i in range(lo, hi):
         dl = sj * H[j, i]
         if s2 != 0.0:
             dl += s2 * H[j2, i]
         if dl == 0.0:
             continue
-        if exact:
-            new = max(lam[i] + dl, d)
-            df += new - lam[i]
-            if n[i] > 0:
-                df -= n[i] * (math.log(new) - loglam[i])
-        else:
-            df += dl
-            if n[i] > 0:
-                x = dl * invlam[i]
-                q = 0.5 * x * x if x <= 0.0 else 0.5 * x * x / (1.0 + x)
-                df -= n[i] * (x - q)
+        new = max(lam[i] + dl, d)
+        df += new - lam[i]
+        if n[i] > 0:
+            df -= n[i] * (math.log(new) - loglam[i])
     return df
 
 
@@ -181,23 +182,37 @@ def gates_within(j, j2, la, lb, thirds):
     return 3 * ov >= thirds * max(lb[j] - la[j], lb[j2] - la[j2])
 
 
+@numba.njit(cache=True, inline="always")
+def mark_stale(rays, lo, hi, la, lb, clean):
+    """Rays of ``rays`` whose gates meet the bins ``lo:hi``: their flips' changes of F
+    are no longer known (``clean`` False)."""
+    for q in range(rays.shape[0]):
+        j = rays[q]
+        if la[j] < hi and lb[j] > lo:
+            clean[j] = False
+
+
 @numba.njit(cache=True)
 def binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, rays, fixed, max_sweeps):
     """Local search over binary visibilities of ``rays`` (not ``fixed``): single flips
     until none lowers F, then swaps of two rays of opposite visibility whose pulses lie
     within about two standard deviations (a pulse moved to its neighbour; pulses further
     apart are told apart by single flips), until neither lowers it. A move is evaluated
-    exactly only where a lower bound of its change (:func:`change_delta`) is negative.
-    Returns the change of F."""
+    exactly only where a lower bound of its change (:func:`change_delta`) is negative,
+    and a single flip is evaluated again only once a move has changed the expected counts
+    in its gate (the same moves, in the same order, as evaluating every flip every
+    sweep). Returns the change of F."""
     total = 0.0
     k = rays.shape[0]
+    clean = np.zeros(H.shape[0], np.bool_)     # flip known not to lower F
     for _ in range(max_sweeps):
         moved = False
         for q in range(k):
             j = rays[q]
-            if fixed[j]:
+            if fixed[j] or clean[j]:
                 continue
             sj = 1.0 - 2.0 * v[j]
+            clean[j] = True
             if change_delta(j, sj, j, 0.0, H, la, lb, n, lam, loglam, invlam, d,
                             False) >= 0.0:
                 continue
@@ -206,6 +221,8 @@ def binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, rays, fixed, max_swe
                 apply_flip(j, v, H, la, lb, lam, loglam, invlam, d)
                 total += df
                 moved = True
+                mark_stale(rays, la[j], lb[j], la, lb, clean)
+                clean[j] = True         # flipping it back raises F by -df
         if moved:
             continue
         for q in range(k):
@@ -227,6 +244,7 @@ def binary_descent(v, H, la, lb, n, lam, loglam, invlam, d, rays, fixed, max_swe
                     apply_flip(j2, v, H, la, lb, lam, loglam, invlam, d)
                     total += df
                     moved = True
+                    mark_stale(rays, min(la[j], la[j2]), max(lb[j], lb[j2]), la, lb, clean)
         if not moved:
             break
     return total
