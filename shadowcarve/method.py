@@ -127,7 +127,8 @@ def clean_occupancy(occupied, rays, grid, min_support, settings, timings,
     gating left unsure among them; taken as shadows they grow the inner solid back over
     the flares (docs/likelihood.md: with all spots on at 100 photons, 128^3, a union of
     parts at 41.0 mm Chamfer-L1 against 21.8 without them, a hammer 32.8 against 13.0;
-    with four on at 300 photons a blob 20.0 against 7.4, the carving's 7.3). The trim works on a grid of at most ``trim_side`` voxels a side (None: ``grid``)."""
+    with four on at 300 photons a blob 20.0 against 7.4, the carving's 7.3). The trim
+    works on a grid of at most ``trim_side`` voxels a side (None: ``grid``)."""
     if not min_support and unconstrained == "hull":
         return occupied
     t = time.perf_counter()

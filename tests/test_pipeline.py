@@ -75,8 +75,8 @@ def test_rays_gating_leaves_unsure_do_not_pin_a_fits_trim(tmp_path):
     unsure (about 1 %). Every ray through the flares also crosses the blob, so the fit
     leaves the flares opaque and blocks those rays too; they are not taken as shadows,
     and the flares are trimmed as on sure rays: the farthest occupied voxel from the truth
-    at most about half the untrimmed fit's (taken as shadows, the unsure rays kept the
-    flares whole here: 13.5 voxels out)."""
+    at most about half the untrimmed fit's (taken as shadows, the unsure rays keep the
+    flares: 13.5 voxels out of the untrimmed fit's 17.5)."""
     from data_synth import grouped_patterns
     g = TwoWallSetup(laser_grid=(6, 4), detector_grid=(40, 28)).geometry()
     mesh = place_in_volume(make_scene("blob"), g.volume_min, g.volume_max)
