@@ -449,9 +449,10 @@ def test_a_fitted_occupancy_is_trimmed_by_gatings_shadowed_rays_alone(convex_hul
     kept = {}
     for name, rays in (("decided", decided), ("gated", gated)):
         kept[name] = clean_occupancy(occupied, rays, grid, 3, {}, {}, "midway", fitted=True)
-    assert blocked_rays(occupied, grid, starts, ends)[unsure.ravel()].sum() > 200
+    blocked = blocked_rays(occupied, grid, starts, ends)
+    assert blocked[unsure.ravel()].sum() > 200
     np.testing.assert_array_equal(kept["gated"], kept["decided"])
     # the same rays taken as shadows pin the hull's rim and keep more of the flares
-    shadows = ((vis == 0) | unsure).ravel() & blocked_rays(occupied, grid, starts, ends)
+    shadows = (~vis | unsure).ravel() & blocked
     grown, _ = trim_unconstrained(occupied, grid, starts[shadows], ends[shadows])
     assert grown.sum() > kept["gated"].sum() + 50
