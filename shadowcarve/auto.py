@@ -211,7 +211,9 @@ def run(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
         return replace(carved, timings=timings,
                        settings={"method": f"carve (the likelihood fit not kept; "
                                            f"{unsure_text})",
-                                 "fit_check": why, **carved.settings})
+                                 "fit_check": why,
+                                 "deviance_ratio": fit.settings.get("deviance_ratio"),
+                                 **carved.settings})
     return replace(fit, timings=timings,
                    settings={"method": f"likelihood ({unsure_text})", "fit_check": why,
                              **fit.settings})

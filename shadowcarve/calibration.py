@@ -87,12 +87,14 @@ from .errors import InputError
 from .geometry import SPEED_OF_LIGHT, path_times, radiance_weights
 from .io.stack import bad_detector_mask
 from .pileup import correct_pileup
-from .response import Response, kernel_table, response_extent, stack_response
+from .response import (Response, aligned_pulse_sums, kernel_table, response_extent,
+                       stack_response)
 from .progress import progress_bar
 from .spot_fit import fit_spots
 
 __all__ = ["MODES", "Calibration", "calibrate_stack", "apply_calibration",
-           "summary_lines", "ShiftedTransients", "residuals"]
+           "summary_lines", "ShiftedTransients", "residuals", "measured_response",
+           "RESPONSE_SPAN"]
 
 #: ``calibrate`` values: estimate and apply from the data, nothing, time only, all
 MODES = ("auto", "none", "time", "full")
@@ -1684,3 +1686,74 @@ def summary_lines(calibration):
         lines.append(f"  bad detector points: {', '.join(found)}; rays unknown at "
                      f"{int(c.excluded.sum())} of {len(c.excluded)}")
     return lines + [f"  note: {n}" for n in c.notes]
+
+
+#: seconds after the arrival :func:`measured_response` measures (a SPAD's diffusion tail
+#: has fallen to a few 1e-3 of its peak within 2 ns)
+RESPONSE_SPAN = 2e-9
+
+
+def measured_response(stack, calibration, span=RESPONSE_SPAN, floor=1e-3, progress=None):
+    """The instrument response measured from a stack's own clear pulses: a capture with
+    one spot on per measurement (a survey), each of its lit segments' transient holding
+    one pulse, aligned on the pulse's arrival as the calibration fitted it.
+
+    Each transient's dark level (the mean of its bins from 4 FWHM before the pulse
+    back) is subtracted, its counts are placed at their delay from the arrival
+    (:func:`shadowcarve.response.aligned_pulse_sums`) and the mean over the transients is
+    the response (:meth:`shadowcarve.response.Response.from_aligned`), from 4 FWHM before
+    the arrival to ``span`` after it. Its origin is the arrival the calibration fitted
+    with the stack's own response, so a tail the stack lacks moves it by a few
+    picoseconds; with the measured response given the calibration's delay takes that up.
+    The object's echoes arrive after the direct pulse and add to the tail (0.2-0.4 % of
+    the direct photons at an albedo of 0.5, docs/calibration.md).
+
+    Parameters
+    ----------
+    stack : TransientStack
+        One spot on in each measurement.
+    calibration : Calibration
+        Of ``stack`` (:func:`calibrate_stack`): its ``arrival`` (clear pulses) and
+        ``excluded`` detector points.
+    span : float
+        Seconds after the arrival, > 0.
+    floor : float
+        See :meth:`~shadowcarve.response.Response.from_aligned`.
+    progress : bool or None
+
+    Returns
+    -------
+    response : Response
+        Sampled at the stack's bin width.
+    pulses : int
+        The clear pulses it was measured from.
+    """
+    if np.any(stack.patterns.sum(axis=1) != 1):
+        raise InputError("stack", "expected one spot on per measurement (a survey capture), "
+                                  f"found up to {int(stack.patterns.sum(axis=1).max())} on at "
+                                  "once: their pulses overlap")
+    if calibration.arrival is None or calibration.arrival.shape != (stack.n_spots,
+                                                                   stack.n_detectors):
+        raise InputError("calibration", "expected the calibration of this stack, with its "
+                                        "clear pulses' arrivals")
+    if not (np.isfinite(span) and span > 0):
+        raise InputError("span", f"expected seconds > 0, found {span}")
+    bw, fwhm = float(stack.bin_width), float(stack.irf_fwhm)
+    n_before = int(math.ceil(4.0 * fwhm / bw))
+    t_first, n = -n_before * bw, n_before + int(math.ceil(span / bw))
+    sums, covered, pulses = np.zeros(n), np.zeros(n), 0
+    counts = correct_pileup(stack)
+    centres = stack.t0 + (np.arange(stack.n_bins) + 0.5) * bw
+    for k, block in _measurements(_Counts(counts), progress, "response"):
+        tau = calibration.arrival[int(np.argmax(stack.patterns[k]))]
+        rows = np.flatnonzero(np.isfinite(tau) & ~calibration.excluded)
+        if not rows.size:
+            continue
+        before = centres[None, :] < tau[rows, None] + t_first
+        dark = np.sum(np.where(before, block[rows], 0.0), axis=1) / \
+            np.maximum(before.sum(axis=1), 1)
+        a, c = aligned_pulse_sums(block[rows], stack.t0, bw, tau[rows], dark, t_first, n)
+        sums, covered, pulses = sums + a, covered + c, pulses + rows.size
+    if not pulses:
+        raise InputError("stack", "no clear pulse to measure the response from")
+    return Response.from_aligned(sums, covered, bw, t_first, floor=floor), pulses

@@ -23,22 +23,24 @@ from typing import Callable
 
 import numpy as np
 from scipy import ndimage
+from scipy.special import ndtr
 from .progress import progress_bar
 
 from ._kernels import n_chunks
 from .auto import run as run_auto
 from .backproject import run as run_backproject
-from .calibration import (Calibration, apply_calibration, calibrate_stack, residuals,
-                          summary_lines)
+from .calibration import (Calibration, apply_calibration, calibrate_stack,
+                          measured_response, residuals, summary_lines)
 from .carve import run as run_carve, write_evidence, write_voxel_grid
 from .carving import auto_footprint, carve
 from .cleanup import fill_cavities, remove_unsupported
 from .consistency import consistency_notes
 from .errors import InputError
+from .geometry import irf_sigma
 from .gating import (FEW_PHOTONS, ShadowRays, estimate_photon_level, gate_stack,
                      is_photon_counts, photon_level)
 from .io import (DEFAULT_COMPRESSION, atomic_path, opens_paths, output_set, read_any,
-                 read_irf, stack_format_of, write_stack)
+                 read_irf, stack_format_of, write_irf, write_stack)
 from .likelihood import run as run_likelihood, write_fit
 from .memory import check_allocation
 from .method import MIN_SUPPORT_FRACTION, MethodOutput, method_options
@@ -584,6 +586,16 @@ def _sparse_side(side, mid):
     return max(min(SPARSE_RESOLUTION, int(side / mid)), 1)
 
 
+#: :func:`_notes`: a fit whose deviance is more than this many times what counts it explains
+#: would leave (:func:`shadowcarve.likelihood.deviance_ratio`) gets a note. Measured with the
+#: plain command at 64^3 on 30 stacks data_synth renders with the stack's own response (six
+#: shapes, per spot to K = 1, 1 to 300 photons, with and without delays, skews, bad points
+#: and echoes): 1.006-1.17; a response with a 300 ps tail holding 30 % of the photons where
+#: the stack gives only the Gaussian's FWHM: 1.16 (K = 4, 30 photons) and 1.37 (K = 1,
+#: 100 photons); spots 1 cm off with every spot on: 3.1
+DEVIANCE_RATIO_NOTE = 1.3
+
+
 def _notes(out, geometry):
     """Warnings worth a user's attention: sparse rays, alpha from a weak estimate."""
     notes, grid = [], out.grid
@@ -617,6 +629,15 @@ def _notes(out, geometry):
                      f"is limited by the light (a longer exposure helps most)")
     if str(out.settings.get("method", "")).startswith("carve (the likelihood fit not"):
         notes.append(f"the carving was kept: {out.settings['fit_check']}")
+    ratio = out.settings.get("deviance_ratio")
+    if ratio is not None and ratio > DEVIANCE_RATIO_NOTE:
+        notes.append(f"the fit leaves {ratio:.2f} times the Poisson deviance that counts it "
+                     f"explained would leave (about 1 to {DEVIANCE_RATIO_NOTE} where the "
+                     f"model holds what is in them): something in the counts is not in the "
+                     f"model, most often a response other than the stack's (a SPAD's "
+                     f"diffusion tail where the stack gives only its FWHM: give the measured "
+                     f"response, `irf`) or spots off their written positions; expect a poor "
+                     f"reconstruction")
     if out.settings.get("pinned_voxels") == 0 and out.occupied.any():
         notes.append("no shadowed ray grazes the occupied voxels in a short run, so nothing "
                      "bounds the space no ray constrains and all of it is kept: the mesh is "
@@ -786,10 +807,12 @@ def reconstruct_file(path, method="auto", *, reference=None, response=None, veri
     return replace(rec, timings={"load": load, **rec.timings})
 
 
-def calibrate_file(path, out, png=None, mode="auto", progress=None, verify=True):
+def calibrate_file(path, out, png=None, mode="auto", progress=None, verify=True,
+                   irf_out=None):
     """Calibrate a stack file (:func:`shadowcarve.calibration.calibrate_stack`) and write
-    the corrected stack (:func:`shadowcarve.calibration.apply_calibration`), and a figure
-    of the arrival-time residuals per spot before and after.
+    the corrected stack (:func:`shadowcarve.calibration.apply_calibration`), a figure
+    of the arrival-time residuals per spot before and after, and the instrument response
+    measured from its clear pulses (:func:`shadowcarve.calibration.measured_response`).
 
     Parameters
     ----------
@@ -801,6 +824,10 @@ def calibrate_file(path, out, png=None, mode="auto", progress=None, verify=True)
         The residual figure (:func:`shadowcarve.figures.calibration_figure`).
     mode : {'auto', 'none', 'time', 'full'}
     progress, verify : bool
+    irf_out : str, optional
+        ``.npz``: the response measured from a capture with one spot on per measurement
+        (:func:`shadowcarve.io.write_irf`; what ``irf`` reads for the other captures of the
+        same instrument).
 
     Returns
     -------
@@ -808,14 +835,25 @@ def calibrate_file(path, out, png=None, mode="auto", progress=None, verify=True)
         What was estimated and applied, and the files written.
     """
     check_outputs({"stack_path": path}, {"out": (out, (".npz", ".h5", ".hdf5")),
-                                         "png": (png, (".png",))})
+                                         "png": (png, (".png",)),
+                                         "irf_out": (irf_out, (".npz",))})
     with read_any(path, verify=verify) as stack:
+        if irf_out is not None and np.any(stack.patterns.sum(axis=1) > 1):
+            raise InputError("irf_out", f"expected a capture with one spot on per "
+                                        f"measurement (a survey), found up to "
+                                        f"{int(stack.patterns.sum(axis=1).max())} on at "
+                                        f"once: their pulses overlap")
         calibration = calibrate_stack(stack, mode, progress=progress)
         if png and calibration.arrival is None:
             raise InputError("png", "no pulse was fitted, so there are no residuals to plot")
+        measured = None if irf_out is None else _measured_response(stack, calibration,
+                                                                   progress)
         fixed = apply_calibration(stack, calibration)
         codec = DEFAULT_COMPRESSION if stack_format_of(out) == "h5" else None
-        write_stack(fixed, out, compression=codec, progress=progress)
+        with output_set():                          # every file written, or none
+            write_stack(fixed, out, compression=codec, progress=progress)
+            if measured is not None:
+                write_irf(measured[0], irf_out)
         what = ("corrected: " + ", ".join(calibration.applied) if calibration.applied
                 else "timing and spots as written")
         if calibration.excluded.any():
@@ -827,7 +865,31 @@ def calibrate_file(path, out, png=None, mode="auto", progress=None, verify=True)
                                residuals(calibration, stack.geometry),
                                stack.geometry.detector_points, png)
             lines.append(f"wrote {png} (arrival-time residuals per spot)")
+        if measured is not None:
+            lines.append(f"wrote {irf_out} (the instrument response measured from "
+                         f"{measured[1]} clear pulses: {measured[2]})")
     return lines
+
+
+def _measured_response(stack, calibration, progress):
+    """:func:`shadowcarve.calibration.measured_response` (what it refuses refused as
+    ``irf_out``, which asked for it), the pulses it is measured from and a line on its
+    shape."""
+    if calibration.arrival is None:
+        raise InputError("irf_out", "the response is measured from the pulses the "
+                                    "calibration fits, and it fitted none (`calibrate` none?)")
+    try:
+        response, pulses = measured_response(stack, calibration, progress=progress)
+    except InputError as err:
+        raise InputError("irf_out", err.detail) from None
+    c = response.samples
+    t = response.t_first + (np.arange(c.size) + 0.5) * response.bin_width
+    half = t[c >= 0.5 * c.max()]
+    late = float(c[t > t[np.argmax(c)] + 3.0 * irf_sigma(stack.irf_fwhm)].sum())
+    return response, pulses, (f"FWHM {1e12 * (half[-1] - half[0] + response.bin_width):.0f} "
+                              f"ps, {100 * late:.1f} % of it more than 3 sigma of the "
+                              f"stack's irf_fwhm after its peak, against "
+                              f"{100 * (1 - ndtr(3.0)):.1f} % for a Gaussian")
 
 
 def photon_line(path, verify=False, **options):

@@ -23,7 +23,8 @@ from .errors import InputError, as_array, as_positive_scalar
 from .geometry import IRF_TAIL, TIME_SCALE, TIME_UNITS, irf_sigma, unit_hint
 from .memory import check_allocation
 
-__all__ = ["Response", "kernel_table", "response_extent", "stack_response", "MAX_SPAN"]
+__all__ = ["Response", "kernel_table", "response_extent", "stack_response", "MAX_SPAN",
+           "aligned_pulse_sums"]
 
 #: The longest a response may reach from the arrival, seconds (1 us: a SPAD's diffusion
 #: tail lasts nanoseconds; longer means a unit slip, and a window that cannot be held).
@@ -155,6 +156,35 @@ class Response:
         a, b = keep[0], keep[-1] + 1
         return cls(sig[a:b], bw, float(t0) + a * bw - float(arrival))
 
+    @classmethod
+    def from_aligned(cls, sums, covered, bin_width, t_first, floor=1e-3):
+        """A response measured from many pulses aligned on their arrivals
+        (:func:`aligned_pulse_sums`): the mean dark-subtracted count of each delay sample
+        over the pulses whose transient covers it, clipped at 0, kept from the first to
+        the last sample above ``floor`` times the peak.
+
+        Parameters
+        ----------
+        sums, covered : (N,) float
+            Per delay sample: the summed dark-subtracted counts, and the pulses covering it.
+        bin_width, t_first : float
+            Seconds: the samples' width and the first one's start from the arrival.
+        floor : float
+
+        Returns
+        -------
+        response : Response
+        """
+        sums = as_array("sums", sums, shape=(None,))
+        covered = as_array("covered", covered, shape=(sums.size,))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.clip(np.where(covered > 0, sums / covered, 0.0), 0.0, None)
+        if not mean.max() > 0:
+            raise InputError("counts", "no pulse above the dark level")
+        keep = np.flatnonzero(mean >= floor * mean.max())
+        a, b = keep[0], keep[-1] + 1
+        return cls(mean[a:b], bin_width, float(t_first) + a * float(bin_width))
+
     # the response as a function -------------------------------------------------------
     @property
     def cumulative(self):
@@ -224,6 +254,41 @@ class Response:
         check_allocation("irf", 4 * 8 * (n + 1), f"the response at {bw:.3g} s bins")
         return Response(np.clip(np.diff(self.cdf(lo + bw * np.arange(n + 1))), 0.0, None),
                         bw, lo)
+
+
+def aligned_pulse_sums(counts, t0, bin_width, arrivals, dark, t_first, n_samples):
+    """Transients of one pulse each, aligned on their arrivals: the counts less the dark
+    level summed per delay sample (bin centre minus arrival, in samples of ``bin_width``
+    from ``t_first``), and the transients covering each sample.
+
+    Parameters
+    ----------
+    counts : (P, T) float
+        One pulse per row; bins ``[t0 + i bin_width, ...)``, seconds.
+    t0, bin_width : float
+    arrivals : (P,) float
+        Seconds: each pulse's arrival.
+    dark : (P,) float
+        Dark counts per bin of each row.
+    t_first : float
+        Seconds from the arrival where the first sample starts (< 0: before it).
+    n_samples : int
+
+    Returns
+    -------
+    sums, covered : (n_samples,) float
+    """
+    counts = np.asarray(counts, np.float64)
+    if counts.ndim != 2:
+        raise InputError("counts", f"expected (pulses, bins), found shape {counts.shape}")
+    arrivals = as_array("arrivals", arrivals, shape=(counts.shape[0],))
+    dark = as_array("dark", dark, shape=(counts.shape[0],))
+    bw = as_positive_scalar("bin_width", bin_width)
+    centres = float(t0) + (np.arange(counts.shape[1]) + 0.5) * bw
+    j = np.floor((centres[None, :] - arrivals[:, None] - float(t_first)) / bw).astype(np.int64)
+    inside = (j >= 0) & (j < int(n_samples))
+    sums = np.bincount(j[inside], (counts - dark[:, None])[inside], int(n_samples))
+    return sums, np.bincount(j[inside], minlength=int(n_samples)).astype(np.float64)
 
 
 def kernel_table(irf_fwhm=None, response=None):

@@ -405,3 +405,42 @@ def test_the_summary_says_unknown_where_no_uncertainty_is_finite(tmp_path):
     text = "\n".join(summary_lines(replace(blind, spot_sigma=sigma, delay_sigma=2.14e-14)))
     assert f"median uncertainty {np.median(sigma) * 1e3:.2f} mm" in text
     assert "+- 0.021 ps" in text                 # a small uncertainty keeps its digits
+
+
+def test_the_response_measured_from_a_survey_holds_its_tail(tmp_path, capsys):
+    """A capture with one spot per measurement rendered with a SPAD response whose tail
+    the stack does not hold (only its FWHM): ``calibrate --irf-out`` writes the response
+    measured from its clear pulses, whose mass more than 3 sigma past the peak is the
+    rendering response's to 5 % and whose FWHM is its to a bin; a Gaussian capture's
+    holds under 0.5 % there; with several spots on at once the flag is refused before
+    anything is written."""
+    from shadowcarve.cli import main
+    from shadowcarve.io import read_irf
+    base = ["--scene", "sphere", "--laser-grid", "4", "3", "--detector-grid", "16", "12",
+            "--photons", "300", "--quiet"]
+    truth, sigma = Response.spad(128e-12, 8e-12, 0.3, 3e-10), 128e-12 / 2.3548
+
+    def late_and_fwhm(r):
+        t = r.t_first + (np.arange(r.samples.size) + 0.5) * r.bin_width
+        half = t[r.samples >= 0.5 * r.samples.max()]
+        return (float(r.samples[t > t[np.argmax(r.samples)] + 3 * sigma].sum()),
+                half[-1] - half[0] + r.bin_width)
+    measured = {}
+    for name, extra in (("tail", ["--irf-tail", "0.3", "3e-10", "--hide-irf"]),
+                        ("gauss", [])):
+        assert main(["synth", "--out", str(tmp_path / f"{name}.npz")] + base + extra) == 0
+        assert main(["calibrate", str(tmp_path / f"{name}.npz"), "--out",
+                     str(tmp_path / f"{name}_cal.npz"), "--irf-out",
+                     str(tmp_path / f"{name}_irf.npz"), "--quiet"]) == 0
+        assert "the instrument response measured from" in capsys.readouterr().out
+        measured[name] = late_and_fwhm(read_irf(tmp_path / f"{name}_irf.npz"))
+    late, fwhm = late_and_fwhm(truth)
+    assert measured["tail"][0] == pytest.approx(late, rel=0.05)
+    assert abs(measured["tail"][1] - fwhm) <= 8e-12 and measured["gauss"][0] < 0.005
+    assert main(["synth", "--out", str(tmp_path / "k2.npz"), "--measurements", "2"] + base) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(tmp_path / "k2.npz"), "--out", str(tmp_path / "k2c.npz"),
+                 "--irf-out", str(tmp_path / "k2_irf.npz"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--irf-out" in err and "one spot" in err
+    assert not (tmp_path / "k2c.npz").exists() and not (tmp_path / "k2_irf.npz").exists()

@@ -777,3 +777,25 @@ def test_paths_stored_in_one_traversal_are_the_counted_ones(torus_setup,
             got = m.with_paths(max_bytes=max_bytes).paths
             assert all(np.array_equal(a, b) for a, b in zip(got, want))
         assert m.with_paths(max_bytes=need - 1).paths is None
+
+
+@pytest.mark.parametrize("mu", [1e-3, 0.05, 0.7, 3.0, 40.0, 150.0, 800.0])
+def test_expected_deviance_is_the_mean_deviance_of_poisson_counts(mu):
+    """The tabulated mean (and above the table its expansion) against the mean deviance
+    of 400k Poisson draws: within 5 standard errors."""
+    from scipy.special import xlogy
+    from shadowcarve.likelihood import expected_deviance
+    n = np.random.default_rng(3).poisson(mu, 400_000).astype(float)
+    d = 2.0 * (mu - n + xlogy(n, n) - n * np.log(mu))
+    assert abs(expected_deviance(np.array([mu]))[0] - d.mean()) < 5 * d.std() / np.sqrt(n.size)
+
+
+def test_expected_deviance_meets_its_expansion_at_the_table_edge():
+    """Either side of DEVIANCE_TABLE_MAX the table and 1 + 1/(6 mu) + 1/(6 mu^2) agree to
+    1e-5, and at few counts the mean tends to -2 mu log mu (the n = 1 term)."""
+    from shadowcarve.likelihood import expected_deviance
+    from shadowcarve.likelihood.model import DEVIANCE_TABLE_MAX as top
+    below, above = expected_deviance(np.array([top * (1 - 1e-9), top * (1 + 1e-9)]))
+    assert abs(below - above) < 1e-5
+    mu = 1e-7
+    assert expected_deviance(np.array([mu]))[0] == pytest.approx(-2 * mu * np.log(mu), rel=0.1)

@@ -503,3 +503,27 @@ def test_below_ten_photons_the_fitting_methods_grid_coarser(low_light_stacks):
     assert rec.grid.shape == (64, 64, 64) and any(x.startswith("resolution 64, not 128")
                                                   for x in rec.notes)
     assert "likelihood" in rec.settings["method"]         # the fit ran on that grid
+
+
+def test_a_response_the_stack_does_not_give_shows_in_the_fits_deviance(tmp_path, small_geometry,
+                                                                       sphere_mesh):
+    """All spots on, 300 photons: rendered with the Gaussian the stack states, the fit
+    leaves about the deviance Poisson counts would (ratio within 10 % of 1) and no note;
+    rendered with a SPAD response whose 300 ps tail holds 30 % of the photons, which the
+    stack does not hold, it leaves more than DEVIANCE_RATIO_NOTE times that and says so."""
+    from data_synth import grouped_patterns
+    from shadowcarve.pipeline import DEVIANCE_RATIO_NOTE
+    from shadowcarve.response import Response
+    ratios = {}
+    for name, response in (("gaussian", None),
+                           ("tail", Response.spad(128e-12, 8e-12, 0.3, 3e-10))):
+        path = tmp_path / f"{name}.npz"
+        synthesize(sphere_mesh, small_geometry, str(path), photons=300.0, dark=0.002, seed=1,
+                   patterns=grouped_patterns(small_geometry.n_spots, 1), response=response,
+                   record_response=False, progress=False)
+        with read_stack(path) as stack:
+            rec = reconstruct(stack, resolution=32, progress=False)
+        ratios[name] = (rec.settings["deviance_ratio"],
+                        any("Poisson deviance that counts it explained" in n for n in rec.notes))
+    assert abs(ratios["gaussian"][0] - 1.0) < 0.1 and not ratios["gaussian"][1]
+    assert ratios["tail"][0] > DEVIANCE_RATIO_NOTE and ratios["tail"][1]

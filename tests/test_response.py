@@ -274,3 +274,48 @@ def test_per_detector_ambient_is_recovered(tail_scene):
     np.testing.assert_array_equal(rays.dark, level)
     with pytest.raises(InputError, match="ambient"):
         gate_stack(stack, ambient=np.ones(3))
+
+
+def _late_mass(response, after):
+    """The response's mass more than ``after`` seconds past its peak sample."""
+    t = response.t_first + (np.arange(response.samples.size) + 0.5) * response.bin_width
+    return float(response.samples[t > t[np.argmax(response.samples)] + after].sum())
+
+
+def test_pulses_aligned_on_their_arrivals_give_the_response_back():
+    """Expected counts of 300 pulses of the tailed response at arbitrary sub-bin arrivals,
+    plus dark counts: aligned and averaged they give its mean delay back to within a
+    picosecond, its tail (mass beyond 3 sigma) to 1 %, its variance plus one bin's
+    (bw^2 / 12 of the binning, bw^2 / 12 of the placement) to 2 %."""
+    from shadowcarve.response import aligned_pulse_sums
+    rng = np.random.default_rng(4)
+    n_bins, t0 = 400, 1e-9
+    taus = t0 + rng.uniform(0.4e-9, 1.2e-9, 300)
+    dark = rng.uniform(0.0, 0.5, taus.size)
+    rows = np.zeros((taus.size, n_bins))
+    for row, tau in zip(rows, taus):
+        first, masses = TAIL.bin_masses(tau, t0, BIN, n_bins)
+        row[first:first + masses.size] = 200.0 * masses
+    t_first, n = -40 * BIN, 40 + int(np.ceil(1.8e-9 / BIN))
+    sums, covered = aligned_pulse_sums(rows + dark[:, None], t0, BIN, taus, dark, t_first, n)
+    got = Response.from_aligned(sums, covered, BIN, t_first, floor=1e-9)
+
+    def moments(r):
+        t = r.t_first + (np.arange(r.samples.size) + 0.5) * r.bin_width
+        mean = float(np.sum(t * r.samples))
+        return mean, float(np.sum((t - mean) ** 2 * r.samples))
+    (m_got, v_got), (m_true, v_true) = moments(got), moments(TAIL)
+    assert abs(m_got - m_true) < 1e-12
+    assert v_got == pytest.approx(v_true + BIN ** 2 / 6, rel=0.02)
+    sigma = FWHM / 2.3548
+    assert _late_mass(got, 3 * sigma) == pytest.approx(_late_mass(TAIL, 3 * sigma), rel=0.01)
+
+
+def test_aligned_pulse_sums_checks_its_arrays():
+    from shadowcarve.response import aligned_pulse_sums
+    with pytest.raises(InputError) as err:
+        aligned_pulse_sums(np.ones((3, 10)), 0.0, BIN, np.zeros(2), np.zeros(3), 0.0, 5)
+    assert "arrivals" in str(err.value)
+    with pytest.raises(InputError) as err:
+        Response.from_aligned(np.zeros(5), np.ones(5), BIN, 0.0)
+    assert err.value.param == "counts"

@@ -54,8 +54,7 @@ def _run(args, prefix):
     except InputError as err:
         flag = flag_of(err.param, args.subparser) if err.param else None
         text = f"{flag}: {err.detail}" if flag else str(err)
-        print(printable(f"{prefix}: error: {flags_in(text, args.subparser)}"),
-              file=sys.stderr)
+        print(printable(f"{prefix}: error: {flags_in(text, args.subparser)}"), file=sys.stderr)
         return 2
     except BrokenPipeError:                     # `shadowcarve info X | head`
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

@@ -97,8 +97,8 @@ def compare(args):
 
 
 def calibrate(args):
-    print("\n".join(calibrate_file(args.stack, args.out, png=args.png, mode=args.calibrate,
-                                   progress=not args.quiet, verify=not args.no_verify)))
+    print("\n".join(calibrate_file(args.stack, args.out, args.png, args.calibrate,
+                                   not args.quiet, not args.no_verify, args.irf_out)))
     return 0
 
 

@@ -231,10 +231,9 @@ def _add_bounds_args(p):
 def build_parser(plugins=None):
     """The ``shadowcarve`` parser; ``plugins`` maps command names to loaded plug-ins
     (callables that add their sub-parser: ``plugin(subparsers)``)."""
-    parser = Parser(
-        prog="shadowcarve",
-        description="Two-bounce (shadow-based) non-line-of-sight imaging from SPAD "
-                    "transient stacks. Units: metres and seconds.")
+    parser = Parser(prog="shadowcarve", description="Two-bounce (shadow-based) "
+                    "non-line-of-sight imaging from SPAD transient stacks. Units: metres and "
+                    "seconds.")
     parser.add_argument("--version", action="version", version=f"shadowcarve {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=Parser)
     for register in (plugins or {}).values():
@@ -279,9 +278,11 @@ def _file_commands(sub):
                  "and bad detector points from the stack's direct pulses and write the "
                  "corrected stack (docs/calibration.md).")
     p.add_argument("stack", metavar="STACK", help="stack (.npz, .h5), tal capture or .mat")
-    _add_table(p, ((("-o", "--out"), dict(required=True, metavar="CALIBRATED"),
-                    "corrected stack (.npz .h5)"), ("--png", dict(metavar="RESIDUALS.png"), "also plot the "
-                    "arrival-time residuals per spot")) + _GRID[4:])
+    _add_table(p, ((("-o", "--out"), dict(required=True, metavar="CALIBRATED"), "corrected "
+                    "stack (.npz .h5)"), ("--png", dict(metavar="RESIDUALS.png"), "also plot "
+                   "the arrival-time residuals per spot"), ("--irf-out", dict(metavar="IRF.npz"),
+                   "also the response measured from the pulses (one spot per measurement; "
+                   "for --irf)")) + _GRID[4:])
     p = _command(sub, "bounds", commands.bounds, "linear-systems performance bounds "
                  "(second paper)", "What a setup can recover, with the papers' claims checked "
                  "(docs/bounds.md).")

@@ -85,12 +85,14 @@ carve, calibrate, fit; the method's :func:`run`).
 from .fit import (CROP_MARGIN, LEVELS, LikelihoodFit, alpha_given_transmittance, carving_fit,
                   crop_box, fit_occupancy, objective, occupancy_deviance, occupancy_deviances,
                   occupied_level, tv_prior)
-from .job import auto_smoothness, decided_exactly, likelihood_stack, run, write_fit
+from .job import (auto_smoothness, decided_exactly, deviance_ratio, likelihood_stack, run,
+                  write_fit)
 from .model import (PATHS_MAX_BYTES, PATHS_MEMORY_FRACTION, PoissonWorkspace,
-                    TransientModel, transient_model)
+                    TransientModel, expected_deviance, transient_model)
 
 __all__ = ["TransientModel", "transient_model", "PoissonWorkspace", "LikelihoodFit",
            "fit_occupancy", "likelihood_stack", "objective", "alpha_given_transmittance",
            "tv_prior", "crop_box", "auto_smoothness", "write_fit", "decided_exactly",
            "carving_fit", "occupancy_deviance", "occupancy_deviances", "run", "CROP_MARGIN",
-           "PATHS_MAX_BYTES", "PATHS_MEMORY_FRACTION", "LEVELS", "occupied_level"]
+           "PATHS_MAX_BYTES", "PATHS_MEMORY_FRACTION", "LEVELS", "occupied_level",
+           "expected_deviance", "deviance_ratio"]

@@ -17,7 +17,7 @@ from .._kernels import (alpha_slope, path_depths, path_spread, paths_on, tv_free
 from ..cleanup import fill_cavities
 from ..errors import InputError
 from ..progress import progress_bar
-from .model import PoissonWorkspace
+from .model import PoissonWorkspace, expected_deviance
 
 __all__ = ["LikelihoodFit", "fit_occupancy", "objective", "tv_prior",
            "alpha_given_transmittance", "crop_box", "binary_transmittance", "carving_fit",
@@ -101,7 +101,10 @@ class LikelihoodFit:
         Final value: deviance / 2 + priors.
     iterations : int
     params : dict
-        The settings used and the optimiser's message.
+        The settings used, the optimiser's message and ``expected_deviance``: the
+        deviance counts the fit explains would leave on average over the read bins
+        (:func:`~shadowcarve.likelihood.model.expected_deviance`; compare
+        ``transient_deviance.sum()``).
     level : float
         The level of ``probability`` that bounds the occupied voxels and the surface
         (0.5, or :func:`occupied_level`'s choice).
@@ -361,7 +364,9 @@ def _lbfgsb(model, x, alpha, smoothness, sparsity, iterations, max_depth, state)
 def _residuals(model, fit_model, x, alpha, shape_ls):
     """Per-segment z-scores and per-transient deviances of a fitted volume x (on
     ``fit_model``, the model or its crop: the same read bins, so the crop's expected
-    counts give every segment of ``model`` its z-score, the rays outside the crop lit)."""
+    counts give every segment of ``model`` its z-score, the rays outside the crop lit),
+    the bins per transient, the Poisson terms and the deviance counts so explained would
+    leave on average (:func:`expected_deviance`)."""
     op = model.operator
     terms = fit_model.poisson(np.exp(-fit_model.depths(x)), alpha)
     z = model.ray_zscores(terms["mu"])
@@ -374,7 +379,8 @@ def _residuals(model, fit_model, x, alpha, shape_ls):
         resid = np.where(n > 0, zsum / np.sqrt(n), np.nan)
     K = op.n_measurements
     return (resid, terms["deviance"].reshape(K, S),
-            np.diff(model.bin_offsets).reshape(K, S), terms)
+            np.diff(model.bin_offsets).reshape(K, S), terms,
+            float(expected_deviance(terms["mu"]).sum()))
 
 
 def _fit_rounds(model, x, alpha, smoothness, sparsity, iterations, fit_alpha, alpha_rounds,
@@ -581,11 +587,13 @@ def fit_occupancy(model, x0=None, smoothness=3.0, sparsity=0.0, iterations=60,
         x[box] = xs.reshape(fit_model.grid.shape)
     op = model.operator
     L = int(op.ray_l.max()) + 1 if n_spots is None and len(op.ray_l) else int(n_spots or 1)
-    resid, dev, nbins, _ = _residuals(model, fit_model, xs, alpha, (L, op.n_detectors))
+    resid, dev, nbins, _, expected = _residuals(model, fit_model, xs, alpha,
+                                                (L, op.n_detectors))
     prob = (1.0 - np.exp(-x)).reshape(grid.shape)
     params = {"smoothness": float(smoothness), "sparsity": float(sparsity),
               "max_depth": float(max_depth), "fit_alpha": bool(fit_alpha),
               "alpha_history": history, "evaluations": evaluations,
+              "expected_deviance": expected,
               "message": str(res.message), **_sizes(model, fit_model, free_at, crop)}
     return LikelihoodFit(grid=grid, probability=prob, depth=x.reshape(grid.shape),
                          occupied=prob >= 0.5, alpha=alpha, ray_residual=resid,
@@ -618,9 +626,11 @@ def carving_fit(model, occupied, max_depth=5.0, n_spots=None):
     x = np.where(occupied, float(max_depth), 0.0)
     op = model.operator
     L = int(op.ray_l.max()) + 1 if n_spots is None and len(op.ray_l) else int(n_spots or 1)
-    resid, dev, nbins, _ = _residuals(model, model, x, model.alpha, (L, op.n_detectors))
+    resid, dev, nbins, _, expected = _residuals(model, model, x, model.alpha,
+                                                (L, op.n_detectors))
     value = 0.5 * float(dev.sum())
     params = {"smoothness": 0.0, "sparsity": 0.0, "max_depth": float(max_depth),
+              "expected_deviance": expected,
               "fit_alpha": False, "alpha_history": [model.alpha],
               "window_sigmas": model.window_sigmas, "evaluations": 0,
               "message": "not fitted: noiseless stack with every ray decided (its "

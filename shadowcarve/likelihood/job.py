@@ -24,7 +24,8 @@ from .fit import (CROP_MARGIN, alpha_given_transmittance, binary_transmittance,
                   carving_fit, crop_box, fit_occupancy, occupied_level)
 from .model import transient_model
 
-__all__ = ["likelihood_stack", "auto_smoothness", "decided_exactly", "write_fit", "run"]
+__all__ = ["likelihood_stack", "auto_smoothness", "decided_exactly", "deviance_ratio",
+           "write_fit", "run"]
 
 
 
@@ -266,6 +267,19 @@ def decided_exactly(stack, rays):
     return not is_photon_counts(stack) and not np.any(rays.state[rays.considered] == 0)
 
 
+def deviance_ratio(fit):
+    """The Poisson deviance a fit leaves over its read bins, in units of what counts it
+    explains would leave on average (``params['expected_deviance']``,
+    :func:`shadowcarve.likelihood.model.expected_deviance`): about 1 where the model holds
+    what is in the counts, more where something in them is not in it (a response other
+    than the stack's, spots off their written positions, echoes). None without the
+    expectation (no read bins)."""
+    expected = float(fit.params.get("expected_deviance", np.nan))
+    if not expected > 0:
+        return None
+    return round(float(np.nansum(fit.transient_deviance)) / expected, 4)
+
+
 def write_fit(fit, rays, path, calibration=None):
     """Write a fit's fields and per-ray residuals to ``.npz``, atomically.
 
@@ -312,7 +326,8 @@ def run(stack, *, resolution, volume, tof, progress, min_support=MIN_SUPPORT,
                                                    **options)
     settings = {"mode": carving.mode, "footprint_m": carving.params["footprint_m"],
                 "min_support": int(min_support), "alpha": round(fit.alpha, 6),
-                "smoothness": round(float(fit.params.get("smoothness", 0.0)), 3)}
+                "smoothness": round(float(fit.params.get("smoothness", 0.0)), 3),
+                "deviance_ratio": deviance_ratio(fit)}
     occupied = clean_occupancy(fit.occupied, rays, fit.grid, min_support, settings,
                                timings, unconstrained, fitted=True, trim_side=trim_side)
     field = np.where(occupied, fit.mesh_field(), np.minimum(fit.probability, 0.0))

@@ -25,7 +25,8 @@ from ..operator import shadow_operator
 from ..response import response_extent
 from ..voxels import Grid, rays_in_box
 
-__all__ = ["TransientModel", "PoissonWorkspace", "transient_model", "PATHS_MAX_BYTES",
+__all__ = ["TransientModel", "PoissonWorkspace", "transient_model", "expected_deviance",
+           "PATHS_MAX_BYTES",
            "PATHS_MEMORY_FRACTION"]
 
 #: Most memory the stored path matrix of a model may take (bytes), and at most this
@@ -471,6 +472,44 @@ def _paths_in_one_traversal(args, itype, max_bytes):
     offsets = np.concatenate([[0], np.cumsum(counts)])
     out = (offsets, np.empty(offsets[-1], itype), np.empty(offsets[-1]))
     compact_paths(first[:-1], counts, index, weight, *out)
+    return out
+
+
+#: :func:`expected_deviance` sums the Poisson distribution up to this mean; above it, the
+#: expansion ``1 + 1 / (6 mu) + 1 / (6 mu^2)`` holds to better than 1e-5
+DEVIANCE_TABLE_MAX = 200.0
+
+
+def expected_deviance(mu):
+    """The mean Poisson deviance ``2 (mu - n + n log(n / mu))`` of a count ``n`` drawn from
+    Poisson(mu), per bin: what a model that explains the counts leaves on average.
+
+    Below :data:`DEVIANCE_TABLE_MAX` from the distribution itself (tabulated on 600 means
+    spaced evenly in log mu from 1e-12, interpolated in log mu); above, the expansion
+    ``1 + 1 / (6 mu) + 1 / (6 mu^2)`` (P. McCullagh and J. A. Nelder, *Generalized Linear
+    Models*, 2nd ed., Chapman & Hall, 1989, section 6.2). It is about 1 at many counts (up
+    to 10 % more near 3) and about ``-2 mu log mu`` at few: the deviance of counts over
+    read bins is to be compared with the sum of this, not with the number of bins.
+
+    Parameters
+    ----------
+    mu : (B,) float
+        Expected counts, > 0 (floored at 1e-12).
+
+    Returns
+    -------
+    mean : (B,) float
+    """
+    from scipy.special import gammaln, xlogy
+    mu = np.maximum(np.asarray(mu, np.float64), 1e-12)
+    means = np.geomspace(1e-12, DEVIANCE_TABLE_MAX, 600)
+    n = np.arange(int(DEVIANCE_TABLE_MAX + 12 * np.sqrt(DEVIANCE_TABLE_MAX) + 30))[:, None]
+    unit = 2.0 * (means - n + xlogy(n, n) - xlogy(n, means))
+    pmf = np.exp(xlogy(n, means) - means - gammaln(n + 1.0))
+    table = np.sum(pmf * unit, axis=0)
+    high = mu > DEVIANCE_TABLE_MAX
+    out = np.interp(np.log(np.minimum(mu, DEVIANCE_TABLE_MAX)), np.log(means), table)
+    out[high] = 1.0 + 1.0 / (6.0 * mu[high]) + 1.0 / (6.0 * mu[high] ** 2)
     return out
 
 
