@@ -1505,8 +1505,10 @@ def _whole_transients(counts, taus, weights, pulse, stack, mode, known, dead, ho
                      f"{pearson:.2f} per bin (about 1 expected): the spots may be off their "
                      f"written positions (with every spot on at once they are not "
                      f"estimated: survey them with one spot per measurement), or the "
-                     f"response may not be the stack's (give it with --irf); the offsets "
-                     f"were not applied; expect a poor reconstruction")
+                     f"response may not be the stack's (give it with --irf; `shadowcarve "
+                     f"calibrate SURVEY --out OUT --irf-out IRF.npz` measures it from a "
+                     f"capture with one spot per measurement); the offsets were not "
+                     f"applied; expect a poor reconstruction")
     if edge.any():
         notes.append(f"{int(edge.sum())} detector points are off by more than the "
                      f"+-{SHIFT_SEARCH * pulse.fwhm * 1e12:.0f} ps searched: their rays "

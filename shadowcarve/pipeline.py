@@ -636,7 +636,9 @@ def _notes(out, geometry):
                      f"model holds what is in them): something in the counts is not in the "
                      f"model, most often a response other than the stack's (a SPAD's "
                      f"diffusion tail where the stack gives only its FWHM: give the measured "
-                     f"response, `irf`) or spots off their written positions; expect a poor "
+                     f"response, `irf`, e.g. what `shadowcarve calibrate SURVEY --out OUT "
+                     f"--irf-out IRF.npz` measures from a capture with one spot per "
+                     f"measurement) or spots off their written positions; expect a poor "
                      f"reconstruction")
     if out.settings.get("pinned_voxels") == 0 and out.occupied.any():
         notes.append("no shadowed ray grazes the occupied voxels in a short run, so nothing "
