@@ -152,8 +152,7 @@ class Response:
         sig = np.clip(h - float(dark), 0.0, None)
         if not sig.max() > 0:
             raise InputError("counts", "no pulse above the dark level")
-        keep = np.flatnonzero(sig >= floor * sig.max())
-        a, b = keep[0], keep[-1] + 1
+        a, b = _above_floor(sig, floor)
         return cls(sig[a:b], bw, float(t0) + a * bw - float(arrival))
 
     @classmethod
@@ -181,8 +180,7 @@ class Response:
             mean = np.clip(np.where(covered > 0, sums / covered, 0.0), 0.0, None)
         if not mean.max() > 0:
             raise InputError("counts", "no pulse above the dark level")
-        keep = np.flatnonzero(mean >= floor * mean.max())
-        a, b = keep[0], keep[-1] + 1
+        a, b = _above_floor(mean, floor)
         return cls(mean[a:b], bin_width, float(t_first) + a * float(bin_width))
 
     # the response as a function -------------------------------------------------------
@@ -254,6 +252,13 @@ class Response:
         check_allocation("irf", 4 * 8 * (n + 1), f"the response at {bw:.3g} s bins")
         return Response(np.clip(np.diff(self.cdf(lo + bw * np.arange(n + 1))), 0.0, None),
                         bw, lo)
+
+
+def _above_floor(samples, floor):
+    """``a, b``: the samples ``a:b`` from the first to the last at least ``floor`` times
+    the peak."""
+    keep = np.flatnonzero(samples >= floor * samples.max())
+    return keep[0], keep[-1] + 1
 
 
 def aligned_pulse_sums(counts, t0, bin_width, arrivals, dark, t_first, n_samples):

@@ -7,6 +7,7 @@ miss the grid, the dark counts. :class:`TransientModel` evaluates the expected c
 the Poisson terms of per-ray transmittances, and crops itself to a box of voxels.
 """
 
+import functools
 from dataclasses import dataclass, field, replace
 
 import numba
@@ -500,17 +501,24 @@ def expected_deviance(mu):
     -------
     mean : (B,) float
     """
-    from scipy.special import gammaln, xlogy
     mu = np.maximum(np.asarray(mu, np.float64), 1e-12)
+    log_means, table = _deviance_table()
+    high = mu > DEVIANCE_TABLE_MAX
+    out = np.interp(np.log(np.minimum(mu, DEVIANCE_TABLE_MAX)), log_means, table)
+    out[high] = 1.0 + 1.0 / (6.0 * mu[high]) + 1.0 / (6.0 * mu[high] ** 2)
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _deviance_table():
+    """log mu and the mean Poisson deviance at 600 means up to DEVIANCE_TABLE_MAX (the
+    same numbers every call: computed once)."""
+    from scipy.special import gammaln, xlogy
     means = np.geomspace(1e-12, DEVIANCE_TABLE_MAX, 600)
     n = np.arange(int(DEVIANCE_TABLE_MAX + 12 * np.sqrt(DEVIANCE_TABLE_MAX) + 30))[:, None]
     unit = 2.0 * (means - n + xlogy(n, n) - xlogy(n, means))
     pmf = np.exp(xlogy(n, means) - means - gammaln(n + 1.0))
-    table = np.sum(pmf * unit, axis=0)
-    high = mu > DEVIANCE_TABLE_MAX
-    out = np.interp(np.log(np.minimum(mu, DEVIANCE_TABLE_MAX)), np.log(means), table)
-    out[high] = 1.0 + 1.0 / (6.0 * mu[high]) + 1.0 / (6.0 * mu[high] ** 2)
-    return out
+    return np.log(means), np.sum(pmf * unit, axis=0)
 
 
 def transient_model(stack, grid, alpha, dark=None, reference=None, window_sigmas=3.0,
