@@ -87,8 +87,8 @@ from .errors import InputError
 from .geometry import SPEED_OF_LIGHT, path_times, radiance_weights
 from .io.stack import bad_detector_mask
 from .pileup import correct_pileup
-from .response import (Response, aligned_pulse_sums, kernel_table, response_extent,
-                       stack_response)
+from .response import (Response, aligned_pulse_sums, kernel_table, response_core,
+                       response_extent, stack_response)
 from .progress import progress_bar
 from .spot_fit import fit_spots
 
@@ -279,7 +279,10 @@ def _scaled(value, scale, unit, spec=".1f"):
 class _Pulse:
     """The response for the fits: a kernel table (the Gaussian finely sampled), the
     window ``lo, hi`` (3 sigmas' mass), the core (1 sigma's), the support a pulse is
-    modelled over (4 sigmas': all but 6e-5 of it) and the FWHM (seconds)."""
+    modelled over (4 sigmas': all but 6e-5 of it), the FWHM and the step of the shift
+    search (a sigma of the response's core, :func:`~shadowcarve.response.response_core`:
+    for a measured response the Gaussian of its FWHM; a long tail holds mass but not the
+    pulse's position, and the window's sixth would step by several FWHM) (seconds)."""
 
     table: np.ndarray
     lo: float
@@ -287,6 +290,7 @@ class _Pulse:
     core: tuple
     support: tuple
     fwhm: float
+    step: float
 
     @property
     def sigma(self):
@@ -295,11 +299,13 @@ class _Pulse:
 
 def _pulse_model(stack, response):
     table = stack_response(stack, response)
-    if table.size == 1:      # the Gaussian: sampled at an eighth of a bin for the fits
+    gaussian = table.size == 1
+    if gaussian:             # the Gaussian: sampled at an eighth of a bin for the fits
         table = kernel_table(None, Response.gaussian(stack.irf_fwhm, stack.bin_width / 8))
     lo, hi = response_extent(table, 3.0)
-    core = response_extent(table, 1.0)
-    return _Pulse(table, lo, hi, core, response_extent(table, 4.0), float(stack.irf_fwhm))
+    core = (lo, hi) if gaussian else response_core(table, 3.0)
+    return _Pulse(table, lo, hi, response_extent(table, 1.0), response_extent(table, 4.0),
+                  float(stack.irf_fwhm), (core[1] - core[0]) / 6.0)
 
 
 def _density_on(pulse, lags):
@@ -1349,7 +1355,7 @@ def _transient_shifts(counts, taus, weights, pulse, excluded, progress):
     """
     stack = counts.stack
     K, S = stack.n_measurements, stack.n_detectors
-    step = pulse.sigma
+    step = pulse.step
     n = int(math.ceil(SHIFT_SEARCH * pulse.fwhm / step))
     grid = np.arange(-n, n + 1) * step
     t0, bw = stack.t0, stack.bin_width

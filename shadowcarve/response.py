@@ -23,8 +23,8 @@ from .errors import InputError, as_array, as_positive_scalar
 from .geometry import IRF_TAIL, TIME_SCALE, TIME_UNITS, irf_sigma, unit_hint
 from .memory import check_allocation
 
-__all__ = ["Response", "kernel_table", "response_extent", "stack_response", "MAX_SPAN",
-           "aligned_pulse_sums"]
+__all__ = ["Response", "kernel_table", "response_core", "response_extent", "stack_response",
+           "MAX_SPAN", "aligned_pulse_sums"]
 
 #: The longest a response may reach from the arrival, seconds (1 us: a SPAD's diffusion
 #: tail lasts nanoseconds; longer means a unit slip, and a window that cannot be held).
@@ -319,6 +319,35 @@ def response_extent(table, gate_sigmas):
         return -g * float(table[0]), g * float(table[0])
     q = 0.5 * math.erfc(g * 0.7071067811865476)      # Phi(-g)
     return _table_quantile(table, q), _table_quantile(table, 1.0 - q)
+
+
+def response_core(table, gate_sigmas):
+    """(lo, hi) delays (seconds) of the response's core: ``+- gate_sigmas sigma`` for the
+    Gaussian, and for a measured table its peak ``+- gate_sigmas`` times the sigma of a
+    Gaussian of its FWHM (FWHM / 2.3548). For the Gaussian the core is the window
+    :func:`response_extent` gives; for a response with a long tail it is far shorter
+    (the tail holds mass, not the pulse's position)."""
+    table = np.atleast_1d(np.asarray(table, np.float64))
+    g = float(gate_sigmas)
+    if table.size == 1:
+        return -g * float(table[0]), g * float(table[0])
+    density = np.diff(table[2:])
+    peak = int(np.argmax(density))
+    half = 0.5 * density[peak]
+    left = peak
+    while left > 0 and density[left - 1] >= half:
+        left -= 1
+    right = peak
+    while right < density.size - 1 and density[right + 1] >= half:
+        right += 1
+    # half-maximum crossings, linear between the samples either side (bin centres)
+    lo_cross = left - (density[left] - half) / (density[left] - density[left - 1]) \
+        if left > 0 else 0.0
+    hi_cross = right + (density[right] - half) / (density[right] - density[right + 1]) \
+        if right < density.size - 1 else float(density.size - 1)
+    sigma = max(hi_cross - lo_cross, 1.0) * table[1] / 2.3548200450309493
+    centre = float(table[0] + (peak + 0.5) * table[1])
+    return float(centre - g * sigma), float(centre + g * sigma)
 
 
 def _table_quantile(table, p):

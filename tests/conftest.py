@@ -36,8 +36,9 @@ def noiseless_stack_path(tmp_path_factory, small_geometry, sphere_mesh):
 
 
 def _stack_from_visibility(geometry, visibility, patterns=None, alpha=1.0, dark=0.0,
-                           seed=None, bin_width=8e-12, irf_fwhm=128e-12):
-    """A stack whose segments are lit exactly where ``visibility`` says (no mesh needed)."""
+                           seed=None, bin_width=8e-12, irf_fwhm=128e-12, response=None):
+    """A stack whose segments are lit exactly where ``visibility`` says (no mesh needed);
+    rendered with ``response`` (a Response, not stored in the stack) where given."""
     from data_synth import expected_transient, time_window
     from shadowcarve import TransientStack, path_times, radiance_weights
 
@@ -45,12 +46,13 @@ def _stack_from_visibility(geometry, visibility, patterns=None, alpha=1.0, dark=
     patterns = np.eye(L, dtype=np.uint8) if patterns is None else np.asarray(patterns)
     times = path_times(geometry)
     amps = alpha * radiance_weights(geometry) * visibility
-    t0, T = time_window(times, bin_width, irf_fwhm)
+    t0, T = time_window(times, bin_width, irf_fwhm, response=response)
     rng = np.random.default_rng(seed)
     out = []
     for p in patterns:
         on = np.flatnonzero(p)
-        rate = expected_transient(times[on], amps[on], t0, bin_width, T, irf_fwhm) + dark
+        rate = expected_transient(times[on], amps[on], t0, bin_width, T, irf_fwhm,
+                                  response=response) + dark
         out.append(rate if seed is None else rng.poisson(rate).astype(np.uint16))
     return TransientStack(geometry=geometry, patterns=patterns, transients=np.stack(out),
                           bin_width=bin_width, t0=t0, irf_fwhm=irf_fwhm)

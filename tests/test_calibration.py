@@ -30,16 +30,17 @@ SHAPES = {"capsule": lambda: trimesh.creation.capsule(height=0.5, radius=0.18),
 
 
 def _stack(folder, shape, detectors, flaws=None, lasers=(6, 4), measurements=None,
-           photons=300.0, seed=1, fill=0.6):
+           photons=300.0, seed=1, fill=0.6, response=None):
     """A stack of ``shape`` (one of SHAPES) with ``flaws`` (a Flaws, or a function of
-    the geometry giving one), and the flaws."""
+    the geometry giving one), rendered with ``response`` (stored in the stack) where
+    given, and the flaws."""
     g = TwoWallSetup(laser_grid=lasers, detector_grid=detectors).geometry()
     mesh = place_in_volume(SHAPES[shape](), g.volume_min, g.volume_max, fill=fill)
     flaws = flaws(g) if callable(flaws) else flaws
     path = folder / f"{shape}_{detectors[0]}_{measurements}_{seed}.npz"
     patterns = None if measurements is None else grouped_patterns(g.n_spots, measurements)
     synthesize(mesh, g, str(path), patterns=patterns, photons=photons, dark=0.002,
-               seed=seed, progress=False, flaws=flaws)
+               seed=seed, progress=False, flaws=flaws, response=response)
     return read_stack(str(path)), flaws
 
 
@@ -251,6 +252,21 @@ def test_a_clean_stack_is_left_as_it_is(tmp_path, shape, detectors, measurements
     assert abs(cal.delay) < 4 * cal.delay_sigma
     assert not (cal.dead.any() or cal.hot.any() or cal.timing_off.any())
     assert apply_calibration(stack, cal) is stack
+
+
+@pytest.mark.parametrize("shape", ["capsule", "union"])
+def test_a_tailed_response_leaves_the_points_of_a_clean_capture_on_time(tmp_path, shape):
+    """Every spot on at once, a SPAD response (30 % of the light in a 300 ps tail) in the
+    stack and no timing flaw: at most 1 % of the points are excluded as off by more than
+    the search's +- 2 FWHM, and the delay is found within a bin. The search steps by a
+    sigma of the response's core; the sixth of its 99.73 % window, which the tail makes
+    13 FWHM long, gives a grid of three shifts 2.3 FWHM apart, and the points whose
+    visibilities trade for a shift end at its edge (2.1 % and 3.1 % of them here)."""
+    stack, _ = _stack(tmp_path, shape, (24, 16), None, measurements=1, lasers=(10, 6),
+                      photons=100.0, response=Response.spad(128e-12, 8e-12, 0.3, 300e-12))
+    cal = calibrate_stack(stack)
+    assert cal.excluded.sum() <= 0.01 * stack.n_detectors
+    assert abs(cal.delay) < stack.bin_width
 
 
 def test_the_default_reconstruction_of_a_clean_stack_is_unchanged(tmp_path):

@@ -206,35 +206,41 @@ def test_mixture_alpha_is_unbiased_at_two_photons():
     assert (n - b)[top].sum() / m[top].sum() > 2.2
 
 
+@pytest.mark.parametrize("tail", [None, (0.3, 3e-10)])
 def test_evidence_in_a_large_cluster_is_the_binary_profile_likelihood_ratio(
-        stack_from_visibility):
+        stack_from_visibility, tail):
     """All 16 spots on at once, more pulses overlapping than are enumerated: each ray's
     evidence is min_{v_j = 0} F - min_{v_j = 1} F over binary visibilities, F the Poisson
     NLL of the cluster's gated bins, and its visibility is that of the cluster's minimum;
     reference: every one of the 2^16 visibility patterns evaluated. The search for ray j's
-    other side holds the rays more than about four standard deviations from it, which can
-    only make the evidence larger: here exact wherever it is below 20 nats (where
-    decisions and weights are made), at most 5 % larger above."""
+    other side holds the rays whose gates share less than a third of its own, which can
+    only make the evidence larger: here exact wherever it is below 20 nats (decisions and
+    weights are made below 5), at most 5 % larger above; so too with a SPAD response of
+    30 % of its mass in a 300 ps tail (gates of its central 99.73 %, 13 times its
+    FWHM)."""
     from data_synth import TwoWallSetup, expected_transient
     from shadowcarve import path_times, radiance_weights
     from shadowcarve._kernels import MAX_ENUMERATE
+    from shadowcarve.response import Response, kernel_table, response_extent
     geometry = TwoWallSetup(laser_grid=(4, 4), detector_grid=(3, 2)).geometry()
     L, S = geometry.n_spots, geometry.n_detectors
     assert L > MAX_ENUMERATE
+    response = None if tail is None else Response.spad(128e-12, 8e-12, *tail)
     checked = 0
     for seed in (3, 5, 9):
         vis = np.random.default_rng(seed).random((L, S)) < 0.7
         alpha, dark = 2e2, 0.01
         stack = stack_from_visibility(geometry, vis, patterns=np.ones((1, L), np.uint8),
-                                      alpha=alpha, dark=dark, seed=seed + 1)
+                                      alpha=alpha, dark=dark, seed=seed + 1,
+                                      response=response)
         rays = gate_stack(stack, alpha=alpha, ambient=np.full((1, S), dark),
-                          min_evidence=1e-9)
+                          min_evidence=1e-9, response=response)
         times, w = path_times(geometry), alpha * radiance_weights(geometry)
-        sigma = irf_sigma(stack.irf_fwhm)
+        g_lo, g_hi = response_extent(kernel_table(stack.irf_fwhm, response), 3.0)
         codes = (np.arange(2 ** L)[:, None] >> np.arange(L)) & 1     # every pattern
         for s in range(S):
-            lo = np.floor((times[:, s] - 3 * sigma - stack.t0) / stack.bin_width).astype(int)
-            hi = np.floor((times[:, s] + 3 * sigma - stack.t0) / stack.bin_width).astype(int) + 1
+            lo = np.floor((times[:, s] + g_lo - stack.t0) / stack.bin_width).astype(int)
+            hi = np.floor((times[:, s] + g_hi - stack.t0) / stack.bin_width).astype(int) + 1
             order = np.argsort(lo)
             if np.any(lo[order][1:] >= np.maximum.accumulate(hi[order])[:-1]):
                 continue                      # not one cluster
@@ -242,7 +248,8 @@ def test_evidence_in_a_large_cluster_is_the_binary_profile_likelihood_ratio(
             H = np.zeros((L, b - a))
             for j in range(L):
                 pulse = expected_transient([[times[j, s]]], [[w[j, s]]], stack.t0,
-                                           stack.bin_width, stack.n_bins, stack.irf_fwhm)[0]
+                                           stack.bin_width, stack.n_bins, stack.irf_fwhm,
+                                           response=response)[0]
                 H[j, lo[j] - a:hi[j] - a] = pulse[lo[j]:hi[j]]
             n = stack.measurement(0)[s, a:b].astype(float)
             lam = dark + codes @ H

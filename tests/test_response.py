@@ -13,7 +13,7 @@ from shadowcarve.operator import shadow_operator
 from shadowcarve.gating import ambient_levels, gate_stack, irf_sigma
 from shadowcarve.io import read_irf, write_irf, write_stack
 from shadowcarve.pileup import PileupWarning, coates, correct_pileup, pileup_histogram
-from shadowcarve.response import Response, kernel_table, response_extent
+from shadowcarve.response import Response, kernel_table, response_core, response_extent
 from shadowcarve.voxels import grid_for_volume
 
 FWHM, BIN = 128e-12, 8e-12
@@ -49,6 +49,26 @@ def test_spad_tail_and_its_extent():
     table = kernel_table(None, TAIL)
     for g in (1.0, 3.0, 6.0):           # the numpy and numba extents agree to the bit
         assert response_extent(table, g) == irf_extent(table, g)
+
+
+def test_the_core_is_the_gaussian_of_the_fwhm_about_the_peak():
+    """The Gaussian's core is its window; a sampled Gaussian's within one sample; a SPAD
+    response's spans the Gaussian of its FWHM about its peak, while its extent holds the
+    tail (the half-maximum points and the peak measured here on a 0.5 ps resampling)."""
+    sigma = irf_sigma(FWHM)
+    assert response_core(kernel_table(FWHM), 3.0) == response_extent(kernel_table(FWHM), 3.0)
+    lo, hi = response_core(kernel_table(None, Response.gaussian(FWHM, 1e-12)), 3.0)
+    assert lo == pytest.approx(-3 * sigma, abs=1e-12) and hi == pytest.approx(3 * sigma,
+                                                                              abs=1e-12)
+    fine = TAIL.resampled(0.5e-12)
+    t = fine.t_first + 0.5e-12 * (np.arange(fine.samples.size) + 0.5)
+    above = t[fine.samples >= 0.5 * fine.samples.max()]
+    fwhm, peak = above[-1] - above[0], t[np.argmax(fine.samples)]
+    lo, hi = response_core(kernel_table(None, TAIL), 2.0)
+    assert 0.5 * (lo + hi) == pytest.approx(peak, abs=BIN)
+    assert (hi - lo) / 4 * 2.3548 == pytest.approx(fwhm, rel=0.05)
+    e_lo, e_hi = response_extent(kernel_table(None, TAIL), 2.0)
+    assert e_hi - e_lo > 2 * (hi - lo)
 
 
 def test_resampling_and_calibration_capture_recover_the_response():

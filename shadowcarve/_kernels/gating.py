@@ -139,10 +139,20 @@ def change_delta(j, sj, j2, s2, H, la, lb, n, lam, loglam, invlam, d, exact):
         hi = max(hi, lb[j2])
     df = 0.0
     if not exact:       # branch-free: a bin without a change or without counts adds 0
+        if s2 == 0.0 and sj < 0.0:      # x <= 0 in every bin: the bound's denominator is 1
+            for i in range(lo, hi):
+                dl = -H[j, i]
+                x = dl * invlam[i]
+                df += dl - n[i] * (x - 0.5 * x * x)
+            return df
+        if s2 == 0.0:
+            for i in range(lo, hi):
+                dl = sj * H[j, i]
+                x = dl * invlam[i]
+                df += dl - n[i] * (x - 0.5 * x * x / (1.0 + max(x, 0.0)))
+            return df
         for i in range(lo, hi):
-            dl = sj * H[j, i]
-            if s2 != 0.0:
-                dl += s2 * H[j2, i]
+            dl = sj * H[j, i] + s2 * H[j2, i]
             x = dl * invlam[i]
             df += dl - n[i] * (x - 0.5 * x * x / (1.0 + max(x, 0.0)))
         return df
@@ -171,6 +181,28 @@ def apply_flip(j, v, H, la, lb, lam, loglam, invlam, d):
         loglam[i] = math.log(lam[i])
         invlam[i] = 1.0 / lam[i]
     v[j] = 1.0 - v[j]
+
+
+@numba.njit(cache=True, inline="always")
+def flip_change(j, v, H, la, lb, n, lam, loglam, invlam, d):
+    """Flip v_j as :func:`apply_flip` and return the change of the Poisson NLL as
+    :func:`change_delta` (exact) gives it: one logarithm a changed bin for both."""
+    sign = 1.0 - 2.0 * v[j]
+    df = 0.0
+    for i in range(la[j], lb[j]):
+        h = H[j, i]
+        if h == 0.0:
+            continue
+        new = max(lam[i] + sign * h, d)
+        lognew = math.log(new)
+        df += new - lam[i]
+        if n[i] > 0:
+            df -= n[i] * (lognew - loglam[i])
+        lam[i] = new
+        loglam[i] = lognew
+        invlam[i] = 1.0 / new
+    v[j] = 1.0 - v[j]
+    return df
 
 
 @numba.njit(cache=True, inline="always")
@@ -274,9 +306,7 @@ def other_side(j, members, v, H, la, lb, n, lam, loglam, invlam, d, fixed, near,
         lam2[i] = lam[i]
         loglam2[i] = loglam[i]
         invlam2[i] = invlam[i]
-    df = change_delta(j, 1.0 - 2.0 * v2[j], j, 0.0, H, la, lb, n, lam2, loglam2, invlam2, d,
-                      True)
-    apply_flip(j, v2, H, la, lb, lam2, loglam2, invlam2, d)
+    df = flip_change(j, v2, H, la, lb, n, lam2, loglam2, invlam2, d)
     fixed[j] = True
     df += binary_descent(v2, H, la, lb, n, lam2, loglam2, invlam2, d, near[:nn_], fixed, 50)
     fixed[j] = False
