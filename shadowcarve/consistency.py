@@ -18,7 +18,8 @@ them fall together (near -1).
 import numpy as np
 
 from .errors import InputError
-from .geometry import SPEED_OF_LIGHT, path_times, radiance_weights
+from .geometry import SPEED_OF_LIGHT, irf_sigma, path_times, radiance_weights
+from .response import kernel_table, response_core
 
 __all__ = ["check_consistency", "consistency_notes", "check_setup", "check_window",
            "arrival_agreement",
@@ -71,6 +72,38 @@ def check_setup(geometry):
         return [f"{on.size} laser spot(s) (first {on[:5].tolist()}) lie on the plane of the "
                 f"detector points: their segments run along that wall and carry no shadow"]
     return []
+
+
+#: a measured response's FWHM more than this many times the stack's ``irf_fwhm`` (or
+#: less than its inverse) is noted
+RESPONSE_WIDTH_RATIO = 2.0
+
+
+def check_response(stack):
+    """A note where the stack's measured response (its own or one given) is far wider
+    or narrower than its ``irf_fwhm``: more than :data:`RESPONSE_WIDTH_RATIO` times, or
+    less than its inverse. The pulses, gates and fits follow the response, so one
+    measured with another instrument or bin width, or written in other units, misplaces
+    every decision without an error (and a wide one makes gating slow).
+
+    Parameters
+    ----------
+    stack : TransientStack
+
+    Returns
+    -------
+    notes : list of str
+    """
+    if stack.response is None:
+        return []
+    lo, hi = response_core(kernel_table(None, stack.response), 1.0)
+    ratio = 0.5 * (hi - lo) / irf_sigma(stack.irf_fwhm)
+    fwhm = ratio * stack.irf_fwhm
+    if 1.0 / RESPONSE_WIDTH_RATIO <= ratio <= RESPONSE_WIDTH_RATIO:
+        return []
+    return [f"the instrument response's FWHM ({fwhm * 1e12:.0f} ps) is {ratio:.2g} times the "
+            f"stack's irf_fwhm ({stack.irf_fwhm * 1e12:.0f} ps): the pulses and gates follow "
+            f"the response; check that it was measured with this instrument, in seconds"]
 
 
 def check_window(stack):
@@ -220,7 +253,7 @@ def consistency_notes(stack):
         delay from fitted pulses (its estimate is the one to report: this one is the
         counts' centroids).
     """
-    notes = check_setup(stack.geometry) + check_window(stack)
+    notes = check_setup(stack.geometry) + check_window(stack) + check_response(stack)
     agree = arrival_agreement(stack)
     r = agree["correlation"]
     if r is not None and r < -0.5:

@@ -345,7 +345,7 @@ def response_core(table, gate_sigmas):
         if left > 0 else 0.0
     hi_cross = right + (density[right] - half) / (density[right] - density[right + 1]) \
         if right < density.size - 1 else float(density.size - 1)
-    sigma = max(hi_cross - lo_cross, 1.0) * table[1] / 2.3548200450309493
+    sigma = irf_sigma(max(hi_cross - lo_cross, 1.0) * table[1])
     centre = float(table[0] + (peak + 0.5) * table[1])
     return float(centre - g * sigma), float(centre + g * sigma)
 

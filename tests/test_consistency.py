@@ -50,3 +50,25 @@ def test_the_note_gives_way_to_the_calibration_s_delay(tmp_path):
         assert not [n for n in rec.notes if "pulses arrive" in n]
         raw = reconstruct(stack, resolution=24, progress=False, calibrate="none")
         assert [n for n in raw.notes if "pulses arrive" in n]
+
+
+@pytest.mark.parametrize("fwhm, noted", [(128e-12, False), (200e-12, False),
+                                         (400e-12, True), (40e-12, True)])
+def test_a_response_far_from_the_stacks_fwhm_is_noted(tmp_path, fwhm, noted):
+    """A stack whose irf_fwhm is 128 ps given measured Gaussians of other widths: noted
+    beyond a factor 2 either way, with the response's FWHM (within two samples of the
+    Gaussian's) and the ratio; a SPAD response of the stack's FWHM with a 300 ps tail
+    holding 30 % of the light is not noted (its core is the FWHM's)."""
+    from shadowcarve.consistency import check_response
+    with read_stack(_delayed(tmp_path)) as stack:
+        assert stack.irf_fwhm == pytest.approx(128e-12)
+        notes = check_response(stack.with_response(Response.gaussian(fwhm, 1e-12)))
+        assert bool(notes) == noted
+        if noted:
+            said = float(notes[0].split("FWHM (")[1].split(" ps")[0])
+            assert said == pytest.approx(fwhm * 1e12, abs=2.0)     # two samples of 1 ps
+            assert float(notes[0].split(") is ")[1].split(" times")[0]) == \
+                pytest.approx(fwhm / 128e-12, rel=0.06)
+        assert check_response(stack.with_response(
+            Response.spad(128e-12, 8e-12, 0.3, 300e-12))) == []
+        assert check_response(stack) == []
