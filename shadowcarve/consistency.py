@@ -22,8 +22,8 @@ from .geometry import SPEED_OF_LIGHT, irf_sigma, path_times, radiance_weights
 from .response import kernel_table, response_core
 
 __all__ = ["check_consistency", "consistency_notes", "check_setup", "check_window",
-           "arrival_agreement",
-           "MAX_WINDOW_MISS", "PLANE_TOLERANCE"]
+           "check_response", "arrival_agreement",
+           "MAX_WINDOW_MISS", "PLANE_TOLERANCE", "RESPONSE_WIDTH_RATIO"]
 
 #: a window that misses every possible arrival by more than this (seconds) is refused:
 #: no sync delay of a lab setup explains it (coordinates in millimetres, times in ps)
