@@ -18,8 +18,8 @@ them fall together (near -1).
 import numpy as np
 
 from .errors import InputError
-from .geometry import SPEED_OF_LIGHT, irf_sigma, path_times, radiance_weights
-from .response import kernel_table, response_core
+from .geometry import SPEED_OF_LIGHT, path_times, radiance_weights
+from .response import kernel_table, response_fwhm
 
 __all__ = ["check_consistency", "consistency_notes", "check_setup", "check_window",
            "check_response", "arrival_agreement",
@@ -96,9 +96,8 @@ def check_response(stack):
     """
     if stack.response is None:
         return []
-    lo, hi = response_core(kernel_table(None, stack.response), 1.0)
-    ratio = 0.5 * (hi - lo) / irf_sigma(stack.irf_fwhm)
-    fwhm = ratio * stack.irf_fwhm
+    fwhm = response_fwhm(kernel_table(None, stack.response))[0]
+    ratio = fwhm / stack.irf_fwhm
     if 1.0 / RESPONSE_WIDTH_RATIO <= ratio <= RESPONSE_WIDTH_RATIO:
         return []
     return [f"the instrument response's FWHM ({fwhm * 1e12:.0f} ps) is {ratio:.2g} times the "

@@ -23,8 +23,8 @@ from .errors import InputError, as_array, as_positive_scalar
 from .geometry import IRF_TAIL, TIME_SCALE, TIME_UNITS, irf_sigma, unit_hint
 from .memory import check_allocation
 
-__all__ = ["Response", "kernel_table", "response_core", "response_extent", "stack_response",
-           "MAX_SPAN", "aligned_pulse_sums"]
+__all__ = ["Response", "kernel_table", "response_core", "response_fwhm", "response_extent",
+           "stack_response", "MAX_SPAN", "aligned_pulse_sums"]
 
 #: The longest a response may reach from the arrival, seconds (1 us: a SPAD's diffusion
 #: tail lasts nanoseconds; longer means a unit slip, and a window that cannot be held).
@@ -321,16 +321,13 @@ def response_extent(table, gate_sigmas):
     return _table_quantile(table, q), _table_quantile(table, 1.0 - q)
 
 
-def response_core(table, gate_sigmas):
-    """(lo, hi) delays (seconds) of the response's core: ``+- gate_sigmas sigma`` for the
-    Gaussian, and for a measured table its peak ``+- gate_sigmas`` times the sigma of a
-    Gaussian of its FWHM (FWHM / 2.3548). For the Gaussian the core is the window
-    :func:`response_extent` gives; for a response with a long tail it is far shorter
-    (the tail holds mass, not the pulse's position)."""
+def response_fwhm(table):
+    """(fwhm, peak) of a kernel table, seconds: the Gaussian's FWHM and 0 for ``[sigma]``;
+    for a measured table the width at half its peak density (the crossings linear between
+    the samples' centres) and the centre of its peak sample."""
     table = np.atleast_1d(np.asarray(table, np.float64))
-    g = float(gate_sigmas)
     if table.size == 1:
-        return -g * float(table[0]), g * float(table[0])
+        return float(table[0]) / irf_sigma(1.0), 0.0
     density = np.diff(table[2:])
     peak = int(np.argmax(density))
     half = 0.5 * density[peak]
@@ -340,13 +337,26 @@ def response_core(table, gate_sigmas):
     right = peak
     while right < density.size - 1 and density[right + 1] >= half:
         right += 1
-    # half-maximum crossings, linear between the samples either side (bin centres)
     lo_cross = left - (density[left] - half) / (density[left] - density[left - 1]) \
         if left > 0 else 0.0
     hi_cross = right + (density[right] - half) / (density[right] - density[right + 1]) \
         if right < density.size - 1 else float(density.size - 1)
-    sigma = irf_sigma(max(hi_cross - lo_cross, 1.0) * table[1])
-    centre = float(table[0] + (peak + 0.5) * table[1])
+    return (float(max(hi_cross - lo_cross, 1.0) * table[1]),
+            float(table[0] + (peak + 0.5) * table[1]))
+
+
+def response_core(table, gate_sigmas):
+    """(lo, hi) delays (seconds) of the response's core: ``+- gate_sigmas sigma`` for the
+    Gaussian, and for a measured table its peak ``+- gate_sigmas`` times the sigma of a
+    Gaussian of its FWHM (:func:`response_fwhm`). For the Gaussian the core is the window
+    :func:`response_extent` gives; for a response with a long tail it is far shorter
+    (the tail holds mass, not the pulse's position)."""
+    table = np.atleast_1d(np.asarray(table, np.float64))
+    g = float(gate_sigmas)
+    if table.size == 1:
+        return -g * float(table[0]), g * float(table[0])
+    fwhm, centre = response_fwhm(table)
+    sigma = irf_sigma(fwhm)
     return float(centre - g * sigma), float(centre + g * sigma)
 
 
